@@ -1,0 +1,45 @@
+//! `opengs`: the command-line tool (datasets, evaluation, synthetic data, reports).
+//!
+//! Each subcommand lives in its own file; this file only parses and dispatches.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "opengs",
+    version,
+    about = "RGB-only Gaussian Splatting SLAM for outdoor scenes"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    // Subcommands are added here, one module each.
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result: anyhow_like::Result = match cli.command {};
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+mod anyhow_like {
+    /// The CLI's result: any library error, displayed to the user.
+    pub type Result = std::result::Result<(), Box<dyn std::error::Error>>;
+}

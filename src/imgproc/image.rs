@@ -1,0 +1,139 @@
+//! Planar f32 images: the working image type of the pipeline.
+//!
+//! Planar (channel-major) layout: `data[c * width * height + y * width + x]`. Planar rather than
+//! interleaved because every consumer (rasterizer loss, gradients, SSIM, pyramids) walks one
+//! channel at a time, and it mirrors the GPU buffers.
+
+use crate::error::{Error, Result};
+
+/// A planar f32 image with `channels` planes of `width x height`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageF32 {
+    width: usize,
+    height: usize,
+    channels: usize,
+    data: Vec<f32>,
+}
+
+impl ImageF32 {
+    /// A zero image. Errors on a zero side or zero channels.
+    pub fn zeros(width: usize, height: usize, channels: usize) -> Result<Self> {
+        Self::filled(width, height, channels, 0.0)
+    }
+
+    /// An image with every sample set to `value`.
+    pub fn filled(width: usize, height: usize, channels: usize, value: f32) -> Result<Self> {
+        if width == 0 || height == 0 || channels == 0 {
+            return Err(Error::invalid(
+                "image size",
+                format!("{width}x{height}x{channels} has a zero dimension"),
+            ));
+        }
+        Ok(Self {
+            width,
+            height,
+            channels,
+            data: vec![value; width * height * channels],
+        })
+    }
+
+    /// Wraps planar data; errors when its length is not `width * height * channels`.
+    pub fn from_planar(
+        width: usize,
+        height: usize,
+        channels: usize,
+        data: Vec<f32>,
+    ) -> Result<Self> {
+        if width == 0 || height == 0 || channels == 0 {
+            return Err(Error::invalid(
+                "image size",
+                format!("{width}x{height}x{channels} has a zero dimension"),
+            ));
+        }
+        if data.len() != width * height * channels {
+            return Err(Error::size_mismatch(
+                "planar image data",
+                width * height * channels,
+                data.len(),
+            ));
+        }
+        Ok(Self {
+            width,
+            height,
+            channels,
+            data,
+        })
+    }
+
+    /// From an 8-bit RGB image, scaled to [0, 1].
+    pub fn from_rgb8(img: &image::RgbImage) -> Self {
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let mut data = vec![0.0f32; w * h * 3];
+        let plane = w * h;
+        for (i, px) in img.pixels().enumerate() {
+            for c in 0..3 {
+                data[c * plane + i] = f32::from(px[c]) / 255.0;
+            }
+        }
+        Self {
+            width: w,
+            height: h,
+            channels: 3,
+            data,
+        }
+    }
+
+    /// To an 8-bit RGB image (1-channel images are replicated), clamped to [0, 1] and rounded.
+    pub fn to_rgb8(&self) -> image::RgbImage {
+        let plane = self.width * self.height;
+        let mut out = image::RgbImage::new(self.width as u32, self.height as u32);
+        for (i, px) in out.pixels_mut().enumerate() {
+            for c in 0..3 {
+                let src = if self.channels >= 3 { c } else { 0 };
+                let v = self.data[src * plane + i];
+                px[c] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+        out
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Height in pixels.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// Number of channels (planes).
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+    /// All samples, planar.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+    /// All samples, planar, mutable.
+    pub fn data_mut(&mut self) -> &mut [f32] {
+        &mut self.data
+    }
+    /// One channel plane.
+    pub fn plane(&self, c: usize) -> &[f32] {
+        let n = self.width * self.height;
+        &self.data[c * n..(c + 1) * n]
+    }
+    /// One channel plane, mutable.
+    pub fn plane_mut(&mut self, c: usize) -> &mut [f32] {
+        let n = self.width * self.height;
+        &mut self.data[c * n..(c + 1) * n]
+    }
+    /// Sample at (x, y) of channel c. Panics when out of range (callers index in-bounds loops).
+    pub fn get(&self, x: usize, y: usize, c: usize) -> f32 {
+        self.data[c * self.width * self.height + y * self.width + x]
+    }
+    /// Sets the sample at (x, y) of channel c.
+    pub fn set(&mut self, x: usize, y: usize, c: usize, v: f32) {
+        let i = c * self.width * self.height + y * self.width + x;
+        self.data[i] = v;
+    }
+}

@@ -1,0 +1,7 @@
+//! Image processing: planar f32 images and the image operators the pipeline needs.
+//!
+//! Named `imgproc` so it never shadows the `image` crate.
+
+pub mod image;
+
+pub use self::image::ImageF32;
