@@ -1,7 +1,7 @@
 //! The Gaussian map: structure-of-arrays storage of N 3D Gaussians.
 //!
 //! Parameters are stored in their *optimised* (unconstrained) form, as 3DGS does:
-//! - `means`: world position (scene units, see `SceneScale`);
+//! - `means`: world position (scene units, see [`SceneScale`](super::SceneScale));
 //! - `rotations`: quaternion, Hamilton, (w, x, y, z); normalised when used, not when stored;
 //! - `log_scales`: natural log of the three standard deviations (scene units);
 //! - `opacity_logits`: `opacity = sigmoid(logit)`;
@@ -11,6 +11,35 @@
 //!
 //! Bookkeeping the mapper needs: the keyframe that created each Gaussian and how many keyframes
 //! observe it.
+//!
+//! # Validity policy
+//! A Gaussian is *valid* when every parameter is finite, its quaternion's squared norm is at least
+//! [`MIN_QUATERNION_NORM_SQUARED`] (so normalising it is well conditioned), and every log-scale lies
+//! in `[-MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE]` (so `exp(2 log_scale)`, the covariance, neither
+//! overflows nor underflows in f32). Colours may leave [0, 1] during optimisation and are not
+//! range-checked. The policy is **reject, never clamp**: [`GaussianMap::push`] and the `extend_*`
+//! methods return [`Error::InvalidInput`] naming the Gaussian and the field, and leave the map
+//! unchanged. Clamping would silently move a Gaussian the caller computed wrongly; the insertion
+//! code is better placed to decide (usually: drop the point). Because the fields are public and the
+//! optimiser writes them in place, [`GaussianMap::validate`] and [`GaussianMap::invalid_indices`]
+//! scan an existing map with the same rules.
+//!
+//! # Keeping the arrays in sync
+//! All seven vectors have the same length. Every method here keeps it so; code that writes the
+//! public fields directly must too ([`GaussianMap::validate`] checks the lengths first). Removal
+//! goes through a keep-mask ([`GaussianMap::retain`]) so that the optimiser state can be compacted
+//! with the *same* mask (`optim::GaussianAdam::retain`).
+
+use std::ops::Range;
+
+use crate::error::{Error, Result};
+
+/// Smallest accepted squared norm of a stored quaternion (|q| >= 1e-6).
+pub const MIN_QUATERNION_NORM_SQUARED: f32 = 1e-12;
+
+/// Largest accepted |log-scale|: `exp(±30)` is 1e13 / 9e-14 scene units, whose squares stay well
+/// inside f32's normal range.
+pub const MAX_ABS_LOG_SCALE: f32 = 30.0;
 
 /// One Gaussian, in the map's storage parameterisation (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -25,6 +54,98 @@ pub struct Gaussian {
     pub opacity_logit: f32,
     /// Linear RGB.
     pub color: [f32; 3],
+}
+
+impl Gaussian {
+    /// Checks this Gaussian against the module's validity policy; `index` names it in the error.
+    pub fn validate(&self, index: usize) -> Result<()> {
+        check_gaussian(
+            index,
+            &self.mean,
+            &self.rotation_wxyz,
+            &self.log_scale,
+            self.opacity_logit,
+            &self.color,
+        )
+    }
+}
+
+/// The optimised parameter groups, in the order the optimiser and the rasterizer's gradients use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ParamGroup {
+    /// `means`, 3 floats per Gaussian.
+    Means,
+    /// `rotations` (w, x, y, z), 4 floats per Gaussian.
+    Rotations,
+    /// `log_scales`, 3 floats per Gaussian.
+    LogScales,
+    /// `opacity_logits`, 1 float per Gaussian.
+    OpacityLogits,
+    /// `colors` (linear RGB), 3 floats per Gaussian.
+    Colors,
+}
+
+impl ParamGroup {
+    /// All groups, in storage order.
+    pub const ALL: [ParamGroup; 5] = [
+        ParamGroup::Means,
+        ParamGroup::Rotations,
+        ParamGroup::LogScales,
+        ParamGroup::OpacityLogits,
+        ParamGroup::Colors,
+    ];
+
+    /// Total floats per Gaussian over all groups (3 + 4 + 3 + 1 + 3).
+    pub const FLOATS_PER_GAUSSIAN: usize = 14;
+
+    /// Floats per Gaussian in this group.
+    pub const fn width(self) -> usize {
+        match self {
+            ParamGroup::Means => 3,
+            ParamGroup::Rotations => 4,
+            ParamGroup::LogScales => 3,
+            ParamGroup::OpacityLogits => 1,
+            ParamGroup::Colors => 3,
+        }
+    }
+
+    /// Position in [`ParamGroup::ALL`].
+    pub const fn index(self) -> usize {
+        match self {
+            ParamGroup::Means => 0,
+            ParamGroup::Rotations => 1,
+            ParamGroup::LogScales => 2,
+            ParamGroup::OpacityLogits => 3,
+            ParamGroup::Colors => 4,
+        }
+    }
+
+    /// The field name, for messages.
+    pub const fn name(self) -> &'static str {
+        match self {
+            ParamGroup::Means => "means",
+            ParamGroup::Rotations => "rotations",
+            ParamGroup::LogScales => "log_scales",
+            ParamGroup::OpacityLogits => "opacity_logits",
+            ParamGroup::Colors => "colors",
+        }
+    }
+}
+
+/// Borrowed structure-of-arrays input for [`GaussianMap::extend_from_slices`]; all slices have the
+/// same length.
+#[derive(Debug, Clone, Copy)]
+pub struct GaussianSlices<'a> {
+    /// World positions.
+    pub means: &'a [[f32; 3]],
+    /// Quaternions (w, x, y, z).
+    pub rotations: &'a [[f32; 4]],
+    /// Log standard deviations.
+    pub log_scales: &'a [[f32; 3]],
+    /// Opacity logits.
+    pub opacity_logits: &'a [f32],
+    /// Linear RGB.
+    pub colors: &'a [[f32; 3]],
 }
 
 /// Structure-of-arrays Gaussian storage. All vectors have the same length.
@@ -47,9 +168,29 @@ pub struct GaussianMap {
 }
 
 impl GaussianMap {
+    /// Bytes of one Gaussian's storage in this struct: its 14 f32 parameters plus the two u32
+    /// bookkeeping fields (64 bytes). Optimiser state, gradients and GPU mirrors live elsewhere and
+    /// are stated by their owners (see [`GaussianMap::size_in_bytes`]).
+    pub const BYTES_PER_GAUSSIAN: u64 = (ParamGroup::FLOATS_PER_GAUSSIAN
+        * std::mem::size_of::<f32>()
+        + 2 * std::mem::size_of::<u32>()) as u64;
+
     /// An empty map.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty map with room for `n` Gaussians in every array.
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            means: Vec::with_capacity(n),
+            rotations: Vec::with_capacity(n),
+            log_scales: Vec::with_capacity(n),
+            opacity_logits: Vec::with_capacity(n),
+            colors: Vec::with_capacity(n),
+            created_by_keyframe: Vec::with_capacity(n),
+            observation_count: Vec::with_capacity(n),
+        }
     }
 
     /// Number of Gaussians.
@@ -71,5 +212,550 @@ impl GaussianMap {
             opacity_logit: *self.opacity_logits.get(i)?,
             color: *self.colors.get(i)?,
         })
+    }
+
+    /// Bytes per Gaussian: [`GaussianMap::BYTES_PER_GAUSSIAN`].
+    pub fn bytes_per_gaussian(&self) -> u64 {
+        Self::BYTES_PER_GAUSSIAN
+    }
+
+    /// Memory the map costs in total: `len * (BYTES_PER_GAUSSIAN + extra_bytes_per_gaussian)`,
+    /// where the caller states the per-Gaussian bytes that live elsewhere (optimiser moments,
+    /// gradient buffers, GPU mirrors). Counts elements, not `Vec` capacity, so it is deterministic;
+    /// saturates instead of overflowing.
+    pub fn size_in_bytes(&self, extra_bytes_per_gaussian: u64) -> u64 {
+        (self.len() as u64)
+            .saturating_mul(Self::BYTES_PER_GAUSSIAN.saturating_add(extra_bytes_per_gaussian))
+    }
+
+    /// Appends one valid Gaussian created by `keyframe` (observation count 0) and returns its index.
+    ///
+    /// Bypasses the budget: mapping code inserts through
+    /// [`BudgetGate::insert`](super::BudgetGate::insert) instead.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] if the Gaussian breaks the validity policy (module docs); the map
+    /// is unchanged.
+    pub fn push(&mut self, gaussian: Gaussian, keyframe: u32) -> Result<usize> {
+        let index = self.len();
+        gaussian.validate(index)?;
+        self.push_unchecked(&gaussian, keyframe);
+        Ok(index)
+    }
+
+    /// Appends all `gaussians`, created by `keyframe`; all or nothing. Returns the new indices.
+    ///
+    /// Bypasses the budget (see [`GaussianMap::push`]).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] naming the first invalid Gaussian (by its would-be map index); the
+    /// map is unchanged.
+    pub fn extend_from_slice(
+        &mut self,
+        gaussians: &[Gaussian],
+        keyframe: u32,
+    ) -> Result<Range<usize>> {
+        let start = self.len();
+        for (k, g) in gaussians.iter().enumerate() {
+            g.validate(start + k)?;
+        }
+        self.reserve(gaussians.len());
+        for g in gaussians {
+            self.push_unchecked(g, keyframe);
+        }
+        Ok(start..self.len())
+    }
+
+    /// Appends Gaussians given as structure-of-arrays slices, created by `keyframe`; all or
+    /// nothing. Returns the new indices.
+    ///
+    /// Bypasses the budget (see [`GaussianMap::push`]).
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] if the slices differ in length, [`Error::InvalidInput`] naming the
+    /// first invalid Gaussian; the map is unchanged.
+    pub fn extend_from_slices(
+        &mut self,
+        parts: GaussianSlices<'_>,
+        keyframe: u32,
+    ) -> Result<Range<usize>> {
+        let n = parts.means.len();
+        for (what, len) in [
+            ("rotations", parts.rotations.len()),
+            ("log_scales", parts.log_scales.len()),
+            ("opacity_logits", parts.opacity_logits.len()),
+            ("colors", parts.colors.len()),
+        ] {
+            if len != n {
+                return Err(Error::size_mismatch(
+                    format!("GaussianSlices.{what} (vs means)"),
+                    n,
+                    len,
+                ));
+            }
+        }
+        let start = self.len();
+        let rows = parts
+            .means
+            .iter()
+            .zip(parts.rotations)
+            .zip(parts.log_scales)
+            .zip(parts.opacity_logits)
+            .zip(parts.colors);
+        for (k, ((((m, q), s), o), c)) in rows.clone().enumerate() {
+            check_gaussian(start + k, m, q, s, *o, c)?;
+        }
+        self.reserve(n);
+        for ((((m, q), s), o), c) in rows {
+            self.means.push(*m);
+            self.rotations.push(*q);
+            self.log_scales.push(*s);
+            self.opacity_logits.push(*o);
+            self.colors.push(*c);
+            self.created_by_keyframe.push(keyframe);
+            self.observation_count.push(0);
+        }
+        Ok(start..self.len())
+    }
+
+    /// Reserves room for `additional` more Gaussians in every array.
+    pub fn reserve(&mut self, additional: usize) {
+        self.means.reserve(additional);
+        self.rotations.reserve(additional);
+        self.log_scales.reserve(additional);
+        self.opacity_logits.reserve(additional);
+        self.colors.reserve(additional);
+        self.created_by_keyframe.reserve(additional);
+        self.observation_count.reserve(additional);
+    }
+
+    /// Keeps the Gaussians whose `keep` flag is true, preserving their order, in one in-place pass
+    /// (no allocation). Returns how many were removed. Apply the same mask to the optimiser state.
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] if `keep.len() != self.len()` or the arrays are out of sync; the
+    /// map is unchanged.
+    pub fn retain(&mut self, keep: &[bool]) -> Result<usize> {
+        self.check_lengths()?;
+        let n = self.len();
+        if keep.len() != n {
+            return Err(Error::size_mismatch(
+                "GaussianMap::retain mask",
+                n,
+                keep.len(),
+            ));
+        }
+        let mut w = 0;
+        for (r, &k) in keep.iter().enumerate() {
+            if k {
+                if w != r {
+                    self.means[w] = self.means[r];
+                    self.rotations[w] = self.rotations[r];
+                    self.log_scales[w] = self.log_scales[r];
+                    self.opacity_logits[w] = self.opacity_logits[r];
+                    self.colors[w] = self.colors[r];
+                    self.created_by_keyframe[w] = self.created_by_keyframe[r];
+                    self.observation_count[w] = self.observation_count[r];
+                }
+                w += 1;
+            }
+        }
+        self.truncate(w);
+        Ok(n - w)
+    }
+
+    /// The keep-mask that removes `indices` (any order, duplicates allowed) from a map of this
+    /// size; pass it to [`GaussianMap::retain`] and to the optimiser's `retain`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] if an index is out of range.
+    pub fn keep_mask_without(&self, indices: &[usize]) -> Result<Vec<bool>> {
+        let n = self.len();
+        let mut keep = vec![true; n];
+        for &i in indices {
+            match keep.get_mut(i) {
+                Some(k) => *k = false,
+                None => {
+                    return Err(Error::invalid(
+                        "Gaussian index to remove",
+                        format!("{i} is out of range for a map of {n} Gaussians"),
+                    ));
+                }
+            }
+        }
+        Ok(keep)
+    }
+
+    /// Removes the Gaussians at `indices` (any order, duplicates allowed) and returns the mask it
+    /// applied, for the optimiser state.
+    ///
+    /// # Errors
+    /// As [`GaussianMap::keep_mask_without`] and [`GaussianMap::retain`]; the map is unchanged.
+    pub fn remove_indices(&mut self, indices: &[usize]) -> Result<Vec<bool>> {
+        let keep = self.keep_mask_without(indices)?;
+        self.retain(&keep)?;
+        Ok(keep)
+    }
+
+    /// Shortens every array to `len` Gaussians (no-op if already shorter).
+    pub fn truncate(&mut self, len: usize) {
+        self.means.truncate(len);
+        self.rotations.truncate(len);
+        self.log_scales.truncate(len);
+        self.opacity_logits.truncate(len);
+        self.colors.truncate(len);
+        self.created_by_keyframe.truncate(len);
+        self.observation_count.truncate(len);
+    }
+
+    /// Removes every Gaussian.
+    pub fn clear(&mut self) {
+        self.truncate(0);
+    }
+
+    /// Checks that all arrays have the same length and every Gaussian is valid.
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] for out-of-sync arrays, else [`Error::InvalidInput`] naming the
+    /// first invalid Gaussian and field.
+    pub fn validate(&self) -> Result<()> {
+        self.check_lengths()?;
+        for i in 0..self.len() {
+            check_gaussian(
+                i,
+                &self.means[i],
+                &self.rotations[i],
+                &self.log_scales[i],
+                self.opacity_logits[i],
+                &self.colors[i],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Indices of every Gaussian that breaks the validity policy, for a caller that prunes them
+    /// instead of failing.
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] for out-of-sync arrays.
+    pub fn invalid_indices(&self) -> Result<Vec<usize>> {
+        self.check_lengths()?;
+        Ok((0..self.len())
+            .filter(|&i| {
+                check_gaussian(
+                    i,
+                    &self.means[i],
+                    &self.rotations[i],
+                    &self.log_scales[i],
+                    self.opacity_logits[i],
+                    &self.colors[i],
+                )
+                .is_err()
+            })
+            .collect())
+    }
+
+    /// Checks that all seven arrays have the same length.
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] naming the first array that differs from `means`.
+    pub fn check_lengths(&self) -> Result<()> {
+        let n = self.means.len();
+        for (what, len) in [
+            ("rotations", self.rotations.len()),
+            ("log_scales", self.log_scales.len()),
+            ("opacity_logits", self.opacity_logits.len()),
+            ("colors", self.colors.len()),
+            ("created_by_keyframe", self.created_by_keyframe.len()),
+            ("observation_count", self.observation_count.len()),
+        ] {
+            if len != n {
+                return Err(Error::size_mismatch(
+                    format!("GaussianMap.{what} (vs means)"),
+                    n,
+                    len,
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// One parameter group as a flat slice of `len * group.width()` floats (Gaussian-major).
+    pub fn group(&self, group: ParamGroup) -> &[f32] {
+        match group {
+            ParamGroup::Means => self.means.as_flattened(),
+            ParamGroup::Rotations => self.rotations.as_flattened(),
+            ParamGroup::LogScales => self.log_scales.as_flattened(),
+            ParamGroup::OpacityLogits => &self.opacity_logits,
+            ParamGroup::Colors => self.colors.as_flattened(),
+        }
+    }
+
+    /// One parameter group as a flat mutable slice of `len * group.width()` floats.
+    pub fn group_mut(&mut self, group: ParamGroup) -> &mut [f32] {
+        match group {
+            ParamGroup::Means => self.means.as_flattened_mut(),
+            ParamGroup::Rotations => self.rotations.as_flattened_mut(),
+            ParamGroup::LogScales => self.log_scales.as_flattened_mut(),
+            ParamGroup::OpacityLogits => &mut self.opacity_logits,
+            ParamGroup::Colors => self.colors.as_flattened_mut(),
+        }
+    }
+
+    /// All five groups as flat mutable slices at once, in [`ParamGroup::ALL`] order.
+    pub fn groups_mut(&mut self) -> [&mut [f32]; 5] {
+        [
+            self.means.as_flattened_mut(),
+            self.rotations.as_flattened_mut(),
+            self.log_scales.as_flattened_mut(),
+            &mut self.opacity_logits,
+            self.colors.as_flattened_mut(),
+        ]
+    }
+
+    fn push_unchecked(&mut self, g: &Gaussian, keyframe: u32) {
+        self.means.push(g.mean);
+        self.rotations.push(g.rotation_wxyz);
+        self.log_scales.push(g.log_scale);
+        self.opacity_logits.push(g.opacity_logit);
+        self.colors.push(g.color);
+        self.created_by_keyframe.push(keyframe);
+        self.observation_count.push(0);
+    }
+}
+
+fn check_finite(index: usize, field: &str, values: &[f32]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(k) => Err(Error::invalid(
+            format!("gaussian {index} {field}[{k}]"),
+            format!("not finite ({})", values[k]),
+        )),
+    }
+}
+
+fn check_gaussian(
+    index: usize,
+    mean: &[f32; 3],
+    rotation_wxyz: &[f32; 4],
+    log_scale: &[f32; 3],
+    opacity_logit: f32,
+    color: &[f32; 3],
+) -> Result<()> {
+    check_finite(index, "mean", mean)?;
+    check_finite(index, "rotation_wxyz", rotation_wxyz)?;
+    check_finite(index, "log_scale", log_scale)?;
+    check_finite(index, "opacity_logit", &[opacity_logit])?;
+    check_finite(index, "color", color)?;
+    let norm_sq: f32 = rotation_wxyz.iter().map(|v| v * v).sum();
+    if norm_sq < MIN_QUATERNION_NORM_SQUARED {
+        return Err(Error::invalid(
+            format!("gaussian {index} rotation_wxyz"),
+            format!(
+                "degenerate quaternion: squared norm {norm_sq:e} < {MIN_QUATERNION_NORM_SQUARED:e}"
+            ),
+        ));
+    }
+    if let Some(k) = log_scale.iter().position(|s| s.abs() > MAX_ABS_LOG_SCALE) {
+        return Err(Error::invalid(
+            format!("gaussian {index} log_scale[{k}]"),
+            format!(
+                "{} is outside [-{MAX_ABS_LOG_SCALE}, {MAX_ABS_LOG_SCALE}]",
+                log_scale[k]
+            ),
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gaussian(k: f32) -> Gaussian {
+        Gaussian {
+            mean: [k, 2.0 * k, -k],
+            rotation_wxyz: [1.0, 0.1 * k, 0.0, -0.2],
+            log_scale: [-2.0, -1.5 + 0.01 * k, -3.0],
+            opacity_logit: 0.5 - k,
+            color: [0.1, 0.5, 0.01 * k],
+        }
+    }
+
+    fn map_of(n: usize) -> GaussianMap {
+        let mut map = GaussianMap::new();
+        let gs: Vec<_> = (0..n).map(|i| gaussian(i as f32)).collect();
+        map.extend_from_slice(&gs, 7).unwrap();
+        map
+    }
+
+    #[test]
+    fn push_and_get_round_trip() {
+        let mut map = GaussianMap::new();
+        assert_eq!(map.push(gaussian(1.0), 3).unwrap(), 0);
+        assert_eq!(map.push(gaussian(2.0), 4).unwrap(), 1);
+        assert_eq!(map.len(), 2);
+        assert_eq!(map.get(1), Some(gaussian(2.0)));
+        assert_eq!(map.created_by_keyframe, vec![3, 4]);
+        assert_eq!(map.observation_count, vec![0, 0]);
+        assert!(map.get(2).is_none());
+        map.validate().unwrap();
+    }
+
+    #[test]
+    fn push_rejects_invalid_and_leaves_map_unchanged() {
+        let mut map = map_of(2);
+        let before = map.clone();
+        let mut bad = Vec::new();
+        let mut g = gaussian(0.0);
+        g.mean[1] = f32::NAN;
+        bad.push(("mean[1]", g));
+        let mut g = gaussian(0.0);
+        g.opacity_logit = f32::INFINITY;
+        bad.push(("opacity_logit[0]", g));
+        let mut g = gaussian(0.0);
+        g.rotation_wxyz = [0.0, 1e-7, 0.0, 0.0];
+        bad.push(("rotation_wxyz", g));
+        let mut g = gaussian(0.0);
+        g.log_scale[2] = 31.0;
+        bad.push(("log_scale[2]", g));
+        let mut g = gaussian(0.0);
+        g.color[0] = f32::NEG_INFINITY;
+        bad.push(("color[0]", g));
+        for (field, g) in bad {
+            let err = map.push(g, 0).unwrap_err().to_string();
+            assert!(err.contains("gaussian 2") && err.contains(field), "{err}");
+            assert_eq!(map, before);
+        }
+        // A tiny but not degenerate quaternion and an out-of-[0,1] colour are accepted.
+        let mut g = gaussian(0.0);
+        g.rotation_wxyz = [0.0, 0.0, 2e-6, 0.0];
+        g.color = [-0.2, 1.3, 0.5];
+        map.push(g, 0).unwrap();
+    }
+
+    #[test]
+    fn extend_is_all_or_nothing() {
+        let mut map = map_of(3);
+        let before = map.clone();
+        let mut gs = vec![gaussian(10.0), gaussian(11.0), gaussian(12.0)];
+        gs[2].log_scale[0] = f32::NAN;
+        let err = map.extend_from_slice(&gs, 1).unwrap_err().to_string();
+        assert!(err.contains("gaussian 5 log_scale[0]"), "{err}");
+        assert_eq!(map, before);
+        gs[2].log_scale[0] = 0.0;
+        assert_eq!(map.extend_from_slice(&gs, 1).unwrap(), 3..6);
+        assert_eq!(map.get(5), Some(gs[2]));
+    }
+
+    #[test]
+    fn extend_from_slices_matches_extend_from_slice() {
+        let gs: Vec<_> = (0..5).map(|i| gaussian(i as f32)).collect();
+        let mut a = GaussianMap::new();
+        a.extend_from_slice(&gs, 2).unwrap();
+        let means: Vec<_> = gs.iter().map(|g| g.mean).collect();
+        let rotations: Vec<_> = gs.iter().map(|g| g.rotation_wxyz).collect();
+        let log_scales: Vec<_> = gs.iter().map(|g| g.log_scale).collect();
+        let opacity_logits: Vec<_> = gs.iter().map(|g| g.opacity_logit).collect();
+        let colors: Vec<_> = gs.iter().map(|g| g.color).collect();
+        let parts = GaussianSlices {
+            means: &means,
+            rotations: &rotations,
+            log_scales: &log_scales,
+            opacity_logits: &opacity_logits,
+            colors: &colors,
+        };
+        let mut b = GaussianMap::new();
+        assert_eq!(b.extend_from_slices(parts, 2).unwrap(), 0..5);
+        assert_eq!(a, b);
+
+        let short = GaussianSlices {
+            colors: &colors[..4],
+            ..parts
+        };
+        let err = b.extend_from_slices(short, 2).unwrap_err().to_string();
+        assert!(err.contains("colors"), "{err}");
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn retain_keeps_arrays_in_sync_and_order() {
+        let mut map = map_of(6);
+        for (i, c) in map.observation_count.iter_mut().enumerate() {
+            *c = 100 + i as u32;
+        }
+        map.created_by_keyframe[4] = 99;
+        let keep = [true, false, false, true, true, false];
+        assert_eq!(map.retain(&keep).unwrap(), 3);
+        map.check_lengths().unwrap();
+        assert_eq!(map.len(), 3);
+        assert_eq!(map.get(0), Some(gaussian(0.0)));
+        assert_eq!(map.get(1), Some(gaussian(3.0)));
+        assert_eq!(map.get(2), Some(gaussian(4.0)));
+        assert_eq!(map.observation_count, vec![100, 103, 104]);
+        assert_eq!(map.created_by_keyframe, vec![7, 7, 99]);
+        let err = map.retain(&[true]).unwrap_err();
+        assert!(matches!(err, Error::SizeMismatch { .. }));
+    }
+
+    #[test]
+    fn remove_indices_with_duplicates_and_bad_index() {
+        let mut map = map_of(5);
+        let keep = map.remove_indices(&[3, 0, 3]).unwrap();
+        assert_eq!(keep, vec![false, true, true, false, true]);
+        assert_eq!(map.len(), 3);
+        assert_eq!(map.get(0), Some(gaussian(1.0)));
+        assert_eq!(map.get(2), Some(gaussian(4.0)));
+        let before = map.clone();
+        let err = map.remove_indices(&[1, 3]).unwrap_err().to_string();
+        assert!(err.contains("3 is out of range"), "{err}");
+        assert_eq!(map, before);
+    }
+
+    #[test]
+    fn validate_finds_nan_written_in_place_and_desync() {
+        let mut map = map_of(4);
+        map.validate().unwrap();
+        map.group_mut(ParamGroup::LogScales)[3 * 2 + 1] = f32::NAN;
+        map.rotations[3] = [0.0; 4];
+        let err = map.validate().unwrap_err().to_string();
+        assert!(err.contains("gaussian 2 log_scale[1]"), "{err}");
+        assert_eq!(map.invalid_indices().unwrap(), vec![2, 3]);
+        map.observation_count.pop();
+        let err = map.validate().unwrap_err().to_string();
+        assert!(err.contains("observation_count"), "{err}");
+    }
+
+    #[test]
+    fn flat_groups_alias_the_fields() {
+        let mut map = map_of(3);
+        for g in ParamGroup::ALL {
+            assert_eq!(map.group(g).len(), 3 * g.width());
+        }
+        assert_eq!(
+            ParamGroup::ALL.iter().map(|g| g.width()).sum::<usize>(),
+            ParamGroup::FLOATS_PER_GAUSSIAN
+        );
+        assert_eq!(map.group(ParamGroup::Rotations)[4..8], map.rotations[1]);
+        map.group_mut(ParamGroup::Colors)[7] = 0.75;
+        assert_eq!(map.colors[2][1], 0.75);
+        let [m, _, _, o, _] = map.groups_mut();
+        m[5] = -4.0;
+        o[0] = 9.0;
+        assert_eq!(map.means[1][2], -4.0);
+        assert_eq!(map.opacity_logits[0], 9.0);
+        for (k, g) in ParamGroup::ALL.iter().enumerate() {
+            assert_eq!(g.index(), k);
+        }
+    }
+
+    #[test]
+    fn size_in_bytes_counts_own_and_stated_bytes() {
+        let map = map_of(10);
+        assert_eq!(GaussianMap::BYTES_PER_GAUSSIAN, 64);
+        assert_eq!(map.bytes_per_gaussian(), 64);
+        assert_eq!(map.size_in_bytes(0), 640);
+        assert_eq!(map.size_in_bytes(116), 10 * 180);
+        assert_eq!(map.size_in_bytes(u64::MAX), u64::MAX);
     }
 }
