@@ -460,6 +460,7 @@ mod tests {
             .zip(back.colors.as_flattened())
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
+        eprintln!("PLY colour round trip: worst |rgb - rgb'| = {worst:e}");
         assert!(worst <= f32::EPSILON, "colour round trip error {worst:e}");
         assert!(back.created_by_keyframe.iter().all(|&k| k == 0));
         assert!(back.observation_count.iter().all(|&k| k == 0));
