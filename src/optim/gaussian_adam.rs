@@ -838,7 +838,7 @@ mod tests {
 
     /// Timing figure, not asserted: `cargo test --lib step_timing -- --ignored --nocapture`.
     #[test]
-    #[ignore]
+    #[ignore = "a timing figure, not a check: run with --ignored --nocapture"]
     fn step_timing() {
         let n = 300_000;
         let mut map = random_map(n, 14);
