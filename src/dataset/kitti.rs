@@ -298,9 +298,164 @@ pub fn open_kitti(sequence_dir: &Path, camera: KittiCamera) -> Result<FileSequen
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::{DatasetFormat, Sequence, open_sequence};
+    use image::{Rgb, RgbImage};
+    use nalgebra::Matrix4;
 
     fn write(path: &Path, text: &str) {
         std::fs::write(path, text).unwrap();
+    }
+
+    /// The known cam0 -> cam2 offset of the fake sequence (`x_cam2 = x_cam0 + T2`).
+    const T2: [f64; 3] = [0.06, -0.01, 0.002];
+
+    /// Row-major 3x4 of a pose as one text line (shortest round-trip numbers).
+    fn pose_line(m: &Matrix4<f64>) -> String {
+        let mut v = Vec::new();
+        for r in 0..3 {
+            for c in 0..4 {
+                v.push(format!("{}", m[(r, c)]));
+            }
+        }
+        v.join(" ")
+    }
+
+    /// Three known `T_world_cam0`; the first is the identity (world = camera 0 at frame 0).
+    fn fake_t_w_cam0() -> Vec<Matrix4<f64>> {
+        let moved = |angle: f64, x: f64, z: f64| {
+            let r = So3::exp(&Vector3::new(0.01, angle, -0.02));
+            Se3::new(r, Vector3::new(x, 0.05, z)).matrix()
+        };
+        vec![
+            Matrix4::identity(),
+            moved(0.1, 0.2, 1.0),
+            moved(-0.2, 0.25, 2.1),
+        ]
+    }
+
+    /// `root/sequences/07` with image_2 (8x6 colour PNGs), calib.txt (P0, P2 with offset T2),
+    /// times.txt, and `root/poses/07.txt`.
+    fn fake_kitti(root: &Path) -> PathBuf {
+        let seq = root.join("sequences/07");
+        std::fs::create_dir_all(seq.join("image_2")).unwrap();
+        std::fs::create_dir_all(root.join("poses")).unwrap();
+        let (fx, fy, cx, cy) = (100.0, 90.0, 3.5, 2.5);
+        let [tx, ty, tz] = T2;
+        let p2_last = [fx * tx + cx * tz, fy * ty + cy * tz, tz];
+        write(
+            &seq.join("calib.txt"),
+            &format!(
+                "P0: {fx} 0 {cx} 0 0 {fy} {cy} 0 0 0 1 0\n\
+                 P2: {fx} 0 {cx} {} 0 {fy} {cy} {} 0 0 1 {}\n\
+                 Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n",
+                p2_last[0], p2_last[1], p2_last[2]
+            ),
+        );
+        write(&seq.join("times.txt"), "0.000000e+00\n1.0e-01\n2.0e-01\n");
+        for i in 0..3u8 {
+            RgbImage::from_pixel(8, 6, Rgb([10 * i, 100, 200]))
+                .save(seq.join(format!("image_2/{i:06}.png")))
+                .unwrap();
+        }
+        let poses: Vec<String> = fake_t_w_cam0().iter().map(pose_line).collect();
+        write(&root.join("poses/07.txt"), &(poses.join("\n") + "\n"));
+        seq
+    }
+
+    #[test]
+    fn colour_camera_ground_truth_carries_the_p2_offset() {
+        let root = tempfile::tempdir().unwrap();
+        let seq_dir = fake_kitti(root.path());
+        let seq = open_kitti(&seq_dir, KittiCamera::Colour2).unwrap();
+        assert_eq!(seq.len(), 3);
+        let k = seq.intrinsics();
+        assert_eq!(
+            (k.fx, k.fy, k.cx, k.cy, k.width, k.height),
+            (100.0, 90.0, 3.5, 2.5, 8, 6)
+        );
+        let t2 = Vector3::from(T2);
+        // Frame 0: camera 0 is the world, so T_cam2_w is the pure offset.
+        let g0 = seq.info(0).unwrap().ground_truth_t_cw.unwrap();
+        assert!((g0.translation - t2).norm() < 1e-12);
+        assert!(g0.rotation.angle() < 1e-12);
+        // Every frame: a world point lands at (T_w_cam0^-1 p) + t2 in camera 2.
+        let p_w = Vector3::new(1.5, -0.7, 9.0);
+        for (i, t_w_cam0) in fake_t_w_cam0().iter().enumerate() {
+            let in_cam0 = t_w_cam0.try_inverse().unwrap() * p_w.push(1.0);
+            let expected = in_cam0.xyz() + t2;
+            let t_cw = seq.info(i).unwrap().ground_truth_t_cw.unwrap();
+            let got = t_cw.transform_point(&p_w);
+            assert!(
+                (got - expected).norm() < 1e-12,
+                "frame {i}: {got} vs {expected}"
+            );
+        }
+        // Colour survives, and auto-detection picks image_2.
+        assert_eq!(
+            seq.frame(2).unwrap().image.get_pixel(7, 5).0,
+            [20, 100, 200]
+        );
+        assert_eq!(
+            crate::dataset::detect_format(&seq_dir).unwrap(),
+            DatasetFormat::Kitti
+        );
+        let auto = open_sequence(&seq_dir, None).unwrap();
+        assert_eq!(auto.info(1).unwrap(), seq.info(1).unwrap());
+    }
+
+    #[test]
+    fn broken_sequences_give_named_errors() {
+        let root = tempfile::tempdir().unwrap();
+        let seq_dir = fake_kitti(root.path());
+        let poses = root.path().join("poses/07.txt");
+        // Too few poses.
+        let text = std::fs::read_to_string(&poses).unwrap();
+        let two: Vec<&str> = text.lines().take(2).collect();
+        write(&poses, &two.join("\n"));
+        let e = open_kitti(&seq_dir, KittiCamera::Colour2)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("07.txt") && e.contains("2 poses for the 3 frames"),
+            "{e}"
+        );
+        // No poses at all: no ground truth, not an error.
+        std::fs::remove_file(&poses).unwrap();
+        let seq = open_kitti(&seq_dir, KittiCamera::Colour2).unwrap();
+        assert!(!seq.has_ground_truth());
+        assert_eq!(seq.info(2).unwrap().ground_truth_t_cw, None);
+        // Non-monotonic times.
+        write(&seq_dir.join("times.txt"), "0\n0.2\n0.1\n");
+        let e = open_kitti(&seq_dir, KittiCamera::Colour2)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("times.txt:3"), "{e}");
+        // A listed frame without its image.
+        write(&seq_dir.join("times.txt"), "0\n0.1\n0.2\n0.3\n");
+        let e = open_kitti(&seq_dir, KittiCamera::Colour2)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("000003.png"), "{e}");
+        // A camera folder that is absent.
+        let e = open_kitti(&seq_dir, KittiCamera::Grey0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("image_0"), "{e}");
+        // A differently sized image is named when its frame is decoded.
+        write(&seq_dir.join("times.txt"), "0\n0.1\n0.2\n");
+        RgbImage::new(8, 7)
+            .save(seq_dir.join("image_2/000001.png"))
+            .unwrap();
+        let seq = open_kitti(&seq_dir, KittiCamera::Colour2).unwrap();
+        let e = seq.frame(1).unwrap_err().to_string();
+        assert!(e.contains("000001.png") && e.contains("8x7"), "{e}");
+        // Missing calib.txt / folder.
+        std::fs::remove_file(seq_dir.join("calib.txt")).unwrap();
+        let e = open_kitti(&seq_dir, KittiCamera::Colour2)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("calib.txt"), "{e}");
+        assert!(open_kitti(&root.path().join("nope"), KittiCamera::Grey0).is_err());
     }
 
     #[test]

@@ -211,7 +211,188 @@ pub fn open_tum(sequence_dir: &Path, options: &TumOptions) -> Result<FileSequenc
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Vector3;
+    use crate::dataset::{Sequence, open_sequence};
+    use image::{Rgb, RgbImage};
+    use nalgebra::{Matrix4, UnitQuaternion, Vector3};
+    use std::path::PathBuf;
+
+    /// Ground-truth lines: (timestamp text, t_wc, q_wc as x y z w).
+    const GT: [(&str, [f64; 3], [f64; 4]); 3] = [
+        ("1305031102.1753", [1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0]),
+        ("1305031102.2212", [1.1, 2.0, 3.0], [0.1, -0.2, 0.3, 0.9]),
+        ("1305031102.3000", [1.2, 2.0, 3.0], [0.0, 0.3, 0.0, 0.95]),
+    ];
+
+    /// A TUM-like folder with three 640x480 images; the third has no pose within 0.02 s.
+    fn fake_tum(root: &Path, name: &str) -> PathBuf {
+        let dir = root.join(name);
+        std::fs::create_dir_all(dir.join("rgb")).unwrap();
+        let stamps = [
+            "1305031102.175304",
+            "1305031102.211214",
+            "1305031102.243211",
+        ];
+        let mut rgb = String::from("# color images\n# file: 'x.bag'\n# timestamp filename\n");
+        for (i, s) in stamps.iter().enumerate() {
+            RgbImage::from_pixel(640, 480, Rgb([i as u8, 7, 9]))
+                .save(dir.join(format!("rgb/{s}.png")))
+                .unwrap();
+            rgb.push_str(&format!("{s} rgb/{s}.png\n"));
+        }
+        std::fs::write(dir.join("rgb.txt"), rgb).unwrap();
+        let mut gt = String::from("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n");
+        for (t, p, q) in GT {
+            gt.push_str(&format!(
+                "{t} {} {} {} {} {} {} {}\n",
+                p[0], p[1], p[2], q[0], q[1], q[2], q[3]
+            ));
+        }
+        std::fs::write(dir.join("groundtruth.txt"), gt).unwrap();
+        dir
+    }
+
+    /// T_cw of GT sample `j`, built independently with nalgebra's isometry.
+    fn reference_t_cw(j: usize) -> Matrix4<f64> {
+        let (_, p, q) = GT[j];
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]));
+        let iso = nalgebra::Isometry3::from_parts(Vector3::from(p).into(), q);
+        iso.inverse().to_homogeneous()
+    }
+
+    #[test]
+    fn open_known_camera_and_associate() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = fake_tum(root.path(), "rgbd_dataset_freiburg1_fake");
+        let seq = open_tum(&dir, &TumOptions::default()).unwrap();
+        assert_eq!(seq.len(), 3);
+        assert!(seq.has_ground_truth());
+        assert_eq!(
+            seq.calibration(),
+            tum_default_calibration("freiburg1").unwrap()
+        );
+        let infos = seq.infos().unwrap();
+        assert_eq!(infos[0].timestamp, Timestamp(1_305_031_102_175_304_000));
+        assert_eq!(infos[2].source_index, 2);
+        // Image 0 is 4 us from GT 0, image 1 is 10 ms from GT 1, image 2 is 32 ms from GT 1
+        // and 57 ms from GT 2.
+        for (i, j) in [(0, 0), (1, 1)] {
+            let got = infos[i].ground_truth_t_cw.unwrap().matrix();
+            let err = (got - reference_t_cw(j)).abs().max();
+            assert!(err < 1e-12, "image {i}: {err}");
+        }
+        assert_eq!(infos[2].ground_truth_t_cw, None);
+        assert_eq!(seq.frame(2).unwrap().image.get_pixel(5, 5).0, [2, 7, 9]);
+
+        // A tighter window drops image 1's pose; a wider one gives image 2 the nearest (GT 1).
+        let tight = open_tum(
+            &dir,
+            &TumOptions {
+                max_time_diff_s: 0.005,
+            },
+        )
+        .unwrap();
+        assert!(tight.info(0).unwrap().ground_truth_t_cw.is_some());
+        assert_eq!(tight.info(1).unwrap().ground_truth_t_cw, None);
+        let wide = open_tum(
+            &dir,
+            &TumOptions {
+                max_time_diff_s: 0.04,
+            },
+        )
+        .unwrap();
+        let got = wide.info(2).unwrap().ground_truth_t_cw.unwrap().matrix();
+        assert!((got - reference_t_cw(1)).abs().max() < 1e-12);
+        for bad in [-0.1, f64::NAN] {
+            assert!(
+                open_tum(
+                    &dir,
+                    &TumOptions {
+                        max_time_diff_s: bad
+                    }
+                )
+                .is_err()
+            );
+        }
+
+        // Auto-detection; and without groundtruth.txt there is simply no ground truth.
+        assert_eq!(open_sequence(&dir, None).unwrap().len(), 3);
+        std::fs::remove_file(dir.join("groundtruth.txt")).unwrap();
+        let seq = open_tum(&dir, &TumOptions::default()).unwrap();
+        assert!(!seq.has_ground_truth());
+    }
+
+    #[test]
+    fn intrinsics_file_rules() {
+        let root = tempfile::tempdir().unwrap();
+        // Unknown camera, no intrinsics.txt: an error naming the missing file.
+        let dir = fake_tum(root.path(), "my_room");
+        let e = open_tum(&dir, &TumOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("intrinsics.txt"), "{e}");
+        std::fs::write(dir.join(INTRINSICS_FILE), "600 600 320 240 640 480\n").unwrap();
+        let seq = open_tum(&dir, &TumOptions::default()).unwrap();
+        assert_eq!(seq.intrinsics().fx, 600.0);
+        assert_eq!(seq.calibration().distortion_k1k2p1p2k3, None);
+        // intrinsics.txt wins over the built-in freiburg3 values.
+        let dir3 = fake_tum(root.path(), "rgbd_dataset_freiburg3_x");
+        assert_eq!(
+            open_tum(&dir3, &TumOptions::default())
+                .unwrap()
+                .intrinsics()
+                .fx,
+            535.4
+        );
+        std::fs::write(dir3.join(INTRINSICS_FILE), "500 500 320 240 640 480\n").unwrap();
+        assert_eq!(
+            open_tum(&dir3, &TumOptions::default())
+                .unwrap()
+                .intrinsics()
+                .fx,
+            500.0
+        );
+        // An intrinsics.txt whose size is not the images' fails at open, naming the image.
+        std::fs::write(dir3.join(INTRINSICS_FILE), "500 500 320 240 320 240\n").unwrap();
+        let e = open_tum(&dir3, &TumOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("1305031102.175304.png") && e.contains("640x480"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn bad_rgb_lists() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = fake_tum(root.path(), "rgbd_dataset_freiburg2_bad");
+        let rgb = dir.join("rgb.txt");
+        let cases = [
+            ("1.0 a.png\n0.5 b.png\n", 2, "not after"),
+            ("1.0 a.png\n2.0\n", 2, "expected 2 fields"),
+            ("# c\nabc a.png\n", 2, "timestamp 'abc'"),
+            ("# only comments\n", 0, "no images"),
+        ];
+        for (text, line, needle) in cases {
+            std::fs::write(&rgb, text).unwrap();
+            let e = open_tum(&dir, &TumOptions::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(&format!("rgb.txt:{line}")), "{text:?}: {e}");
+            assert!(e.contains(needle), "{text:?}: {e}");
+        }
+        // A listed image that does not exist.
+        std::fs::write(&rgb, "1.0 rgb/missing.png\n").unwrap();
+        let e = open_tum(&dir, &TumOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.png"), "{e}");
+        std::fs::remove_file(&rgb).unwrap();
+        let e = open_tum(&dir, &TumOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rgb.txt"), "{e}");
+    }
 
     #[test]
     fn ground_truth_is_inverted_to_t_cw() {

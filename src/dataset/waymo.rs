@@ -237,7 +237,142 @@ pub fn open_waymo(segment_dir: &Path, options: &WaymoOptions) -> Result<FileSequ
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::{DatasetFormat, Sequence, detect_format, open_sequence};
+    use crate::time::Timestamp;
+    use image::{Rgb, RgbImage};
     use nalgebra::Vector3;
+    use std::path::PathBuf;
+
+    /// Known camera-to-world matrices (rotation about a tilted axis, then a translation).
+    fn fake_t_wc(i: usize) -> Matrix4<f64> {
+        let r = So3::exp(&Vector3::new(0.1 * i as f64, 0.3, -0.05));
+        Se3::new(r, Vector3::new(2.0 * i as f64, -1.0, 0.5)).matrix()
+    }
+
+    /// A segment with three 6x4 images, gt/ as 4 lines of 4 numbers, calib.toml.
+    fn fake_segment(root: &Path) -> PathBuf {
+        let dir = root.join("segment-1");
+        std::fs::create_dir_all(dir.join("rgb")).unwrap();
+        std::fs::create_dir_all(dir.join("gt")).unwrap();
+        std::fs::write(
+            dir.join("calib.toml"),
+            "fx = 20.5\nfy = 20.5\ncx = 2.5\ncy = 1.5\nwidth = 6\nheight = 4\n\
+             k1 = -0.3\nk2 = 0.1\np1 = 0.001\np2 = -0.002\nk3 = 0.0\n",
+        )
+        .unwrap();
+        for i in 0..3 {
+            RgbImage::from_pixel(6, 4, Rgb([i as u8, 1, 2]))
+                .save(dir.join(format!("rgb/{i:06}.png")))
+                .unwrap();
+            let m = fake_t_wc(i);
+            let rows: Vec<String> = (0..4)
+                .map(|r| {
+                    (0..4)
+                        .map(|c| format!("{}", m[(r, c)]))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .collect();
+            std::fs::write(dir.join(format!("gt/{i:06}.txt")), rows.join("\n")).unwrap();
+        }
+        dir
+    }
+
+    #[test]
+    fn open_segment_in_opencv_and_native_axes() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = fake_segment(root.path());
+        assert_eq!(detect_format(&dir).unwrap(), DatasetFormat::Waymo);
+        let seq = open_waymo(&dir, &WaymoOptions::default()).unwrap();
+        assert_eq!(seq.len(), 3);
+        assert_eq!(
+            seq.calibration().distortion_k1k2p1p2k3,
+            Some([-0.3, 0.1, 0.001, -0.002, 0.0])
+        );
+        let times: Vec<i64> = seq.infos().unwrap().iter().map(|f| f.timestamp.0).collect();
+        assert_eq!(times, vec![0, 100_000_000, 200_000_000]);
+        for i in 0..3 {
+            let t_cw = seq.info(i).unwrap().ground_truth_t_cw.unwrap();
+            let err = (t_cw.matrix() * fake_t_wc(i) - Matrix4::identity())
+                .abs()
+                .max();
+            assert!(err < 1e-12, "frame {i}: {err}");
+        }
+        assert_eq!(seq.frame(1).unwrap().image.get_pixel(0, 0).0, [1, 1, 2]);
+
+        // Native axes: the camera's forward (OpenCV z) is the native x axis, its right (OpenCV x)
+        // is native -y; the camera centre does not move.
+        let native = open_waymo(
+            &dir,
+            &WaymoOptions {
+                axes: WaymoAxes::WaymoNative,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for i in 0..3 {
+            let t_wc = native.info(i).unwrap().ground_truth_t_cw.unwrap().inverse();
+            let m = fake_t_wc(i);
+            let native_x = Vector3::new(m[(0, 0)], m[(1, 0)], m[(2, 0)]);
+            let native_y = Vector3::new(m[(0, 1)], m[(1, 1)], m[(2, 1)]);
+            let centre = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+            assert!((t_wc.rotation.act(&Vector3::z()) - native_x).norm() < 1e-12);
+            assert!((t_wc.rotation.act(&Vector3::x()) + native_y).norm() < 1e-12);
+            assert!((t_wc.translation - centre).norm() < 1e-12);
+        }
+
+        // times.txt replaces the 10 Hz clock; open_sequence detects the layout.
+        std::fs::write(dir.join("times.txt"), "5\n5.05\n5.1\n").unwrap();
+        let seq = open_sequence(&dir, None).unwrap();
+        assert_eq!(seq.info(2).unwrap().timestamp, Timestamp(5_100_000_000));
+    }
+
+    #[test]
+    fn broken_segments() {
+        let root = tempfile::tempdir().unwrap();
+        let dir = fake_segment(root.path());
+        // A pose file too many.
+        std::fs::copy(dir.join("gt/000000.txt"), dir.join("gt/000003.txt")).unwrap();
+        let e = open_waymo(&dir, &WaymoOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("4 pose files for the 3 images"), "{e}");
+        std::fs::remove_file(dir.join("gt/000003.txt")).unwrap();
+        // A broken pose file is named with its line.
+        std::fs::write(
+            dir.join("gt/000001.txt"),
+            "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 one\n",
+        )
+        .unwrap();
+        let e = open_waymo(&dir, &WaymoOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("000001.txt:4"), "{e}");
+        // No gt/ folder: no ground truth.
+        std::fs::remove_dir_all(dir.join("gt")).unwrap();
+        let seq = open_waymo(&dir, &WaymoOptions::default()).unwrap();
+        assert!(!seq.has_ground_truth());
+        // A times.txt that goes backwards.
+        std::fs::write(dir.join("times.txt"), "1\n3\n2\n").unwrap();
+        let e = open_waymo(&dir, &WaymoOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("times.txt:3"), "{e}");
+        std::fs::remove_file(dir.join("times.txt")).unwrap();
+        // A differently sized image.
+        RgbImage::new(6, 5)
+            .save(dir.join("rgb/000002.png"))
+            .unwrap();
+        let seq = open_waymo(&dir, &WaymoOptions::default()).unwrap();
+        let e = seq.frame(2).unwrap_err().to_string();
+        assert!(e.contains("000002.png") && e.contains("6x5"), "{e}");
+        // No calib.toml.
+        std::fs::remove_file(dir.join("calib.toml")).unwrap();
+        let e = open_waymo(&dir, &WaymoOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("calib.toml"), "{e}");
+    }
 
     #[test]
     fn calib_toml_parses_the_flat_subset() {
