@@ -54,13 +54,12 @@ impl Calibration {
     /// Checks the intrinsics and that every distortion coefficient is finite.
     pub fn validate(&self) -> Result<()> {
         self.intrinsics.validate()?;
-        if let Some(d) = self.distortion_k1k2p1p2k3 {
-            if let Some(c) = d.iter().find(|c| !c.is_finite()) {
-                return Err(Error::invalid(
-                    "distortion coefficients",
-                    format!("{c} is not finite"),
-                ));
-            }
+        let d = self.distortion_k1k2p1p2k3.unwrap_or_default();
+        if let Some(c) = d.iter().find(|c| !c.is_finite()) {
+            return Err(Error::invalid(
+                "distortion coefficients",
+                format!("{c} is not finite"),
+            ));
         }
         Ok(())
     }

@@ -70,17 +70,17 @@ impl FrameList {
                     format!("frame index '{field}' is not a non-negative integer"),
                 )
             })?;
-            if let (Some(&prev), Some(&prev_line)) = (indices.last(), lines.last()) {
-                if index <= prev {
-                    return Err(Error::parse(
-                        path,
-                        line.number,
-                        format!(
-                            "frame index {index} does not follow {prev} (line {prev_line}); \
-                             indices must increase strictly"
-                        ),
-                    ));
-                }
+            if let (Some(&prev), Some(&prev_line)) = (indices.last(), lines.last())
+                && index <= prev
+            {
+                return Err(Error::parse(
+                    path,
+                    line.number,
+                    format!(
+                        "frame index {index} does not follow {prev} (line {prev_line}); \
+                         indices must increase strictly"
+                    ),
+                ));
             }
             indices.push(index);
             lines.push(line.number);

@@ -330,7 +330,11 @@ mod tests {
         // Forwarding impls.
         let boxed: Box<dyn Sequence> = Box::new(seq.clone());
         assert_eq!(boxed.len(), 3);
-        assert_eq!((&seq).info(1).unwrap().timestamp, Timestamp(10));
+        fn second_time<S: Sequence>(s: S) -> Timestamp {
+            s.info(1).unwrap().timestamp
+        }
+        assert_eq!(second_time(&seq), Timestamp(10));
+        assert_eq!(second_time(Arc::new(seq.clone())), Timestamp(10));
     }
 
     #[test]

@@ -39,7 +39,7 @@ pub fn uniform_timestamps(n: usize, rate_hz: f64) -> Result<Vec<Timestamp>> {
     }
     let period_ns = 1e9 / rate_hz;
     let last_ns = period_ns * n.saturating_sub(1) as f64;
-    if !(last_ns < 9.2e18) {
+    if !last_ns.is_finite() || last_ns >= 9.2e18 {
         return Err(Error::invalid(
             "frame rate",
             format!("{n} frames at {rate_hz} Hz overflow the nanosecond clock"),
