@@ -1,0 +1,423 @@
+//! Sim(3): similarity transforms `x' = s R x + t` (rotation, translation, positive scale).
+//!
+//! Used where a trajectory or a point set lives in an arbitrary scale (monocular SLAM, evo's
+//! `--align --correct_scale`). Tangent vectors are `[rho; theta; sigma]` (translation, rotation,
+//! log-scale), extending the crate's SE(3) order; `scale = exp(sigma)`.
+//!
+//! # The exponential
+//! The Lie-algebra element is the 4x4 matrix `X = [[K + sigma I, rho], [0, 0]]` (`K =
+//! hat(theta)`), so `Exp = [[e^sigma Exp(theta), V rho], [0, 1]]` with
+//!
+//! ```text
+//! V = sum_n (K + sigma I)^n / (n + 1)! = integral_0^1 e^(sigma u) Exp(u theta) du
+//!   = A I + B K + C K^2,
+//! A = (e^sigma - 1) / sigma,
+//! B = integral_0^1 e^(sigma u) sin(t u) / t du,        C = integral_0^1 e^(sigma u) (1 - cos(t u)) / t^2 du
+//! ```
+//!
+//! (`t = |theta|`). Closed forms of `B`, `C` follow from `integral e^((sigma + i t) u) du`; they
+//! cancel catastrophically when `r^2 = sigma^2 + t^2` is small, so below `r = 0.5` the double
+//! Taylor series of the integrals is summed instead (see [`v_coefficients`]).
+
+use nalgebra::{Matrix3, Matrix4, Vector3};
+
+use super::se3::Se3;
+use super::so3::{So3, hat, one_minus_cos_over_t2, sinc};
+use crate::error::{Error, Result};
+
+/// A Sim(3) tangent vector `[rho; theta; sigma]`.
+pub type Vector7 = nalgebra::SVector<f64, 7>;
+
+/// A 7x7 matrix acting on [`Vector7`] tangents.
+pub type Matrix7 = nalgebra::SMatrix<f64, 7, 7>;
+
+/// A similarity transform acting as `x' = scale * rotation * x + translation`.
+///
+/// `scale` must be finite and > 0 ([`Sim3::new`] checks it; code that writes the public field
+/// directly takes that on itself: [`Sim3::log`] of a non-positive scale is NaN).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sim3 {
+    /// Rotation part.
+    pub rotation: So3,
+    /// Translation part (applied after scaling and rotating).
+    pub translation: Vector3<f64>,
+    /// Scale factor, > 0.
+    pub scale: f64,
+}
+
+impl Default for Sim3 {
+    fn default() -> Self {
+        Self::identity()
+    }
+}
+
+impl From<Se3> for Sim3 {
+    fn from(t: Se3) -> Self {
+        Self::from_se3(&t)
+    }
+}
+
+impl Sim3 {
+    /// The identity transform.
+    pub fn identity() -> Self {
+        Self {
+            rotation: So3::identity(),
+            translation: Vector3::zeros(),
+            scale: 1.0,
+        }
+    }
+
+    /// From its parts; errors unless `scale` is finite and > 0 and `translation` is finite.
+    pub fn new(rotation: So3, translation: Vector3<f64>, scale: f64) -> Result<Self> {
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(Error::invalid("sim3 scale", format!("{scale} is not > 0")));
+        }
+        if !translation.iter().all(|x| x.is_finite()) {
+            return Err(Error::invalid("sim3 translation", "not finite"));
+        }
+        Ok(Self {
+            rotation,
+            translation,
+            scale,
+        })
+    }
+
+    /// The rigid transform `t` with scale 1.
+    pub fn from_se3(t: &Se3) -> Self {
+        Self {
+            rotation: t.rotation,
+            translation: t.translation,
+            scale: 1.0,
+        }
+    }
+
+    /// Applies the transform to a point: `s R p + t`.
+    pub fn transform_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation.act(p) * self.scale + self.translation
+    }
+
+    /// The inverse transform: `(1/s, R^T, -R^T t / s)`.
+    pub fn inverse(&self) -> Self {
+        let r_inv = self.rotation.inverse();
+        let s_inv = 1.0 / self.scale;
+        Self {
+            rotation: r_inv,
+            translation: -r_inv.act(&self.translation) * s_inv,
+            scale: s_inv,
+        }
+    }
+
+    /// The homogeneous 4x4 matrix `[[s R, t], [0, 1]]`.
+    pub fn matrix(&self) -> Matrix4<f64> {
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(self.rotation.matrix() * self.scale));
+        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
+        m
+    }
+
+    /// Exponential map of `[rho; theta; sigma]`: rotation `Exp(theta)`, scale `e^sigma`,
+    /// translation `V(theta, sigma) rho` (module docs).
+    pub fn exp(tau: &Vector7) -> Self {
+        let rho = Vector3::new(tau[0], tau[1], tau[2]);
+        let theta = Vector3::new(tau[3], tau[4], tau[5]);
+        let sigma = tau[6];
+        Self {
+            rotation: So3::exp(&theta),
+            translation: v_matrix(&theta, sigma) * rho,
+            scale: sigma.exp(),
+        }
+    }
+
+    /// Logarithm map: `[rho; theta; sigma]` with `|theta|` in [0, pi] and `sigma = ln(scale)`.
+    pub fn log(&self) -> Vector7 {
+        let theta = self.rotation.log();
+        let sigma = self.scale.ln();
+        // V is invertible whenever |theta| < 2 pi (its eigenvalues are A > 0 and
+        // (e^(sigma +- i t) - 1) / (sigma +- i t), zero only at sigma = 0, t = 2 pi k, k != 0);
+        // for |theta| <= pi it is well conditioned. Only non-finite input makes this fail.
+        let rho = v_matrix(&theta, sigma)
+            .try_inverse()
+            .map_or(Vector3::from_element(f64::NAN), |v_inv| {
+                v_inv * self.translation
+            });
+        let mut out = Vector7::zeros();
+        out.fixed_rows_mut::<3>(0).copy_from(&rho);
+        out.fixed_rows_mut::<3>(3).copy_from(&theta);
+        out[6] = sigma;
+        out
+    }
+
+    /// The adjoint acting on `[rho; theta; sigma]`: `T Exp(tau) T^-1 = Exp(Ad_T tau)`, with
+    /// `Ad_T = [[s R, hat(t) R, -t], [0, R, 0], [0, 0, 1]]`.
+    pub fn adjoint(&self) -> Matrix7 {
+        let r = self.rotation.matrix();
+        let mut ad = Matrix7::zeros();
+        ad.fixed_view_mut::<3, 3>(0, 0).copy_from(&(r * self.scale));
+        ad.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(hat(&self.translation) * r));
+        ad.fixed_view_mut::<3, 1>(0, 6)
+            .copy_from(&(-self.translation));
+        ad.fixed_view_mut::<3, 3>(3, 3).copy_from(r);
+        ad[(6, 6)] = 1.0;
+        ad
+    }
+}
+
+impl std::ops::Mul for Sim3 {
+    type Output = Sim3;
+    /// `(a * b)(x) = a(b(x))`.
+    fn mul(self, rhs: Sim3) -> Sim3 {
+        Sim3 {
+            rotation: self.rotation * rhs.rotation,
+            translation: self.rotation.act(&rhs.translation) * self.scale + self.translation,
+            scale: self.scale * rhs.scale,
+        }
+    }
+}
+
+/// `V(theta, sigma) = A I + B K + C K^2` of the module docs.
+fn v_matrix(theta: &Vector3<f64>, sigma: f64) -> Matrix3<f64> {
+    let (a, b, c) = v_coefficients(theta.norm(), sigma);
+    let k = hat(theta);
+    Matrix3::identity() * a + k * b + k * k * c
+}
+
+/// Below this `r = sqrt(sigma^2 + t^2)` the coefficients of `V` are summed as series.
+const SERIES_RADIUS: f64 = 0.5;
+
+/// Total degree (in sigma and t) at which the series are truncated: the omitted terms are bounded
+/// by `(|sigma| + t)^17 / 17! < 1e-17` for `r < 0.5`.
+const SERIES_DEGREE: usize = 16;
+
+/// `(A, B, C)` of `V` for rotation angle `t >= 0` and log-scale `sigma`.
+fn v_coefficients(t: f64, sigma: f64) -> (f64, f64, f64) {
+    if sigma * sigma + t * t < SERIES_RADIUS * SERIES_RADIUS {
+        v_series(t, sigma)
+    } else {
+        v_closed(t, sigma)
+    }
+}
+
+/// The closed forms of `A`, `B`, `C`; accurate for `r >= SERIES_RADIUS`.
+fn v_closed(t: f64, sigma: f64) -> (f64, f64, f64) {
+    let r2 = sigma * sigma + t * t;
+    let s = sigma.exp();
+    // A = (e^sigma - 1)/sigma through expm1 (no cancellation); A -> 1 as sigma -> 0.
+    let a = if sigma.abs() < 1e-5 {
+        1.0 + sigma * (0.5 + sigma / 6.0)
+    } else {
+        sigma.exp_m1() / sigma
+    };
+    let cos_t = t.cos();
+    // B = [s sigma sinc(t) + 1 - s cos t] / r^2, C = [s sigma (1 - cos t)/t^2 + A - s sinc(t)] / r^2,
+    // both from Re/Im of (e^(sigma + i t) - 1) / (sigma + i t), with the 1/t and 1/t^2 divisions
+    // folded into sinc and (1 - cos t)/t^2 so that t = 0 needs no branch. Here r >= 0.5, so the
+    // numerators (of order r^2 at least) are far from cancelling.
+    let sinc_t = sinc(t);
+    let b = (s * sigma * sinc_t + 1.0 - s * cos_t) / r2;
+    let c = (s * sigma * one_minus_cos_over_t2(t) + a - s * sinc_t) / r2;
+    (a, b, c)
+}
+
+/// The double Taylor series of `A`, `B`, `C` (module docs), summed over total degree
+/// `m + 2k <= SERIES_DEGREE` of `sigma^m t^(2k)`:
+/// `B = sum sigma^m / m! (-1)^k t^(2k) / (2k + 1)! / (m + 2k + 2)`,
+/// `C = sum sigma^m / m! (-1)^k t^(2k) / (2k + 2)! / (m + 2k + 3)`,
+/// `A = sum sigma^m / (m + 1)!`.
+fn v_series(t: f64, sigma: f64) -> (f64, f64, f64) {
+    let t2 = t * t;
+    let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
+    let mut sigma_term = 1.0; // sigma^m / m!
+    for m in 0..=SERIES_DEGREE {
+        a += sigma_term / (m as f64 + 1.0);
+        // k-series for this m: t_term = (-1)^k t^(2k) / (2k + 1)!, with (2k + 2)! = (2k + 1)! (2k + 2).
+        let mut t_term = 1.0;
+        let mut k = 0;
+        while m + 2 * k <= SERIES_DEGREE {
+            let deg = (m + 2 * k) as f64;
+            b += sigma_term * t_term / (deg + 2.0);
+            c += sigma_term * t_term / (2.0 * k as f64 + 2.0) / (deg + 3.0);
+            t_term *= -t2 / ((2.0 * k as f64 + 2.0) * (2.0 * k as f64 + 3.0));
+            k += 1;
+        }
+        sigma_term *= sigma / (m as f64 + 1.0);
+    }
+    (a, b, c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::test_support::{Rng, expm};
+    use std::f64::consts::PI;
+
+    const ANGLES: [f64; 9] = [0.0, 1e-9, 1e-6, 1e-3, 0.4, 1.0, 3.0, PI - 1e-6, PI];
+    const SIGMAS: [f64; 9] = [0.0, 1e-12, 1e-8, -1e-5, 1e-3, 0.3, -0.45, 1.3, -2.5];
+
+    fn tangent(rho: Vector3<f64>, theta: Vector3<f64>, sigma: f64) -> Vector7 {
+        let mut v = Vector7::zeros();
+        v.fixed_rows_mut::<3>(0).copy_from(&rho);
+        v.fixed_rows_mut::<3>(3).copy_from(&theta);
+        v[6] = sigma;
+        v
+    }
+
+    /// The Lie-algebra matrix `[[K + sigma I, rho], [0, 0]]`.
+    fn algebra(tau: &Vector7) -> Matrix4<f64> {
+        let mut m = Matrix4::zeros();
+        let theta = Vector3::new(tau[3], tau[4], tau[5]);
+        m.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(hat(&theta) + Matrix3::identity() * tau[6]));
+        m.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&Vector3::new(tau[0], tau[1], tau[2]));
+        m
+    }
+
+    fn max_abs4(m: &Matrix4<f64>) -> f64 {
+        m.abs().max()
+    }
+
+    #[test]
+    fn exp_matches_matrix_exponential() {
+        let mut rng = Rng::new(21);
+        let mut worst = 0.0f64;
+        for &t in &ANGLES {
+            for &sigma in &SIGMAS {
+                let tau = tangent(rng.cube3() * 2.0, rng.unit3() * t, sigma);
+                let reference = expm(&algebra(&tau));
+                let err = max_abs4(&(Sim3::exp(&tau).matrix() - reference)) / reference.abs().max();
+                worst = worst.max(err);
+                assert!(err < 6e-15, "theta {t} sigma {sigma}: relative {err:e}");
+            }
+        }
+        eprintln!("sim3 exp vs expm worst relative error {worst:.2e}");
+    }
+
+    #[test]
+    fn series_and_closed_form_agree_at_the_switch() {
+        // On the circle r = SERIES_RADIUS (t >= 0), both evaluations must agree to rounding.
+        let mut worst = 0.0f64;
+        for i in 0..=16 {
+            let phi = PI * f64::from(i) / 16.0 - PI / 2.0;
+            let (t, sigma) = (
+                SERIES_RADIUS * phi.cos().max(0.0),
+                SERIES_RADIUS * phi.sin(),
+            );
+            let (a0, b0, c0) = v_series(t, sigma);
+            let (a1, b1, c1) = v_closed(t, sigma);
+            for (x, y) in [(a0, a1), (b0, b1), (c0, c1)] {
+                let rel = (x - y).abs() / x.abs();
+                worst = worst.max(rel);
+                assert!(rel < 2e-14, "t {t} sigma {sigma}: {x} vs {y}");
+            }
+        }
+        eprintln!(
+            "sim3 V coefficients: series vs closed form at r = 0.5, worst relative {worst:.2e}"
+        );
+        // sigma = 0 reduces to SO(3)'s left Jacobian coefficients, t = 0 to the scalar integrals.
+        for &t in &[0.0, 0.3, 1.0, 3.0] {
+            let (a, b, c) = v_coefficients(t, 0.0);
+            assert_eq!(a, 1.0);
+            assert!((b - one_minus_cos_over_t2(t)).abs() < 1e-15);
+            assert!((c - crate::geometry::so3::t_minus_sin_over_t3(t)).abs() < 1e-15);
+        }
+        // (Only |sigma| >= 1: the textbook t = 0 forms are this test's reference and cancel
+        // for small sigma.)
+        for &sigma in &[-2.0f64, -1.0, 1.5, 3.0] {
+            let s = sigma.exp();
+            let (a, b, c) = v_coefficients(0.0, sigma);
+            assert!((a - (s - 1.0) / sigma).abs() < 1e-14);
+            assert!((b - ((sigma - 1.0) * s + 1.0) / (sigma * sigma)).abs() < 1e-14);
+            let c_ref = (s * (sigma * sigma - 2.0 * sigma + 2.0) - 2.0) / (2.0 * sigma.powi(3));
+            assert!((c - c_ref).abs() < 1e-14, "sigma {sigma}: {c} vs {c_ref}");
+        }
+    }
+
+    #[test]
+    fn log_exp_round_trips() {
+        let mut rng = Rng::new(22);
+        let mut worst = 0.0f64;
+        for &t in &ANGLES {
+            for &sigma in &SIGMAS {
+                let tau = tangent(rng.cube3() * 3.0, rng.unit3() * t, sigma);
+                let g = Sim3::exp(&tau);
+                let back = g.log();
+                if t < PI {
+                    let err = (back - tau).norm();
+                    worst = worst.max(err);
+                    assert!(err < 1e-13, "theta {t} sigma {sigma}: {err:e}");
+                }
+                let again = Sim3::exp(&back);
+                let err = max_abs4(&(again.matrix() - g.matrix())) / g.matrix().abs().max();
+                assert!(err < 1e-14, "theta {t} sigma {sigma}: exp(log(T)) {err:e}");
+                assert!((again.scale - g.scale).abs() <= 1e-15 * g.scale);
+            }
+        }
+        eprintln!("sim3 log(exp(tau)) worst error {worst:.2e}");
+    }
+
+    #[test]
+    fn composition_and_inverse_identities() {
+        let mut rng = Rng::new(23);
+        let a = Sim3::exp(&tangent(rng.cube3() * 4.0, rng.unit3() * 2.0, 1.3));
+        let b = Sim3::exp(&tangent(rng.cube3() * 4.0, rng.unit3() * 3.0, -0.7));
+        let p = rng.cube3() * 10.0;
+        let ab = a * b;
+        assert!(
+            (ab.transform_point(&p) - a.transform_point(&b.transform_point(&p))).norm() < 1e-12
+        );
+        assert!(max_abs4(&(ab.matrix() - a.matrix() * b.matrix())) < 1e-13);
+        for id in [a * a.inverse(), a.inverse() * a] {
+            assert!(max_abs4(&(id.matrix() - Matrix4::identity())) < 1e-14);
+        }
+        assert!((a.inverse().transform_point(&a.transform_point(&p)) - p).norm() < 1e-13);
+        let inv = (a * b).inverse() * (b.inverse() * a.inverse()).inverse();
+        assert!(max_abs4(&(inv.matrix() - Matrix4::identity())) < 1e-13);
+        // Scale multiplies distances.
+        let q = rng.cube3();
+        let d = (a.transform_point(&p) - a.transform_point(&q)).norm();
+        assert!((d - a.scale * (p - q).norm()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn from_se3_is_the_same_rigid_transform() {
+        let mut rng = Rng::new(24);
+        let tau = nalgebra::Vector6::new(1.0, -2.0, 0.5, 0.3, -1.1, 0.6);
+        let se3 = Se3::exp(&tau);
+        let sim: Sim3 = se3.into();
+        let p = rng.cube3();
+        assert!((sim.transform_point(&p) - se3.transform_point(&p)).norm() < 1e-15);
+        assert!(max_abs4(&(sim.matrix() - se3.matrix())) < 1e-15);
+        // With sigma = 0, Sim(3) exp/log reduce to SE(3)'s.
+        let log = sim.log();
+        for i in 0..6 {
+            assert!((log[i] - tau[i]).abs() < 1e-14);
+        }
+        assert_eq!(log[6], 0.0);
+    }
+
+    #[test]
+    fn adjoint_moves_a_tangent_through_the_group() {
+        let mut rng = Rng::new(25);
+        for &(t, sigma) in &[(0.0, 0.0), (0.8, 0.9), (3.0, -1.5)] {
+            let g = Sim3::exp(&tangent(rng.cube3() * 3.0, rng.unit3() * t, sigma));
+            let tau = tangent(rng.cube3(), rng.unit3() * 1.2, 0.4);
+            let lhs = g * Sim3::exp(&tau) * g.inverse();
+            let rhs = Sim3::exp(&(g.adjoint() * tau));
+            let err = max_abs4(&(lhs.matrix() - rhs.matrix()));
+            assert!(err < 1e-12, "angle {t} sigma {sigma}: {err:e}");
+        }
+    }
+
+    #[test]
+    fn new_rejects_invalid_scale() {
+        let r = So3::identity();
+        let t = Vector3::zeros();
+        assert!(Sim3::new(r, t, 2.0).is_ok());
+        for s in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(Sim3::new(r, t, s).is_err(), "scale {s}");
+        }
+        assert!(Sim3::new(r, Vector3::new(f64::NAN, 0.0, 0.0), 1.0).is_err());
+    }
+}
