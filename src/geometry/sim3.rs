@@ -17,7 +17,7 @@
 //!
 //! (`t = |theta|`). Closed forms of `B`, `C` follow from `integral e^((sigma + i t) u) du`; they
 //! cancel catastrophically when `r^2 = sigma^2 + t^2` is small, so below `r = 0.5` the double
-//! Taylor series of the integrals is summed instead (see [`v_coefficients`]).
+//! Taylor series of the integrals is summed instead.
 
 use nalgebra::{Matrix3, Matrix4, Vector3};
 

@@ -8,7 +8,7 @@
 //! # Numerics
 //! Every coefficient is evaluated to ~1e-15 relative accuracy at every angle, without
 //! catastrophic cancellation: `(1 - cos t) / t^2` as `sinc(t/2)^2 / 2` (no subtraction at all),
-//! `(t - sin t) / t^3` by its Taylor series below [`SERIES_ANGLE`], and the other coefficients
+//! `(t - sin t) / t^3` by its Taylor series below `SERIES_ANGLE` (1 rad), and the other coefficients
 //! (here and in SE(3)) rewritten in terms of these two.
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -133,14 +133,25 @@ impl So3 {
     /// Wraps a matrix known to be (close to) a rotation, projecting it onto SO(3): the rotation
     /// nearest to `m` in the Frobenius norm (the orthogonal polar factor), by Newton's iteration
     /// for the polar decomposition (`X <- (X + X^-T) / 2`, or its inverse-free Newton-Schulz form
-    /// `X <- X (3I - X^T X) / 2` once close). No checks: a matrix with `det <= 0` or one that is not
-    /// finite has no rotation as polar factor and gets the (always proper, possibly NaN) rotation
-    /// of a quaternion extraction instead.
+    /// `X <- X (3I - X^T X) / 2` once close). No checks: a matrix with `det <= 0` has no rotation
+    /// as polar factor and gets the (proper) rotation of a normalised quaternion extraction
+    /// instead; a non-finite matrix gives NaNs.
     pub fn from_matrix_unchecked(m: &Matrix3<f64>) -> Self {
         let quaternion_rotation = |x: &Matrix3<f64>| {
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*x))
-                .to_rotation_matrix()
-                .into_inner()
+            // Shepperd's extraction does not normalise for a non-rotation input; do it here (a
+            // zero quaternion, e.g. from the zero matrix, gives the identity).
+            let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*x))
+                .into_inner();
+            let n = q.norm();
+            if !n.is_finite() {
+                Matrix3::from_element(f64::NAN)
+            } else if n == 0.0 {
+                Matrix3::identity()
+            } else {
+                UnitQuaternion::from_quaternion(q)
+                    .to_rotation_matrix()
+                    .into_inner()
+            }
         };
         let det = m.determinant();
         if det.is_nan() || det <= 0.0 {
@@ -443,6 +454,27 @@ mod tests {
         assert!(err < 1e-14, "projection error {err:e}");
         let ortho = max_abs(&(p.matrix().transpose() * p.matrix() - Matrix3::identity()));
         assert!(ortho < 1e-15);
+    }
+
+    #[test]
+    fn from_matrix_unchecked_always_gives_a_rotation() {
+        let r = So3::exp(&Vector3::new(0.5, -0.1, 0.2));
+        // An exact rotation is kept as is.
+        assert!(max_abs(&(So3::from_matrix_unchecked(r.matrix()).matrix() - r.matrix())) < 1e-16);
+        // Scaled: the polar factor is the rotation itself.
+        let scaled = So3::from_matrix_unchecked(&(r.matrix() * 3.0));
+        assert!(max_abs(&(scaled.matrix() - r.matrix())) < 1e-15);
+        // A reflection or a singular matrix has no rotation as polar factor; the fallback is
+        // still a proper rotation.
+        let reflection = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)) * r.matrix();
+        for m in [reflection, Matrix3::zeros()] {
+            let p = So3::from_matrix_unchecked(&m);
+            assert!((p.matrix().determinant() - 1.0).abs() < 1e-14);
+            assert!(max_abs(&(p.matrix().transpose() * p.matrix() - Matrix3::identity())) < 1e-14);
+        }
+        // NaN in, NaN out (and no endless loop).
+        let nan = So3::from_matrix_unchecked(&Matrix3::from_element(f64::NAN));
+        assert!(nan.matrix()[(0, 0)].is_nan());
     }
 
     #[test]

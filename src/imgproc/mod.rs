@@ -3,5 +3,7 @@
 //! Named `imgproc` so it never shadows the `image` crate.
 
 pub mod image;
+pub mod undistort;
 
 pub use self::image::ImageF32;
+pub use self::undistort::UndistortMap;
