@@ -22,6 +22,7 @@
 //! once, in [`geometry`].
 
 pub mod error;
+pub mod eval;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;

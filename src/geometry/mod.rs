@@ -12,6 +12,7 @@
 pub mod intrinsics;
 pub mod se3;
 pub mod so3;
+pub mod umeyama;
 
 pub use intrinsics::Intrinsics;
 pub use se3::Se3;

@@ -3,5 +3,6 @@
 //! Named `imgproc` so it never shadows the `image` crate.
 
 pub mod image;
+pub mod ssim;
 
 pub use self::image::ImageF32;
