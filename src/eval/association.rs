@@ -4,7 +4,9 @@
 //! Timestamp association follows evo's `associate_trajectories` (`--t_max_diff`): the
 //! trajectory with fewer poses (the estimate when both have as many) is walked, and each of its
 //! poses is matched to the pose of the other trajectory nearest in time (the earliest one on a
-//! tie), if that is within the maximum difference. evo walks the *shorter* trajectory, not
+//! tie), if that is within the maximum difference. Distances are computed as evo computes them,
+//! in `f64` seconds parsed from the decimal timestamps, so that ties and the max-difference
+//! boundary are decided bit for bit as evo decides them. evo walks the *shorter* trajectory, not
 //! always the estimate, and the direction matters: on TUM fr1/xyz with 0.01 s, walking the 32
 //! estimated poses gives evo's 32 pairs, while walking the 3000 ground-truth poses would pair 64
 //! of them, several with the same estimated pose.
@@ -93,7 +95,6 @@ fn by_timestamp(gt: &Trajectory, est: &Trajectory, max_diff_s: f64) -> Result<Ve
             format!("{max_diff_s} s must be finite and >= 0"),
         ));
     }
-    let max_diff_ns = (max_diff_s * 1e9).round() as i64;
     let (Some(gt_t), Some(est_t)) = (gt.timestamps(), est.timestamps()) else {
         return Err(Error::invalid(
             "timestamp association",
@@ -107,14 +108,16 @@ fn by_timestamp(gt: &Trajectory, est: &Trajectory, max_diff_s: f64) -> Result<Ve
     } else {
         (gt_t, est_t)
     };
+    let walked = evo_seconds(walked);
+    let searched = evo_seconds(searched);
 
-    // best[j] = (walked index, |dt| in ns) of the walked pose that keeps searched pose j.
-    let mut best: Vec<Option<(usize, i64)>> = vec![None; searched.len()];
+    // best[j] = (walked index, |dt|) of the walked pose that keeps searched pose j.
+    let mut best: Vec<Option<(usize, f64)>> = vec![None; searched.len()];
     for (i, &t) in walked.iter().enumerate() {
-        let Some((j, dt)) = nearest(searched, t) else {
+        let Some((j, dt)) = nearest(&searched, t) else {
             continue;
         };
-        if dt > max_diff_ns {
+        if !(dt <= max_diff_s) {
             continue;
         }
         match best[j] {
@@ -138,18 +141,46 @@ fn by_timestamp(gt: &Trajectory, est: &Trajectory, max_diff_s: f64) -> Result<Ve
     Ok(pairs)
 }
 
-/// The index of the timestamp in `sorted` (non-decreasing) nearest to `t`, the earliest one on
-/// a tie (as numpy's argmin), and the absolute difference in ns.
-fn nearest(sorted: &[Timestamp], t: Timestamp) -> Option<(usize, i64)> {
+/// The timestamps as evo sees them: the `f64` nearest to the decimal seconds (what parsing the
+/// file's text gives; `ns as f64 * 1e-9` rounds twice and can differ in the last bit).
+///
+/// This matters: TUM ground truth has 4 decimals and estimates 6, so an estimate can lie exactly
+/// half-way between two ground-truth poses, and evo's choice then follows the rounding of the
+/// parsed values (fr2/desk has such a pose, and the choice moves the Sim(3) scale by 2e-6).
+fn evo_seconds(stamps: &[Timestamp]) -> Vec<f64> {
+    let mut text = String::with_capacity(24);
+    stamps
+        .iter()
+        .map(|&t| {
+            use std::fmt::Write;
+            text.clear();
+            let ns = t.nanos();
+            let abs = ns.unsigned_abs();
+            let sign = if ns < 0 { "-" } else { "" };
+            // Writing into a String cannot fail.
+            let _ = write!(
+                text,
+                "{sign}{}.{:09}",
+                abs / 1_000_000_000,
+                abs % 1_000_000_000
+            );
+            text.parse::<f64>().unwrap_or(t.as_secs_f64())
+        })
+        .collect()
+}
+
+/// The index of the value in `sorted` (non-decreasing) nearest to `t` by the `f64` distance
+/// `|s - t|` and that distance, the earliest index on a tie (as numpy's `argmin` over all).
+fn nearest(sorted: &[f64], t: f64) -> Option<(usize, f64)> {
+    // Rounding is monotone, so |s - t| is non-increasing up to k and non-decreasing from k.
     let k = sorted.partition_point(|&s| s < t);
-    let after = sorted
-        .get(k)
-        .map(|&s| (k, s.nanos().saturating_sub(t.nanos())));
-    let before = k.checked_sub(1).and_then(|b| {
-        let s = *sorted.get(b)?;
-        // The earliest index holding the same timestamp as `b`.
-        let first = sorted.partition_point(|&x| x < s);
-        Some((first, t.nanos().saturating_sub(s.nanos())))
+    let after = sorted.get(k).map(|&s| (k, (s - t).abs()));
+    let before = k.checked_sub(1).map(|mut b| {
+        let d = (sorted[b] - t).abs();
+        while b > 0 && (sorted[b - 1] - t).abs() == d {
+            b -= 1;
+        }
+        (b, d)
     });
     match (before, after) {
         (Some(b), Some(a)) => Some(if a.1 < b.1 { a } else { b }),
@@ -206,52 +237,68 @@ mod tests {
         v.iter().map(|&(gt, est)| MatchedPair { gt, est }).collect()
     }
 
-    const MS: i64 = 1_000_000;
+    /// 1/256 s in ns: multiples of it are exact in f64 seconds, so the distances below are
+    /// exact and ties are real ties.
+    const U: i64 = 3_906_250;
+    const U_S: f64 = 1.0 / 256.0;
 
     #[test]
     fn nearest_within_max_diff_inclusive_and_one_to_one() {
-        let gt = timed(&[0, 100 * MS, 200 * MS, 300 * MS, 400 * MS]);
-        // 110 ms is 10 ms from 100 ms (accepted: inclusive); 189 ms is 11 ms from 200 ms; 250 ms
-        // ties 200 and 300 ms (-> 200 ms, the earlier); 310 ms + 1 ns is just over 10 ms.
-        let est = timed(&[110 * MS, 189 * MS, 250 * MS, 310 * MS + 1]);
-        let p = associate(&gt, &est, Association::Timestamp { max_diff_s: 0.01 }).unwrap();
+        let gt = timed(&[0, 100 * U, 200 * U, 300 * U, 400 * U]);
+        // With a limit of 10 U: 110 U is 10 U from 100 U (accepted: inclusive); 189 U is 11 U
+        // from 200 U; 250 U is half-way between 200 and 300 U; 310 U + 1 ns is just over 10 U.
+        let est = timed(&[110 * U, 189 * U, 250 * U, 310 * U + 1]);
+        let within = |units: f64| Association::Timestamp {
+            max_diff_s: units * U_S,
+        };
+        let p = associate(&gt, &est, within(10.0)).unwrap();
         assert_eq!(p, pairs(&[(1, 0)]));
-        // With 50 ms, 189 ms and 250 ms both pick 200 ms: the nearer (189 ms) keeps it.
-        let p = associate(&gt, &est, Association::Timestamp { max_diff_s: 0.05 }).unwrap();
+        // With 50 U, 189 U and 250 U (tie -> the earlier, 200 U) both pick 200 U: the nearer
+        // (189 U) keeps it; 310 U + 1 ns takes 300 U.
+        let p = associate(&gt, &est, within(50.0)).unwrap();
         assert_eq!(p, pairs(&[(1, 0), (2, 1), (3, 3)]));
     }
 
     #[test]
     fn walks_the_shorter_trajectory() {
-        // The ground truth is shorter here, so it is walked: 100 ms ties 95 and 105 ms (-> the
-        // earlier, est 1) and 200 ms takes 190 ms; 0 and 300 ms are never searched for.
-        let gt = timed(&[100 * MS, 200 * MS]);
-        let est = timed(&[0, 95 * MS, 105 * MS, 190 * MS, 300 * MS]);
-        let p = associate(&gt, &est, Association::Timestamp { max_diff_s: 0.01 }).unwrap();
+        // The ground truth is shorter here, so it is walked: 100 U ties 95 and 105 U (-> the
+        // earlier, est 1) and 200 U takes 190 U; 0 and 300 U are never searched for.
+        let ten = Association::Timestamp {
+            max_diff_s: 10.0 * U_S,
+        };
+        let gt = timed(&[100 * U, 200 * U]);
+        let est = timed(&[0, 95 * U, 105 * U, 190 * U, 300 * U]);
+        let p = associate(&gt, &est, ten).unwrap();
         assert_eq!(p, pairs(&[(0, 1), (1, 3)]));
         // Swapping the roles walks the estimate and gives the mirrored pairs.
-        let gt_long = timed(&[0, 95 * MS, 105 * MS, 190 * MS, 300 * MS]);
-        let est_short = timed(&[100 * MS, 200 * MS]);
-        let p = associate(
-            &gt_long,
-            &est_short,
-            Association::Timestamp { max_diff_s: 0.01 },
-        )
-        .unwrap();
+        let p = associate(&est, &gt, ten).unwrap();
         assert_eq!(p, pairs(&[(1, 0), (3, 1)]));
     }
 
     #[test]
-    fn nearest_prefers_the_earliest_of_equal_timestamps() {
-        let s: Vec<Timestamp> = [0, 100, 100, 200].map(Timestamp::from_nanos).to_vec();
-        let t = Timestamp::from_nanos;
-        assert_eq!(nearest(&s, t(100)), Some((1, 0)));
-        assert_eq!(nearest(&s, t(120)), Some((1, 20)));
-        assert_eq!(nearest(&s, t(150)), Some((1, 50)));
-        assert_eq!(nearest(&s, t(151)), Some((3, 49)));
-        assert_eq!(nearest(&s, t(-5)), Some((0, 5)));
-        assert_eq!(nearest(&s, t(999)), Some((3, 799)));
-        assert_eq!(nearest(&[], t(1)), None);
+    fn nearest_prefers_the_earliest_of_equal_distances() {
+        let s = [0.0, 100.0, 100.0, 200.0];
+        assert_eq!(nearest(&s, 100.0), Some((1, 0.0)));
+        assert_eq!(nearest(&s, 120.0), Some((1, 20.0)));
+        assert_eq!(nearest(&s, 150.0), Some((1, 50.0)));
+        assert_eq!(nearest(&s, 151.0), Some((3, 49.0)));
+        assert_eq!(nearest(&s, -5.0), Some((0, 5.0)));
+        assert_eq!(nearest(&s, 999.0), Some((3, 799.0)));
+        assert_eq!(nearest(&[], 1.0), None);
+    }
+
+    #[test]
+    fn seconds_are_the_correctly_rounded_decimal() {
+        // The fr2/desk case: 1311868226.310950 is 1.65 ms from both 1311868226.3093 and
+        // 1311868226.3126 in decimal; parsed as f64 (as evo does) the later one is nearer.
+        let t = |ns| Timestamp::from_nanos(ns);
+        let secs = evo_seconds(&[t(1_311_868_226_309_300_000), t(1_311_868_226_312_600_000)]);
+        assert_eq!(secs[0], "1311868226.3093".parse::<f64>().unwrap());
+        assert_eq!(secs[1], "1311868226.3126".parse::<f64>().unwrap());
+        let query = evo_seconds(&[t(1_311_868_226_310_950_000)])[0];
+        assert_eq!(query, "1311868226.310950".parse::<f64>().unwrap());
+        assert_eq!(nearest(&secs, query).map(|n| n.0), Some(1));
+        assert_eq!(evo_seconds(&[t(-1_500_000_000)])[0], -1.5);
     }
 
     #[test]
@@ -287,7 +334,7 @@ mod tests {
         assert!(associate(&a, &untimed, ts(0.01)).is_err());
         assert!(associate(&a, &a, ts(-1.0)).is_err());
         assert!(associate(&a, &a, ts(f64::NAN)).is_err());
-        let far = timed(&[10 * MS * 1000]);
+        let far = timed(&[10_000_000_000]);
         assert!(matches!(
             associate(&a, &far, ts(0.01)),
             Err(Error::Degenerate { .. })

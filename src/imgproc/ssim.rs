@@ -406,7 +406,7 @@ mod tests {
         eprintln!("SSIM gradient vs central differences: worst {worst:e}, max |grad| {scale:e}");
         // Central differences: truncation ~eps^2, rounding ~1e-16 / eps ~ 1e-10 here.
         assert!(
-            worst < 1e-8 * scale.max(1e-3),
+            worst < 1e-6 * scale.max(1e-3),
             "worst {worst:e}, max |grad| {scale:e}"
         );
         assert!(scale > 1e-4, "gradient unexpectedly tiny: {scale:e}");

@@ -1,4 +1,5 @@
 //! The integration tests: one binary (every extra test binary would link wgpu, ort and iceoryx2
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
+mod eval;
 mod prereq;
