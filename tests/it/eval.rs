@@ -89,3 +89,46 @@ fn ate_se3_and_unaligned_are_worse_than_sim3_on_monocular_estimates() {
         se3.rmse()
     );
 }
+
+/// The CLI prints evo's figure (the README's first command).
+#[cfg(feature = "cli")]
+#[test]
+fn cli_eval_ate_prints_evo_value() {
+    let Some(dir) = crate::prereq::shared_path("data/trajectories") else {
+        return;
+    };
+    let run = |extra: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_opengs"))
+            .args(["eval", "ate", "--gt"])
+            .arg(dir.join("freiburg1_xyz-groundtruth.txt"))
+            .arg("--est")
+            .arg(dir.join("freiburg1_xyz-ORB_kf_mono.txt"))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let text = run(&[]);
+    assert!(text.contains("ATE RMSE: 0.009755 m"), "{text}");
+    let json: serde_json::Value = serde_json::from_str(&run(&["--json"])).unwrap();
+    assert_eq!(json["matched"], 32);
+    let rmse = json["rmse"].as_f64().unwrap();
+    let scale = json["scale"].as_f64().unwrap();
+    assert!((rmse - 0.009755).abs() <= 1e-6, "{rmse}");
+    assert!((scale - 1.105_622_363_737_034_2).abs() <= 1e-9, "{scale}");
+    // A bad argument combination is an error naming the option, not a panic.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_opengs"))
+        .args([
+            "eval", "ate", "--gt", "a", "--est", "b", "--format", "kitti",
+        ])
+        .args(["--t-max-diff", "0.1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--t-max-diff"));
+}

@@ -4,6 +4,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod eval_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "opengs",
@@ -18,6 +20,8 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     // Subcommands are added here, one module each.
+    /// Evaluate results against ground truth (trajectory error).
+    Eval(eval_cmd::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -29,7 +33,9 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let result: anyhow_like::Result = match cli.command {};
+    let result: anyhow_like::Result = match cli.command {
+        Command::Eval(args) => eval_cmd::run(args),
+    };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
