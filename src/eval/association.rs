@@ -117,7 +117,7 @@ fn by_timestamp(gt: &Trajectory, est: &Trajectory, max_diff_s: f64) -> Result<Ve
         let Some((j, dt)) = nearest(&searched, t) else {
             continue;
         };
-        if !(dt <= max_diff_s) {
+        if dt > max_diff_s {
             continue;
         }
         match best[j] {

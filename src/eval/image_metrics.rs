@@ -62,7 +62,8 @@ pub fn psnr(rendered: &ImageF32, gt: &ImageF32, options: &PsnrOptions<'_>) -> Re
     let mut count = 0usize;
     for c in 0..gt.channels() {
         for (i, (&r, &g)) in rendered.plane(c).iter().zip(gt.plane(c)).enumerate() {
-            if options.gt_positive_only && !(g > 0.0) {
+            // A NaN ground truth is kept, so that it surfaces as an error below.
+            if options.gt_positive_only && g <= 0.0 {
                 continue;
             }
             if let Some(mask) = options.pixel_mask
@@ -155,6 +156,10 @@ mod tests {
             psnr(&gt, &gt, &PsnrOptions::default()).unwrap(),
             f64::INFINITY
         );
+        let mut nan = gt.clone();
+        nan.set(3, 3, 0, f32::NAN);
+        assert!(psnr(&nan, &gt, &PsnrOptions::default()).is_err());
+        assert!(psnr(&gt, &nan, &PsnrOptions::gt_positive()).is_err());
     }
 
     #[test]

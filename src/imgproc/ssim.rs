@@ -231,10 +231,9 @@ fn filter(
         dst.fill(0.0);
         let k_lo = RADIUS.saturating_sub(y);
         let k_hi = (RADIUS + h - y).min(SSIM_WINDOW); // exclusive: rows y + k - RADIUS < h
-        for k in k_lo..k_hi {
+        for (k, &g) in taps.iter().enumerate().take(k_hi).skip(k_lo) {
             let sy = y + k - RADIUS;
             let src = &tmp[sy * w..(sy + 1) * w];
-            let g = taps[k];
             for (d, s) in dst.iter_mut().zip(src) {
                 *d += g * s;
             }
@@ -242,17 +241,24 @@ fn filter(
     }
 }
 
-/// One row of the horizontal pass with zero padding.
+/// One row of the horizontal pass with zero padding, tap by tap over the valid range (so the
+/// inner loop is a contiguous multiply-add that vectorises; each output still sums its taps in
+/// ascending order).
 fn filter_row(taps: &[f64; SSIM_WINDOW], src: &[f64], dst: &mut [f64]) {
     let w = src.len();
-    for (x, d) in dst.iter_mut().enumerate() {
-        let k_lo = RADIUS.saturating_sub(x);
-        let k_hi = (RADIUS + w - x).min(SSIM_WINDOW);
-        let mut acc = 0.0;
-        for k in k_lo..k_hi {
-            acc += taps[k] * src[x + k - RADIUS];
+    dst.fill(0.0);
+    for (k, &g) in taps.iter().enumerate() {
+        // Output x reads src[x + k - RADIUS], valid for x in [RADIUS - k, w + RADIUS - k).
+        let x_lo = RADIUS.saturating_sub(k);
+        let x_hi = (w + RADIUS).saturating_sub(k).min(w);
+        if x_lo >= x_hi {
+            continue;
         }
-        *d = acc;
+        let s_lo = x_lo + k - RADIUS;
+        let s_hi = x_hi + k - RADIUS;
+        for (d, v) in dst[x_lo..x_hi].iter_mut().zip(&src[s_lo..s_hi]) {
+            *d += g * v;
+        }
     }
 }
 
