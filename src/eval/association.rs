@@ -18,7 +18,7 @@
 use crate::Timestamp;
 use crate::error::{Error, Result};
 
-use super::trajectory::Trajectory;
+use super::trajectory::{Trajectory, format_seconds};
 
 /// How estimated poses are paired with ground-truth poses.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -148,23 +148,12 @@ fn by_timestamp(gt: &Trajectory, est: &Trajectory, max_diff_s: f64) -> Result<Ve
 /// half-way between two ground-truth poses, and evo's choice then follows the rounding of the
 /// parsed values (fr2/desk has such a pose, and the choice moves the Sim(3) scale by 2e-6).
 fn evo_seconds(stamps: &[Timestamp]) -> Vec<f64> {
-    let mut text = String::with_capacity(24);
     stamps
         .iter()
         .map(|&t| {
-            use std::fmt::Write;
-            text.clear();
-            let ns = t.nanos();
-            let abs = ns.unsigned_abs();
-            let sign = if ns < 0 { "-" } else { "" };
-            // Writing into a String cannot fail.
-            let _ = write!(
-                text,
-                "{sign}{}.{:09}",
-                abs / 1_000_000_000,
-                abs % 1_000_000_000
-            );
-            text.parse::<f64>().unwrap_or(t.as_secs_f64())
+            format_seconds(t)
+                .parse::<f64>()
+                .unwrap_or_else(|_| t.as_secs_f64())
         })
         .collect()
 }

@@ -314,8 +314,8 @@ fn parse_seconds(s: &str) -> Option<Timestamp> {
     Some(Timestamp::from_nanos(if negative { -total } else { total }))
 }
 
-/// Nanoseconds -> seconds with exactly 9 decimals.
-fn format_seconds(t: Timestamp) -> String {
+/// Nanoseconds -> seconds with exactly 9 decimals (exact: the decimal value is `ns / 1e9`).
+pub(super) fn format_seconds(t: Timestamp) -> String {
     let ns = t.nanos();
     let sign = if ns < 0 { "-" } else { "" };
     let abs = ns.unsigned_abs();
