@@ -23,6 +23,7 @@
 
 pub mod dataset;
 pub mod error;
+pub mod eval;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;

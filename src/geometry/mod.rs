@@ -16,6 +16,7 @@ pub mod intrinsics;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
+pub mod umeyama;
 
 pub use distortion::RadialTangential;
 pub use intrinsics::Intrinsics;

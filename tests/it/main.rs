@@ -2,4 +2,5 @@
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
 mod dataset;
+mod eval;
 mod prereq;
