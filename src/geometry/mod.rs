@@ -10,6 +10,9 @@
 //! - Pixels: the centre of the top-left pixel is (0, 0) (see [`intrinsics`]).
 
 pub mod intrinsics;
+pub mod pnp;
+mod poly;
+pub mod ransac;
 pub mod se3;
 pub mod so3;
 
