@@ -15,6 +15,7 @@ mod poly;
 pub mod ransac;
 pub mod se3;
 pub mod so3;
+pub mod triangulation;
 
 pub use intrinsics::Intrinsics;
 pub use se3::Se3;
