@@ -9,6 +9,7 @@
 //! - Camera axes are OpenCV's: x right, y down, z forward.
 //! - Pixels: the centre of the top-left pixel is (0, 0) (see [`intrinsics`]).
 
+pub mod essential;
 pub mod intrinsics;
 pub mod pnp;
 mod poly;

@@ -4,7 +4,7 @@
 //! [`solve_pnp_ransac`] runs the minimal [`p3p`] solver inside [`ransac`](super::ransac) on pixel
 //! reprojection error, then refines the pose on the inliers with Levenberg-Marquardt
 //! ([`refine_pose`]) over the left perturbation `T_cw <- Exp(tau) T_cw`, `tau = [rho; theta]`,
-//! re-selects the inliers with the refined pose and refines once more.
+//! re-selects the inliers with the refined pose and repeats until the inlier set is stable.
 //!
 //! The P3P solver is Grunert's (1841) in the formulation reviewed by Haralick et al. (IJCV 1994):
 //! with the distances along the rays written `s2 = u s1`, `s3 = v s1`, the law of cosines in the
@@ -61,6 +61,9 @@ pub struct PnpSolution {
     pub ransac_iterations: usize,
 }
 
+/// Refinement / re-classification rounds at most.
+const MAX_REFINE_ROUNDS: usize = 8;
+
 /// Minimum number of correspondences: P3P's three plus one to choose among its solutions.
 pub const PNP_MIN_POINTS: usize = 4;
 
@@ -102,13 +105,19 @@ pub fn solve_pnp_ransac(
     let mut t_cw = out.model;
     let mut inliers = out.inliers;
     if config.refine_iterations > 0 {
-        // Two rounds: the refined pose usually gains the inliers the minimal sample's noise lost.
-        for _ in 0..2 {
+        // Refine and re-classify until the inlier set is stable: the refined pose usually gains
+        // the inliers the minimal sample's noise lost, which in turn sharpen the pose.
+        for _ in 0..MAX_REFINE_ROUNDS {
             let idx: Vec<usize> = (0..inliers.len()).filter(|&i| inliers[i]).collect();
             t_cw = refine_pose(points_w, pixels, &idx, k, &t_cw, config.refine_iterations)?;
-            inliers = (0..points_w.len())
+            let next: Vec<bool> = (0..points_w.len())
                 .map(|i| problem.residual(&t_cw, i) < config.threshold_px)
                 .collect();
+            let stable = next == inliers;
+            inliers = next;
+            if stable || inliers.iter().filter(|&&b| b).count() < PNP_MIN_POINTS {
+                break;
+            }
         }
     }
     let idx: Vec<usize> = (0..inliers.len()).filter(|&i| inliers[i]).collect();
@@ -652,6 +661,53 @@ mod tests {
                 .count();
             // A random outlier lands within 2 px of its reprojection with probability ~3e-5.
             assert!(false_pos <= 2, "seed {seed}: {false_pos} outliers accepted");
+        }
+    }
+
+    #[test]
+    fn ransac_pnp_on_a_road_plane() {
+        // Map-mode 3D points come from rendered depth, much of it road: all points coplanar.
+        let k = kitti();
+        for seed in [31u64, 32, 33] {
+            let mut rng = Pcg32::new(seed);
+            let t_cw = random_pose(&mut rng);
+            let t_wc = t_cw.inverse();
+            let (mut pw, mut px) = (Vec::new(), Vec::new());
+            while pw.len() < 300 {
+                // Road 1.65 m below the camera (y down), 4-30 m ahead, +-8 m across.
+                let p_c = Vector3::new(
+                    (rng.next_f64() - 0.5) * 16.0,
+                    1.65,
+                    4.0 + 26.0 * rng.next_f64(),
+                );
+                let Some(uv) = k.project(&p_c) else { continue };
+                if uv.x < 0.0 || uv.y < 0.0 || uv.x > 1225.0 || uv.y > 369.0 {
+                    continue;
+                }
+                pw.push(t_wc.transform_point(&p_c));
+                if rng.next_f64() < 0.5 {
+                    px.push(Vector2::new(
+                        rng.next_f64() * 1225.0,
+                        rng.next_f64() * 369.0,
+                    ));
+                } else {
+                    px.push(uv + Vector2::new(rng.normal(), rng.normal()) * 0.5);
+                }
+            }
+            let config = PnpConfig {
+                seed,
+                ..Default::default()
+            };
+            let sol = solve_pnp_ransac(&pw, &px, &k, &config).expect("pnp");
+            let dt = (sol.t_cw.inverse().translation - t_wc.translation).norm();
+            let dr = rotation_error_deg(&sol.t_cw, &t_cw);
+            println!(
+                "road plane seed {seed}: centre error {:.2} mm, rotation error {dr:.4} deg, {} inliers",
+                dt * 1e3,
+                sol.num_inliers
+            );
+            assert!(dt < 0.01, "seed {seed}: centre error {dt} m");
+            assert!(dr < 0.1, "seed {seed}: rotation error {dr} deg");
         }
     }
 
