@@ -2,6 +2,9 @@
 //!
 //! Named `imgproc` so it never shadows the `image` crate.
 
+pub mod corners;
 pub mod image;
+pub mod klt;
+pub mod pyramid;
 
 pub use self::image::ImageF32;

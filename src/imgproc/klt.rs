@@ -1,0 +1,545 @@
+//! Pyramidal Lucas-Kanade feature tracking (translation only), inverse-compositional, with a
+//! forward-backward check.
+//!
+//! For each feature and pyramid level, coarsest first, the template is the `(2r+1)^2` window of the
+//! previous image around the feature, sampled bilinearly at its sub-pixel position. The
+//! inverse-compositional form (Baker & Matthews, IJCV 2004) linearises the template rather than the
+//! new image, so the 2x2 system matrix `H = sum g g^T` (the Shi-Tomasi structure tensor of the
+//! template) and the template gradients are computed once per level, not once per iteration:
+//! with `e = I_next(x + d + o) - T(o)`, `delta = H^-1 sum g e` and `d <- d - delta`.
+//! The displacement found on level `l` starts level `l - 1` doubled (see [`super::pyramid`] for the
+//! coordinate convention `x_l = x_0 / 2^l`).
+//!
+//! A track is kept when it converged, stayed inside the image, the window was textured (smaller
+//! eigenvalue of `H / n` above `min_eigen`), the mean absolute intensity residual is small, and
+//! tracking the result back to the previous image lands within `forward_backward_px` of the start
+//! (Kalal et al., ICPR 2010).
+
+use nalgebra::Vector2;
+
+use super::ImageF32;
+use super::pyramid::Pyramid;
+use crate::error::{Error, Result};
+
+/// Settings of [`track_features`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KltConfig {
+    /// Half-size of the tracking window (side `2 r + 1`).
+    pub window_radius: usize,
+    /// Gauss-Newton iterations per level at most.
+    pub max_iterations: usize,
+    /// Convergence: stop a level when the update is below this many pixels (of that level).
+    pub epsilon_px: f32,
+    /// Lowest accepted smaller eigenvalue of the window's mean structure tensor (intensities in
+    /// [0, 1], central-difference gradients).
+    pub min_eigen: f32,
+    /// Highest accepted mean absolute intensity residual over the window, at level 0.
+    pub max_residual: f32,
+    /// Forward-backward check: the largest accepted distance, in pixels, between a feature and
+    /// its track tracked back; `None` skips the check (half the cost).
+    pub forward_backward_px: Option<f32>,
+}
+
+impl Default for KltConfig {
+    fn default() -> Self {
+        Self {
+            window_radius: 7,
+            max_iterations: 30,
+            epsilon_px: 0.01,
+            min_eigen: 1e-5,
+            max_residual: 0.1,
+            forward_backward_px: Some(0.5),
+        }
+    }
+}
+
+impl KltConfig {
+    /// Checks the ranges; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.window_radius == 0 {
+            return Err(Error::invalid("klt.window_radius", "must be > 0"));
+        }
+        if self.max_iterations == 0 {
+            return Err(Error::invalid("klt.max_iterations", "must be > 0"));
+        }
+        for (name, v) in [
+            ("klt.epsilon_px", self.epsilon_px),
+            ("klt.min_eigen", self.min_eigen),
+            ("klt.max_residual", self.max_residual),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::invalid(
+                    name,
+                    format!("{v} is not a finite value >= 0"),
+                ));
+            }
+        }
+        if let Some(fb) = self.forward_backward_px
+            && !(fb.is_finite() && fb > 0.0)
+        {
+            return Err(Error::invalid(
+                "klt.forward_backward_px",
+                format!("{fb} is not a finite value > 0"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Why a track was kept or dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrackStatus {
+    /// Tracked and all checks passed.
+    Tracked,
+    /// The start's or the result's window is not wholly inside the image (or not finite).
+    OutOfBounds,
+    /// The window has too little texture in some direction (`min_eigen`).
+    LowTexture,
+    /// No convergence within `max_iterations` at level 0.
+    NotConverged,
+    /// The window's mean absolute residual exceeds `max_residual`.
+    LargeResidual,
+    /// Tracking back did not return to the start (`forward_backward_px`).
+    ForwardBackward,
+}
+
+/// The result for one feature.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    /// Position in the next image (meaningful when `status` is [`TrackStatus::Tracked`]; the
+    /// last estimate otherwise).
+    pub position: Vector2<f32>,
+    /// Outcome.
+    pub status: TrackStatus,
+}
+
+/// Tracks `points` of the previous image into the next one.
+///
+/// `guesses` (optional, one per point) are predicted positions in the next image (e.g. from a
+/// motion model); without them the search starts at the points themselves. Both pyramids must be
+/// single-channel with the same level sizes. Errors: mismatched pyramids or lengths, colour
+/// images, invalid config.
+pub fn track_features(
+    prev: &Pyramid,
+    next: &Pyramid,
+    points: &[Vector2<f32>],
+    guesses: Option<&[Vector2<f32>]>,
+    config: &KltConfig,
+) -> Result<Vec<Track>> {
+    config.validate()?;
+    if prev.num_levels() != next.num_levels() {
+        return Err(Error::size_mismatch(
+            "klt pyramid levels (next against previous)",
+            prev.num_levels(),
+            next.num_levels(),
+        ));
+    }
+    for (l, (a, b)) in prev.levels().iter().zip(next.levels()).enumerate() {
+        if a.channels() != 1 || b.channels() != 1 {
+            return Err(Error::invalid(
+                "klt pyramid",
+                format!(
+                    "needs single-channel grey images, got {} and {}",
+                    a.channels(),
+                    b.channels()
+                ),
+            ));
+        }
+        if a.width() != b.width() || a.height() != b.height() {
+            return Err(Error::size_mismatch(
+                format!("klt pyramid level {l}"),
+                format!("{}x{}", a.width(), a.height()),
+                format!("{}x{}", b.width(), b.height()),
+            ));
+        }
+    }
+    if let Some(g) = guesses
+        && g.len() != points.len()
+    {
+        return Err(Error::size_mismatch(
+            "klt guesses (one per point)",
+            points.len(),
+            g.len(),
+        ));
+    }
+    let mut scratch = Scratch::new(config.window_radius);
+    let mut out = Vec::with_capacity(points.len());
+    for (i, p) in points.iter().enumerate() {
+        let guess = guesses.map_or(*p, |g| g[i]);
+        let mut track = track_one(prev, next, p, &guess, config, &mut scratch);
+        if track.status == TrackStatus::Tracked
+            && let Some(fb) = config.forward_backward_px
+        {
+            let back = track_one(next, prev, &track.position, p, config, &mut scratch);
+            if back.status != TrackStatus::Tracked || (back.position - p).norm() > fb {
+                track.status = TrackStatus::ForwardBackward;
+            }
+        }
+        out.push(track);
+    }
+    Ok(out)
+}
+
+/// Per-window buffers, allocated once per call.
+struct Scratch {
+    template: Vec<f32>,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    radius: isize,
+}
+
+impl Scratch {
+    fn new(radius: usize) -> Self {
+        let n = (2 * radius + 1) * (2 * radius + 1);
+        Self {
+            template: vec![0.0; n],
+            gx: vec![0.0; n],
+            gy: vec![0.0; n],
+            radius: radius as isize,
+        }
+    }
+}
+
+/// True when the whole window of radius `r` around `p` lies in the image: a window that leaves
+/// it would be filled by clamping, which biases the estimate.
+fn window_inside(img: &ImageF32, p: &Vector2<f32>, r: f32) -> bool {
+    p.x.is_finite()
+        && p.y.is_finite()
+        && p.x >= r
+        && p.y >= r
+        && p.x <= (img.width() - 1) as f32 - r
+        && p.y <= (img.height() - 1) as f32 - r
+}
+
+fn track_one(
+    prev: &Pyramid,
+    next: &Pyramid,
+    p0: &Vector2<f32>,
+    guess: &Vector2<f32>,
+    config: &KltConfig,
+    s: &mut Scratch,
+) -> Track {
+    let base = &prev.levels()[0];
+    let fail = |status| Track {
+        position: *guess,
+        status,
+    };
+    if !window_inside(base, p0, s.radius as f32) || !guess.x.is_finite() || !guess.y.is_finite() {
+        return fail(TrackStatus::OutOfBounds);
+    }
+    let levels = prev.num_levels();
+    let top_scale = (1u32 << (levels - 1)) as f32;
+    // Displacement on the current level.
+    let mut d = (guess - p0) / top_scale;
+    let r = s.radius;
+    let n = s.template.len() as f32;
+    for l in (0..levels).rev() {
+        let (a, b) = (&prev.levels()[l], &next.levels()[l]);
+        let scale = (1u32 << l) as f32;
+        let p = p0 / scale;
+        // Template and its gradient (central differences of the bilinear interpolant).
+        let (mut h00, mut h01, mut h11) = (0.0f32, 0.0f32, 0.0f32);
+        let mut k = 0;
+        for dy in -r..=r {
+            for dx in -r..=r {
+                let (x, y) = (p.x + dx as f32, p.y + dy as f32);
+                let gx = 0.5 * (bilinear(a, x + 1.0, y) - bilinear(a, x - 1.0, y));
+                let gy = 0.5 * (bilinear(a, x, y + 1.0) - bilinear(a, x, y - 1.0));
+                s.template[k] = bilinear(a, x, y);
+                s.gx[k] = gx;
+                s.gy[k] = gy;
+                h00 += gx * gx;
+                h01 += gx * gy;
+                h11 += gy * gy;
+                k += 1;
+            }
+        }
+        let det = h00 * h11 - h01 * h01;
+        let half_tr = 0.5 * (h00 + h11);
+        let min_eig = (half_tr - (0.25 * (h00 - h11).powi(2) + h01 * h01).sqrt()) / n;
+        if (l == 0 && min_eig < config.min_eigen) || det <= f32::MIN_POSITIVE {
+            return fail(TrackStatus::LowTexture);
+        }
+        let inv_det = 1.0 / det;
+        let mut converged = false;
+        for _ in 0..config.max_iterations {
+            let q = p + d;
+            let (mut bx, mut by) = (0.0f32, 0.0f32);
+            let mut k = 0;
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    let e = bilinear(b, q.x + dx as f32, q.y + dy as f32) - s.template[k];
+                    bx += s.gx[k] * e;
+                    by += s.gy[k] * e;
+                    k += 1;
+                }
+            }
+            let delta = Vector2::new(
+                inv_det * (h11 * bx - h01 * by),
+                inv_det * (h00 * by - h01 * bx),
+            );
+            d -= delta;
+            if !(d.x.is_finite() && d.y.is_finite()) {
+                return fail(TrackStatus::NotConverged);
+            }
+            if delta.norm() < config.epsilon_px {
+                converged = true;
+                break;
+            }
+        }
+        if l == 0 && !converged {
+            return Track {
+                position: p0 + d,
+                status: TrackStatus::NotConverged,
+            };
+        }
+        if l > 0 {
+            d *= 2.0;
+        }
+    }
+    let position = p0 + d;
+    if !window_inside(&next.levels()[0], &position, r as f32) {
+        return Track {
+            position,
+            status: TrackStatus::OutOfBounds,
+        };
+    }
+    // Mean absolute residual at the final position.
+    let b = &next.levels()[0];
+    let mut sad = 0.0f32;
+    let mut k = 0;
+    for dy in -r..=r {
+        for dx in -r..=r {
+            sad +=
+                (bilinear(b, position.x + dx as f32, position.y + dy as f32) - s.template[k]).abs();
+            k += 1;
+        }
+    }
+    if sad / n > config.max_residual {
+        return Track {
+            position,
+            status: TrackStatus::LargeResidual,
+        };
+    }
+    Track {
+        position,
+        status: TrackStatus::Tracked,
+    }
+}
+
+/// Bilinear sample of channel 0 at `(x, y)`, with coordinates clamped to the image (the border
+/// pixel repeats).
+pub(crate) fn bilinear(img: &ImageF32, x: f32, y: f32) -> f32 {
+    let (w, h) = (img.width(), img.height());
+    let x = x.clamp(0.0, (w - 1) as f32);
+    let y = y.clamp(0.0, (h - 1) as f32);
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let p = img.plane(0);
+    let top = p[y0 * w + x0] * (1.0 - fx) + p[y0 * w + x1] * fx;
+    let bottom = p[y1 * w + x0] * (1.0 - fx) + p[y1 * w + x1] * fx;
+    top * (1.0 - fy) + bottom * fy
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::corners::{CornerConfig, detect_corners};
+    use super::*;
+
+    /// A smooth textured function: a sum of Gaussian blobs of varied size and sign on grey.
+    fn texture(x: f32, y: f32) -> f32 {
+        let mut v = 0.5;
+        for i in 0..40 {
+            let fi = i as f32;
+            let cx = (fi * 37.7) % 200.0 + 10.0;
+            let cy = (fi * 23.3) % 130.0 + 10.0;
+            let s = 2.5 + (fi * 1.7) % 4.0;
+            let a = if i % 2 == 0 { 0.3 } else { -0.25 };
+            v += a * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * s * s)).exp();
+        }
+        v
+    }
+
+    fn render(w: usize, h: usize, f: impl Fn(f32, f32) -> f32) -> ImageF32 {
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                data.push(f(x as f32, y as f32));
+            }
+        }
+        ImageF32::from_planar(w, h, 1, data).expect("image")
+    }
+
+    #[test]
+    fn recovers_an_exact_subpixel_shift_of_a_smooth_image() {
+        // The next image is the function itself rendered shifted by (4.3, -2.6): a feature at p
+        // moves to p + shift exactly, with no resampling error in the data.
+        let (w, h) = (220usize, 150usize);
+        let shift = Vector2::new(4.3f32, -2.6);
+        let a = render(w, h, texture);
+        let b = render(w, h, |x, y| texture(x - shift.x, y - shift.y));
+        let (pa, pb) = (
+            Pyramid::new(&a, 3).expect("a"),
+            Pyramid::new(&b, 3).expect("b"),
+        );
+        let corners = detect_corners(
+            &a,
+            &CornerConfig {
+                border: 16,
+                ..Default::default()
+            },
+            &[],
+        )
+        .expect("corners");
+        assert!(corners.len() >= 20, "{} corners", corners.len());
+        let pts: Vec<_> = corners.iter().map(|c| c.position).collect();
+        let tracks = track_features(&pa, &pb, &pts, None, &KltConfig::default()).expect("track");
+        let mut errs: Vec<f32> = pts
+            .iter()
+            .zip(&tracks)
+            .filter(|(_, t)| t.status == TrackStatus::Tracked)
+            .map(|(p, t)| (t.position - (p + shift)).norm())
+            .collect();
+        assert!(
+            errs.len() as f32 >= 0.8 * pts.len() as f32,
+            "{} of {} tracked",
+            errs.len(),
+            pts.len()
+        );
+        errs.sort_by(f32::total_cmp);
+        let median = errs[errs.len() / 2];
+        println!(
+            "smooth shift: {} tracks, median error {median:.4} px, max {:.4} px",
+            errs.len(),
+            errs[errs.len() - 1]
+        );
+        assert!(median < 0.02, "median error {median}");
+        assert!(
+            errs[errs.len() - 1] < 0.1,
+            "max error {}",
+            errs[errs.len() - 1]
+        );
+    }
+
+    #[test]
+    fn guesses_extend_the_basin_and_changed_content_is_rejected() {
+        let (w, h) = (220usize, 150usize);
+        let shift = Vector2::new(30.0f32, 12.0);
+        let a = render(w, h, texture);
+        // Shifted by 30 px, and the right third replaced by a different texture.
+        let b = render(w, h, |x, y| {
+            if x > 150.0 {
+                0.5 + 0.3 * ((x * 0.7).sin() * (y * 0.9).cos())
+            } else {
+                texture(x - shift.x, y - shift.y)
+            }
+        });
+        let (pa, pb) = (
+            Pyramid::new(&a, 3).expect("a"),
+            Pyramid::new(&b, 3).expect("b"),
+        );
+        let corners = detect_corners(
+            &a,
+            &CornerConfig {
+                border: 16,
+                ..Default::default()
+            },
+            &[],
+        )
+        .expect("corners");
+        // Features that stay in the shifted part with their whole window, and features that move
+        // into the replaced part.
+        let kept: Vec<_> = corners
+            .iter()
+            .map(|c| c.position)
+            .filter(|p| p.x + shift.x < 140.0 && p.y + shift.y < 140.0)
+            .collect();
+        let lost: Vec<_> = corners
+            .iter()
+            .map(|c| c.position)
+            .filter(|p| p.x + shift.x > 165.0 && p.x + shift.x < 200.0)
+            .collect();
+        assert!(
+            kept.len() >= 5 && !lost.is_empty(),
+            "{} kept, {} lost",
+            kept.len(),
+            lost.len()
+        );
+        let pts: Vec<_> = kept.iter().chain(&lost).copied().collect();
+        // Guesses 1.5 px off: a 30 px shift is beyond a 3-level pyramid's basin without them.
+        let guesses: Vec<_> = pts
+            .iter()
+            .map(|p| p + shift + Vector2::new(1.5, -1.0))
+            .collect();
+        let tracks =
+            track_features(&pa, &pb, &pts, Some(&guesses), &KltConfig::default()).expect("track");
+        for (p, t) in pts.iter().zip(&tracks).take(kept.len()) {
+            assert_eq!(t.status, TrackStatus::Tracked, "{p:?}");
+            assert!((t.position - (p + shift)).norm() < 0.05, "{:?}", t.position);
+        }
+        for t in &tracks[kept.len()..] {
+            assert_ne!(t.status, TrackStatus::Tracked, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn flat_and_out_of_bounds_points_are_flagged() {
+        let a = render(64, 64, |_, _| 0.5);
+        let p = Pyramid::new(&a, 2).expect("p");
+        let pts = [
+            Vector2::new(30.0f32, 30.0),
+            Vector2::new(-3.0, 10.0),
+            Vector2::new(f32::NAN, 1.0),
+        ];
+        let t = track_features(&p, &p, &pts, None, &KltConfig::default()).expect("track");
+        assert_eq!(t[0].status, TrackStatus::LowTexture);
+        assert_eq!(t[1].status, TrackStatus::OutOfBounds);
+        assert_eq!(t[2].status, TrackStatus::OutOfBounds);
+    }
+
+    #[test]
+    fn input_errors() {
+        let a = render(64, 64, texture);
+        let pa = Pyramid::new(&a, 2).expect("a");
+        let pb = Pyramid::new(&a, 3).expect("b");
+        let pts = [Vector2::new(30.0f32, 30.0)];
+        assert!(matches!(
+            track_features(&pa, &pb, &pts, None, &KltConfig::default()),
+            Err(Error::SizeMismatch { .. })
+        ));
+        let small = Pyramid::new(&render(60, 64, texture), 2).expect("s");
+        assert!(matches!(
+            track_features(&pa, &small, &pts, None, &KltConfig::default()),
+            Err(Error::SizeMismatch { .. })
+        ));
+        assert!(matches!(
+            track_features(&pa, &pa, &pts, Some(&[]), &KltConfig::default()),
+            Err(Error::SizeMismatch { .. })
+        ));
+        let rgb = Pyramid::new(&ImageF32::zeros(64, 64, 3).expect("rgb"), 2).expect("p");
+        assert!(matches!(
+            track_features(&rgb, &rgb, &pts, None, &KltConfig::default()),
+            Err(Error::InvalidInput { .. })
+        ));
+        let bad = KltConfig {
+            window_radius: 0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            track_features(&pa, &pa, &pts, None, &bad),
+            Err(Error::InvalidInput { .. })
+        ));
+    }
+
+    #[test]
+    fn bilinear_is_exact_on_affine_functions() {
+        let img = render(10, 8, |x, y| 0.1 * x - 0.05 * y + 0.3);
+        for &(x, y) in &[(0.0f32, 0.0f32), (3.25, 4.75), (8.9, 6.1), (9.0, 7.0)] {
+            let v = bilinear(&img, x, y);
+            assert!((v - (0.1 * x - 0.05 * y + 0.3)).abs() < 1e-6);
+        }
+        // Clamped outside.
+        assert!((bilinear(&img, -5.0, 0.0) - 0.3).abs() < 1e-6);
+    }
+}
