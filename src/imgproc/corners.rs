@@ -7,7 +7,8 @@
 //! gradient in two directions, which is what a translation-only tracker needs (the KLT system
 //! matrix is this `M`).
 //!
-//! Selection: the image is cut into square cells; in each cell the 3x3 local maxima whose response
+//! Selection: the image is cut into square cells; in each cell the 3x3 local maxima (within the
+//! cell) whose response
 //! exceeds both the absolute `min_response` (what "textured" means) and `quality_level` times the
 //! cell's best are taken strongest first, up to `max_per_cell`, keeping `min_distance` from every
 //! corner already taken and from the existing tracks passed in. A relative threshold per cell rather
@@ -212,16 +213,20 @@ pub fn detect_corners(
                     if v < config.min_response || v <= 0.0 {
                         continue;
                     }
-                    // 3x3 non-maximum suppression; ties go to the first in raster order.
+                    // 3x3 non-maximum suppression within the cell's region, ties going to the
+                    // first in raster order. Within the cell, so that a cell whose texture peaks
+                    // just across its boundary (in a cell that spent its quota on stronger
+                    // corners) still gets its best pixel; `min_distance` keeps it from
+                    // duplicating a neighbour's corner.
                     let mut is_max = true;
-                    'nb: for dy in -1isize..=1 {
-                        for dx in -1isize..=1 {
-                            if dx == 0 && dy == 0 {
+                    'nb: for ny in y.saturating_sub(1).max(y0)..=(y + 1).min(y1 - 1) {
+                        for nx in x.saturating_sub(1).max(x0)..=(x + 1).min(x1 - 1) {
+                            if nx == x && ny == y {
                                 continue;
                             }
-                            let j = (y as isize + dy) as usize * w + (x as isize + dx) as usize;
-                            let before = dy < 0 || (dy == 0 && dx < 0);
-                            if resp[j] > v || (before && resp[j] == v) {
+                            let u = resp[ny * w + nx];
+                            let before = ny < y || (ny == y && nx < x);
+                            if u > v || (before && u == v) {
                                 is_max = false;
                                 break 'nb;
                             }

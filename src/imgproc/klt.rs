@@ -182,20 +182,26 @@ pub fn track_features(
 
 /// Per-window buffers, allocated once per call.
 struct Scratch {
+    /// The previous image around the feature on a `(2r+3)^2` grid (one extra ring for gradients).
+    grid: Vec<f32>,
+    /// The next image's window, `(2r+1)^2`.
+    window: Vec<f32>,
     template: Vec<f32>,
     gx: Vec<f32>,
     gy: Vec<f32>,
-    radius: isize,
+    radius: usize,
 }
 
 impl Scratch {
     fn new(radius: usize) -> Self {
         let n = (2 * radius + 1) * (2 * radius + 1);
         Self {
+            grid: vec![0.0; (2 * radius + 3) * (2 * radius + 3)],
+            window: vec![0.0; n],
             template: vec![0.0; n],
             gx: vec![0.0; n],
             gy: vec![0.0; n],
-            radius: radius as isize,
+            radius,
         }
     }
 }
@@ -211,6 +217,47 @@ fn window_inside(img: &ImageF32, p: &Vector2<f32>, r: f32) -> bool {
         && p.y <= (img.height() - 1) as f32 - r
 }
 
+/// Fills `out` ((2 half + 1)^2, row-major) with bilinear samples at `c + (dx, dy)` for integer
+/// offsets in `-half..=half`. All samples share `c`'s fractional part, so they share the four
+/// weights: four loads and three multiply-adds per sample where the grid is inside the image,
+/// the clamped [`bilinear`] elsewhere (coarse levels, features near the border).
+fn sample_grid(img: &ImageF32, c: &Vector2<f32>, half: usize, out: &mut [f32]) {
+    let (w, h) = (img.width(), img.height());
+    let hf = half as f32;
+    let (fx0, fy0) = (c.x.floor(), c.y.floor());
+    let side = 2 * half + 1;
+    let fast = fx0 - hf >= 0.0
+        && fy0 - hf >= 0.0
+        && fx0 + hf + 1.0 <= (w - 1) as f32
+        && fy0 + hf + 1.0 <= (h - 1) as f32;
+    if !fast {
+        let mut k = 0;
+        for dy in 0..side {
+            for dx in 0..side {
+                out[k] = bilinear(img, c.x + dx as f32 - hf, c.y + dy as f32 - hf);
+                k += 1;
+            }
+        }
+        return;
+    }
+    let (ax, ay) = (c.x - fx0, c.y - fy0);
+    let (w00, w01, w10, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
+    let (x0, y0) = (fx0 as usize - half, fy0 as usize - half);
+    let p = img.plane(0);
+    for (dy, row_out) in out.chunks_exact_mut(side).take(side).enumerate() {
+        let top = &p[(y0 + dy) * w + x0..(y0 + dy) * w + x0 + side + 1];
+        let bottom = &p[(y0 + dy + 1) * w + x0..(y0 + dy + 1) * w + x0 + side + 1];
+        for (dx, o) in row_out.iter_mut().enumerate() {
+            *o = w00 * top[dx] + w01 * top[dx + 1] + w10 * bottom[dx] + w11 * bottom[dx + 1];
+        }
+    }
+}
+
 fn track_one(
     prev: &Pyramid,
     next: &Pyramid,
@@ -224,28 +271,32 @@ fn track_one(
         position: *guess,
         status,
     };
-    if !window_inside(base, p0, s.radius as f32) || !guess.x.is_finite() || !guess.y.is_finite() {
+    let r = s.radius;
+    if !window_inside(base, p0, r as f32) || !guess.x.is_finite() || !guess.y.is_finite() {
         return fail(TrackStatus::OutOfBounds);
     }
     let levels = prev.num_levels();
     let top_scale = (1u32 << (levels - 1)) as f32;
     // Displacement on the current level.
     let mut d = (guess - p0) / top_scale;
-    let r = s.radius;
-    let n = s.template.len() as f32;
+    let side = 2 * r + 1;
+    let gside = side + 2;
+    let n = (side * side) as f32;
     for l in (0..levels).rev() {
         let (a, b) = (&prev.levels()[l], &next.levels()[l]);
         let scale = (1u32 << l) as f32;
         let p = p0 / scale;
-        // Template and its gradient (central differences of the bilinear interpolant).
+        // Template and its gradient (central differences of the bilinear interpolant), from one
+        // grid with an extra ring.
+        sample_grid(a, &p, r + 1, &mut s.grid);
         let (mut h00, mut h01, mut h11) = (0.0f32, 0.0f32, 0.0f32);
         let mut k = 0;
-        for dy in -r..=r {
-            for dx in -r..=r {
-                let (x, y) = (p.x + dx as f32, p.y + dy as f32);
-                let gx = 0.5 * (bilinear(a, x + 1.0, y) - bilinear(a, x - 1.0, y));
-                let gy = 0.5 * (bilinear(a, x, y + 1.0) - bilinear(a, x, y - 1.0));
-                s.template[k] = bilinear(a, x, y);
+        for y in 1..=side {
+            for x in 1..=side {
+                let g = &s.grid;
+                let gx = 0.5 * (g[y * gside + x + 1] - g[y * gside + x - 1]);
+                let gy = 0.5 * (g[(y + 1) * gside + x] - g[(y - 1) * gside + x]);
+                s.template[k] = g[y * gside + x];
                 s.gx[k] = gx;
                 s.gy[k] = gy;
                 h00 += gx * gx;
@@ -263,16 +314,12 @@ fn track_one(
         let inv_det = 1.0 / det;
         let mut converged = false;
         for _ in 0..config.max_iterations {
-            let q = p + d;
+            sample_grid(b, &(p + d), r, &mut s.window);
             let (mut bx, mut by) = (0.0f32, 0.0f32);
-            let mut k = 0;
-            for dy in -r..=r {
-                for dx in -r..=r {
-                    let e = bilinear(b, q.x + dx as f32, q.y + dy as f32) - s.template[k];
-                    bx += s.gx[k] * e;
-                    by += s.gy[k] * e;
-                    k += 1;
-                }
+            for k in 0..s.window.len() {
+                let e = s.window[k] - s.template[k];
+                bx += s.gx[k] * e;
+                by += s.gy[k] * e;
             }
             let delta = Vector2::new(
                 inv_det * (h11 * bx - h01 * by),
@@ -305,16 +352,13 @@ fn track_one(
         };
     }
     // Mean absolute residual at the final position.
-    let b = &next.levels()[0];
-    let mut sad = 0.0f32;
-    let mut k = 0;
-    for dy in -r..=r {
-        for dx in -r..=r {
-            sad +=
-                (bilinear(b, position.x + dx as f32, position.y + dy as f32) - s.template[k]).abs();
-            k += 1;
-        }
-    }
+    sample_grid(&next.levels()[0], &position, r, &mut s.window);
+    let sad: f32 = s
+        .window
+        .iter()
+        .zip(&s.template)
+        .map(|(a, b)| (a - b).abs())
+        .sum();
     if sad / n > config.max_residual {
         return Track {
             position,
@@ -530,6 +574,22 @@ mod tests {
             track_features(&pa, &pa, &pts, None, &bad),
             Err(Error::InvalidInput { .. })
         ));
+    }
+
+    #[test]
+    fn grid_sampling_matches_pointwise_bilinear() {
+        let img = render(40, 30, texture);
+        let mut grid = vec![0.0; 49];
+        // Inside (fast path), straddling the border (clamped path).
+        for c in [Vector2::new(17.3f32, 12.8), Vector2::new(1.6, 28.2)] {
+            sample_grid(&img, &c, 3, &mut grid);
+            for dy in 0..7 {
+                for dx in 0..7 {
+                    let v = bilinear(&img, c.x + dx as f32 - 3.0, c.y + dy as f32 - 3.0);
+                    assert!((grid[dy * 7 + dx] - v).abs() < 1e-6);
+                }
+            }
+        }
     }
 
     #[test]

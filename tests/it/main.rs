@@ -2,3 +2,4 @@
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
 mod prereq;
+mod twoview;
