@@ -120,7 +120,8 @@ pub fn estimate_relative_pose(
     };
     let out = ransac(&problem, &ransac_config)?;
     let mut inliers = out.inliers;
-    let (mut t_21, count) = choose_by_cheirality(&out.model.e, &x1, &x2, &inliers)?;
+    let (mut t_21, count) = choose_by_cheirality(&out.model.e, &x1, &x2, &inliers)
+        .map_err(|e| Error::degenerate("relative pose", format!("best model unusable: {e}")))?;
     if count < ESSENTIAL_MIN_POINTS {
         return Err(Error::degenerate(
             "relative pose",
@@ -156,6 +157,7 @@ pub fn estimate_relative_pose(
             format!("{num_inliers} inliers, fewer than {ESSENTIAL_MIN_POINTS}"),
         ));
     }
+    check_constrains_essential(&x1, &x2, &inliers)?;
     Ok(RelativePose {
         essential: essential_from_pose(&t_21),
         t_21,
@@ -189,6 +191,38 @@ fn validate_pairs(a: &[Vector2<f64>], b: &[Vector2<f64>], what: &str) -> Result<
                 "not finite",
             ));
         }
+    }
+    Ok(())
+}
+
+/// Errors unless the masked correspondences constrain E in at least five independent directions:
+/// coincident points, or points on one line in both images (a plane through a camera centre),
+/// leave a family of essential matrices that fit them all, so a "pose" would be arbitrary.
+fn check_constrains_essential(
+    x1: &[Vector2<f64>],
+    x2: &[Vector2<f64>],
+    mask: &[bool],
+) -> Result<()> {
+    let idx: Vec<usize> = (0..x1.len()).filter(|&i| mask[i]).collect();
+    let mut q = DMatrix::<f64>::zeros(idx.len().max(9), 9);
+    for (r, &i) in idx.iter().enumerate() {
+        let (a, b) = (&x1[i], &x2[i]);
+        let (q1, q2) = ([a.x, a.y, 1.0], [b.x, b.y, 1.0]);
+        for u in 0..3 {
+            for v in 0..3 {
+                q[(r, 3 * u + v)] = q2[u] * q1[v];
+            }
+        }
+    }
+    let sv = q.singular_values();
+    let mut sv: Vec<f64> = sv.iter().copied().collect();
+    sv.sort_by(|a, b| b.total_cmp(a));
+    if sv.len() < 5 || sv[4] <= 1e-9 * sv[0] {
+        return Err(Error::degenerate(
+            "relative pose",
+            "the inlier correspondences do not determine an essential matrix (coincident points, \
+             or points on one line in both images)",
+        ));
     }
     Ok(())
 }
@@ -517,8 +551,17 @@ fn five_point_into(x1: &[Vector2<f64>], x2: &[Vector2<f64>], out: &mut Vec<Matri
         let (x, y, z) = (s.x, s.y, s.z);
         let em = basis[0] * x + basis[1] * y + basis[2] * z + basis[3];
         let n = em.norm();
-        if n > 0.0 && n.is_finite() {
-            out.push(em / n);
+        if !(n > 0.0 && n.is_finite()) {
+            continue;
+        }
+        let em = em / n;
+        // Keep only (near-)essential matrices. A root kept from a complex pair with a tiny
+        // imaginary part (poly.rs) satisfies the constraints to that order and is worth
+        // scoring; degenerate data (coincident or collinear points) give rank-1 matrices with a
+        // residual of order 1.
+        let c = 2.0 * em * em.transpose() * em - (em * em.transpose()).trace() * em;
+        if c.norm() < 1e-4 && em.determinant().abs() < 1e-4 {
+            out.push(em);
         }
     }
 }
@@ -878,6 +921,68 @@ mod tests {
     }
 
     #[test]
+    fn bad_input_gives_errors_not_poses() {
+        let k = kitti();
+        let cfg = EssentialConfig::default();
+        let p: Vec<Vector2<f64>> = (0..20)
+            .map(|i| Vector2::new(100.0 + 37.0 * i as f64, 50.0 + 13.0 * (i % 7) as f64))
+            .collect();
+        let q: Vec<Vector2<f64>> = p.iter().map(|v| v + Vector2::new(3.0, 1.0)).collect();
+        for n in 0..5 {
+            assert!(matches!(
+                estimate_relative_pose(&p[..n], &q[..n], &k, &cfg),
+                Err(Error::Degenerate { .. })
+            ));
+            assert!(matches!(
+                five_point(&p[..n], &q[..n]),
+                Err(Error::Degenerate { .. })
+            ));
+        }
+        assert!(matches!(
+            estimate_relative_pose(&p[..10], &q[..9], &k, &cfg),
+            Err(Error::SizeMismatch { .. })
+        ));
+        let mut bad = q.clone();
+        bad[3].y = f64::NAN;
+        assert!(matches!(
+            estimate_relative_pose(&p, &bad, &k, &cfg),
+            Err(Error::InvalidInput { .. })
+        ));
+        assert!(matches!(
+            estimate_relative_pose(
+                &p,
+                &q,
+                &k,
+                &EssentialConfig {
+                    threshold_px: -1.0,
+                    ..cfg
+                }
+            ),
+            Err(Error::InvalidInput { .. })
+        ));
+        // Coincident correspondences: every E through one epipolar constraint fits them all.
+        let same_p = vec![Vector2::new(400.0, 200.0); 30];
+        let same_q = vec![Vector2::new(410.0, 203.0); 30];
+        assert!(matches!(
+            estimate_relative_pose(&same_p, &same_q, &k, &cfg),
+            Err(Error::Degenerate { .. })
+        ));
+        // Points on one line in both images (a plane through both camera centres).
+        let t_21 = Se3::new(
+            So3::exp(&Vector3::new(0.0, 0.02, 0.0)),
+            Vector3::new(-1.0, 0.0, 0.0),
+        );
+        let (mut lp, mut lq) = (Vec::new(), Vec::new());
+        for i in 0..40 {
+            let p1 = Vector3::new(-4.0 + 0.2 * i as f64, 0.0, 8.0 + 0.3 * i as f64);
+            lp.push(k.project(&p1).expect("front"));
+            lq.push(k.project(&t_21.transform_point(&p1)).expect("front"));
+        }
+        let r = estimate_relative_pose(&lp, &lq, &k, &cfg);
+        assert!(matches!(r, Err(Error::Degenerate { .. })), "{r:?}");
+    }
+
+    #[test]
     fn decomposition_has_the_truth_and_cheirality_picks_it() {
         let mut rng = Pcg32::new(8);
         let t_21 = Se3::new(
@@ -1032,7 +1137,9 @@ mod tests {
             seed,
             ..Default::default()
         };
+        let start = std::time::Instant::now();
         let rel = estimate_relative_pose(&scene.px1, &scene.px2, k, &config).expect(name);
+        let ms = start.elapsed().as_secs_f64() * 1e3;
         let dr = rotation_error_deg(&rel.t_21.rotation, &t_21.rotation);
         let dt = direction_error_deg(&rel.t_21.translation, &t_21.translation);
         // Depth on the inliers, with the (unobservable) scale taken from the true baseline.
@@ -1073,7 +1180,7 @@ mod tests {
         let true_inliers = scene.inlier.iter().filter(|&&b| b).count();
         println!(
             "{name} (seed {seed}): rotation error {dr:.4} deg, translation direction error {dt:.4} deg, \
-             inliers {}/{} (true {true_inliers}, {wrong} false), {} iterations; depth error: all inliers \
+             inliers {}/{} (true {true_inliers}, {wrong} false), {} iterations, {ms:.1} ms; depth error: all inliers \
              median {:.2}% p90 {:.2}%, {} with parallax >= {min_parallax_deg} deg median {:.2}% p90 {:.2}%",
             rel.num_inliers,
             scene.p1.len(),

@@ -634,7 +634,9 @@ mod tests {
                 seed,
                 ..Default::default()
             };
+            let start = std::time::Instant::now();
             let sol = solve_pnp_ransac(&pw, &px, &k, &config).expect("pnp");
+            let ms = start.elapsed().as_secs_f64() * 1e3;
             // Translation error of the camera centre, in metres.
             let c_est = sol.t_cw.inverse().translation;
             let c_true = t_cw.inverse().translation;
@@ -642,7 +644,7 @@ mod tests {
             let dr = rotation_error_deg(&sol.t_cw, &t_cw);
             let true_inliers = truth.iter().filter(|&&b| b).count();
             println!(
-                "seed {seed}: centre error {:.2} mm, rotation error {:.4} deg, inliers {}/{} (true {}), rms {:.3} px, {} iterations",
+                "seed {seed}: centre error {:.2} mm, rotation error {:.4} deg, inliers {}/{} (true {}), rms {:.3} px, {} iterations, {ms:.2} ms",
                 dt * 1e3,
                 dr,
                 sol.num_inliers,
