@@ -6,7 +6,8 @@
 //! models with equal inlier counts by how well they fit, and the number of iterations shrinks as
 //! the best inlier ratio `w` grows: `N = log(1 - p) / log(1 - w^s)` (Fischler & Bolles 1981).
 //!
-//! Determinism: the only randomness is [`Pcg32`], seeded from [`RansacConfig::seed`].
+//! Determinism: the only randomness is a private PCG32 generator seeded from
+//! [`RansacConfig::seed`].
 
 use crate::error::{Error, Result};
 

@@ -13,16 +13,27 @@ use crate::error::{Error, Result};
 pub const MIN_LEVEL_SIDE: usize = 8;
 
 /// An image pyramid: level 0 is the input, level `l` has about `1 / 2^l` of its width and height.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Pyramid {
     levels: Vec<ImageF32>,
+    /// Horizontal-pass buffer, kept so that [`Pyramid::rebuild`] does not allocate.
+    scratch: Vec<f32>,
+}
+
+impl PartialEq for Pyramid {
+    fn eq(&self, other: &Self) -> bool {
+        self.levels == other.levels
+    }
 }
 
 impl Pyramid {
     /// Builds up to `num_levels` levels from `base` (fewer when a level would have a side below
     /// [`MIN_LEVEL_SIDE`]). Errors when `num_levels` is zero.
     pub fn new(base: &ImageF32, num_levels: usize) -> Result<Self> {
-        let mut p = Self { levels: Vec::new() };
+        let mut p = Self {
+            levels: Vec::new(),
+            scratch: Vec::new(),
+        };
         p.rebuild(base, num_levels)?;
         Ok(p)
     }
@@ -33,21 +44,26 @@ impl Pyramid {
         if num_levels == 0 {
             return Err(Error::invalid("pyramid levels", "must be at least 1"));
         }
-        let mut sizes = vec![(base.width(), base.height())];
-        while sizes.len() < num_levels {
-            let (w, h) = sizes[sizes.len() - 1];
+        // Level sizes; a side halves per level, so 64 levels can never be reached.
+        let mut sizes = [(0usize, 0usize); 64];
+        sizes[0] = (base.width(), base.height());
+        let mut count = 1;
+        while count < num_levels.min(sizes.len()) {
+            let (w, h) = sizes[count - 1];
             let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
             if nw < MIN_LEVEL_SIDE || nh < MIN_LEVEL_SIDE {
                 break;
             }
-            sizes.push((nw, nh));
+            sizes[count] = (nw, nh);
+            count += 1;
         }
+        let sizes = &sizes[..count];
         let c = base.channels();
         let reusable = self.levels.len() == sizes.len()
             && self
                 .levels
                 .iter()
-                .zip(&sizes)
+                .zip(sizes)
                 .all(|(l, &(w, h))| l.width() == w && l.height() == h && l.channels() == c);
         if !reusable {
             self.levels = sizes
@@ -56,10 +72,9 @@ impl Pyramid {
                 .collect::<Result<_>>()?;
         }
         self.levels[0].data_mut().copy_from_slice(base.data());
-        let mut scratch = Vec::new();
         for l in 1..self.levels.len() {
             let (done, rest) = self.levels.split_at_mut(l);
-            downsample_into(&done[l - 1], &mut rest[0], &mut scratch);
+            downsample_into(&done[l - 1], &mut rest[0], &mut self.scratch);
         }
         Ok(())
     }
