@@ -12,10 +12,15 @@
 //!   on normalised coordinates `(x/z, y/z)` (see [`distortion`]).
 
 pub mod distortion;
+pub mod essential;
 pub mod intrinsics;
+pub mod pnp;
+mod poly;
+pub mod ransac;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
+pub mod triangulation;
 pub mod umeyama;
 
 pub use distortion::RadialTangential;

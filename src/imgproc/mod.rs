@@ -2,7 +2,10 @@
 //!
 //! Named `imgproc` so it never shadows the `image` crate.
 
+pub mod corners;
 pub mod image;
+pub mod klt;
+pub mod pyramid;
 pub mod ssim;
 pub mod undistort;
 

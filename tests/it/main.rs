@@ -4,3 +4,4 @@
 mod dataset;
 mod eval;
 mod prereq;
+mod twoview;
