@@ -4,9 +4,10 @@
 
 use std::path::Path;
 
-use super::text::{data_lines, expect_fields, parse_seconds_ns, read_text};
+use super::text::{data_lines, expect_fields, read_text};
 use crate::error::{Error, Result};
 use crate::time::Timestamp;
+use crate::time::parse_seconds_ns;
 
 /// Reads a `times.txt`: one timestamp in seconds per non-blank line (`#` comments allowed), strictly
 /// increasing. Used by the KITTI, folder and Waymo layouts.

@@ -18,7 +18,7 @@
 use crate::Timestamp;
 use crate::error::{Error, Result};
 
-use super::trajectory::{Trajectory, format_seconds};
+use super::trajectory::Trajectory;
 
 /// How estimated poses are paired with ground-truth poses.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -151,7 +151,7 @@ fn evo_seconds(stamps: &[Timestamp]) -> Vec<f64> {
     stamps
         .iter()
         .map(|&t| {
-            format_seconds(t)
+            t.to_decimal_seconds()
                 .parse::<f64>()
                 .unwrap_or_else(|_| t.as_secs_f64())
         })

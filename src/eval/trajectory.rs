@@ -146,7 +146,7 @@ pub fn parse_tum(text: &str, source: &Path) -> Result<Trajectory> {
                 ),
             ));
         }
-        let stamp = parse_seconds(fields[0]).ok_or_else(|| {
+        let stamp = Timestamp::parse_decimal_seconds(fields[0]).ok_or_else(|| {
             Error::parse(
                 source,
                 line_no,
@@ -198,7 +198,7 @@ pub fn write_tum(path: &Path, trajectory: &Trajectory) -> Result<()> {
             writeln!(
                 w,
                 "{} {} {} {} {} {} {} {}",
-                format_seconds(*stamp),
+                stamp.to_decimal_seconds(),
                 t.x,
                 t.y,
                 t.z,
@@ -282,44 +282,6 @@ fn write_lines(
 
 fn parse_finite(s: &str) -> Option<f64> {
     s.parse::<f64>().ok().filter(|x| x.is_finite())
-}
-
-/// Seconds as decimal text -> nanoseconds, exactly for plain decimals (`[-]digits[.digits]`,
-/// digits beyond the 9th rounded); other notations (exponents) go through `f64`.
-fn parse_seconds(s: &str) -> Option<Timestamp> {
-    let (negative, body) = match s.strip_prefix('-') {
-        Some(rest) => (true, rest),
-        None => (false, s.strip_prefix('+').unwrap_or(s)),
-    };
-    let (int_part, frac_part) = body.split_once('.').unwrap_or((body, ""));
-    let plain = |p: &str| p.bytes().all(|b| b.is_ascii_digit());
-    if (int_part.is_empty() && frac_part.is_empty()) || !plain(int_part) || !plain(frac_part) {
-        return parse_finite(s).and_then(Timestamp::from_secs_f64);
-    }
-    let secs: i64 = if int_part.is_empty() {
-        0
-    } else {
-        int_part.parse().ok()?
-    };
-    let mut nanos: i64 = 0;
-    let digits = frac_part.as_bytes();
-    for k in 0..9 {
-        let d = digits.get(k).map_or(0, |b| i64::from(b - b'0'));
-        nanos = nanos * 10 + d;
-    }
-    if digits.get(9).is_some_and(|&b| b >= b'5') {
-        nanos += 1;
-    }
-    let total = secs.checked_mul(1_000_000_000)?.checked_add(nanos)?;
-    Some(Timestamp::from_nanos(if negative { -total } else { total }))
-}
-
-/// Nanoseconds -> seconds with exactly 9 decimals (exact: the decimal value is `ns / 1e9`).
-pub(super) fn format_seconds(t: Timestamp) -> String {
-    let ns = t.nanos();
-    let sign = if ns < 0 { "-" } else { "" };
-    let abs = ns.unsigned_abs();
-    format!("{sign}{}.{:09}", abs / 1_000_000_000, abs % 1_000_000_000)
 }
 
 #[cfg(test)]
@@ -449,34 +411,6 @@ mod tests {
                 other => panic!("unexpected error {other}"),
             }
         }
-    }
-
-    #[test]
-    fn seconds_parse_exactly_and_format_back() {
-        let cases = [
-            ("1305031098.6659", 1_305_031_098_665_900_000),
-            ("0.000000001", 1),
-            ("0.0000000015", 2),
-            ("12", 12_000_000_000),
-            (".5", 500_000_000),
-            ("-1.25", -1_250_000_000),
-            ("1.5e3", 1_500_000_000_000),
-        ];
-        for (text, ns) in cases {
-            assert_eq!(
-                parse_seconds(text),
-                Some(Timestamp::from_nanos(ns)),
-                "{text}"
-            );
-        }
-        for bad in ["", ".", "1.2.3", "nan", "x1"] {
-            assert_eq!(parse_seconds(bad), None, "{bad}");
-        }
-        assert_eq!(
-            format_seconds(Timestamp::from_nanos(-1_250_000_000)),
-            "-1.250000000"
-        );
-        assert_eq!(format_seconds(Timestamp::from_nanos(7)), "0.000000007");
     }
 
     #[test]
