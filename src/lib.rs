@@ -21,6 +21,7 @@
 //! Conventions (poses `T_cw`, left updates, `tau = [rho; theta]`, quaternions w x y z) are written
 //! once, in [`geometry`].
 
+pub mod dataset;
 pub mod error;
 pub mod gaussians;
 pub mod geometry;

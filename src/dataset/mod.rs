@@ -1,0 +1,3 @@
+//! Datasets: readers for real sequences and the synthetic street generator.
+
+pub mod synthetic;

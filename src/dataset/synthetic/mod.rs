@@ -1,0 +1,333 @@
+//! A synthetic outdoor street with exact ground truth: the embedded default sequence of the demo
+//! and of the end-to-end tests.
+//!
+//! The scene is analytic and ray-cast (never rendered with the Gaussian rasterizer, which would
+//! make tests circular): a road with lane markings and asphalt texture that turns and climbs,
+//! building facades with windows on both sides, lamp poles, parked box-cars, and a sky at
+//! infinity. A vehicle camera drives along it at 10 Hz; every frame comes with its exact pose
+//! and per-pixel z-depth.
+//!
+//! - [`trajectory`]: the centreline (arc length, curvature and grade profiles) and the speed.
+//! - [`scene`]: the layout in road coordinates, turned into analytic primitives.
+//! - [`raycast`]: exact ray / primitive intersection and the BVH.
+//! - [`texture`]: hashed-lattice gradient noise, band-limited.
+//! - [`appearance`]: materials, shading and sky.
+//! - [`render`]: supersampled colour and centre-ray depth.
+//! - [`writer`]: the TUM-like and KITTI layouts on disk.
+//!
+//! What every run guarantees (asserted by the tests from the poses, not assumed):
+//! - 200 frames or more turn by at least 90 degrees, climb a 6 % grade (about 4.5 m) and both
+//!   accelerate and brake (speed 5.3 .. 11.7 m/s), so a constant-velocity model is exact nowhere;
+//! - already frames 10..40 turn, pitch and change speed;
+//! - the same seed gives byte-identical images; the seed varies the buildings, cars, poles and
+//!   textures, never the path.
+//!
+//! Depth is the z-depth of the ray through each pixel's centre (`+inf` for sky); colour is the
+//! mean of `n x n` stratified rays over the pixel (see [`render`]).
+
+mod appearance;
+mod raycast;
+mod render;
+mod scene;
+mod texture;
+mod trajectory;
+pub mod writer;
+
+use crate::error::{Error, Result};
+use crate::geometry::{Intrinsics, Se3};
+use crate::time::Timestamp;
+
+pub use writer::{DepthFormat, ImageFormat, Layout, WriteOptions, write_sequence};
+
+/// The longest sequence offered (the path's self-clearance is verified up to here).
+pub const MAX_FRAMES: usize = 5000;
+/// How far the street continues past the last camera, m.
+const LOOKAHEAD_M: f64 = 250.0;
+
+/// How the camera's intrinsics are chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CameraModel {
+    /// Square pixels, principal point at the image centre, `fx` from the horizontal field of
+    /// view in degrees.
+    HorizontalFov {
+        /// Horizontal field of view, degrees, in (10, 150).
+        degrees: f64,
+    },
+    /// Explicit intrinsics; their size must equal the configured width and height.
+    Explicit(Intrinsics),
+}
+
+/// Configuration of a synthetic sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SyntheticConfig {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Number of frames, 1 ..= [`MAX_FRAMES`].
+    pub frames: usize,
+    /// Seed of the layout and textures.
+    pub seed: u64,
+    /// Intrinsics.
+    pub camera: CameraModel,
+    /// Rays per pixel side (`n x n` per pixel), 3 ..= 8.
+    pub supersampling: u32,
+    /// Frame rate, Hz, in [1, 100].
+    pub frame_rate_hz: f64,
+}
+
+impl Default for SyntheticConfig {
+    /// 640 x 384, 200 frames at 10 Hz, 80-degree horizontal field of view, 3 x 3 samples.
+    fn default() -> Self {
+        Self {
+            width: 640,
+            height: 384,
+            frames: 200,
+            seed: 0,
+            camera: CameraModel::HorizontalFov { degrees: 80.0 },
+            supersampling: 3,
+            frame_rate_hz: 10.0,
+        }
+    }
+}
+
+impl SyntheticConfig {
+    /// Checks every field (each error names it).
+    pub fn validate(&self) -> Result<()> {
+        if !(8..=8192).contains(&self.width) || !(8..=8192).contains(&self.height) {
+            return Err(Error::invalid(
+                "synthetic.width/height",
+                format!("{}x{} is outside 8..=8192", self.width, self.height),
+            ));
+        }
+        if !(1..=MAX_FRAMES).contains(&self.frames) {
+            return Err(Error::invalid(
+                "synthetic.frames",
+                format!("{} is outside 1..={MAX_FRAMES}", self.frames),
+            ));
+        }
+        if !(3..=8).contains(&self.supersampling) {
+            return Err(Error::invalid(
+                "synthetic.supersampling",
+                format!(
+                    "{} is outside 3..=8 (rays per pixel side)",
+                    self.supersampling
+                ),
+            ));
+        }
+        if !(self.frame_rate_hz.is_finite() && (1.0..=100.0).contains(&self.frame_rate_hz)) {
+            return Err(Error::invalid(
+                "synthetic.frame_rate_hz",
+                format!("{} is outside [1, 100]", self.frame_rate_hz),
+            ));
+        }
+        match self.camera {
+            CameraModel::HorizontalFov { degrees } => {
+                if !(degrees.is_finite() && degrees > 10.0 && degrees < 150.0) {
+                    return Err(Error::invalid(
+                        "synthetic.camera.degrees",
+                        format!("{degrees} is outside (10, 150)"),
+                    ));
+                }
+            }
+            CameraModel::Explicit(k) => {
+                k.validate()?;
+                if (k.width, k.height) != (self.width, self.height) {
+                    return Err(Error::size_mismatch(
+                        "synthetic.camera intrinsics size",
+                        format!("{}x{}", self.width, self.height),
+                        format!("{}x{}", k.width, k.height),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The intrinsics this configuration describes.
+    pub fn intrinsics(&self) -> Result<Intrinsics> {
+        self.validate()?;
+        match self.camera {
+            CameraModel::HorizontalFov { degrees } => {
+                let f = 0.5 * f64::from(self.width) / (0.5 * degrees.to_radians()).tan();
+                Intrinsics::new(
+                    f,
+                    f,
+                    0.5 * f64::from(self.width - 1),
+                    0.5 * f64::from(self.height - 1),
+                    self.width,
+                    self.height,
+                )
+            }
+            CameraModel::Explicit(k) => Ok(k),
+        }
+    }
+}
+
+/// One rendered frame with its ground truth.
+#[derive(Debug, Clone)]
+pub struct SyntheticFrame {
+    /// Frame index.
+    pub index: usize,
+    /// Capture time (frame index / frame rate).
+    pub timestamp: Timestamp,
+    /// The anti-aliased colour image.
+    pub rgb: image::RgbImage,
+    /// Row-major z-depth along the camera's optical axis, metres, of the ray through each
+    /// pixel's centre; `+inf` where that ray sees the sky.
+    pub depth_m: Vec<f32>,
+}
+
+impl SyntheticFrame {
+    /// Row-major mask, true where the pixel centre sees the sky (infinite depth).
+    pub fn sky_mask(&self) -> Vec<bool> {
+        self.depth_m.iter().map(|d| d.is_infinite()).collect()
+    }
+
+    /// Depth at pixel (x, y); `None` outside the image.
+    pub fn depth_at(&self, x: u32, y: u32) -> Option<f32> {
+        if x >= self.rgb.width() || y >= self.rgb.height() {
+            return None;
+        }
+        self.depth_m
+            .get(y as usize * self.rgb.width() as usize + x as usize)
+            .copied()
+    }
+}
+
+/// The synthetic street sequence: poses are computed at creation, images on demand.
+#[derive(Debug, Clone)]
+pub struct SyntheticStreet {
+    config: SyntheticConfig,
+    intrinsics: Intrinsics,
+    scene: scene::Scene,
+    /// Arc length of each frame's camera, m.
+    arc_m: Vec<f64>,
+    /// Camera-to-world pose of each frame.
+    t_wc: Vec<Se3>,
+}
+
+impl SyntheticStreet {
+    /// Builds the street for `config` (validated).
+    pub fn new(config: SyntheticConfig) -> Result<Self> {
+        let intrinsics = config.intrinsics()?;
+        let arc_m: Vec<f64> = (0..config.frames)
+            .map(|i| trajectory::distance_at(i as f64 / config.frame_rate_hz))
+            .collect();
+        let last = arc_m.last().copied().unwrap_or(0.0);
+        let scene = scene::Scene::new(config.seed, last + LOOKAHEAD_M);
+        let t_wc = arc_m
+            .iter()
+            .map(|&s| trajectory::camera_t_wc(&scene.line, s))
+            .collect();
+        tracing::info!(
+            frames = config.frames,
+            width = config.width,
+            height = config.height,
+            seed = config.seed,
+            path_m = last,
+            primitives = scene.primitive_count(),
+            "synthetic street ready"
+        );
+        Ok(Self {
+            config,
+            intrinsics,
+            scene,
+            arc_m,
+            t_wc,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SyntheticConfig {
+        &self.config
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.t_wc.len()
+    }
+
+    /// Always false (a sequence has at least one frame).
+    pub fn is_empty(&self) -> bool {
+        self.t_wc.is_empty()
+    }
+
+    /// The camera intrinsics (the same for every frame).
+    pub fn intrinsics(&self) -> Intrinsics {
+        self.intrinsics
+    }
+
+    fn check_index(&self, i: usize) -> Result<()> {
+        if i >= self.len() {
+            return Err(Error::invalid(
+                "synthetic frame index",
+                format!("{i} is not below the frame count {}", self.len()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Exact camera-from-world pose of frame `i` (OpenCV camera axes; world z up, x along the
+    /// initial heading).
+    pub fn t_cw(&self, i: usize) -> Result<Se3> {
+        self.check_index(i)?;
+        Ok(self.t_wc[i].inverse())
+    }
+
+    /// Exact camera-to-world pose of frame `i` ("where the camera is").
+    pub fn t_wc(&self, i: usize) -> Result<Se3> {
+        self.check_index(i)?;
+        Ok(self.t_wc[i])
+    }
+
+    /// Timestamp of frame `i`: `i / frame_rate`, rounded to the nanosecond.
+    pub fn timestamp(&self, i: usize) -> Result<Timestamp> {
+        self.check_index(i)?;
+        Ok(Timestamp::from_nanos(
+            (i as f64 * 1e9 / self.config.frame_rate_hz).round() as i64,
+        ))
+    }
+
+    /// Renders frame `i` (parallel over rows; identical for any thread count).
+    pub fn render(&self, i: usize) -> Result<SyntheticFrame> {
+        let t_wc = self.t_wc(i)?;
+        let appearance = appearance::Appearance {
+            blocks: &self.scene.blocks,
+            cars: &self.scene.cars,
+            seed: self.config.seed,
+        };
+        let jitter_seed = texture::mix64(self.config.seed ^ 0x5eed_5a3f);
+        let buffers = render::render(
+            &self.scene,
+            &appearance,
+            &self.intrinsics,
+            &t_wc,
+            self.config.supersampling,
+            jitter_seed,
+        );
+        let rgb = image::RgbImage::from_raw(self.config.width, self.config.height, buffers.rgb)
+            .ok_or_else(|| {
+                Error::size_mismatch(
+                    "synthetic rgb buffer",
+                    format!("{}x{}x3", self.config.width, self.config.height),
+                    "another length",
+                )
+            })?;
+        Ok(SyntheticFrame {
+            index: i,
+            timestamp: self.timestamp(i)?,
+            rgb,
+            depth_m: buffers.depth_m,
+        })
+    }
+
+    /// Arc length of frame `i`'s camera along the road, m (diagnostics).
+    pub fn arc_length_m(&self, i: usize) -> Result<f64> {
+        self.check_index(i)?;
+        Ok(self.arc_m[i])
+    }
+}
+
+#[cfg(test)]
+mod tests;
