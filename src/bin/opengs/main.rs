@@ -4,6 +4,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod synth_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "opengs",
@@ -18,6 +20,8 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     // Subcommands are added here, one module each.
+    /// Write the synthetic street sequence (images, depth, ground truth) to a directory.
+    Synth(synth_cmd::SynthArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -29,7 +33,9 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let result: anyhow_like::Result = match cli.command {};
+    let result: anyhow_like::Result = match cli.command {
+        Command::Synth(args) => synth_cmd::run(args),
+    };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

@@ -7,12 +7,12 @@
 //! infinity. A vehicle camera drives along it at 10 Hz; every frame comes with its exact pose
 //! and per-pixel z-depth.
 //!
-//! - [`trajectory`]: the centreline (arc length, curvature and grade profiles) and the speed.
-//! - [`scene`]: the layout in road coordinates, turned into analytic primitives.
-//! - [`raycast`]: exact ray / primitive intersection and the BVH.
-//! - [`texture`]: hashed-lattice gradient noise, band-limited.
-//! - [`appearance`]: materials, shading and sky.
-//! - [`render`]: supersampled colour and centre-ray depth.
+//! - `trajectory`: the centreline (arc length, curvature and grade profiles) and the speed.
+//! - `scene`: the layout in road coordinates, turned into analytic primitives.
+//! - `raycast`: exact ray / primitive intersection and the BVH.
+//! - `texture`: hashed-lattice gradient noise, band-limited.
+//! - `appearance`: materials, shading and sky.
+//! - `render`: supersampled colour and centre-ray depth.
 //! - [`writer`]: the TUM-like and KITTI layouts on disk.
 //!
 //! What every run guarantees (asserted by the tests from the poses, not assumed):
@@ -23,7 +23,7 @@
 //!   textures, never the path.
 //!
 //! Depth is the z-depth of the ray through each pixel's centre (`+inf` for sky); colour is the
-//! mean of `n x n` stratified rays over the pixel (see [`render`]).
+//! tent-filtered mean of `n x n` stratified rays per pixel (see `render.rs`).
 
 mod appearance;
 mod raycast;
@@ -322,11 +322,38 @@ impl SyntheticStreet {
         })
     }
 
-    /// Arc length of frame `i`'s camera along the road, m (diagnostics).
-    pub fn arc_length_m(&self, i: usize) -> Result<f64> {
+    /// Where frame `i` is on the road and how the vehicle moves there (descriptive: the ground
+    /// truth is [`SyntheticStreet::t_cw`]).
+    pub fn road_state(&self, i: usize) -> Result<RoadState> {
         self.check_index(i)?;
-        Ok(self.arc_m[i])
+        let s = self.arc_m[i];
+        let line = &self.scene.line;
+        Ok(RoadState {
+            arc_length_m: s,
+            speed_mps: trajectory::speed_at(i as f64 / self.config.frame_rate_hz),
+            heading_rad: line.heading(s),
+            curvature_per_m: line.curvature(s),
+            pitch_rad: line.pitch(s),
+            pitch_rate_per_m: line.pitch_rate(s),
+        })
     }
+}
+
+/// The road and vehicle state at one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoadState {
+    /// Distance driven along the centreline, m.
+    pub arc_length_m: f64,
+    /// Vehicle speed, m/s.
+    pub speed_mps: f64,
+    /// Heading of the road, radians from the world x axis, positive to the left.
+    pub heading_rad: f64,
+    /// Horizontal curvature, 1/m (positive: turning left).
+    pub curvature_per_m: f64,
+    /// Grade angle, radians (positive uphill); the camera pitches with it.
+    pub pitch_rad: f64,
+    /// Rate of change of the grade angle along the road, 1/m.
+    pub pitch_rate_per_m: f64,
 }
 
 #[cfg(test)]

@@ -421,8 +421,11 @@ fn check_warp(label: &str, k_frame: usize) {
 #[test]
 fn warp_is_consistent_in_the_turn() {
     let (st, _) = shared();
-    let s = st.arc_length_m(40).expect("frame");
-    assert!(st.scene.line.curvature(s) > 0.025 && st.scene.line.pitch_rate(s) > 0.0);
+    let r = st.road_state(40).expect("frame");
+    assert!(
+        r.curvature_per_m > 0.025 && r.pitch_rate_per_m > 0.0,
+        "{r:?}"
+    );
     check_warp("turn", 40);
 }
 
@@ -430,8 +433,8 @@ fn warp_is_consistent_in_the_turn() {
 #[test]
 fn warp_is_consistent_on_the_slope() {
     let (st, _) = shared();
-    let s = st.arc_length_m(100).expect("frame");
-    assert!(st.scene.line.curvature(s) == 0.0 && st.scene.line.pitch(s) > 0.05);
+    let r = st.road_state(100).expect("frame");
+    assert!(r.curvature_per_m == 0.0 && r.pitch_rad > 0.05, "{r:?}");
     check_warp("slope", 100);
 }
 
@@ -440,10 +443,10 @@ fn warp_is_consistent_on_the_slope() {
 fn warp_is_consistent_on_the_straight() {
     let (st, _) = shared();
     for i in 150..=152 {
-        let s = st.arc_length_m(i).expect("frame");
+        let r = st.road_state(i).expect("frame");
         assert!(
-            st.scene.line.curvature(s) == 0.0 && st.scene.line.pitch(s) == 0.0,
-            "frame {i}"
+            r.curvature_per_m == 0.0 && r.pitch_rad == 0.0,
+            "frame {i}: {r:?}"
         );
     }
     check_warp("straight", 150);

@@ -212,7 +212,7 @@ impl Centreline {
             if s0 >= s_max {
                 break;
             }
-            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
             hills.push(Step {
                 start: s0,
                 ramp: HILL_RAMP_M,

@@ -278,3 +278,205 @@ pub fn write_sequence(
     tracing::info!(frames = n, out = %out.display(), "synthetic sequence written");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::synthetic::SyntheticConfig;
+    use crate::geometry::So3;
+    use nalgebra::Vector3;
+
+    fn tiny() -> SyntheticStreet {
+        SyntheticStreet::new(SyntheticConfig {
+            width: 32,
+            height: 20,
+            frames: 3,
+            seed: 5,
+            ..SyntheticConfig::default()
+        })
+        .expect("config")
+    }
+
+    fn numbers(line: &str) -> Vec<f64> {
+        line.split_whitespace()
+            .filter_map(|t| t.parse().ok())
+            .collect()
+    }
+
+    fn data_lines(text: &str) -> Vec<&str> {
+        text.lines().filter(|l| !l.starts_with('#')).collect()
+    }
+
+    #[test]
+    fn depth_encoding_follows_tum() {
+        assert_eq!(depth_to_u16(1.0), 5000);
+        assert_eq!(depth_to_u16(0.00005), 0, "rounds to 0: no return");
+        assert_eq!(depth_to_u16(f32::INFINITY), 0);
+        assert_eq!(depth_to_u16(f32::NAN), 0);
+        assert_eq!(depth_to_u16(13.107), 65535);
+        assert_eq!(depth_to_u16(13.2), 0, "beyond 16 bits");
+    }
+
+    #[test]
+    fn tum_layout_round_trips() {
+        let street = tiny();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut calls = 0;
+        write_sequence(
+            &street,
+            dir.path(),
+            &WriteOptions::default(),
+            |done, total| {
+                calls += 1;
+                assert_eq!((done, total), (calls, 3));
+            },
+        )
+        .expect("write");
+        let read = |p: &str| fs::read_to_string(dir.path().join(p)).expect(p);
+        let rgb_lines = read("rgb.txt");
+        let rgb_lines = data_lines(&rgb_lines);
+        let gt = read("groundtruth.txt");
+        let gt = data_lines(&gt);
+        let depth_lines = read("depth.txt");
+        let depth_lines = data_lines(&depth_lines);
+        assert_eq!((rgb_lines.len(), gt.len(), depth_lines.len()), (3, 3, 3));
+        for i in 0..3 {
+            let frame = street.render(i).expect("render");
+            assert_eq!(
+                rgb_lines[i],
+                format!("{:.6} rgb/{i:06}.png", 0.1 * i as f64)
+            );
+            assert_eq!(
+                depth_lines[i],
+                format!("{:.6} depth/{i:06}.png", 0.1 * i as f64)
+            );
+            let png = image::open(dir.path().join(format!("rgb/{i:06}.png")))
+                .expect("png")
+                .to_rgb8();
+            assert_eq!(png.as_raw(), frame.rgb.as_raw());
+            let d16 = image::open(dir.path().join(format!("depth/{i:06}.png"))).expect("depth");
+            let d16 = d16.as_luma16().expect("16-bit grey");
+            for (v, d) in d16.as_raw().iter().zip(&frame.depth_m) {
+                assert_eq!(*v, depth_to_u16(*d));
+            }
+            let raw = fs::read(dir.path().join(format!("depth/{i:06}.f32"))).expect("f32");
+            let back: Vec<f32> = raw
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            assert_eq!(back.len(), frame.depth_m.len());
+            assert!(
+                back.iter()
+                    .zip(&frame.depth_m)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            // Ground truth: camera-to-world, quaternion x y z w.
+            let v = numbers(gt[i]);
+            assert_eq!(v.len(), 8);
+            let t_wc = street.t_wc(i).expect("pose");
+            let q = So3::from_quaternion_wxyz([v[7], v[4], v[5], v[6]]).expect("q");
+            let back = Se3::new(q, Vector3::new(v[1], v[2], v[3]));
+            assert!((back.inverse() * t_wc).log().norm() < 1e-8, "frame {i}");
+        }
+        let k = numbers(&read("intrinsics.txt"));
+        let ki = street.intrinsics();
+        assert_eq!(k, vec![ki.fx, ki.fy, ki.cx, ki.cy, 32.0, 20.0]);
+    }
+
+    #[test]
+    fn netpbm_frames_are_readable_without_a_library() {
+        let street = tiny();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let opts = WriteOptions {
+            image_format: ImageFormat::Netpbm,
+            depth: DepthFormat::Scaled16,
+            ..WriteOptions::default()
+        };
+        write_sequence(&street, dir.path(), &opts, |_, _| {}).expect("write");
+        let index = fs::read_to_string(dir.path().join("rgb.txt")).expect("index");
+        assert!(data_lines(&index)[1].ends_with("rgb/000001.ppm"));
+        let depth_index = fs::read_to_string(dir.path().join("depth.txt")).expect("index");
+        assert!(data_lines(&depth_index)[1].ends_with("depth/000001.pgm"));
+        let frame = street.render(1).expect("render");
+        let ppm = fs::read(dir.path().join("rgb/000001.ppm")).expect("ppm");
+        let header = b"P6\n32 20\n255\n";
+        assert_eq!(&ppm[..header.len()], header);
+        assert_eq!(&ppm[header.len()..], frame.rgb.as_raw().as_slice());
+        let pgm = fs::read(dir.path().join("depth/000001.pgm")).expect("pgm");
+        let header = b"P5\n32 20\n65535\n";
+        assert_eq!(&pgm[..header.len()], header);
+        let samples: Vec<u16> = pgm[header.len()..]
+            .chunks_exact(2)
+            .map(|b| u16::from_be_bytes([b[0], b[1]]))
+            .collect();
+        let expected: Vec<u16> = frame.depth_m.iter().map(|&d| depth_to_u16(d)).collect();
+        assert_eq!(samples, expected);
+        assert!(!dir.path().join("depth/000001.f32").exists());
+    }
+
+    #[test]
+    fn kitti_layout_is_relative_to_the_first_camera() {
+        let street = tiny();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let opts = WriteOptions {
+            layout: Layout::Kitti,
+            depth: DepthFormat::None,
+            ..WriteOptions::default()
+        };
+        write_sequence(&street, dir.path(), &opts, |_, _| {}).expect("write");
+        let seq = dir.path().join("sequences/00");
+        for i in 0..3 {
+            assert!(seq.join(format!("image_2/{i:06}.png")).is_file());
+        }
+        assert!(!seq.join("depth_2").exists());
+        let poses = fs::read_to_string(dir.path().join("poses/00.txt")).expect("poses");
+        let lines: Vec<&str> = poses.lines().collect();
+        assert_eq!(lines.len(), 3);
+        let first = numbers(lines[0]);
+        let identity = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        assert!(
+            first
+                .iter()
+                .zip(identity)
+                .all(|(a, b)| (a - b).abs() < 1e-9)
+        );
+        let v = numbers(lines[2]);
+        let rows: [f64; 12] = v.try_into().expect("12 numbers");
+        let t_w0_c2 = Se3::from_rows_3x4(&rows).expect("pose");
+        let expected = street.t_cw(0).expect("pose") * street.t_wc(2).expect("pose");
+        assert!((t_w0_c2.inverse() * expected).log().norm() < 1e-8);
+        // The car drives forward: camera 2 lies ahead (+z) of camera 0.
+        assert!(t_w0_c2.translation.z > 0.5);
+        let calib = fs::read_to_string(seq.join("calib.txt")).expect("calib");
+        let k = street.intrinsics();
+        for (c, line) in calib.lines().enumerate() {
+            assert!(line.starts_with(&format!("P{c}: ")));
+            let p = numbers(&line[4..]);
+            let expected = [
+                k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ];
+            assert!(
+                p.iter()
+                    .zip(expected)
+                    .all(|(a, b)| (a - b).abs() < 1e-9 * b.abs().max(1.0))
+            );
+        }
+        let times = fs::read_to_string(seq.join("times.txt")).expect("times");
+        let t: Vec<f64> = times
+            .lines()
+            .filter_map(|l| l.trim().parse().ok())
+            .collect();
+        assert_eq!(t, vec![0.0, 0.1, 0.2]);
+    }
+
+    #[test]
+    fn unwritable_output_names_the_path() {
+        let street = tiny();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let blocker = dir.path().join("file");
+        fs::write(&blocker, b"x").expect("write");
+        let err = write_sequence(&street, &blocker, &WriteOptions::default(), |_, _| {})
+            .expect_err("a file is not a directory");
+        assert!(err.to_string().contains("file"), "{err}");
+    }
+}
