@@ -55,7 +55,9 @@ impl Shape {
                 // Moller-Trumbore.
                 let p = ray.dir.cross(&e2);
                 let det = e1.dot(&p);
-                if det.abs() < 1e-14 * e1.norm() * e2.norm() {
+                // Parallel (or degenerate): no hit. Near-parallel rays give huge a, b, rejected
+                // below.
+                if det == 0.0 || !det.is_finite() {
                     return None;
                 }
                 let inv = 1.0 / det;

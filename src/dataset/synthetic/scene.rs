@@ -108,11 +108,11 @@ pub(crate) struct Car {
     pub seed: u64,
 }
 
-/// One primitive with its material and, for triangles, per-vertex texture coordinates
-/// (x, y in metres, and the road arc length `s` used for the shading normal).
+/// What a primitive (the shape of the same index) is made of and, for triangles, its
+/// per-vertex texture coordinates (x, y in metres, and the road arc length `s` used for the
+/// shading normal).
 #[derive(Debug, Clone, Copy)]
 struct Primitive {
-    shape: Shape,
     material: Material,
     facing: Facing,
     coords: [[f64; 3]; 3],
@@ -164,7 +164,6 @@ impl Scene {
         scene.add_cars(seed, s_end);
         scene.add_poles(seed, s_end);
         scene.add_end_wall(s_end);
-        scene.shapes = scene.prims.iter().map(|p| p.shape).collect();
         scene.bvh = Bvh::build(&scene.shapes);
         tracing::debug!(
             primitives = scene.prims.len(),
@@ -173,6 +172,11 @@ impl Scene {
             "synthetic street laid out"
         );
         scene
+    }
+
+    fn push(&mut self, shape: Shape, prim: Primitive) {
+        self.shapes.push(shape);
+        self.prims.push(prim);
     }
 
     /// Adds the quad (a, b, c, d) in road coordinates (s, l, h), as two triangles, with the
@@ -184,16 +188,18 @@ impl Scene {
             .collect();
         let co = |i: usize| [tex[i][0], tex[i][1], rc[i][0]];
         for (i, j, k) in [(0, 1, 2), (0, 2, 3)] {
-            self.prims.push(Primitive {
-                shape: Shape::Triangle {
+            self.push(
+                Shape::Triangle {
                     v0: w[i],
                     e1: w[j] - w[i],
                     e2: w[k] - w[i],
                 },
-                material,
-                facing,
-                coords: [co(i), co(j), co(k)],
-            });
+                Primitive {
+                    material,
+                    facing,
+                    coords: [co(i), co(j), co(k)],
+                },
+            );
         }
     }
 
@@ -231,7 +237,7 @@ impl Scene {
                 let height = if set_back {
                     3.5 + 3.5 * rnd(seed, tag, k, 2)
                 } else {
-                    5.0 + 8.0 * rnd(seed, tag, k, 2)
+                    4.5 + 7.0 * rnd(seed, tag, k, 2)
                 };
                 let s1 = (s0 + len).min(s_end);
                 let front = side * (FACADE_M + if set_back { SETBACK_M } else { 0.0 });
@@ -310,16 +316,18 @@ impl Scene {
     /// A rigid box axis-aligned with the road frame at `s`: extents in (s, l, h).
     fn road_box(&mut self, s: f64, l: f64, h: f64, half: [f64; 3], material: Material) {
         let f = self.line.frame(s);
-        self.prims.push(Primitive {
-            shape: Shape::Box {
+        self.push(
+            Shape::Box {
                 centre: f.point(l, h),
                 axes: [f.t, f.n, f.u],
                 half: Vector3::from(half),
             },
-            material,
-            facing: Facing::Up,
-            coords: [[0.0; 3]; 3],
-        });
+            Primitive {
+                material,
+                facing: Facing::Up,
+                coords: [[0.0; 3]; 3],
+            },
+        );
     }
 
     fn add_cars(&mut self, seed: u64, s_end: f64) {
@@ -381,29 +389,33 @@ impl Scene {
                 let height = 6.0 + 1.5 * rnd(seed, tag, k, 1);
                 let f = self.line.frame(s);
                 let base = f.point(side * POLE_M, 0.0) - Vector3::new(0.0, 0.0, BELOW_M);
-                self.prims.push(Primitive {
-                    shape: Shape::Cylinder {
+                self.push(
+                    Shape::Cylinder {
                         base,
                         radius: 0.09,
                         height: height + BELOW_M,
                     },
-                    material: Material::Pole,
-                    facing: Facing::Up,
-                    coords: [[0.0; 3]; 3],
-                });
+                    Primitive {
+                        material: Material::Pole,
+                        facing: Facing::Up,
+                        coords: [[0.0; 3]; 3],
+                    },
+                );
                 // The lamp head reaches over the road, level (built on the horizontal tangent).
                 let th = Vector3::new(f.t.x, f.t.y, 0.0).normalize();
                 let up = Vector3::new(0.0, 0.0, 1.0);
-                self.prims.push(Primitive {
-                    shape: Shape::Box {
+                self.push(
+                    Shape::Box {
                         centre: base + up * (BELOW_M + height) - f.n * (side * 0.75),
                         axes: [th, f.n, up],
                         half: Vector3::new(0.22, 0.8, 0.08),
                     },
-                    material: Material::Lamp,
-                    facing: Facing::Up,
-                    coords: [[0.0; 3]; 3],
-                });
+                    Primitive {
+                        material: Material::Lamp,
+                        facing: Facing::Up,
+                        coords: [[0.0; 3]; 3],
+                    },
+                );
                 s += 18.0 + 14.0 * rnd(seed, tag, k, 2);
                 k += 1;
             }
@@ -434,11 +446,11 @@ impl Scene {
     /// The nearest surface along the ray, `None` for sky.
     pub fn trace(&self, ray: &Ray) -> Option<SurfaceHit> {
         let (index, hit) = self.bvh.closest(&self.shapes, ray, 1e-6)?;
-        Some(self.resolve(&self.prims[index], &hit))
+        Some(self.resolve(&self.prims[index], &self.shapes[index], &hit))
     }
 
-    fn resolve(&self, prim: &Primitive, hit: &ShapeHit) -> SurfaceHit {
-        match prim.shape {
+    fn resolve(&self, prim: &Primitive, shape: &Shape, hit: &ShapeHit) -> SurfaceHit {
+        match *shape {
             Shape::Triangle { .. } => {
                 let (a, b) = (hit.param.x, hit.param.y);
                 let w0 = 1.0 - a - b;

@@ -363,9 +363,12 @@ fn warp(
 }
 
 /// Stated threshold on the mean absolute photometric error of a correct warp (per channel,
-/// [0, 1]). Measured at 320 x 192 with 3 x 3 samples, seed 0: 0.0031 (turn, frame 40), 0.0043
-/// (slope, frame 100), 0.0031 (straight, frame 150); over frames 20..190 in steps of 10 at most
-/// 0.0045. About 0.4 of the 8-bit quantum per pixel: what remains is resampling at edges.
+/// [0, 1]), about twice the worst measured value. Measured at 320 x 192 with 3 x 3 samples,
+/// seed 0: 0.0031 (turn, frame 40), 0.0036 (slope, frame 100), 0.0032 (straight, frame 150);
+/// over frames 20..180 in steps of 10 at most 0.0042, i.e. about one 8-bit level: what remains
+/// is quantisation and bilinear resampling at edges. The controls there: T_cw/T_wc swapped
+/// 15x..34x, frame k+2 4.5x..17x (the lowest at the slow end of the turn, frames 70-80, at
+/// 6.2 m/s; the frames tested below are 9x..15x).
 const WARP_THRESHOLD: f64 = 0.008;
 
 fn check_warp(label: &str, k_frame: usize) {

@@ -17,8 +17,9 @@
 //! - corners: 90-degree left turns (peak curvature 0.03 /m, radius 33 m, 20 m ramps), the first
 //!   starting at s = 4 m, the next after straights of 74 m, 104 m, 134 m, ... The straights grow
 //!   so that the path is a square spiral that never comes near itself (see the tests);
-//! - hills: a climb of 6 % grade over s = 20..95 m (ramps of 25 m), then flat; the pattern repeats
-//!   every 260 m with alternating sign, so the elevation stays bounded;
+//! - hills: the grade rises to 6 % over s = 20..45 m, holds, and returns to flat over
+//!   s = 95..120 m (4.5 m of climb); the pattern repeats every 260 m with alternating sign, so
+//!   the elevation stays bounded;
 //! - speed: `v(t) = 8.5 - 2.5 cos(2 pi t / 7 s) + 0.7 sin(2 pi t / 2.9 s)` m/s, in [5.3, 11.7],
 //!   with closed-form distance `s(t)`: it accelerates and brakes, with a varying rate.
 
