@@ -41,6 +41,9 @@ pub use writer::{DepthFormat, ImageFormat, Layout, WriteOptions, write_sequence}
 
 /// The longest sequence offered (the path's self-clearance is verified up to here).
 pub const MAX_FRAMES: usize = 5000;
+/// Most colour samples one frame may take (`width x height x n^2`); the renderer keeps them all
+/// (12 bytes each) for the reconstruction filter, so this caps a frame at about 0.8 GB.
+pub const MAX_SAMPLES_PER_FRAME: u64 = 1 << 26;
 /// How far the street continues past the last camera, m.
 const LOOKAHEAD_M: f64 = 250.0;
 
@@ -112,6 +115,19 @@ impl SyntheticConfig {
                 format!(
                     "{} is outside 3..=8 (rays per pixel side)",
                     self.supersampling
+                ),
+            ));
+        }
+        let samples = u64::from(self.width)
+            * u64::from(self.height)
+            * u64::from(self.supersampling * self.supersampling);
+        if samples > MAX_SAMPLES_PER_FRAME {
+            return Err(Error::invalid(
+                "synthetic.supersampling",
+                format!(
+                    "{}x{} with {}x{} samples per pixel is {samples} samples, over \
+                     {MAX_SAMPLES_PER_FRAME}",
+                    self.width, self.height, self.supersampling, self.supersampling
                 ),
             ));
         }

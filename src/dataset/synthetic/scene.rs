@@ -5,11 +5,12 @@
 //! (|l| < 3.5), parking strips to the kerb at |l| = 5.75, sidewalks to the facades at |l| = 9.75
 //! (13.75 for set-back blocks). Buildings are solids `s in [s0, s1], |l| in [front, front + 8],
 //! h in [-0.3, height]` (they start below the road so no crack can open between facade and
-//! road). The ground is one strip over |l| <= 14.75. Curved surfaces (road, facades, roofs) are
-//! tessellated every metre or less along s with vertices on the exact `W(s, l, h)`; cars and lamp
-//! heads are rigid boxes in the road frame at their centre; poles are vertical cylinders. With
-//! the peak curvature 0.03 /m every offset stays under 22 m < 1 / 0.03, so the road frame never
-//! folds over itself.
+//! road). The ground covers |l| <= 14.75. Curved surfaces (ground, facades, roofs) are
+//! tessellated into triangles every metre or less along s (the ground also into ten lateral
+//! strips) with vertices on the exact `W(s, l, h)`: the triangles are the scene, so poses,
+//! depth and images agree exactly whatever the tessellation. Cars and lamp heads are rigid boxes
+//! in the road frame at their centre; poles are vertical cylinders. With the peak curvature
+//! 0.03 /m every offset stays under 27 m < 1 / 0.03, so the road frame never folds over itself.
 //!
 //! Every surface point carries texture coordinates that are a function of the point alone
 //! (barycentric interpolation of per-vertex road coordinates, or box / cylinder coordinates),
@@ -182,10 +183,9 @@ impl Scene {
     /// Adds the quad (a, b, c, d) in road coordinates (s, l, h), as two triangles, with the
     /// given texture coordinates (x, y) at the four corners.
     fn quad(&mut self, rc: [[f64; 3]; 4], tex: [[f64; 2]; 4], material: Material, facing: Facing) {
-        let w: Vec<Vector3<f64>> = rc
-            .iter()
-            .map(|c| self.line.point(c[0], c[1], c[2]))
-            .collect();
+        // Neighbouring quads compute their shared corners with the same arithmetic, so shared
+        // edges are bit-identical (no cracks).
+        let w = rc.map(|c| self.line.point(c[0], c[1], c[2]));
         let co = |i: usize| [tex[i][0], tex[i][1], rc[i][0]];
         for (i, j, k) in [(0, 1, 2), (0, 2, 3)] {
             self.push(

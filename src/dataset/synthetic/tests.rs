@@ -173,6 +173,11 @@ fn invalid_configs_are_rejected() {
             ..ok.clone()
         },
         SyntheticConfig {
+            width: 8192,
+            height: 8192,
+            ..ok.clone()
+        },
+        SyntheticConfig {
             frame_rate_hz: f64::NAN,
             ..ok.clone()
         },

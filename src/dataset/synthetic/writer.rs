@@ -178,6 +178,22 @@ fn save_depth(
     Ok(listed)
 }
 
+/// `v` in C's `%.{prec}e` style (`7.188560e+02`), as the KITTI files are written; Rust's `{:e}`
+/// would write `7.188560e2`.
+fn c_sci(v: f64, prec: usize) -> String {
+    let s = format!("{v:.prec$e}");
+    match s.split_once('e') {
+        Some((mantissa, exp)) => {
+            let (sign, digits) = match exp.strip_prefix('-') {
+                Some(d) => ('-', d),
+                None => ('+', exp),
+            };
+            format!("{mantissa}e{sign}{digits:0>2}")
+        }
+        None => s,
+    }
+}
+
 /// One TUM trajectory line: `timestamp tx ty tz qx qy qz qw`.
 fn tum_pose_line(t_s: f64, t_wc: &Se3) -> String {
     let p = t_wc.translation;
@@ -237,9 +253,10 @@ pub fn write_sequence(
                 gt.push_str(&tum_pose_line(t_s, &t_wc));
             }
             Layout::Kitti => {
-                times.push_str(&format!("{t_s:.6e}\n"));
+                times.push_str(&c_sci(t_s, 6));
+                times.push('\n');
                 let rel = (t_c0w * t_wc).to_rows_3x4();
-                let line: Vec<String> = rel.iter().map(|v| format!("{v:.9e}")).collect();
+                let line: Vec<String> = rel.iter().map(|&v| c_sci(v, 9)).collect();
                 poses.push_str(&line.join(" "));
                 poses.push('\n');
             }
@@ -264,8 +281,11 @@ pub fn write_sequence(
         Layout::Kitti => {
             let seq = out.join("sequences").join("00");
             let p = format!(
-                "{:.12e} 0 {:.12e} 0 0 {:.12e} {:.12e} 0 0 0 1 0",
-                k.fx, k.cx, k.fy, k.cy
+                "{} 0 {} 0 0 {} {} 0 0 0 1 0",
+                c_sci(k.fx, 12),
+                c_sci(k.cx, 12),
+                c_sci(k.fy, 12),
+                c_sci(k.cy, 12)
             );
             let calib: String = (0..4).map(|c| format!("P{c}: {p}\n")).collect();
             write_text(&seq.join("calib.txt"), &calib)?;
@@ -305,6 +325,14 @@ mod tests {
 
     fn data_lines(text: &str) -> Vec<&str> {
         text.lines().filter(|l| !l.starts_with('#')).collect()
+    }
+
+    #[test]
+    fn scientific_format_matches_c() {
+        assert_eq!(c_sci(718.856, 6), "7.188560e+02");
+        assert_eq!(c_sci(0.1, 6), "1.000000e-01");
+        assert_eq!(c_sci(0.0, 6), "0.000000e+00");
+        assert_eq!(c_sci(-1.5e-120, 2), "-1.50e-120");
     }
 
     #[test]
