@@ -21,6 +21,7 @@ pub mod frame_list;
 pub mod kitti;
 pub mod open;
 pub mod sequence;
+pub mod synthetic;
 mod text;
 pub mod times;
 pub mod tum;

@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 
 mod eval_cmd;
+mod synth_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -22,6 +23,8 @@ enum Command {
     // Subcommands are added here, one module each.
     /// Evaluate results against ground truth (trajectory error).
     Eval(eval_cmd::EvalArgs),
+    /// Write the synthetic street sequence (images, depth, ground truth) to a directory.
+    Synth(synth_cmd::SynthArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -35,6 +38,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow_like::Result = match cli.command {
         Command::Eval(args) => eval_cmd::run(args),
+        Command::Synth(args) => synth_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
