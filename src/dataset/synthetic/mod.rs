@@ -26,6 +26,7 @@
 //! tent-filtered mean of `n x n` stratified rays per pixel (see `render.rs`).
 
 mod appearance;
+mod as_sequence;
 mod raycast;
 mod render;
 mod scene;
