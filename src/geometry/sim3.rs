@@ -18,11 +18,34 @@
 //! (`t = |theta|`). Closed forms of `B`, `C` follow from `integral e^((sigma + i t) u) du`; they
 //! cancel catastrophically when `r^2 = sigma^2 + t^2` is small, so below `r = 0.5` the double
 //! Taylor series of the integrals is summed instead.
+//!
+//! # The left Jacobian
+//! The algebra's adjoint on `[rho; theta; sigma]` is
+//! `ad_tau = [[K + sigma I, hat(rho), -rho], [0, K, 0], [0, 0, 0]]`, and
+//! `J_l(tau) = sum_n ad_tau^n / (n + 1)! = integral_0^1 Ad(Exp(u tau)) du`. Both forms are block
+//! upper triangular, so
+//!
+//! ```text
+//! J_l = [[V(theta, sigma), Q, -W rho], [0, J_l(theta), 0], [0, 0, 1]],
+//! Q = integral_0^1 hat(t(u)) Exp(u theta) du,      W rho = integral_0^1 t(u) du,
+//! t(u) = V(u theta, u sigma) u rho                 (the translation of Exp(u tau)),
+//! W = sum_n (K + sigma I)^n / (n + 2)! = integral_0^1 (1 - u) e^(sigma u) Exp(u theta) du.
+//! ```
+//!
+//! The diagonal blocks are closed forms we already have. `Q` and `W rho` also have closed forms,
+//! but `Q` expands into nine products `K^a hat(rho) K^b` with double-integral coefficients, each
+//! needing its own series near `r = 0`; instead the (entire, smooth) integrands are integrated by
+//! composite Gauss-Legendre quadrature, with enough panels that the quadrature error stays below
+//! rounding (see `coupling_blocks`): 16 evaluations of `V` and `Exp` while
+//! `|sigma| + 2 |theta| <= 6` (about 8 us per Jacobian on the shared dev machine), 16 more for each
+//! further 6. Not meant for per-pixel loops.
+
+use std::sync::OnceLock;
 
 use nalgebra::{Matrix3, Matrix4, Vector3};
 
 use super::se3::Se3;
-use super::so3::{So3, hat, one_minus_cos_over_t2, sinc};
+use super::so3::{So3, hat, left_jacobian, left_jacobian_inverse, one_minus_cos_over_t2, sinc};
 use crate::error::{Error, Result};
 
 /// A Sim(3) tangent vector `[rho; theta; sigma]`.
@@ -162,6 +185,172 @@ impl Sim3 {
         ad[(6, 6)] = 1.0;
         ad
     }
+
+    /// The left Jacobian of Sim(3) for `tau = [rho; theta; sigma]`:
+    /// `Exp(tau + d) ~ Exp(J_l(tau) d) Exp(tau)` to first order in `d` (module docs).
+    ///
+    /// With `sigma = 0` its `[rho; theta]` block is exactly [`Se3::left_jacobian`]; its sigma
+    /// column `[-W rho; 0; 1]` is not zero even then (changing the scale moves the translation).
+    pub fn left_jacobian(tau: &Vector7) -> Matrix7 {
+        let (rho, theta, sigma) = split(tau);
+        let (q, w_rho) = coupling_blocks(&rho, &theta, sigma);
+        let mut out = Matrix7::zeros();
+        out.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&v_matrix(&theta, sigma));
+        out.fixed_view_mut::<3, 3>(0, 3).copy_from(&q);
+        out.fixed_view_mut::<3, 1>(0, 6).copy_from(&(-w_rho));
+        out.fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&left_jacobian(&theta));
+        out[(6, 6)] = 1.0;
+        out
+    }
+
+    /// The inverse of [`Sim3::left_jacobian`], by its block structure:
+    /// `[[V^-1, -V^-1 Q J^-1, V^-1 W rho], [0, J^-1, 0], [0, 0, 1]]`.
+    ///
+    /// Errors (`Degenerate`) for non-finite input and where `V` is numerically singular (its
+    /// smallest singular value below [`SINGULAR_V`]), which happens only near `sigma = 0,
+    /// |theta| = 2 pi k` (`k != 0`), where `J_l(theta)^-1` is singular too.
+    pub fn left_jacobian_inverse(tau: &Vector7) -> Result<Matrix7> {
+        let (rho, theta, sigma) = split(tau);
+        let t = theta.norm();
+        let smallest = v_smallest_singular_value(t, sigma);
+        if !tau.iter().all(|x| x.is_finite()) || smallest.is_nan() || smallest < SINGULAR_V {
+            return Err(Error::degenerate(
+                "sim3 left jacobian inverse",
+                format!(
+                    "V(theta, sigma) is singular at |theta| {t}, sigma {sigma} \
+                     (smallest singular value {smallest:e})"
+                ),
+            ));
+        }
+        let v_inv = v_matrix(&theta, sigma).try_inverse().ok_or_else(|| {
+            Error::degenerate(
+                "sim3 left jacobian inverse",
+                "V(theta, sigma) is not invertible",
+            )
+        })?;
+        let j_inv = left_jacobian_inverse(&theta);
+        let (q, w_rho) = coupling_blocks(&rho, &theta, sigma);
+        let mut out = Matrix7::zeros();
+        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&v_inv);
+        out.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(-v_inv * q * j_inv));
+        out.fixed_view_mut::<3, 1>(0, 6).copy_from(&(v_inv * w_rho));
+        out.fixed_view_mut::<3, 3>(3, 3).copy_from(&j_inv);
+        out[(6, 6)] = 1.0;
+        Ok(out)
+    }
+}
+
+/// Below this smallest singular value of `V` the Sim(3) left Jacobian counts as singular.
+pub const SINGULAR_V: f64 = 1e-9;
+
+/// The smallest singular value of `V(theta, sigma)`, or a lower bound of it that exceeds
+/// [`SINGULAR_V`] by far.
+///
+/// `V` is a polynomial in the skew (hence normal) `K`, so its singular values are the moduli of
+/// its eigenvalues: `A` (along `theta`) and `|(e^z - 1) / z|` with `z = sigma + i t`, where
+/// `|e^z - 1|^2 = e^(2 sigma) - 2 e^sigma cos t + 1`. For `|z| < 1` the series
+/// `(e^z - 1)/z = sum z^n / (n + 1)!` bounds that modulus below by `1 - (e - 2) = 3 - e`, so the
+/// formula (0/0 at `z = 0`) is only used for `|z| >= 1`.
+fn v_smallest_singular_value(t: f64, sigma: f64) -> f64 {
+    let (a, _, _) = v_coefficients(t, sigma);
+    let r2 = sigma * sigma + t * t;
+    if r2 < 1.0 {
+        return a.min(3.0 - std::f64::consts::E);
+    }
+    let s = sigma.exp();
+    let modulus = ((s * s - 2.0 * s * t.cos() + 1.0).max(0.0) / r2).sqrt();
+    a.min(modulus)
+}
+
+fn split(tau: &Vector7) -> (Vector3<f64>, Vector3<f64>, f64) {
+    (
+        Vector3::new(tau[0], tau[1], tau[2]),
+        Vector3::new(tau[3], tau[4], tau[5]),
+        tau[6],
+    )
+}
+
+/// Gauss-Legendre nodes per quadrature panel.
+const GAUSS_NODES: usize = 16;
+
+/// Largest `(|sigma| + 2 |theta|) * panel width` allowed in [`coupling_blocks`].
+const PANEL_EXPONENT: f64 = 6.0;
+
+/// The `n = 16` Gauss-Legendre rule on [0, 1]: (node, weight) pairs, computed once.
+///
+/// The nodes are the roots of the Legendre polynomial `P_16`, found by Newton's method from
+/// Chebyshev-like starting points; the weights are `2 / ((1 - x^2) P_16'(x)^2)`, halved for [0, 1].
+fn gauss_legendre_unit() -> &'static [(f64, f64); GAUSS_NODES] {
+    static RULE: OnceLock<[(f64, f64); GAUSS_NODES]> = OnceLock::new();
+    RULE.get_or_init(|| {
+        let n = GAUSS_NODES;
+        let mut rule = [(0.0, 0.0); GAUSS_NODES];
+        for i in 0..n.div_ceil(2) {
+            let mut x = (std::f64::consts::PI * (i as f64 + 0.75) / (n as f64 + 0.5)).cos();
+            let mut derivative = 1.0;
+            for _ in 0..100 {
+                // Three-term recurrence for P_n(x) and, from it, P_n'(x).
+                let (mut p0, mut p1) = (1.0, x);
+                for k in 2..=n {
+                    let k = k as f64;
+                    let p2 = ((2.0 * k - 1.0) * x * p1 - (k - 1.0) * p0) / k;
+                    p0 = p1;
+                    p1 = p2;
+                }
+                derivative = n as f64 * (x * p1 - p0) / (x * x - 1.0);
+                let step = p1 / derivative;
+                x -= step;
+                if step.abs() < 1e-16 {
+                    break;
+                }
+            }
+            let weight = 2.0 / ((1.0 - x * x) * derivative * derivative);
+            // Map [-1, 1] to [0, 1]; the rule is symmetric.
+            rule[i] = (0.5 * (1.0 - x), 0.5 * weight);
+            rule[n - 1 - i] = (0.5 * (1.0 + x), 0.5 * weight);
+        }
+        rule
+    })
+}
+
+/// The coupling blocks of the left Jacobian (module docs):
+/// `Q = integral_0^1 hat(t(u)) Exp(u theta) du` and `W rho = integral_0^1 t(u) du`.
+///
+/// The integrands are sums of `u^k e^(lambda u)` with `|Re lambda| <= |sigma|`,
+/// `|Im lambda| <= 2 |theta|`. An `n`-node Gauss rule on a panel of width `h` errs by
+/// `h^(2n+1) (n!)^4 / ((2n+1) ((2n)!)^3) max |f^(2n)|`, about `3e-55 (h r)^32` relative for
+/// `n = 16` and `r = |sigma| + 2|theta|`; keeping `h r <= 6` bounds it by ~3e-30, far below
+/// rounding. Tangents with `|theta| <= pi`, `|sigma| <= 1` need at most two panels.
+fn coupling_blocks(
+    rho: &Vector3<f64>,
+    theta: &Vector3<f64>,
+    sigma: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    let rate = sigma.abs() + 2.0 * theta.norm();
+    // A non-finite rate gives NaN blocks (as the rest of the maps do for non-finite input), with a
+    // single panel rather than an unbounded loop.
+    let panels = if rate.is_finite() {
+        ((rate / PANEL_EXPONENT).ceil() as usize).max(1)
+    } else {
+        1
+    };
+    let width = 1.0 / panels as f64;
+    let mut q = Matrix3::zeros();
+    let mut w_rho = Vector3::zeros();
+    for panel in 0..panels {
+        let start = panel as f64 * width;
+        for &(node, weight) in gauss_legendre_unit() {
+            let u = start + node * width;
+            let translation = v_matrix(&(theta * u), sigma * u) * (rho * u);
+            let rotation = So3::exp(&(theta * u));
+            q += hat(&translation) * rotation.matrix() * (weight * width);
+            w_rho += translation * (weight * width);
+        }
+    }
+    (q, w_rho)
 }
 
 impl std::ops::Mul for Sim3 {
@@ -408,6 +597,195 @@ mod tests {
             let err = max_abs4(&(lhs.matrix() - rhs.matrix()));
             assert!(err < 1e-12, "angle {t} sigma {sigma}: {err:e}");
         }
+    }
+
+    /// The 7x7 adjoint of the algebra: `[[K + sigma I, hat(rho), -rho], [0, K, 0], [0, 0, 0]]`.
+    fn algebra_adjoint(tau: &Vector7) -> Matrix7 {
+        let (rho, theta, sigma) = split(tau);
+        let mut ad = Matrix7::zeros();
+        ad.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(hat(&theta) + Matrix3::identity() * sigma));
+        ad.fixed_view_mut::<3, 3>(0, 3).copy_from(&hat(&rho));
+        ad.fixed_view_mut::<3, 1>(0, 6).copy_from(&(-rho));
+        ad.fixed_view_mut::<3, 3>(3, 3).copy_from(&hat(&theta));
+        ad
+    }
+
+    /// `J_l = phi(ad) = sum ad^n / (n+1)!`, read from `expm([[ad, I], [0, 0]]) = [[e^ad, phi(ad)],
+    /// [0, I]]`: an independent reference through the generic matrix exponential.
+    fn left_jacobian_by_expm(tau: &Vector7) -> Matrix7 {
+        let mut big = nalgebra::SMatrix::<f64, 14, 14>::zeros();
+        big.fixed_view_mut::<7, 7>(0, 0)
+            .copy_from(&algebra_adjoint(tau));
+        big.fixed_view_mut::<7, 7>(0, 7)
+            .copy_from(&Matrix7::identity());
+        expm(&big).fixed_view::<7, 7>(0, 7).into_owned()
+    }
+
+    /// Tangents for the Jacobian tests: near-zero and moderate theta and sigma, and near pi.
+    fn jacobian_cases() -> Vec<Vector7> {
+        let mut rng = Rng::new(26);
+        let mut cases = Vec::new();
+        for &t in &[0.0, 1e-8, 1e-4, 0.3, 1.5, 3.0, PI - 1e-6, PI] {
+            for &sigma in &[0.0, 1e-9, -1e-4, 0.6, -1.7, 2.5] {
+                cases.push(tangent(rng.cube3() * 2.0, rng.unit3() * t, sigma));
+            }
+        }
+        cases
+    }
+
+    #[test]
+    fn left_jacobian_by_finite_differences() {
+        // Exp(tau + h e_i) Exp(tau)^-1 = Exp(h J_l e_i + O(h^2)); central differences of the log.
+        let h = 1e-6;
+        let mut worst = 0.0f64;
+        for tau in jacobian_cases() {
+            let inv = Sim3::exp(&tau).inverse();
+            let mut fd = Matrix7::zeros();
+            for i in 0..7 {
+                let mut d = Vector7::zeros();
+                d[i] = h;
+                let plus = (Sim3::exp(&(tau + d)) * inv).log();
+                let minus = (Sim3::exp(&(tau - d)) * inv).log();
+                fd.set_column(i, &((plus - minus) / (2.0 * h)));
+            }
+            let j = Sim3::left_jacobian(&tau);
+            let err = (fd - j).abs().max() / j.abs().max();
+            worst = worst.max(err);
+            assert!(err < 2e-8, "tau {tau:?}: relative |J_l - FD| = {err:e}");
+        }
+        eprintln!("sim3 left jacobian vs finite differences: worst relative {worst:.2e}");
+    }
+
+    #[test]
+    fn left_jacobian_matches_the_series_of_the_adjoint() {
+        let mut worst = 0.0f64;
+        for tau in jacobian_cases() {
+            let j = Sim3::left_jacobian(&tau);
+            let reference = left_jacobian_by_expm(&tau);
+            let err = (j - reference).abs().max() / reference.abs().max();
+            worst = worst.max(err);
+            assert!(err < 1e-13, "tau {tau:?}: relative {err:e}");
+        }
+        // Far outside the usual range (large rotation, scale e^+-6) the quadrature adds panels.
+        let mut rng = Rng::new(27);
+        for &(t, sigma) in &[(6.0, 0.0), (2.0, 6.0), (3.0, -6.0)] {
+            let tau = tangent(rng.cube3() * 3.0, rng.unit3() * t, sigma);
+            let reference = left_jacobian_by_expm(&tau);
+            let err = (Sim3::left_jacobian(&tau) - reference).abs().max() / reference.abs().max();
+            worst = worst.max(err);
+            assert!(err < 1e-12, "theta {t} sigma {sigma}: relative {err:e}");
+        }
+        eprintln!("sim3 left jacobian vs expm of the adjoint: worst relative {worst:.2e}");
+    }
+
+    #[test]
+    fn left_jacobian_inverse_is_the_inverse() {
+        let mut worst = 0.0f64;
+        for tau in jacobian_cases() {
+            let prod = Sim3::left_jacobian_inverse(&tau).unwrap() * Sim3::left_jacobian(&tau);
+            let err = (prod - Matrix7::identity()).abs().max();
+            worst = worst.max(err);
+            assert!(err < 1e-12, "tau {tau:?}: {err:e}");
+        }
+        eprintln!("sim3 J_l^-1 J_l - I worst {worst:.2e}");
+        // sigma = 0, |theta| = 2 pi: V (and J_l(theta)) singular -> an error, not NaN; a little
+        // scale makes it regular again.
+        let axis = Vector3::new(0.0, 0.6, 0.8);
+        let tau = tangent(Vector3::new(1.0, 0.0, 0.0), axis * (2.0 * PI), 0.0);
+        assert!(Sim3::left_jacobian_inverse(&tau).is_err());
+        let tau = tangent(Vector3::new(1.0, 0.0, 0.0), axis * (2.0 * PI), 0.05);
+        assert!(Sim3::left_jacobian_inverse(&tau).is_ok());
+        // The singular-value formula against an SVD (a lower bound for |z| < 1).
+        let mut rng = Rng::new(29);
+        for &(t, sigma) in &[(0.0, 0.0), (0.5, -0.3), (2.0, 1.0), (3.0, -2.0), (6.0, 0.1)] {
+            let v = v_matrix(&(rng.unit3() * t), sigma);
+            let svd_min = v.singular_values().min();
+            let ours = v_smallest_singular_value(t, sigma);
+            if sigma * sigma + t * t >= 1.0 {
+                assert!(
+                    (svd_min - ours).abs() < 1e-14,
+                    "t {t} sigma {sigma}: {svd_min} vs {ours}"
+                );
+            } else {
+                assert!(svd_min >= ours, "t {t} sigma {sigma}: {svd_min} vs {ours}");
+            }
+        }
+        let nan = tangent(Vector3::zeros(), Vector3::new(f64::NAN, 0.0, 0.0), 0.0);
+        assert!(Sim3::left_jacobian_inverse(&nan).is_err());
+    }
+
+    #[test]
+    fn left_jacobian_reduces_to_se3_and_so3_at_zero_sigma() {
+        let mut rng = Rng::new(28);
+        for &t in &[0.0, 1e-6, 0.4, 1.0, 2.5, PI] {
+            let rho = rng.cube3() * 2.0;
+            let theta = rng.unit3() * t;
+            let tau = tangent(rho, theta, 0.0);
+            let j = Sim3::left_jacobian(&tau);
+            let tau6 = nalgebra::Vector6::new(rho.x, rho.y, rho.z, theta.x, theta.y, theta.z);
+            let se3 = Se3::left_jacobian(&tau6);
+            let err = (j.fixed_view::<6, 6>(0, 0) - se3).abs().max();
+            assert!(
+                err < 1e-14,
+                "theta {t}: |Sim3 [rho; theta] block - Se3| = {err:e}"
+            );
+            let so3 = left_jacobian(&theta);
+            assert!((j.fixed_view::<3, 3>(0, 0) - so3).abs().max() < 1e-15);
+            assert!((j.fixed_view::<3, 3>(3, 3) - so3).abs().max() < 1e-15);
+            // The sigma column couples: -W(theta, 0) rho with
+            // W(theta, 0) = I/2 + (t - sin t)/t^3 K + (t^2/2 + cos t - 1)/t^4 K^2 (not zero).
+            if t > 0.3 {
+                let k = hat(&theta);
+                let w = Matrix3::identity() * 0.5
+                    + k * ((t - t.sin()) / t.powi(3))
+                    + k * k * ((0.5 * t * t + t.cos() - 1.0) / t.powi(4));
+                let col: Vector3<f64> = j.fixed_view::<3, 1>(0, 6).into_owned();
+                assert!(
+                    (col + w * rho).norm() < 1e-14 * rho.norm().max(1.0),
+                    "theta {t}"
+                );
+                assert!(col.norm() > 0.1 * rho.norm());
+            }
+            assert_eq!(
+                j.fixed_view::<4, 1>(3, 6),
+                nalgebra::Vector4::new(0.0, 0.0, 0.0, 1.0)
+            );
+        }
+    }
+
+    #[test]
+    fn gauss_legendre_rule_is_exact_to_rounding() {
+        let rule = gauss_legendre_unit();
+        let total: f64 = rule.iter().map(|&(_, w)| w).sum();
+        assert!((total - 1.0).abs() < 1e-15);
+        for degree in [1, 7, 20, 31] {
+            let integral: f64 = rule.iter().map(|&(x, w)| w * x.powi(degree)).sum();
+            let exact = 1.0 / f64::from(degree + 1);
+            assert!(
+                (integral - exact).abs() < 1e-15,
+                "degree {degree}: {integral}"
+            );
+        }
+        // The panel bound: an integrand e^(r u) with r = PANEL_EXPONENT and one with frequency r.
+        let exp_rule: f64 = rule
+            .iter()
+            .map(|&(x, w)| w * (PANEL_EXPONENT * x).exp())
+            .sum();
+        let exact = PANEL_EXPONENT.exp_m1() / PANEL_EXPONENT;
+        assert!(
+            (exp_rule - exact).abs() < 1e-15 * exact,
+            "{exp_rule} vs {exact}"
+        );
+        let cos_rule: f64 = rule
+            .iter()
+            .map(|&(x, w)| w * (PANEL_EXPONENT * x).cos())
+            .sum();
+        let exact = PANEL_EXPONENT.sin() / PANEL_EXPONENT;
+        assert!((cos_rule - exact).abs() < 1e-16, "{cos_rule} vs {exact}");
+        // Nodes strictly inside (0, 1), increasing.
+        assert!(rule[0].0 > 0.0 && rule[GAUSS_NODES - 1].0 < 1.0);
+        assert!(rule.windows(2).all(|p| p[0].0 < p[1].0));
     }
 
     #[test]
