@@ -16,7 +16,7 @@ use std::path::Path;
 
 use super::text::{data_lines, parse_f64, parse_side, read_text};
 use crate::error::{Error, Result};
-use crate::geometry::Intrinsics;
+use crate::geometry::{Intrinsics, RadialTangential};
 
 /// The file name readers look for next to a sequence's images.
 pub const INTRINSICS_FILE: &str = "intrinsics.txt";
@@ -29,11 +29,13 @@ pub const INTRINSICS_FILE: &str = "intrinsics.txt";
 pub struct Calibration {
     /// Pinhole intrinsics at the images' native resolution.
     pub intrinsics: Intrinsics,
-    /// OpenCV radial-tangential distortion coefficients in the order `[k1, k2, p1, p2, k3]`
-    /// (OpenCV's `distCoeffs` order), or `None` when the images are already undistorted.
-    /// Held as a plain array so this module does not depend on `geometry::distortion`; convert
-    /// with the field names above.
-    pub distortion_k1k2p1p2k3: Option<[f64; 5]>,
+    /// The lens model of the raw images, or `None` when the layout gives none (the images are
+    /// taken as already undistorted, e.g. KITTI's rectified ones).
+    ///
+    /// `Some` with all-zero coefficients is kept distinct from `None` (a file that lists five
+    /// zeros writes them back), but both mean "no resampling": use [`Calibration::is_distorted`]
+    /// or [`Calibration::lens`] to decide whether to undistort.
+    pub distortion: Option<RadialTangential>,
 }
 
 impl Calibration {
@@ -41,25 +43,25 @@ impl Calibration {
     pub fn pinhole(intrinsics: Intrinsics) -> Self {
         Self {
             intrinsics,
-            distortion_k1k2p1p2k3: None,
+            distortion: None,
         }
     }
 
-    /// True when distortion coefficients are present and at least one is non-zero.
+    /// True when a distortion model is present and is not the identity.
     pub fn is_distorted(&self) -> bool {
-        self.distortion_k1k2p1p2k3
-            .is_some_and(|d| d.iter().any(|&c| c != 0.0))
+        self.distortion.is_some_and(|d| !d.is_identity())
     }
 
-    /// Checks the intrinsics and that every distortion coefficient is finite.
+    /// The distortion to undo, `None` when there is nothing to undo (no model, or the identity).
+    pub fn lens(&self) -> Option<RadialTangential> {
+        self.distortion.filter(|d| !d.is_identity())
+    }
+
+    /// Checks the intrinsics and the distortion coefficients ([`RadialTangential::validate`]).
     pub fn validate(&self) -> Result<()> {
         self.intrinsics.validate()?;
-        let d = self.distortion_k1k2p1p2k3.unwrap_or_default();
-        if let Some(c) = d.iter().find(|c| !c.is_finite()) {
-            return Err(Error::invalid(
-                "distortion coefficients",
-                format!("{c} is not finite"),
-            ));
+        if let Some(d) = &self.distortion {
+            d.validate()?;
         }
         Ok(())
     }
@@ -109,18 +111,21 @@ impl Calibration {
         let height = parse_side(path, n, f[5], "height")?;
         let intrinsics = Intrinsics::new(fx, fy, cx, cy, width, height)
             .map_err(|e| Error::parse(path, n, e.to_string()))?;
-        let distortion_k1k2p1p2k3 = if f.len() == 11 {
+        let distortion = if f.len() == 11 {
             let mut d = [0.0; 5];
             for (k, (slot, name)) in d.iter_mut().zip(["k1", "k2", "p1", "p2", "k3"]).enumerate() {
                 *slot = parse_f64(path, n, f[6 + k], name)?;
             }
-            Some(d)
+            Some(
+                RadialTangential::from_opencv(d)
+                    .map_err(|e| Error::parse(path, n, e.to_string()))?,
+            )
         } else {
             None
         };
         Ok(Self {
             intrinsics,
-            distortion_k1k2p1p2k3,
+            distortion,
         })
     }
 
@@ -129,7 +134,7 @@ impl Calibration {
     pub fn to_text(&self) -> String {
         let k = &self.intrinsics;
         let mut out = String::from("# fx fy cx cy width height");
-        if self.distortion_k1k2p1p2k3.is_some() {
+        if self.distortion.is_some() {
             out.push_str(" k1 k2 p1 p2 k3");
         }
         out.push('\n');
@@ -137,8 +142,8 @@ impl Calibration {
             "{} {} {} {} {} {}",
             k.fx, k.fy, k.cx, k.cy, k.width, k.height
         ));
-        if let Some(d) = self.distortion_k1k2p1p2k3 {
-            for c in d {
+        if let Some(d) = &self.distortion {
+            for c in d.to_opencv() {
                 out.push_str(&format!(" {c}"));
             }
         }
@@ -169,19 +174,29 @@ mod tests {
             c.intrinsics,
             Intrinsics::new(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370).unwrap()
         );
-        assert_eq!(c.distortion_k1k2p1p2k3, None);
+        assert_eq!(c.distortion, None);
         assert!(!c.is_distorted());
+        assert_eq!(c.lens(), None);
 
         let c = Calibration::parse(
             "\n517.3 516.5 318.6 255.3 640 480 0.2624 -0.9531 -0.0054 0.0026 1.1633 # fr1\n",
             p(),
         )
         .unwrap();
+        let d = c.distortion.unwrap();
         assert_eq!(
-            c.distortion_k1k2p1p2k3,
-            Some([0.2624, -0.9531, -0.0054, 0.0026, 1.1633])
+            (d.k1, d.k2, d.p1, d.p2, d.k3),
+            (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
         );
         assert!(c.is_distorted());
+        assert_eq!(c.lens(), Some(d));
+
+        // Five zeros: a model is present (and written back) but there is nothing to undo.
+        let c = Calibration::parse("1 1 0 0 10 10 0 0 0 -0 0\n", p()).unwrap();
+        assert_eq!(c.distortion, Some(RadialTangential::none()));
+        assert!(!c.is_distorted());
+        assert_eq!(c.lens(), None);
+        assert!(c.to_text().contains("k1 k2 p1 p2 k3"));
     }
 
     #[test]
@@ -198,7 +213,9 @@ mod tests {
                 480,
             )
             .unwrap(),
-            distortion_k1k2p1p2k3: Some([0.1 + 0.2, -1e-17, 0.0, -0.0026, 1.1633]),
+            distortion: Some(
+                RadialTangential::from_opencv([0.1 + 0.2, -1e-17, 0.0, -0.0026, 1.1633]).unwrap(),
+            ),
         };
         c.write(&path).unwrap();
         assert_eq!(Calibration::read(&path).unwrap(), c);
@@ -221,6 +238,8 @@ mod tests {
             ("1 1 0 0 10 0\n", 1, "height"),
             ("-1 1 0 0 10 10\n", 1, "fx"),
             ("1 1 0 0 10 10 0 0 0 0 inf\n", 1, "k3 'inf'"),
+            ("# c\n\n1 1 0 0 10 10 0 NaN 0 0 0\n", 3, "k2 'NaN'"),
+            ("1 1 0 0 10 10 0 0 x 0 0\n", 1, "p1 'x'"),
         ];
         for (text, line, needle) in cases {
             let e = Calibration::parse(text, p()).unwrap_err().to_string();
@@ -241,7 +260,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(INTRINSICS_FILE);
         let mut c = Calibration::pinhole(Intrinsics::new(1.0, 1.0, 0.0, 0.0, 4, 4).unwrap());
-        c.distortion_k1k2p1p2k3 = Some([0.0, f64::NAN, 0.0, 0.0, 0.0]);
+        // The fields are public, so an invalid model can be built without its constructor.
+        c.distortion = Some(RadialTangential {
+            k2: f64::NAN,
+            ..RadialTangential::none()
+        });
         assert!(c.write(&path).is_err());
         assert!(!path.exists());
     }

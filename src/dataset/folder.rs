@@ -148,7 +148,7 @@ mod tests {
         assert_eq!(times, vec![0, 50_000_000, 100_000_000]);
         assert!(!seq.has_ground_truth());
         assert_eq!(
-            seq.calibration().distortion_k1k2p1p2k3,
+            seq.calibration().distortion.map(|d| d.to_opencv()),
             Some([0.1, 0.0, 0.0, 0.0, 0.0])
         );
         // The PNG is lossless: its red channel is its creation index (0 for b_001.png).

@@ -2,9 +2,9 @@
 //!
 //! Every reader returns a [`FileSequence`], which implements the [`Sequence`] trait: frames (raw
 //! 8-bit RGB image, [`crate::Timestamp`], original frame index), one [`Calibration`] (intrinsics
-//! at native resolution plus optional distortion `[k1, k2, p1, p2, k3]`; undistortion happens once,
-//! when a frame is prepared, not here), and optional ground truth as `T_cw` of the camera whose
-//! images are read. Images are listed up front and decoded on access.
+//! at native resolution plus an optional [`crate::geometry::RadialTangential`] lens model;
+//! undistortion happens once, when a frame is prepared, not here), and optional ground truth as
+//! `T_cw` of the camera whose images are read. Images are listed up front and decoded on access.
 //!
 //! A [`FrameList`] replays only some frames, re-timestamped uniformly ([`frame_list`]).
 //!

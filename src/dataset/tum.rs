@@ -19,7 +19,7 @@ use super::sequence::{FileFrame, FileSequence};
 use super::text::{data_lines, expect_fields, parse_f64, read_text};
 use super::times::{check_after, parse_timestamp};
 use crate::error::{Error, Result};
-use crate::geometry::{Intrinsics, Se3, So3};
+use crate::geometry::{Intrinsics, RadialTangential, Se3, So3};
 use crate::time::Timestamp;
 
 /// Default maximum |image time - ground-truth time| for association, seconds (as TUM's
@@ -61,9 +61,13 @@ pub fn tum_default_calibration(sequence_name: &str) -> Option<Calibration> {
         return None;
     };
     let intrinsics = Intrinsics::new(k[0], k[1], k[2], k[3], 640, 480).ok()?;
+    let distortion = match d {
+        Some(c) => Some(RadialTangential::from_opencv(c).ok()?),
+        None => None,
+    };
     Some(Calibration {
         intrinsics,
-        distortion_k1k2p1p2k3: d,
+        distortion,
     })
 }
 
@@ -333,7 +337,7 @@ mod tests {
         std::fs::write(dir.join(INTRINSICS_FILE), "600 600 320 240 640 480\n").unwrap();
         let seq = open_tum(&dir, &TumOptions::default()).unwrap();
         assert_eq!(seq.intrinsics().fx, 600.0);
-        assert_eq!(seq.calibration().distortion_k1k2p1p2k3, None);
+        assert_eq!(seq.calibration().distortion, None);
         // intrinsics.txt wins over the built-in freiburg3 values.
         let dir3 = fake_tum(root.path(), "rgbd_dataset_freiburg3_x");
         assert_eq!(
@@ -441,18 +445,18 @@ mod tests {
             (517.3, 516.5, 318.6, 255.3)
         );
         assert_eq!(
-            c.distortion_k1k2p1p2k3,
+            c.distortion.map(|d| d.to_opencv()),
             Some([0.2624, -0.9531, -0.0054, 0.0026, 1.1633])
         );
         let c = tum_default_calibration("rgbd_dataset_freiburg2_desk").unwrap();
         assert_eq!(c.intrinsics.fy, 521.0);
         assert_eq!(
-            c.distortion_k1k2p1p2k3,
+            c.distortion.map(|d| d.to_opencv()),
             Some([0.2312, -0.7849, -0.0033, -0.0001, 0.9172])
         );
         let c = tum_default_calibration("rgbd_dataset_freiburg3_long_office").unwrap();
         assert_eq!((c.intrinsics.cx, c.intrinsics.cy), (320.1, 247.6));
-        assert_eq!(c.distortion_k1k2p1p2k3, None);
+        assert_eq!(c.distortion, None);
         assert_eq!((c.intrinsics.width, c.intrinsics.height), (640, 480));
         assert!(tum_default_calibration("my_room").is_none());
     }

@@ -28,7 +28,7 @@ use super::folder::{is_image_file, list_files, timestamps_for};
 use super::sequence::{FileFrame, FileSequence};
 use super::text::{data_lines, parse_f64, parse_side, read_text};
 use crate::error::{Error, Result};
-use crate::geometry::{Intrinsics, Se3, So3};
+use crate::geometry::{Intrinsics, RadialTangential, Se3, So3};
 
 /// The camera axes the `gt/*.txt` matrices use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -125,13 +125,20 @@ pub fn parse_calib_toml(text: &str, path: &Path) -> Result<Calibration> {
     get(5)?;
     let intrinsics = Intrinsics::new(fx, fy, cx, cy, sides[0], sides[1])
         .map_err(|e| Error::parse(path, 0, e.to_string()))?;
-    let distortion_k1k2p1p2k3 = values[6..]
-        .iter()
-        .any(Option::is_some)
-        .then(|| std::array::from_fn(|j| values[6 + j].map_or(0.0, |(v, _)| v)));
+    // Any distortion key present means a model (missing coefficients are 0); none means none.
+    // Errors name the first distortion key's line.
+    let distortion = match values[6..].iter().flatten().map(|&(_, line)| line).min() {
+        Some(line) => Some(
+            RadialTangential::from_opencv(std::array::from_fn(|j| {
+                values[6 + j].map_or(0.0, |(v, _)| v)
+            }))
+            .map_err(|e| Error::parse(path, line, e.to_string()))?,
+        ),
+        None => None,
+    };
     Ok(Calibration {
         intrinsics,
-        distortion_k1k2p1p2k3,
+        distortion,
     })
 }
 
@@ -286,7 +293,7 @@ mod tests {
         let seq = open_waymo(&dir, &WaymoOptions::default()).unwrap();
         assert_eq!(seq.len(), 3);
         assert_eq!(
-            seq.calibration().distortion_k1k2p1p2k3,
+            seq.calibration().distortion.map(|d| d.to_opencv()),
             Some([-0.3, 0.1, 0.001, -0.002, 0.0])
         );
         let times: Vec<i64> = seq.infos().unwrap().iter().map(|f| f.timestamp.0).collect();
@@ -383,13 +390,20 @@ mod tests {
             c.intrinsics,
             Intrinsics::new(2055.5, 2055.5, 939.6, 641.1, 1920, 1280).unwrap()
         );
-        assert_eq!(c.distortion_k1k2p1p2k3, Some([0.03, 0.0, 0.0, -1e-4, 0.0]));
+        assert_eq!(
+            c.distortion,
+            Some(RadialTangential {
+                k1: 0.03,
+                p2: -1e-4,
+                ..RadialTangential::none()
+            })
+        );
         let c = parse_calib_toml(
             "fx = 1\nfy = 1\ncx = 0\ncy = 0\nwidth = 4\nheight = 4\n",
             Path::new("calib.toml"),
         )
         .unwrap();
-        assert_eq!(c.distortion_k1k2p1p2k3, None);
+        assert_eq!(c.distortion, None);
     }
 
     #[test]
@@ -406,6 +420,11 @@ mod tests {
             (format!("{base}height = 4.5\n"), 6, "height"),
             (format!("{base}height = 4\nk1 = \"0.1\"\n"), 7, "k1"),
             (format!("{base}height = 4\nk2 = nan\n"), 7, "k2 'nan'"),
+            (
+                format!("{base}height = 4\nk1 = 0.1\n# lens\nk3 = -inf\n"),
+                9,
+                "k3 '-inf'",
+            ),
             (base.to_string(), 0, "'height' is missing"),
         ];
         for (text, line, needle) in cases {

@@ -53,7 +53,7 @@ fn kitti_06_grey_camera_real_data() {
         (k.fx, k.fy, k.cx, k.cy),
         (707.0912, 707.0912, 601.8873, 183.1104)
     );
-    assert_eq!(seq.calibration().distortion_k1k2p1p2k3, None);
+    assert_eq!(seq.calibration().distortion, None);
     assert!(seq.has_ground_truth());
 
     let infos = seq.infos().unwrap();
