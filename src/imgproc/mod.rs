@@ -2,8 +2,13 @@
 //!
 //! Named `imgproc` so it never shadows the `image` crate.
 
+pub mod frame;
 pub mod image;
+pub mod masks;
+pub mod resample;
 pub mod undistort;
 
+pub use self::frame::{FrameConfig, FramePreparer, PreparedFrame, PyramidLevel, WorkingSize};
 pub use self::image::ImageF32;
+pub use self::resample::AreaResampler;
 pub use self::undistort::UndistortMap;
