@@ -1,4 +1,8 @@
-//! Gaussian image pyramids for coarse-to-fine tracking.
+//! Gaussian image pyramids for sparse feature tracking (KLT).
+//!
+//! Not the photometric pyramid: `frame::PreparedFrame` builds that one with box averaging and the
+//! half-pixel intrinsics convention (`u_l = (u_0 + 0.5) / 2^l - 0.5`) that the rasterizer needs;
+//! this one keeps even pixels, so `x_l = x_0 / 2^l`, which KLT's coarse-to-fine search uses.
 //!
 //! Each level is the previous one blurred by the separable 5-tap binomial kernel
 //! `[1 4 6 4 1] / 16` (Burt & Adelson 1983) and decimated by keeping the even pixels. Keeping the
