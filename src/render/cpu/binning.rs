@@ -1,0 +1,139 @@
+//! Tiles and their sorted Gaussian lists.
+//!
+//! Work is split by *band*: one row of 16x16 tiles. A band owns the sorted lists of its tiles and
+//! every scratch buffer its forward and backward need, so bands run in parallel with no shared
+//! mutable state but the per-Gaussian touch counters (integer atomics: order-free) and the
+//! slot-position table (each slot written by exactly one band).
+//!
+//! Order inside a tile: the total order of the 64-bit key `depth_bits << 32 | index`, where
+//! `depth_bits` is the bit pattern of the camera-space `z` as an `f32` (positive, since
+//! `z > near >= 0`, so its bits sort like its value) and `index` the Gaussian's map index. With
+//! the tile id as the most significant part this is the order (tile, depth, index) the GPU
+//! backend reproduces with its depth-then-stable-tile sort.
+//!
+//! Slots: Gaussian `i` touches `rect.count()` tiles; its `k`-th tile in row-major order within
+//! its rectangle is slot `offsets[i] + k`, and `pos_of_slot[slot]` is its position in that tile
+//! band's key list. The backward sums a Gaussian's per-tile gradients in slot order, a fixed order
+//! whatever the thread count.
+
+use std::sync::atomic::{AtomicU32, Ordering};
+
+use super::composite::TileEntry;
+use super::float::Float;
+use super::projection::{RasterParams, Rect, SplatGrad};
+
+/// One row of tiles and its buffers (reused across frames: no allocation after warm-up).
+#[derive(Debug, Default)]
+pub(crate) struct Band<F> {
+    /// Tile row index.
+    pub row: usize,
+    /// `keys[tile_start[tx]..tile_start[tx + 1]]` is tile `tx`'s sorted list.
+    pub tile_start: Vec<u32>,
+    /// Sort keys (`depth_bits << 32 | index`) of all tiles of the band, tile by tile.
+    pub keys: Vec<u64>,
+    /// Binning scratch: (tile x, key) in Gaussian order.
+    pairs: Vec<(u16, u64)>,
+    /// Binning scratch: scatter cursors.
+    cursor: Vec<u32>,
+    /// Compositing scratch: the current tile's Gaussians.
+    pub entries: Vec<TileEntry<F>>,
+    /// Forward scratch: per entry of the current tile, pixels touched.
+    pub touched: Vec<u32>,
+    /// Backward scratch: per entry of the current tile, the splat gradient.
+    pub acc: Vec<SplatGrad<F>>,
+    /// Backward (full request): per key, the splat gradient from this tile's pixels.
+    pub entry_grads: Vec<SplatGrad<F>>,
+    /// Backward: this band's part of `dL/dtau`.
+    pub pose: [f64; 6],
+    /// Backward: this band's part of `dL/dbackground`.
+    pub background: [f64; 3],
+}
+
+/// The sort key of Gaussian `index` at camera depth `z > 0`.
+#[inline]
+pub(crate) fn sort_key<F: Float>(z: F, index: usize) -> u64 {
+    (u64::from(z.to_f32().to_bits()) << 32) | index as u64
+}
+
+/// The Gaussian index of a sort key.
+#[inline]
+pub(crate) fn key_index(key: u64) -> usize {
+    (key & 0xffff_ffff) as usize
+}
+
+impl<F: Float> Band<F> {
+    /// Number of tiles in the band.
+    pub fn tiles(&self) -> usize {
+        self.tile_start.len().saturating_sub(1)
+    }
+
+    /// The key range of tile `tx`.
+    #[inline]
+    pub fn tile_range(&self, tx: usize) -> std::ops::Range<usize> {
+        self.tile_start[tx] as usize..self.tile_start[tx + 1] as usize
+    }
+
+    /// Builds the band's sorted per-tile lists and records each entry's slot position.
+    pub fn bin(
+        &mut self,
+        row: usize,
+        tiles_x: usize,
+        rects: &[Rect],
+        raster: &[RasterParams<F>],
+        offsets: &[u32],
+        pos_of_slot: &[AtomicU32],
+    ) {
+        self.row = row;
+        self.pairs.clear();
+        let y = row as u16;
+        for (i, r) in rects.iter().enumerate() {
+            if r.y0 <= y && y < r.y1 {
+                let key = sort_key(raster[i].depth, i);
+                for tx in r.x0..r.x1 {
+                    self.pairs.push((tx, key));
+                }
+            }
+        }
+        // Counting sort by tile (stable: keys stay in index order), then sort each tile by key.
+        self.tile_start.clear();
+        self.tile_start.resize(tiles_x + 1, 0);
+        for &(tx, _) in &self.pairs {
+            self.tile_start[tx as usize + 1] += 1;
+        }
+        for t in 0..tiles_x {
+            self.tile_start[t + 1] += self.tile_start[t];
+        }
+        self.cursor.clear();
+        self.cursor.extend_from_slice(&self.tile_start[..tiles_x]);
+        self.keys.clear();
+        self.keys.resize(self.pairs.len(), 0);
+        for &(tx, key) in &self.pairs {
+            let c = &mut self.cursor[tx as usize];
+            self.keys[*c as usize] = key;
+            *c += 1;
+        }
+        for tx in 0..tiles_x {
+            let range = self.tile_range(tx);
+            let list = &mut self.keys[range.clone()];
+            list.sort_unstable();
+            for (p, &key) in list.iter().enumerate() {
+                let i = key_index(key);
+                let r = rects[i];
+                let k = (row as u32 - u32::from(r.y0)) * r.width() + (tx as u32 - u32::from(r.x0));
+                pos_of_slot[(offsets[i] + k) as usize]
+                    .store((range.start + p) as u32, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Gathers tile `tx`'s Gaussians into `entries`; returns the key range.
+    #[inline]
+    pub fn gather(&mut self, tx: usize, raster: &[RasterParams<F>]) -> std::ops::Range<usize> {
+        let range = self.tile_range(tx);
+        self.entries.clear();
+        for &key in &self.keys[range.clone()] {
+            self.entries.push(TileEntry::new(&raster[key_index(key)]));
+        }
+        range
+    }
+}
