@@ -297,3 +297,77 @@ impl<F: super::float::Float> Engine<F> {
         s
     }
 }
+
+/// A random gradient-check scene: 48x40 pixels (3x3 tiles), ~20 Gaussians with anisotropic
+/// random rotations (unnormalised quaternions), overlapping, some across the image border, plus
+/// the special cases: one just in front of the near plane, one whose tangent is clamped in `J`,
+/// one with a clamped (negative) colour channel, one opaque enough for the 0.99 alpha clamp.
+pub(crate) struct Scene {
+    pub map: MapF64,
+    pub cam: Camera,
+    pub opts: RenderOptions,
+}
+
+/// Index of the special Gaussians in a [`Scene`]'s map.
+pub(crate) const NEAR_GAUSSIAN: usize = 0;
+pub(crate) const FOV_CLAMPED_GAUSSIAN: usize = 1;
+pub(crate) const COLOR_CLAMPED_GAUSSIAN: usize = 2;
+pub(crate) const OPAQUE_GAUSSIAN: usize = 3;
+
+pub(crate) fn random_scene(seed: u64) -> Scene {
+    let mut rng = Rng::new(seed);
+    let (w, h) = (48u32, 40u32);
+    let f = rng.range(36.0, 44.0);
+    let (cx, cy) = (rng.range(22.0, 26.0), rng.range(18.0, 22.0));
+    let t_cw = random_pose(&mut rng);
+    let cam = camera(t_cw, f, cx, cy, w, h);
+    let opts = RenderOptions {
+        background: [
+            rng.uniform() as f32,
+            rng.uniform() as f32,
+            rng.uniform() as f32,
+        ],
+        near: 0.2,
+        fov_clamp_margin: Some(0.3),
+    };
+    let mut map = MapF64::default();
+    let add =
+        |map: &mut MapF64, rng: &mut Rng, u: f64, v: f64, z: f64, sigma_px: f64, logit: f64| {
+            let p_c = Vector3::new((u - cx) * z / f, (v - cy) * z / f, z);
+            let s = sigma_px * z / f;
+            let log_scale = [0; 3].map(|_| (s * rng.range(0.6, 1.6)).ln());
+            let color = [0; 3].map(|_| rng.range(0.05, 0.95));
+            let q = random_quaternion(rng);
+            map.push(gaussian_at(&t_cw, p_c, q, log_scale, logit, color));
+        };
+    // NEAR_GAUSSIAN: 0.06 in front of the near plane.
+    add(&mut map, &mut rng, 20.4, 17.7, 0.26, 3.0, 0.5);
+    // FOV_CLAMPED_GAUSSIAN: x/z beyond the clamp limit (1.3 x the half-width), large enough to
+    // reach into the image.
+    let lim = (f64::from(w) - 0.5 - cx) / f + 0.3 * f64::from(w) / (2.0 * f);
+    add(
+        &mut map,
+        &mut rng,
+        f * (lim + 0.12) + cx,
+        20.3,
+        2.0,
+        9.0,
+        1.5,
+    );
+    // COLOR_CLAMPED_GAUSSIAN and OPAQUE_GAUSSIAN, then the rest. (Special positions are off
+    // the pixel grid: a mean on a pixel centre with an integer radius puts its tile rectangle
+    // exactly on a tile boundary, a discontinuity.)
+    add(&mut map, &mut rng, 30.45, 12.3, 3.0, 3.0, 1.0);
+    map.colors[COLOR_CLAMPED_GAUSSIAN][1] = -0.3;
+    // 0.25 px from a pixel centre: o G > 0.99 there for any of its sigmas (>= 2.4 px).
+    add(&mut map, &mut rng, 12.2, 28.15, 2.5, 4.0, 9.0);
+    for _ in 0..16 {
+        let u = rng.range(-6.0, f64::from(w) + 6.0);
+        let v = rng.range(-6.0, f64::from(h) + 6.0);
+        let z = rng.range(1.5, 5.0);
+        let sigma = rng.range(1.0, 5.0);
+        let logit = rng.range(-1.5, 2.5);
+        add(&mut map, &mut rng, u, v, z, sigma, logit);
+    }
+    Scene { map, cam, opts }
+}
