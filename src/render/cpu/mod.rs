@@ -90,6 +90,11 @@ pub(crate) struct Engine<F> {
 }
 
 impl<F: Float> Engine<F> {
+    /// Forgets the latest forward (a backward now errors until the next successful forward).
+    pub fn invalidate(&mut self) {
+        self.cam = None;
+    }
+
     /// The image size of the latest successful forward.
     pub fn image_size(&self) -> Option<(usize, usize)> {
         self.cam.as_ref().map(|c| (c.width, c.height))
@@ -114,9 +119,10 @@ impl<F: Float> Engine<F> {
         options: &RenderOptions,
         out: Planes<'_, F>,
     ) -> Result<RenderStats> {
+        // Whatever happens below, the previous forward's state is gone.
+        self.cam = None;
         camera.validate()?;
         options.validate()?;
-        self.cam = None;
         let cam = CameraF::<F>::new(camera, options);
         let (width, height) = (cam.width, cam.height);
         let npix = width * height;
@@ -465,6 +471,7 @@ impl Rasterizer for CpuRasterizer {
         options: &RenderOptions,
         out: &mut RenderOutput,
     ) -> Result<()> {
+        self.engine.invalidate();
         validate_map(map)?;
         camera.validate()?;
         out.ensure_size(camera.width(), camera.height())?;
