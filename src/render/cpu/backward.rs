@@ -8,13 +8,10 @@
 //! `T_k = T_{k+1} / (1 - a_k)` and `S_k` as running sums (3DGS's scheme). Then
 //! `a = o G`, `G = exp(power)`: `da/do = G`, `da/dpower = a` (both zero where `a` is clamped).
 
-use super::binning::{Band, key_index};
-use super::composite::{Rule, eval};
+use super::binning::{Band, PixelScratch, key_index};
+use super::composite::{LANES, Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
-use super::projection::{
-    CameraF, G_COLOR, G_CONIC, G_DEPTH, G_MEAN_X, G_MEAN_Y, G_OPACITY, GeomParams, RasterParams,
-    SPLAT_GRAD_LEN, project_backward,
-};
+use super::projection::{CameraF, GeomParams, RasterParams, SPLAT_GRAD_LEN, project_backward};
 use crate::render::TILE_SIZE;
 
 /// The upstream gradients and the forward's per-pixel state, whole images (read-only).
@@ -36,8 +33,94 @@ pub(crate) enum BandMode {
     Full,
 }
 
+/// Pixels per tile row.
+const ROW: usize = TILE_SIZE as usize;
+
+/// Backward of entry `e` (list position `k`) over one row segment of `len` pixels (a multiple
+/// of [`LANES`]) starting at scratch index `a` (pixel `(x0, py)`): updates the per-pixel
+/// running state and adds each pixel's contribution to the splat gradient into `lanes` (lane
+/// `j % LANES` for the `j`-th pixel). Branch-free so that it vectorises; the decisions are the
+/// forward's ([`splat_at`]); skipped pixels, and pixels at or past their last contributor, take
+/// `alpha = 0`: their state is kept exactly and they contribute zeros.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_row<F: Float>(
+    rule: &Rule<F>,
+    e: &TileEntry<F>,
+    k: u32,
+    x0: usize,
+    pyf: F,
+    bg: [F; 3],
+    pix: &mut PixelScratch<F>,
+    a: usize,
+    len: usize,
+    rows: &mut [[F; ROW]; SPLAT_GRAD_LEN],
+    lanes: &mut [[F; LANES]; SPLAT_GRAD_LEN],
+) {
+    let b = a + len;
+    let t = &mut pix.t[a..b];
+    let [s0, s1, s2] = &mut pix.c;
+    let (s0, s1, s2) = (&mut s0[a..b], &mut s1[a..b], &mut s2[a..b]);
+    let sd = &mut pix.d[a..b];
+    let n = &pix.n[a..b];
+    let [g0, g1, g2] = &pix.gc;
+    let (g0, g1, g2) = (&g0[a..b], &g1[a..b], &g2[a..b]);
+    let (gd, go, tf) = (&pix.gd[a..b], &pix.go[a..b], &pix.t_final[a..b]);
+    let dy = e.mean[1] - pyf;
+    let cyy = e.conic[2] * dy * dy;
+    let [ca, cb, cc] = e.conic;
+    let x0f = F::from_f64(x0 as f64);
+    let [r_mx, r_my, r_ca, r_cb, r_cc, r_op, r_c0, r_c1, r_c2, r_z] = rows;
+    for j in 0..len {
+        {
+            let dx = e.mean[0] - (x0f + F::from_i32(j as i32));
+            let sp = splat_at(rule, e, dx, dy, cyy);
+            let (g, alpha, unclamped) = (sp.g, sp.alpha, sp.unclamped);
+            let active = (k < n[j]) & sp.passes;
+            let a_eff = if active { alpha } else { F::ZERO };
+            let inv = F::ONE / (F::ONE - a_eff);
+            let tj = t[j] * inv;
+            t[j] = tj;
+            let w = a_eff * tj;
+            let tfj = tf[j];
+            let (gc0, gc1, gc2, gdj) = (g0[j], g1[j], g2[j], gd[j]);
+            let d_alpha = gc0 * (e.color[0] * tj - (s0[j] + tfj * bg[0]) * inv)
+                + gc1 * (e.color[1] * tj - (s1[j] + tfj * bg[1]) * inv)
+                + gc2 * (e.color[2] * tj - (s2[j] + tfj * bg[2]) * inv)
+                + gdj * (e.depth * tj - sd[j] * inv)
+                + go[j] * tfj * inv;
+            s0[j] += e.color[0] * w;
+            s1[j] += e.color[1] * w;
+            s2[j] += e.color[2] * w;
+            sd[j] += e.depth * w;
+            r_c0[j] = gc0 * w;
+            r_c1[j] = gc1 * w;
+            r_c2[j] = gc2 * w;
+            r_z[j] = gdj * w;
+            let dl = if active & unclamped { d_alpha } else { F::ZERO };
+            r_op[j] = dl * g;
+            let dp = dl * alpha;
+            r_mx[j] = -(dp * (ca * dx + cb * dy));
+            r_my[j] = -(dp * (cc * dy + cb * dx));
+            r_ca[j] = -(dp * rule.half * dx * dx);
+            r_cb[j] = -(dp * dx * dy);
+            r_cc[j] = -(dp * rule.half * dy * dy);
+        }
+    }
+    // Lane j % LANES of each quantity takes pixel j (fixed-width adds: they vectorise).
+    for base in (0..len).step_by(LANES) {
+        for (lane, row) in lanes.iter_mut().zip(rows.iter()) {
+            for l in 0..LANES {
+                lane[l] += row[base + l];
+            }
+        }
+    }
+}
+
 impl<F: Float> Band<F> {
-    /// Backward over every pixel of the band.
+    /// Backward over every pixel of the band. Like the forward it runs Gaussian-major (here back
+    /// to front) over each Gaussian's footprint; per pixel the operations are those of a reverse
+    /// per-pixel loop, and each splat's gradient sums its pixels in row-major order.
     pub fn backward(
         &mut self,
         cam: &CameraF<F>,
@@ -51,8 +134,8 @@ impl<F: Float> Band<F> {
         let zero = F::ZERO;
         let tile = TILE_SIZE as usize;
         let width = cam.width;
-        let y_begin = self.row * tile;
-        let y_end = (y_begin + tile).min(cam.height);
+        let yb = self.row * tile;
+        let ye = (yb + tile).min(cam.height);
         self.pose = [0.0; 6];
         self.background = [0.0; 3];
         if mode == BandMode::Full {
@@ -60,20 +143,19 @@ impl<F: Float> Band<F> {
             self.entry_grads
                 .resize(self.keys.len(), [zero; SPLAT_GRAD_LEN]);
         }
+        self.pix.ensure();
         let pick = |img: Option<&[F]>, i: usize| img.map_or(zero, |p| p[i]);
         for tx in 0..self.tiles() {
             let range = self.gather(tx, raster);
-            if range.is_empty() && mode == BandMode::Pose && input.color.iter().all(Option::is_none)
-            {
-                continue;
-            }
-            self.acc.clear();
-            self.acc.resize(range.len(), [zero; SPLAT_GRAD_LEN]);
-            let x_begin = tx * tile;
-            let x_end = (x_begin + tile).min(width);
-            for py in y_begin..y_end {
-                let pyf = F::from_f64(py as f64);
-                for px in x_begin..x_end {
+            let xb = tx * tile;
+            let xe = (xb + tile).min(width);
+            let pix = &mut self.pix;
+            let mut max_n = 0;
+            // Scratch slots outside the image (edge tiles) stay inert: no contributor.
+            pix.n.fill(0);
+            for py in yb..ye {
+                for px in xb..xe {
+                    let li = (py - yb) * tile + (px - xb);
                     let i = py * width + px;
                     let gc = [
                         pick(input.color[0], i),
@@ -82,58 +164,56 @@ impl<F: Float> Band<F> {
                     ];
                     let gd = pick(input.depth, i);
                     let go = pick(input.opacity, i);
-                    if gc[0] == zero && gc[1] == zero && gc[2] == zero && gd == zero && go == zero {
-                        continue;
-                    }
                     let t_final = input.final_t[i];
                     for ch in 0..3 {
                         self.background[ch] += (gc[ch] * t_final).to_f64();
                     }
-                    let n = input.n_contrib[i] as usize;
-                    let bg_t = [
-                        t_final * background[0],
-                        t_final * background[1],
-                        t_final * background[2],
-                    ];
-                    let pxf = F::from_f64(px as f64);
-                    let mut t = t_final;
-                    let mut s = [zero; 3];
-                    let mut sd = zero;
-                    for k in (0..n).rev() {
-                        let e = &self.entries[k];
-                        let Some(hit) = eval(&rule, e, pxf, pyf) else {
-                            continue;
-                        };
-                        let inv = F::ONE / (F::ONE - hit.alpha);
-                        t *= inv;
-                        let w = hit.alpha * t;
-                        let d_alpha = gc[0] * (e.color[0] * t - (s[0] + bg_t[0]) * inv)
-                            + gc[1] * (e.color[1] * t - (s[1] + bg_t[1]) * inv)
-                            + gc[2] * (e.color[2] * t - (s[2] + bg_t[2]) * inv)
-                            + gd * (e.depth * t - sd * inv)
-                            + go * t_final * inv;
-                        s[0] += e.color[0] * w;
-                        s[1] += e.color[1] * w;
-                        s[2] += e.color[2] * w;
-                        sd += e.depth * w;
-                        let a = &mut self.acc[k];
-                        a[G_COLOR] += gc[0] * w;
-                        a[G_COLOR + 1] += gc[1] * w;
-                        a[G_COLOR + 2] += gc[2] * w;
-                        a[G_DEPTH] += gd * w;
-                        if !hit.clamped {
-                            a[G_OPACITY] += d_alpha * hit.g;
-                            let dp = d_alpha * hit.alpha;
-                            let (dx, dy) = (hit.dx, hit.dy);
-                            let [ca, cb, cc] = e.conic;
-                            a[G_MEAN_X] -= dp * (ca * dx + cb * dy);
-                            a[G_MEAN_Y] -= dp * (cc * dy + cb * dx);
-                            a[G_CONIC] -= dp * rule.half * dx * dx;
-                            a[G_CONIC + 1] -= dp * dx * dy;
-                            a[G_CONIC + 2] -= dp * rule.half * dy * dy;
-                        }
+                    let live = gc.iter().any(|v| *v != zero) || gd != zero || go != zero;
+                    let n = if live { input.n_contrib[i] } else { 0 };
+                    max_n = max_n.max(n as usize);
+                    pix.n[li] = n;
+                    for ch in 0..3 {
+                        pix.gc[ch][li] = gc[ch];
+                        pix.c[ch][li] = zero;
                     }
+                    pix.gd[li] = gd;
+                    pix.go[li] = go;
+                    pix.t_final[li] = t_final;
+                    pix.t[li] = t_final;
+                    pix.d[li] = zero;
                 }
+            }
+            self.acc.clear();
+            self.acc.resize(range.len(), [zero; SPLAT_GRAD_LEN]);
+            for k in (0..max_n).rev() {
+                let e = &self.entries[k];
+                let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
+                let (x0, x1) = lane_aligned(x0, x1, xb);
+                // Per-lane partial sums over the window (row-major within each lane), then
+                // the lanes pairwise: a fixed order.
+                let mut lanes = [[zero; LANES]; SPLAT_GRAD_LEN];
+                let mut rows = [[zero; ROW]; SPLAT_GRAD_LEN];
+                for py in y0..y1 {
+                    let a = (py - yb) * tile + (x0 - xb);
+                    backward_row(
+                        &rule,
+                        e,
+                        k as u32,
+                        x0,
+                        F::from_f64(py as f64),
+                        background,
+                        pix,
+                        a,
+                        x1 - x0,
+                        &mut rows,
+                        &mut lanes,
+                    );
+                }
+                let mut acc = [zero; SPLAT_GRAD_LEN];
+                for (dst, l) in acc.iter_mut().zip(&lanes) {
+                    *dst = (l[0] + l[1]) + (l[2] + l[3]);
+                }
+                self.acc[k] = acc;
             }
             match mode {
                 BandMode::Full => {

@@ -37,8 +37,8 @@ pub(crate) struct Band<F> {
     cursor: Vec<u32>,
     /// Compositing scratch: the current tile's Gaussians.
     pub entries: Vec<TileEntry<F>>,
-    /// Forward scratch: per entry of the current tile, pixels touched.
-    pub touched: Vec<u32>,
+    /// Compositing scratch: per-pixel state of the current tile.
+    pub pix: PixelScratch<F>,
     /// Backward scratch: per entry of the current tile, the splat gradient.
     pub acc: Vec<SplatGrad<F>>,
     /// Backward (full request): per key, the splat gradient from this tile's pixels.
@@ -47,6 +47,51 @@ pub(crate) struct Band<F> {
     pub pose: [f64; 6],
     /// Backward: this band's part of `dL/dbackground`.
     pub background: [f64; 3],
+}
+
+/// Per-pixel state of one tile while compositing it Gaussian by Gaussian, structure of arrays
+/// (index `(y - y_tile) * TILE_SIZE + (x - x_tile)`), so row loops vectorise.
+#[derive(Debug, Default)]
+pub(crate) struct PixelScratch<F> {
+    /// Transmittance.
+    pub t: Vec<F>,
+    /// Forward: colour so far; backward: `S`, the colour composited behind the current entry.
+    pub c: [Vec<F>; 3],
+    /// Forward: depth so far; backward: the depth composited behind the current entry.
+    pub d: Vec<F>,
+    /// Entries up to the last composited one (backward: 0 where the upstream is zero).
+    pub n: Vec<u32>,
+    /// Forward: 1 once compositing stopped.
+    pub done: Vec<u32>,
+    /// Backward: upstream colour, depth and opacity gradients, final transmittance.
+    pub gc: [Vec<F>; 3],
+    pub gd: Vec<F>,
+    pub go: Vec<F>,
+    pub t_final: Vec<F>,
+}
+
+impl<F: Float> PixelScratch<F> {
+    /// Sizes every array for one tile.
+    pub fn ensure(&mut self) {
+        let n = (crate::render::TILE_SIZE * crate::render::TILE_SIZE) as usize;
+        if self.t.len() != n {
+            for v in [
+                &mut self.t,
+                &mut self.d,
+                &mut self.gd,
+                &mut self.go,
+                &mut self.t_final,
+            ]
+            .into_iter()
+            .chain(&mut self.c)
+            .chain(&mut self.gc)
+            {
+                v.resize(n, F::ZERO);
+            }
+            self.n.resize(n, 0);
+            self.done.resize(n, 0);
+        }
+    }
 }
 
 /// The sort key of Gaussian `index` at camera depth `z > 0`.

@@ -1,9 +1,12 @@
-//! Forward compositing of one band: front to back per pixel, 3DGS's rule (see `composite`).
+//! Forward compositing of one band, tile by tile: each tile's Gaussians in front-to-back order,
+//! each over the pixels of its footprint, with per-pixel state (3DGS's rule, see `composite`).
+//! Per pixel this performs exactly the operations, in exactly the order, of a per-pixel loop
+//! over the list; iterating Gaussian-major only lets each visit the pixels it can reach.
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
 use super::binning::{Band, key_index};
-use super::composite::{Rule, eval};
+use super::composite::{Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
 use super::projection::{CameraF, RasterParams};
 use crate::render::TILE_SIZE;
@@ -19,6 +22,63 @@ pub(crate) struct BandPixels<'a, F> {
     pub n_contrib: &'a mut [u32],
 }
 
+/// Composites entry `e` (list position `k1 - 1`) over one row segment starting at pixel
+/// `(x0, py)`; returns (touches, stops). Branch-free so that it vectorises: where it does not
+/// composite it multiplies by exactly 1 and adds exact zeros. A test checks it bit for bit
+/// against a per-pixel loop over `composite::eval`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn composite_row<F: Float>(
+    rule: &Rule<F>,
+    e: &TileEntry<F>,
+    k1: u32,
+    x0: usize,
+    pyf: F,
+    t: &mut [F],
+    [c0, c1, c2]: [&mut [F]; 3],
+    d: &mut [F],
+    n: &mut [u32],
+    done: &mut [u32],
+) -> (u32, u32) {
+    let len = t.len();
+    let (c0, c1, c2, d, n, done) = (
+        &mut c0[..len],
+        &mut c1[..len],
+        &mut c2[..len],
+        &mut d[..len],
+        &mut n[..len],
+        &mut done[..len],
+    );
+    let dy = e.mean[1] - pyf;
+    let cyy = e.conic[2] * dy * dy;
+    let (mut touches, mut stops) = (0u32, 0u32);
+    let x0f = F::from_f64(x0 as f64);
+    for j in 0..len {
+        // x0 + j exactly (integers below 2^24), as an integer induction: it vectorises.
+        let dx = e.mean[0] - (x0f + F::from_i32(j as i32));
+        let sp = splat_at(rule, e, dx, dy, cyy);
+        let alpha = sp.alpha;
+        let pass = (done[j] == 0) & sp.passes;
+        let tj = t[j];
+        let test_t = tj * (F::ONE - alpha);
+        let stop = pass & (test_t < rule.t_min);
+        let comp = pass & !stop;
+        let a_eff = if comp { alpha } else { F::ZERO };
+        let w = a_eff * tj;
+        c0[j] += e.color[0] * w;
+        c1[j] += e.color[1] * w;
+        c2[j] += e.color[2] * w;
+        d[j] += e.depth * w;
+        touches += u32::from(comp & (test_t > rule.t_touch));
+        stops += u32::from(stop);
+        done[j] |= u32::from(stop);
+        t[j] = tj * (F::ONE - a_eff);
+        let mask = 0u32.wrapping_sub(u32::from(comp));
+        n[j] ^= (n[j] ^ k1) & mask;
+    }
+    (touches, stops)
+}
+
 impl<F: Float> Band<F> {
     /// Composites every pixel of the band and adds its touch counts to `touched`.
     pub fn forward(
@@ -32,54 +92,71 @@ impl<F: Float> Band<F> {
         let rule = Rule::new();
         let tile = TILE_SIZE as usize;
         let width = cam.width;
-        let y_begin = self.row * tile;
-        let y_end = (y_begin + tile).min(cam.height);
+        let yb = self.row * tile;
+        let ye = (yb + tile).min(cam.height);
+        self.pix.ensure();
         for tx in 0..self.tiles() {
             let range = self.gather(tx, raster);
-            self.touched.clear();
-            self.touched.resize(range.len(), 0);
-            let x_begin = tx * tile;
-            let x_end = (x_begin + tile).min(width);
-            for py in y_begin..y_end {
-                let pyf = F::from_f64(py as f64);
-                for px in x_begin..x_end {
-                    let pxf = F::from_f64(px as f64);
-                    let mut t = F::ONE;
-                    let mut c = [F::ZERO; 3];
-                    let mut d = F::ZERO;
-                    let mut last = 0u32;
-                    for (k, e) in self.entries.iter().enumerate() {
-                        let Some(hit) = eval(&rule, e, pxf, pyf) else {
-                            continue;
-                        };
-                        let test_t = t * (F::ONE - hit.alpha);
-                        if test_t < rule.t_min {
-                            break;
-                        }
-                        let w = hit.alpha * t;
-                        c[0] += e.color[0] * w;
-                        c[1] += e.color[1] * w;
-                        c[2] += e.color[2] * w;
-                        d += e.depth * w;
-                        if test_t > rule.t_touch {
-                            self.touched[k] += 1;
-                        }
-                        t = test_t;
-                        last = k as u32 + 1;
-                    }
-                    let li = (py - y_begin) * width + px;
-                    for ch in 0..3 {
-                        out.color[ch][li] = c[ch] + t * background[ch];
-                    }
-                    out.depth[li] = d;
-                    out.opacity[li] = F::ONE - t;
-                    out.final_t[li] = t;
-                    out.n_contrib[li] = last;
+            let xb = tx * tile;
+            let xe = (xb + tile).min(width);
+            let npix = ((xe - xb) * (ye - yb)) as u32;
+            let pix = &mut self.pix;
+            pix.t.fill(F::ONE);
+            for c in &mut pix.c {
+                c.fill(F::ZERO);
+            }
+            pix.d.fill(F::ZERO);
+            pix.n.fill(0);
+            // Scratch slots outside the image (edge tiles) never composite.
+            pix.done.fill(1);
+            for py in yb..ye {
+                let a = (py - yb) * tile;
+                pix.done[a..a + (xe - xb)].fill(0);
+            }
+            let mut n_done = 0u32;
+            for (k, e) in self.entries.iter().enumerate() {
+                if n_done == npix {
+                    break;
+                }
+                let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
+                let (x0, x1) = lane_aligned(x0, x1, xb);
+                let mut touches = 0u32;
+                for py in y0..y1 {
+                    let a = (py - yb) * tile + (x0 - xb);
+                    let b = a + (x1 - x0);
+                    let [c0, c1, c2] = &mut pix.c;
+                    let (tc, sc) = composite_row(
+                        &rule,
+                        e,
+                        k as u32 + 1,
+                        x0,
+                        F::from_f64(py as f64),
+                        &mut pix.t[a..b],
+                        [&mut c0[a..b], &mut c1[a..b], &mut c2[a..b]],
+                        &mut pix.d[a..b],
+                        &mut pix.n[a..b],
+                        &mut pix.done[a..b],
+                    );
+                    touches += tc;
+                    n_done += sc;
+                }
+                if touches > 0 {
+                    touched[key_index(self.keys[range.start + k])]
+                        .fetch_add(touches, Ordering::Relaxed);
                 }
             }
-            for (&key, &n) in self.keys[range].iter().zip(&self.touched) {
-                if n > 0 {
-                    touched[key_index(key)].fetch_add(n, Ordering::Relaxed);
+            for py in yb..ye {
+                for px in xb..xe {
+                    let li = (py - yb) * tile + (px - xb);
+                    let oi = (py - yb) * width + px;
+                    let t = pix.t[li];
+                    for ch in 0..3 {
+                        out.color[ch][oi] = pix.c[ch][li] + t * background[ch];
+                    }
+                    out.depth[oi] = pix.d[li];
+                    out.opacity[oi] = F::ONE - t;
+                    out.final_t[oi] = t;
+                    out.n_contrib[oi] = pix.n[li];
                 }
             }
         }

@@ -10,6 +10,7 @@
 //! the chain rule back to the map's parameters and to the camera twist (paths: 2D mean and depth
 //! through `p_c`; covariance through `J(p_c)` and through `W`).
 
+use super::composite::footprint;
 use super::float::Float;
 use super::source::GaussianParams;
 use crate::render::{COV2D_DILATION, Camera, MIN_QUATERNION_NORM2, RenderOptions, TILE_SIZE};
@@ -133,8 +134,8 @@ pub(crate) struct RasterParams<F> {
     pub conic: [F; 3],
     /// `sigmoid(logit)`.
     pub opacity: F,
-    /// `ln(1/255) - ln(opacity)`: exponents below this cannot pass the alpha threshold.
-    pub log_thresh: F,
+    /// Half-extents of the pixels where alpha can pass (see `composite::footprint`).
+    pub extent: [F; 2],
     /// Camera-space `z` of the mean.
     pub depth: F,
     /// rgb clamped at 0.
@@ -361,7 +362,7 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
     }
 
     let opacity = F::ONE / (F::ONE + (-g.opacity_logit).exp());
-    let log_thresh = F::from_f32(crate::render::ALPHA_MIN).ln() - opacity.ln();
+    let extent = footprint(conic, opacity);
     let mut color = [F::ZERO; 3];
     for (ch_i, (dst, src)) in color.iter_mut().zip(g.color).enumerate() {
         if src < F::ZERO {
@@ -375,7 +376,7 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
             mean: [u, v],
             conic,
             opacity,
-            log_thresh,
+            extent,
             depth: p_c[2],
             color,
         },

@@ -10,6 +10,7 @@ mod closed_form;
 mod gradcheck;
 mod optimise;
 mod parity;
+mod reference;
 
 use nalgebra::Vector3;
 
@@ -276,18 +277,22 @@ impl<F: super::float::Float> Engine<F> {
                     .map(|&k| TileEntry::new(&self.raster[key_index(k)]))
                     .collect();
                 s.extend(band.keys[range].iter().map(|&k| key_index(k) as u64));
-                let y0 = band.row * tile;
-                for py in y0..(y0 + tile).min(cam.height) {
-                    for px in tx * tile..(tx * tile + tile).min(cam.width) {
+                let (yb, xb) = (band.row * tile, tx * tile);
+                let (ye, xe) = ((yb + tile).min(cam.height), (xb + tile).min(cam.width));
+                let windows: Vec<[usize; 4]> =
+                    entries.iter().map(|e| e.window(xb, xe, yb, ye)).collect();
+                for py in yb..ye {
+                    for px in xb..xe {
                         let n = self.n_contrib[py * cam.width + px] as usize;
                         s.push(n as u64);
                         let (pxf, pyf) = (F::from_f64(px as f64), F::from_f64(py as f64));
                         // One more than the contributors: the entry that stopped compositing.
-                        for e in entries.iter().take(n + 1) {
-                            s.push(match eval(&rule, e, pxf, pyf) {
+                        for (e, w) in entries.iter().zip(&windows).take(n + 1) {
+                            let inside = (w[0]..w[1]).contains(&px) && (w[2]..w[3]).contains(&py);
+                            s.push(match eval(&rule, e, pxf, pyf).filter(|_| inside) {
                                 None => 0,
-                                Some(h) if h.clamped => 1,
-                                Some(_) => 2,
+                                Some((_, true)) => 1,
+                                Some((_, false)) => 2,
                             });
                         }
                     }
