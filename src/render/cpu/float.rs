@@ -142,7 +142,7 @@ fn exp_f32(x: f32) -> f32 {
     const C1: f32 = 0.693_359_4;
     const C2: f32 = -2.121_944_4e-4;
     // Written as compare-selects (maxps/minps); NaN maps to the lower bound.
-    let x = if x > -87.336_544 { x } else { -87.336_544 };
+    let x = if x > -87.336_55 { x } else { -87.336_55 };
     let x = if x < 88.0 { x } else { 88.0 };
     let rounded = x * LOG2E + ROUND;
     let n = rounded - ROUND;
@@ -153,7 +153,7 @@ fn exp_f32(x: f32) -> f32 {
     let p = ((((1.987_569_1e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1;
+        + 0.5;
     let y = p * r * r + r + 1.0;
     y * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }

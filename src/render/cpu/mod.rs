@@ -16,6 +16,10 @@
 //! log-scale of -inf counts as non-finite) are culled: radius 0, no pixels, zero gradients,
 //! counted in [`RenderStats::culled_invalid`].
 
+// Negated comparisons are deliberate throughout: `!(x > y)` is true for NaN, which is how the
+// checks reject non-finite values. Index loops mirror the subscripts of the maths they implement.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
+
 mod backward;
 mod binning;
 mod composite;

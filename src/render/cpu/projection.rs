@@ -92,7 +92,7 @@ impl<F: Float> CameraF<F> {
 
     /// `W p + t`.
     #[inline]
-    pub fn to_camera(&self, p: &[F; 3]) -> [F; 3] {
+    pub fn cam_from_world(&self, p: &[F; 3]) -> [F; 3] {
         let w = &self.w;
         [
             w[0][0] * p[0] + w[0][1] * p[1] + w[0][2] * p[2] + self.t[0],
@@ -284,7 +284,7 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
     if !g.is_finite() {
         return Projected::Invalid;
     }
-    let p_c = cam.to_camera(&g.mean);
+    let p_c = cam.cam_from_world(&g.mean);
     if !p_c.iter().all(|v| v.is_finite()) {
         return Projected::Invalid;
     }
