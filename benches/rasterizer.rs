@@ -1,5 +1,6 @@
-//! CPU rasterizer benchmark: forward, forward + pose-only backward and forward + full backward
-//! for 10k / 100k / 300k Gaussians at 640x384 and 1226x370. Prints a table; asserts nothing.
+//! CPU rasterizer benchmark: forward, forward + pose-only backward, forward + pose normal
+//! equations (`J^T W J`, which includes the pose-only backward) and forward + full backward for
+//! 10k / 100k / 300k Gaussians at 640x384 and 1226x370. Prints a table; asserts nothing.
 //!
 //! `cargo bench --no-default-features --bench rasterizer` (repetitions per figure: the env var
 //! `RASTER_BENCH_REPS`, default 3; the median is printed). The scenes are synthetic: Gaussians
@@ -15,7 +16,8 @@ use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::render::cpu::CpuRasterizer;
 use opengs_slam::render::{
-    Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
+    Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,
+    RenderOutput,
 };
 
 struct Rng(u64);
@@ -84,8 +86,17 @@ fn main() {
     let threads = rayon::current_num_threads();
     println!("CPU rasterizer, {threads} rayon threads, median of {reps} runs, times in ms");
     println!(
-        "{:>7} {:>9} {:>9} {:>8} {:>8} {:>10} {:>10} {:>9} {:>9}",
-        "N", "image", "isects", "fwd", "fwd+pose", "fwd+full", "ns/isect", "(pose)", "(full)"
+        "{:>7} {:>9} {:>9} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8} {:>8}",
+        "N",
+        "image",
+        "isects",
+        "fwd",
+        "fwd+pose",
+        "fwd+NE",
+        "fwd+full",
+        "ns/isect",
+        "(pose)",
+        "(full)"
     );
     let opts = RenderOptions::default();
     for &(w, h) in &[(640u32, 384u32), (1226, 370)] {
@@ -131,15 +142,21 @@ fn main() {
             };
             let fwd = time(None);
             let pose = time(Some(GradientRequest::Pose));
+            let ones = ImageF32::filled(wu, hu, 3, 1.0).expect("weights");
+            let ne = time(Some(GradientRequest::PoseNormalEquations(OutputWeights {
+                color: Some(&ones),
+                ..Default::default()
+            })));
             let full = time(Some(GradientRequest::All));
             let isects = out.stats.intersections as f64;
             println!(
-                "{:>7} {:>9} {:>9} {:>8.1} {:>8.1} {:>10.1} {:>10.1} {:>9.1} {:>9.1}",
+                "{:>7} {:>9} {:>9} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>8.1} {:>8.1}",
                 n,
                 format!("{w}x{h}"),
                 out.stats.intersections,
                 fwd,
                 pose,
+                ne,
                 full,
                 fwd * 1e6 / isects,
                 pose * 1e6 / isects,

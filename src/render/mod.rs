@@ -40,7 +40,7 @@
 
 pub mod cpu;
 
-use nalgebra::Vector6;
+use nalgebra::{Matrix6, Vector6};
 
 use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
@@ -241,46 +241,90 @@ impl OutputGradients<'_> {
     /// Checks sizes against the rendered `width x height` and that every value is finite (a NaN
     /// here would spread into the whole map).
     pub fn validate(&self, width: usize, height: usize) -> Result<()> {
-        let items = [
-            ("dL/dcolor", self.color, 3),
-            ("dL/ddepth", self.depth, 1),
-            ("dL/dopacity", self.opacity, 1),
-        ];
-        for (name, img, channels) in items {
-            let Some(img) = img else { continue };
-            let got = (img.width(), img.height(), img.channels());
-            if got != (width, height, channels) {
-                return Err(Error::size_mismatch(
-                    name,
-                    format!("{width}x{height}x{channels}"),
-                    format!("{}x{}x{}", got.0, got.1, got.2),
-                ));
-            }
-            if !img.data().iter().all(|v| v.is_finite()) {
-                return Err(Error::invalid(name, "contains NaN or infinity"));
-            }
-        }
-        Ok(())
+        check_planes(
+            [
+                ("dL/dcolor", self.color, 3),
+                ("dL/ddepth", self.depth, 1),
+                ("dL/dopacity", self.opacity, 1),
+            ],
+            width,
+            height,
+        )
     }
+}
+
+/// Per-pixel weights of the pose normal equations, one per output channel; `None` means zero.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OutputWeights<'a> {
+    /// Weights of the colour residuals, 3 planes.
+    pub color: Option<&'a ImageF32>,
+    /// Weights of the depth residuals, 1 plane.
+    pub depth: Option<&'a ImageF32>,
+    /// Weights of the opacity residuals, 1 plane.
+    pub opacity: Option<&'a ImageF32>,
+}
+
+impl OutputWeights<'_> {
+    /// Checks sizes against the rendered `width x height` and that every weight is finite.
+    pub fn validate(&self, width: usize, height: usize) -> Result<()> {
+        check_planes(
+            [
+                ("colour weights", self.color, 3),
+                ("depth weights", self.depth, 1),
+                ("opacity weights", self.opacity, 1),
+            ],
+            width,
+            height,
+        )
+    }
+}
+
+/// Each present image must be `width x height x channels` and finite.
+fn check_planes(
+    items: [(&str, Option<&ImageF32>, usize); 3],
+    width: usize,
+    height: usize,
+) -> Result<()> {
+    for (name, img, channels) in items {
+        let Some(img) = img else { continue };
+        let got = (img.width(), img.height(), img.channels());
+        if got != (width, height, channels) {
+            return Err(Error::size_mismatch(
+                name,
+                format!("{width}x{height}x{channels}"),
+                format!("{}x{}x{}", got.0, got.1, got.2),
+            ));
+        }
+        if !img.data().iter().all(|v| v.is_finite()) {
+            return Err(Error::invalid(name, "contains NaN or infinity"));
+        }
+    }
+    Ok(())
 }
 
 /// Which gradients a backward pass produces.
 ///
-/// Non-exhaustive: the tracking issue adds a pose normal-equations request (`J^T W J`, `J^T W r`
-/// accumulated per tile), which will carry its per-pixel weights in the variant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Non-exhaustive: further requests (e.g. exposure-aware ones) can be added without breaking
+/// callers. Exposure itself stays outside the rasterizer (see the module docs).
+#[derive(Debug, Clone, Copy)]
 #[non_exhaustive]
-pub enum GradientRequest {
-    /// Only the camera twist and the background (tracking): no per-Gaussian gradient storage;
-    /// the 6-vector is accumulated per tile and reduced in a fixed order.
+pub enum GradientRequest<'a> {
+    /// Only the camera twist and the background (tracking): no per-Gaussian gradient storage.
     Pose,
+    /// Gauss-Newton / Levenberg-Marquardt on the pose: besides [`GradientRequest::Pose`]'s
+    /// outputs, `J^T W J` in [`Gradients::pose_hessian`], where `J` stacks the rows
+    /// `d output / d tau` of every pixel and channel and `W` holds these weights. With the
+    /// upstream gradients set to `W r` (`r` the residuals), [`Gradients::pose`] is `J^T W r`.
+    /// Residuals through an affine exposure `s I + b` fold `s` into both: weights `w s^2`,
+    /// upstream `w s r`.
+    PoseNormalEquations(OutputWeights<'a>),
     /// Everything (mapping): per-Gaussian parameter gradients, the 2D-mean statistic for
     /// densification, the camera twist and the background.
     All,
 }
 
-/// Gradients of a backward pass. With [`GradientRequest::Pose`] the per-Gaussian vectors are
-/// left empty. `F` is `f32` for production backends (the CPU tests also use `f64`).
+/// Gradients of a backward pass. With the pose-only requests the per-Gaussian vectors are left
+/// empty. `F` is `f32` for production backends (the CPU tests also use `f64`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Gradients<F = f32> {
     /// `dL/dmean` (world).
@@ -302,6 +346,8 @@ pub struct Gradients<F = f32> {
     pub pose: Vector6<f64>,
     /// `dL/dbackground` (linear RGB).
     pub background: [f64; 3],
+    /// `J^T W J` for [`GradientRequest::PoseNormalEquations`], `None` otherwise.
+    pub pose_hessian: Option<Matrix6<f64>>,
 }
 
 impl<F> Default for Gradients<F> {
@@ -315,6 +361,7 @@ impl<F> Default for Gradients<F> {
             mean2d_ndc_norm: Vec::new(),
             pose: Vector6::zeros(),
             background: [0.0; 3],
+            pose_hessian: None,
         }
     }
 }
@@ -339,11 +386,12 @@ pub trait Rasterizer: Send {
     ) -> Result<()>;
 
     /// Gradients of the loss whose output gradients are `upstream`, for the latest forward.
-    /// Errors when no forward ran, or when `upstream` has the wrong size or non-finite values.
+    /// Errors when no forward ran, or when `upstream` (or the request's weights) has the wrong
+    /// size or non-finite values.
     fn backward(
         &mut self,
         upstream: &OutputGradients<'_>,
-        request: GradientRequest,
+        request: GradientRequest<'_>,
         out: &mut Gradients,
     ) -> Result<()>;
 

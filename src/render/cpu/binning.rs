@@ -47,6 +47,14 @@ pub(crate) struct Band<F> {
     pub pose: [f64; 6],
     /// Backward: this band's part of `dL/dbackground`.
     pub background: [f64; 3],
+    /// Normal equations scratch: the current tile's per-Gaussian twist rows.
+    pub ne_rows: Vec<super::normal_equations::PoseRows<F>>,
+    /// Normal equations scratch: per pixel of the tile, `d output / d tau` per channel.
+    pub ne_jac: Vec<[[F; 6]; 5]>,
+    /// Normal equations scratch: per pixel of the tile, the channel weights.
+    pub ne_w: Vec<[F; 5]>,
+    /// Normal equations: this band's part of `J^T W J` (upper triangle).
+    pub hessian: super::normal_equations::Sym6,
 }
 
 /// Per-pixel state of one tile while compositing it Gaussian by Gaussian, structure of arrays

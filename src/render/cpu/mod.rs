@@ -25,6 +25,7 @@ mod binning;
 mod composite;
 mod float;
 mod forward;
+mod normal_equations;
 mod projection;
 mod source;
 
@@ -39,6 +40,7 @@ use self::backward::{BandMode, PixelInputs};
 use self::binning::Band;
 use self::float::Float;
 use self::forward::BandPixels;
+use self::normal_equations::{PoseRows, WeightInputs};
 use self::projection::{CameraF, GeomParams, Projected, RasterParams, Rect, SPLAT_GRAD_LEN};
 use self::source::GaussianSource;
 use super::{
@@ -64,12 +66,56 @@ pub(crate) struct Planes<'a, F> {
     pub opacity: &'a mut [F],
 }
 
-/// Upstream gradients of a backward, planar slices (colour: 3 planes).
+/// Per-pixel inputs of a backward (upstream gradients or weights), planar slices (colour: 3
+/// planes).
 #[derive(Clone, Copy, Default)]
 pub(crate) struct UpstreamPlanes<'a, F> {
     pub color: Option<&'a [F]>,
     pub depth: Option<&'a [F]>,
     pub opacity: Option<&'a [F]>,
+}
+
+impl<'a, F> UpstreamPlanes<'a, F> {
+    /// Checks the lengths against `npix` pixels (`prefix` names the inputs in the error).
+    fn check_len(&self, npix: usize, prefix: &str) -> Result<()> {
+        for (name, img, want) in [
+            ("color", self.color, 3 * npix),
+            ("depth", self.depth, npix),
+            ("opacity", self.opacity, npix),
+        ] {
+            if let Some(img) = img
+                && img.len() != want
+            {
+                return Err(Error::size_mismatch(
+                    format!("{prefix}{name}"),
+                    want,
+                    img.len(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The colour planes (lengths checked).
+    fn color_planes(&self, npix: usize) -> [Option<&'a [F]>; 3] {
+        match self.color {
+            Some(c) => {
+                let (r, rest) = c.split_at(npix);
+                let (g, b) = rest.split_at(npix);
+                [Some(r), Some(g), Some(b)]
+            }
+            None => [None; 3],
+        }
+    }
+}
+
+/// A backward request in the engine's scalar type (see [`GradientRequest`]).
+#[derive(Clone, Copy)]
+pub(crate) enum Request<'a, F> {
+    Pose,
+    /// With the per-pixel weights of the normal equations.
+    PoseNormalEquations(UpstreamPlanes<'a, F>),
+    All,
 }
 
 /// The rasterizer state, generic over the scalar type.
@@ -90,6 +136,10 @@ pub(crate) struct Engine<F> {
     final_t: Vec<F>,
     n_contrib: Vec<u32>,
     chunk_pose: Vec<[f64; 6]>,
+    /// Per Gaussian: visible in the latest forward.
+    visible: Vec<bool>,
+    /// Per Gaussian: twist rows for the normal equations.
+    pose_rows: Vec<PoseRows<F>>,
     stats: RenderStats,
 }
 
@@ -264,7 +314,10 @@ impl<F: Float> Engine<F> {
                 });
         }
 
-        let visible = self.status.iter().filter(|&&s| s == VISIBLE).count();
+        self.visible.clear();
+        self.visible
+            .extend(self.status.iter().map(|&s| s == VISIBLE));
+        let visible = self.visible.iter().filter(|&&v| v).count();
         let culled_invalid = self.status.iter().filter(|&&s| s == INVALID).count();
         if culled_invalid > 0 {
             tracing::debug!(
@@ -286,7 +339,7 @@ impl<F: Float> Engine<F> {
     pub fn backward(
         &mut self,
         up: UpstreamPlanes<'_, F>,
-        request: GradientRequest,
+        request: Request<'_, F>,
         out: &mut Gradients<F>,
     ) -> Result<()> {
         let Some(cam) = self.cam else {
@@ -295,41 +348,53 @@ impl<F: Float> Engine<F> {
             ));
         };
         let npix = cam.width * cam.height;
-        for (name, img, want) in [
-            ("dL/dcolor", up.color, 3 * npix),
-            ("dL/ddepth", up.depth, npix),
-            ("dL/dopacity", up.opacity, npix),
-        ] {
-            if let Some(img) = img
-                && img.len() != want
-            {
-                return Err(Error::size_mismatch(name, want, img.len()));
-            }
-        }
-        let color = match up.color {
-            Some(c) => {
-                let (r, rest) = c.split_at(npix);
-                let (g, b) = rest.split_at(npix);
-                [Some(r), Some(g), Some(b)]
-            }
-            None => [None; 3],
-        };
+        up.check_len(npix, "dL/d")?;
         let input = PixelInputs {
-            color,
+            color: up.color_planes(npix),
             depth: up.depth,
             opacity: up.opacity,
             final_t: &self.final_t,
             n_contrib: &self.n_contrib,
         };
-        let mode = match request {
-            GradientRequest::Pose => BandMode::Pose,
-            GradientRequest::All => BandMode::Full,
+        let (mode, weights) = match request {
+            Request::Pose => (BandMode::Pose, None),
+            Request::PoseNormalEquations(w) => {
+                w.check_len(npix, "weights of ")?;
+                (BandMode::Pose, Some(w))
+            }
+            Request::All => (BandMode::Full, None),
         };
         {
             let (raster, geom, background) = (&self.raster, &self.geom, self.background);
             self.bands
                 .par_iter_mut()
                 .for_each(|band| band.backward(&cam, raster, geom, background, &input, mode));
+        }
+        out.pose_hessian = None;
+        if let Some(w) = weights {
+            normal_equations::pose_rows(
+                &cam,
+                &self.raster,
+                &self.geom,
+                &self.visible,
+                &mut self.pose_rows,
+            );
+            let wi = WeightInputs {
+                color: w.color_planes(npix),
+                depth: w.depth,
+                opacity: w.opacity,
+            };
+            let (raster, rows, background) = (&self.raster, &self.pose_rows, self.background);
+            self.bands.par_iter_mut().for_each(|band| {
+                band.normal_equations(&cam, raster, rows, background, &input, &wi)
+            });
+            let mut h = [0.0f64; 21];
+            for band in &self.bands {
+                for (d, v) in h.iter_mut().zip(band.hessian) {
+                    *d += v;
+                }
+            }
+            out.pose_hessian = Some(normal_equations::symmetric(&h));
         }
         let mut bg = [0.0f64; 3];
         for band in &self.bands {
@@ -499,7 +564,7 @@ impl Rasterizer for CpuRasterizer {
     fn backward(
         &mut self,
         upstream: &OutputGradients<'_>,
-        request: GradientRequest,
+        request: GradientRequest<'_>,
         out: &mut Gradients,
     ) -> Result<()> {
         let Some((w, h)) = self.engine.image_size() else {
@@ -508,6 +573,18 @@ impl Rasterizer for CpuRasterizer {
             ));
         };
         upstream.validate(w, h)?;
+        let request = match request {
+            GradientRequest::Pose => Request::Pose,
+            GradientRequest::All => Request::All,
+            GradientRequest::PoseNormalEquations(weights) => {
+                weights.validate(w, h)?;
+                Request::PoseNormalEquations(UpstreamPlanes {
+                    color: weights.color.map(|i| i.data()),
+                    depth: weights.depth.map(|i| i.data()),
+                    opacity: weights.opacity.map(|i| i.data()),
+                })
+            }
+        };
         self.engine.backward(
             UpstreamPlanes {
                 color: upstream.color.map(|i| i.data()),

@@ -292,6 +292,32 @@ fn bad_upstream_gradients_are_errors() {
         r.backward(&up, GradientRequest::Pose, &mut g),
         Err(Error::InvalidInput { .. })
     ));
+    // The normal-equations weights are checked the same way.
+    for (weights, is_size) in [
+        (
+            crate::render::OutputWeights {
+                color: Some(&wrong_size),
+                ..Default::default()
+            },
+            true,
+        ),
+        (
+            crate::render::OutputWeights {
+                opacity: Some(&nan),
+                ..Default::default()
+            },
+            false,
+        ),
+    ] {
+        let e = r.backward(&none, GradientRequest::PoseNormalEquations(weights), &mut g);
+        assert!(
+            matches!(
+                (&e, is_size),
+                (Err(Error::SizeMismatch { .. }), true) | (Err(Error::InvalidInput { .. }), false)
+            ),
+            "{e:?}"
+        );
+    }
     // All-zero upstream gradients give all-zero gradients.
     r.backward(&none, GradientRequest::All, &mut g)
         .expect("zero backward");

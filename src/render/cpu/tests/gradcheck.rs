@@ -14,9 +14,10 @@ use super::{
     PARAMS_PER_GAUSSIAN, Rng, Scene, backward64, forward64, random_scene,
 };
 use crate::geometry::Se3;
+use crate::render::RenderOptions;
 use crate::render::cpu::Engine;
+use crate::render::cpu::Request;
 use crate::render::cpu::projection::{FLAG_CLAMP_X, FLAG_COLOR_CLAMPED};
-use crate::render::{GradientRequest, RenderOptions};
 
 const H: f64 = 1e-6;
 
@@ -104,8 +105,8 @@ fn check_seed(seed: u64, groups: &mut [Group; 8]) {
     // Its mean is 0.25 px from a pixel centre, where o G > 0.99: alpha is clamped there.
     assert!(engine.raster[OPAQUE_GAUSSIAN].opacity > 0.99);
 
-    let all = backward64(&mut engine, &loss, GradientRequest::All);
-    let pose_only = backward64(&mut engine, &loss, GradientRequest::Pose);
+    let all = backward64(&mut engine, &loss, Request::All);
+    let pose_only = backward64(&mut engine, &loss, Request::Pose);
     let diff = (all.pose - pose_only.pose).norm() / all.pose.norm().max(1e-300);
     assert!(
         diff < 1e-10,
@@ -268,4 +269,86 @@ fn structure_sees_every_discontinuity_it_guards() {
     let mut m = scene.map.clone();
     m.means.swap(NEAR_GAUSSIAN, OPAQUE_GAUSSIAN);
     assert!(differs(&m, &scene.opts), "order");
+}
+
+/// `J^T W J` of the normal-equations request against `J` from central differences of every
+/// output pixel and channel, and `J^T W r` against the same `J`.
+#[test]
+fn pose_normal_equations_match_finite_difference_jacobians() {
+    for seed in 1..=3 {
+        let scene = random_scene(seed);
+        let npix = scene.cam.width() * scene.cam.height();
+        let mut rng = Rng::new(seed + 500);
+        // Non-negative weights with some exact zeros; the "upstream" is W r.
+        let weight = |rng: &mut Rng| {
+            let u = rng.uniform();
+            if u < 0.2 { 0.0 } else { u }
+        };
+        let w = super::LinearLoss {
+            color: (0..3 * npix).map(|_| weight(&mut rng)).collect(),
+            depth: (0..npix).map(|_| weight(&mut rng)).collect(),
+            opacity: (0..npix).map(|_| weight(&mut rng)).collect(),
+        };
+        let r = LinearLoss::random(&mut rng, npix);
+        let wr = super::LinearLoss {
+            color: w.color.iter().zip(&r.color).map(|(a, b)| a * b).collect(),
+            depth: w.depth.iter().zip(&r.depth).map(|(a, b)| a * b).collect(),
+            opacity: w
+                .opacity
+                .iter()
+                .zip(&r.opacity)
+                .map(|(a, b)| a * b)
+                .collect(),
+        };
+        let mut engine = Engine::<f64>::default();
+        forward64(&mut engine, &scene.map, &scene.cam, &scene.opts);
+        let reference = engine.structure();
+        let g = backward64(&mut engine, &wr, Request::PoseNormalEquations(w.upstream()));
+        let h = g.pose_hessian.expect("hessian requested");
+
+        // Finite-difference rows of d(output)/d(tau_j), output = [colour; depth; opacity].
+        let mut jac: Vec<Vec<f64>> = Vec::new();
+        for j in 0..6 {
+            let mut e = Vector6::zeros();
+            e[j] = H;
+            let mut frames = Vec::new();
+            for sign in [1.0, -1.0] {
+                let mut cam = scene.cam;
+                cam.t_cw = Se3::exp(&(e * sign)) * scene.cam.t_cw;
+                let f = forward64(&mut engine, &scene.map, &cam, &scene.opts);
+                assert_eq!(
+                    engine.structure(),
+                    reference,
+                    "seed {seed}: structure changed"
+                );
+                frames.push([f.color, f.depth, f.opacity].concat());
+            }
+            jac.push(
+                frames[0]
+                    .iter()
+                    .zip(&frames[1])
+                    .map(|(p, m)| (p - m) / (2.0 * H))
+                    .collect(),
+            );
+        }
+        let weights = [w.color.clone(), w.depth.clone(), w.opacity.clone()].concat();
+        let wr_all = [wr.color.clone(), wr.depth.clone(), wr.opacity.clone()].concat();
+        let mut h_fd = nalgebra::Matrix6::<f64>::zeros();
+        let mut b_fd = Vector6::<f64>::zeros();
+        for a in 0..6 {
+            b_fd[a] = jac[a].iter().zip(&wr_all).map(|(j, g)| j * g).sum();
+            for b in 0..6 {
+                h_fd[(a, b)] = (0..weights.len())
+                    .map(|i| weights[i] * jac[a][i] * jac[b][i])
+                    .sum();
+            }
+        }
+        let h_err = (h - h_fd).norm() / h_fd.norm();
+        let b_err = (g.pose - b_fd).norm() / b_fd.norm();
+        eprintln!("seed {seed}: J^T W J norm-relative error {h_err:.2e}, J^T W r {b_err:.2e}");
+        assert!(h_err < 1e-6, "seed {seed}: J^T W J error {h_err:e}");
+        assert!(b_err < 1e-6, "seed {seed}: J^T W r error {b_err:e}");
+        assert!((h - h.transpose()).norm() == 0.0);
+        assert!(h.symmetric_eigenvalues().min() > -1e-9 * h.norm());
+    }
 }

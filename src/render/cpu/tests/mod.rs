@@ -14,13 +14,14 @@ mod reference;
 
 use nalgebra::Vector3;
 
+use super::Request;
 use super::binning::key_index;
 use super::composite::{Rule, TileEntry, eval};
 use super::source::{GaussianParams, GaussianSource};
 use super::{Engine, Planes, UpstreamPlanes};
 use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3, So3};
-use crate::render::{Camera, GradientRequest, Gradients, RenderOptions, TILE_SIZE};
+use crate::render::{Camera, Gradients, RenderOptions, TILE_SIZE};
 
 /// SplitMix64: small, seeded, good enough for test scenes.
 pub(crate) struct Rng(u64);
@@ -236,7 +237,7 @@ impl LinearLoss {
 pub(crate) fn backward64(
     engine: &mut Engine<f64>,
     loss: &LinearLoss,
-    request: GradientRequest,
+    request: Request<'_, f64>,
 ) -> Gradients<f64> {
     let mut g = Gradients::default();
     engine

@@ -307,3 +307,85 @@ fn perturbed_pose_is_recovered() {
     );
     assert!(rot_err < 0.02, "rotation error {rot_err} deg");
 }
+
+#[test]
+fn gauss_newton_on_the_normal_equations_recovers_the_pose() {
+    let mut rng = Rng::new(17);
+    let t_true = Se3::new(
+        So3::exp(&Vector3::new(0.05, -0.1, 0.02)),
+        Vector3::new(0.3, -0.1, 0.2),
+    );
+    let cam_true = camera(t_true, 80.0, 47.6, 36.3, 96, 72);
+    let (map, median_depth) = textured_map(&mut rng, &t_true, &cam_true, 160);
+    let opts = RenderOptions {
+        background: [0.5, 0.5, 0.5],
+        ..RenderOptions::default()
+    };
+    let mut r = CpuRasterizer::new();
+    let target = r.render(&map, &cam_true, &opts).expect("target").color;
+    let dir = Vector3::new(0.6, -0.48, 0.64).normalize();
+    let axis = Vector3::new(-0.3, 0.8, 0.52).normalize();
+    let r_true = t_true.rotation;
+    let c_true = -(r_true.inverse().act(&t_true.translation));
+    let r0 = So3::exp(&(axis * 1f64.to_radians())) * r_true;
+    let c0 = c_true + dir * (0.01 * median_depth);
+    let mut t_est = Se3::new(r0, -(r0.act(&c0)));
+
+    // L = 0.5 |C - target|^2: weights 1, upstream = the residual; step -H^-1 b.
+    let ones = ImageF32::filled(96, 72, 3, 1.0).expect("weights");
+    let mut out = RenderOutput::new(96, 72).expect("output");
+    let mut resid = ImageF32::zeros(96, 72, 3).expect("residual");
+    let mut g = Gradients::default();
+    let errors = |t: &Se3| {
+        let c = -(t.rotation.inverse().act(&t.translation));
+        let rot = (t.rotation * r_true.inverse()).angle().to_degrees();
+        ((c - c_true).norm() / median_depth, rot)
+    };
+    let mut iters = 0;
+    let mut first_within = None;
+    for _ in 0..10 {
+        iters += 1;
+        r.forward(
+            &map,
+            &Camera::new(t_est, cam_true.intrinsics),
+            &opts,
+            &mut out,
+        )
+        .expect("forward");
+        l2_upstream(&out, &target, &mut resid);
+        let up = OutputGradients {
+            color: Some(&resid),
+            ..Default::default()
+        };
+        let weights = crate::render::OutputWeights {
+            color: Some(&ones),
+            ..Default::default()
+        };
+        r.backward(&up, GradientRequest::PoseNormalEquations(weights), &mut g)
+            .expect("normal equations");
+        let h = g.pose_hessian.expect("hessian");
+        let Some(step) = h.cholesky().map(|c| c.solve(&g.pose)) else {
+            panic!("J^T J not positive definite");
+        };
+        t_est = t_est.left_update(&-step);
+        let (te, re) = errors(&t_est);
+        if first_within.is_none() && te < 5e-4 && re < 0.02 {
+            first_within = Some(iters);
+        }
+        if step.norm() < 1e-7 {
+            break;
+        }
+    }
+    let (trans_err, rot_err) = errors(&t_est);
+    eprintln!(
+        "Gauss-Newton pose recovery: centre error {trans_err:.2e} x median depth, rotation \
+         error {rot_err:.2e} deg after {iters} iterations, within 5e-4 / 0.02 deg after \
+         {first_within:?} (start 1e-2 / 1 deg)"
+    );
+    assert!(
+        trans_err < 5e-4,
+        "translation error {:.4}%",
+        100.0 * trans_err
+    );
+    assert!(rot_err < 0.02, "rotation error {rot_err} deg");
+}

@@ -63,7 +63,7 @@ impl Upstream32 {
 #[test]
 fn f32_path_agrees_with_f64_path() {
     let mut worst = [0.0f64; 3];
-    let mut worst_grad = [0.0f64; 7];
+    let mut worst_grad = [0.0f64; 8];
     for seed in 1..=6 {
         let scene = random_scene(seed);
         let map32 = scene.map.to_f32();
@@ -96,7 +96,7 @@ fn f32_path_agrees_with_f64_path() {
         let mut g32 = Gradients::default();
         r32.backward(&up.grads(), GradientRequest::All, &mut g32)
             .expect("f32 backward");
-        let g64 = backward64(&mut e64, &up.as_loss(), GradientRequest::All);
+        let g64 = backward64(&mut e64, &up.as_loss(), crate::render::cpu::Request::All);
         let errs = [
             rel(flat(&g32.means), flat(&g64.means)),
             rel(flat(&g32.rotations), flat(&g64.rotations)),
@@ -115,6 +115,31 @@ fn f32_path_agrees_with_f64_path() {
         for (w, e) in worst_grad.iter_mut().zip(errs) {
             *w = w.max(e);
         }
+        // The normal equations agree too.
+        let weights = crate::render::OutputWeights {
+            color: Some(&up.color),
+            depth: Some(&up.depth),
+            opacity: Some(&up.opacity),
+        };
+        let mut gn = Gradients::default();
+        r32.backward(
+            &up.grads(),
+            GradientRequest::PoseNormalEquations(weights),
+            &mut gn,
+        )
+        .expect("normal equations");
+        let loss = up.as_loss();
+        let gn64 = backward64(
+            &mut e64,
+            &loss,
+            crate::render::cpu::Request::PoseNormalEquations(loss.upstream()),
+        );
+        let (h32, h64) = (
+            gn.pose_hessian.expect("hessian"),
+            gn64.pose_hessian.expect("hessian"),
+        );
+        let dh = (h32 - h64).norm() / h64.norm();
+        worst_grad[7] = worst_grad[7].max(dh);
         // The cheap pose-only path gives the same twist.
         let mut gp = Gradients::default();
         r32.backward(&up.grads(), GradientRequest::Pose, &mut gp)
@@ -129,14 +154,15 @@ fn f32_path_agrees_with_f64_path() {
     );
     eprintln!(
         "f32 vs f64 gradients norm-relative: mean {:.2e} rotation {:.2e} log_scale {:.2e} \
-         opacity {:.2e} colour {:.2e} pose {:.2e} background {:.2e}",
+         opacity {:.2e} colour {:.2e} pose {:.2e} background {:.2e} J^T W J {:.2e}",
         worst_grad[0],
         worst_grad[1],
         worst_grad[2],
         worst_grad[3],
         worst_grad[4],
         worst_grad[5],
-        worst_grad[6]
+        worst_grad[6],
+        worst_grad[7]
     );
     assert!(
         worst[0] < 5e-6 && worst[2] < 5e-6,
@@ -198,15 +224,32 @@ fn render_and_grads(
 fn results_are_bit_identical_for_any_thread_count() {
     let (map, cam) = wide_scene(11, 600, 160, 120);
     let up = Upstream32::random(&mut Rng::new(12), 160, 120);
+    let weights = crate::render::OutputWeights {
+        color: Some(&up.color),
+        depth: Some(&up.depth),
+        opacity: Some(&up.opacity),
+    };
     let run = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .expect("thread pool");
-        pool.install(|| render_and_grads(&mut CpuRasterizer::new(), &map, &cam, &up))
+        pool.install(|| {
+            let mut r = CpuRasterizer::new();
+            let grads = render_and_grads(&mut r, &map, &cam, &up);
+            let mut ne = Gradients::default();
+            r.backward(
+                &up.grads(),
+                GradientRequest::PoseNormalEquations(weights),
+                &mut ne,
+            )
+            .expect("normal equations");
+            (grads, ne)
+        })
     };
-    let a = run(1);
-    let b = run(4);
+    let (a, ne_a) = run(1);
+    let (b, ne_b) = run(4);
+    assert_eq!(ne_a, ne_b);
     assert!(a.0.stats.intersections > 1000);
     assert_eq!(a.0, b.0);
     assert_eq!(a.1, b.1);
