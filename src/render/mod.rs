@@ -34,9 +34,24 @@
 //! `alpha` is clamped at 0.99, where rgb is clamped at 0 and where the tangent is clamped, the
 //! corresponding derivative is zero (3DGS's CUDA code ignores the first and the last).
 //!
+//! For Gauss-Newton / Levenberg-Marquardt tracking, [`GradientRequest::PoseNormalEquations`]
+//! also returns `J^T W J` (6x6) for per-pixel weights `W`; with upstream gradients `W r` the twist
+//! gradient is `J^T W r`.
+//!
+//! The densification statistic [`Gradients::mean2d_ndc_norm`] is 3DGS's screen-space gradient
+//! norm: the 2D-mean gradient in NDC units (`d/d ndc = (W/2) d/du`, `(H/2) d/dv`), which has the
+//! scale the 3DGS threshold `2e-4` assumes when the caller's loss is a mean over pixels.
+//!
 //! Exposure (`exp(a) I + b`) is applied by the caller to the rendered image, so the caller also
 //! computes its gradient (`dL/da = sum dL/dI' exp(a) I`, `dL/db = sum dL/dI'`) and passes
 //! `dL/dI = exp(a) dL/dI'` here: the rasterizer stays ignorant of exposure.
+//!
+//! # Invalid input
+//! Invalid cameras, options, map storage and upstream images are errors. A Gaussian with a
+//! non-finite parameter (a log-scale of `-inf` included), a covariance that overflows, or a
+//! quaternion of norm `<= 1e-12` is culled and counted ([`RenderStats::culled_invalid`]): it
+//! renders nothing and gets zero gradients. Finite extremes (log-scale `-60`: a point splat;
+//! opacity logits of `+-100`) render normally. Nothing non-finite reaches the outputs.
 
 pub mod cpu;
 

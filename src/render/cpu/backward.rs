@@ -151,8 +151,14 @@ impl<F: Float> Band<F> {
             let xe = (xb + tile).min(width);
             let pix = &mut self.pix;
             let mut max_n = 0;
-            // Scratch slots outside the image (edge tiles) stay inert: no contributor.
+            // Scratch slots outside the image (edge tiles) stay inert: no contributor, zero
+            // upstream, unit transmittance (the padded row loops read them).
             pix.n.fill(0);
+            pix.t.fill(F::ONE);
+            pix.t_final.fill(F::ONE);
+            for v in pix.gc.iter_mut().chain([&mut pix.gd, &mut pix.go]) {
+                v.fill(zero);
+            }
             for py in yb..ye {
                 for px in xb..xe {
                     let li = (py - yb) * tile + (px - xb);

@@ -2,11 +2,18 @@
 //! same code instantiated in `f64` for the tests' finite differences.
 //!
 //! A forward runs: projection (parallel over Gaussians) -> slot offsets (a prefix sum) ->
-//! binning and per-tile sort (parallel over bands) -> compositing (parallel over bands). A
-//! backward runs the bands in reverse compositing order, then either reduces the per-band twist
-//! gradients ([`GradientRequest::Pose`]) or sums each Gaussian's per-tile splat gradients in
-//! slot order and chains them to its parameters ([`GradientRequest::All`]). Every floating-point
-//! reduction has a fixed order, so results are bit-identical for any thread count.
+//! binning and per-tile sort (parallel over bands of 16-pixel rows) -> compositing (parallel
+//! over bands). A backward runs the bands in reverse compositing order, then either chains each
+//! tile's splat gradients to the twist and sums those per band ([`GradientRequest::Pose`]; the
+//! normal-equations request adds a forward-mode pass for `J^T W J`) or sums each Gaussian's
+//! per-tile splat gradients in slot order and chains them to its parameters
+//! ([`GradientRequest::All`]). Every floating-point reduction has a fixed order, so results are
+//! bit-identical for any thread count.
+//!
+//! Compositing is Gaussian-major within a tile (each Gaussian over the pixels of its footprint,
+//! with per-pixel state; per pixel the same operations in the same order as a per-pixel loop),
+//! in branch-free row loops that the compiler vectorises. In `f32` the splat's `exp` is a
+//! polynomial (relative error below 3e-7); `f64` uses the standard one.
 //!
 //! Every buffer lives in the instance and is reused: after the first frame of a given size and
 //! map size, a forward or backward allocates nothing (the per-band lists grow only when a frame
