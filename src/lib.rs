@@ -28,6 +28,7 @@ pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
 pub mod optim;
+pub mod pointmap;
 pub mod time;
 
 pub use error::{Error, Result};

@@ -136,4 +136,54 @@ impl ImageF32 {
         let i = c * self.width * self.height + y * self.width + x;
         self.data[i] = v;
     }
+
+    /// A single-channel grey copy: a grey image is copied as is; an RGB image becomes its
+    /// Rec. 601 luma `Y = 0.299 R + 0.587 G + 0.114 B` (the weights of the usual 8-bit
+    /// RGB-to-grey conversion, so a grey-from-RGB frame matches a camera's own grey output).
+    /// Errors (`invalid`) on any other channel count.
+    pub fn to_grey(&self) -> Result<ImageF32> {
+        match self.channels {
+            1 => Ok(self.clone()),
+            3 => {
+                let (r, g, b) = (self.plane(0), self.plane(1), self.plane(2));
+                let data = r
+                    .iter()
+                    .zip(g)
+                    .zip(b)
+                    .map(|((r, g), b)| 0.299 * r + 0.587 * g + 0.114 * b)
+                    .collect();
+                ImageF32::from_planar(self.width, self.height, 1, data)
+            }
+            n => Err(Error::invalid(
+                "grey conversion",
+                format!("needs a 1- or 3-channel image, got {n} channels"),
+            )),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn to_grey_is_rec601_luma_and_copies_grey() {
+        // Pure R, G, B and a mixed pixel: the luma weights themselves, and their dot product.
+        let (r, g, b) = (
+            [1.0, 0.0, 0.0, 0.5],
+            [0.0, 1.0, 0.0, 0.25],
+            [0.0, 0.0, 1.0, 1.0],
+        );
+        let data: Vec<f32> = r.iter().chain(&g).chain(&b).copied().collect();
+        let rgb = ImageF32::from_planar(2, 2, 3, data).expect("rgb");
+        let grey = rgb.to_grey().expect("grey");
+        assert_eq!((grey.width(), grey.height(), grey.channels()), (2, 2, 1));
+        let expected = [0.299, 0.587, 0.114, 0.299 * 0.5 + 0.587 * 0.25 + 0.114];
+        for (got, want) in grey.data().iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        assert_eq!(grey.to_grey().expect("grey of grey"), grey);
+        let two = ImageF32::zeros(2, 2, 2).expect("2 channels");
+        assert!(matches!(two.to_grey(), Err(Error::InvalidInput { .. })));
+    }
 }

@@ -1,0 +1,390 @@
+//! The geometric pointmap source, the embedded default (no weights): grid-spread Shi-Tomasi
+//! corners, persistent pyramidal KLT tracks with a forward-backward check ([`super::tracks`]),
+//! the essential matrix by 5-point RANSAC with cheirality ([`crate::geometry::essential`]; the
+//! 8-point solver is degenerate on the road plane), and two-view triangulation of the inliers in
+//! a's camera frame with `|t_ba| = 1` (an arbitrary scale: see the [module docs](super)).
+//!
+//! # When there are no points
+//! The translation direction, and so every depth, is determined only by parallax. The parallax of
+//! a correspondence is the angle between its two viewing rays once the rotation is removed,
+//! `angle(R_ba K^-1 x_a, K^-1 x_b)` (the angle the triangulated point subtends at the two camera
+//! centres). When the median over the inliers is below `min_median_parallax_deg` (near-pure
+//! rotation, or a standing camera) the pair gets correspondences with `point_a = None` and no
+//! [`RelativeMotion`]: an essential matrix fitted to such a pair has an arbitrary translation, and
+//! its "depths" would be garbage. Single points below `min_point_parallax_deg` get no point either.
+//!
+//! # Confidence
+//! With `sigma = confidence_sigma_px` and `theta0 = confidence_parallax_deg`:
+//! - a correspondence with a point: `c = p^2 / (p^2 + theta0^2) * exp(-e^2 / (2 sigma^2))` with `p`
+//!   its parallax and `e` the larger of its two reprojection errors in pixels. The first factor
+//!   follows the depth's relative precision, which is proportional to `1 / p` (so `c` is half
+//!   at `p = theta0` and tends to 0 with the parallax); the second is a Gaussian likelihood of
+//!   the reprojection residual.
+//! - without a point: `c = exp(-d^2 / (2 sigma^2))` with `d` the Sampson distance in pixels to the
+//!   estimated epipolar geometry, or `c = 1` when no geometry could be estimated (the match then
+//!   passed only KLT's residual and forward-backward checks).
+//!
+//! Epipolar outliers are left out of the result and their tracks are ended (a track that breaks
+//! the epipolar constraint has drifted or sits on a moving object).
+
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+use super::tracks::{ActiveTrack, TrackMatch, TrackStore};
+use super::{Correspondence, PairPointmap, PointmapFrame, PointmapSource, RelativeMotion};
+use crate::error::{Error, Result};
+use crate::geometry::essential::{
+    ESSENTIAL_MIN_POINTS, EssentialConfig, estimate_relative_pose, sampson_distance,
+};
+use crate::geometry::triangulation::{TriangulationMethod, triangulate_pixels};
+use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::ImageF32;
+use crate::imgproc::corners::CornerConfig;
+use crate::imgproc::klt::KltConfig;
+
+/// Settings of [`Geometric`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GeometricConfig {
+    /// Corner detection (grid cells, corners per cell, spacing), also for replenishing.
+    pub corners: CornerConfig,
+    /// KLT tracking.
+    pub klt: KltConfig,
+    /// Pyramid levels for KLT (level 0 is the image).
+    pub pyramid_levels: usize,
+    /// Essential-matrix RANSAC and refinement.
+    pub essential: EssentialConfig,
+    /// Fewest tracked correspondences for which a relative pose is attempted (at least 5).
+    pub min_matches_for_geometry: usize,
+    /// Median inlier parallax, degrees, below which the pair is treated as rotation-only or
+    /// standing (no points, no motion).
+    pub min_median_parallax_deg: f64,
+    /// Parallax, degrees, below which a single correspondence gets no point.
+    pub min_point_parallax_deg: f64,
+    /// Largest reprojection error, pixels, of a triangulated point that is returned.
+    pub max_reprojection_px: f64,
+    /// `theta0` of the confidence (module docs), degrees: the parallax at which the parallax
+    /// factor is 1/2.
+    pub confidence_parallax_deg: f64,
+    /// `sigma` of the confidence (module docs), pixels.
+    pub confidence_sigma_px: f64,
+    /// Gauss-Newton iterations refining each triangulated point.
+    pub triangulation_refine_iterations: usize,
+}
+
+impl Default for GeometricConfig {
+    fn default() -> Self {
+        Self {
+            corners: CornerConfig::default(),
+            klt: KltConfig::default(),
+            pyramid_levels: 4,
+            essential: EssentialConfig::default(),
+            min_matches_for_geometry: 15,
+            min_median_parallax_deg: 0.25,
+            min_point_parallax_deg: 0.05,
+            max_reprojection_px: 2.0,
+            confidence_parallax_deg: 1.0,
+            confidence_sigma_px: 1.0,
+            triangulation_refine_iterations: 3,
+        }
+    }
+}
+
+impl GeometricConfig {
+    /// Checks every field (errors name it), including the nested configs.
+    pub fn validate(&self) -> Result<()> {
+        self.corners.validate()?;
+        self.klt.validate()?;
+        if self.pyramid_levels == 0 {
+            return Err(Error::invalid("geometric.pyramid_levels", "must be >= 1"));
+        }
+        if self.min_matches_for_geometry < ESSENTIAL_MIN_POINTS {
+            return Err(Error::invalid(
+                "geometric.min_matches_for_geometry",
+                format!(
+                    "{} is below the 5-point minimum {ESSENTIAL_MIN_POINTS}",
+                    self.min_matches_for_geometry
+                ),
+            ));
+        }
+        for (name, v) in [
+            (
+                "geometric.min_median_parallax_deg",
+                self.min_median_parallax_deg,
+            ),
+            (
+                "geometric.min_point_parallax_deg",
+                self.min_point_parallax_deg,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::invalid(
+                    name,
+                    format!("{v} is not a finite value >= 0"),
+                ));
+            }
+        }
+        for (name, v) in [
+            ("geometric.max_reprojection_px", self.max_reprojection_px),
+            (
+                "geometric.confidence_parallax_deg",
+                self.confidence_parallax_deg,
+            ),
+            ("geometric.confidence_sigma_px", self.confidence_sigma_px),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::invalid(
+                    name,
+                    format!("{v} is not a finite value > 0"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The geometric pointmap source (module docs). Keeps one track store: calls along a sequence
+/// (`pair(k-1, k)`, `pair(k, k+1)`, ...) continue the tracks; any other `a` restarts them.
+#[derive(Debug, Clone)]
+pub struct Geometric {
+    config: GeometricConfig,
+    store: TrackStore,
+}
+
+impl Geometric {
+    /// A source with `config` (validated).
+    pub fn new(config: GeometricConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            store: TrackStore::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &GeometricConfig {
+        &self.config
+    }
+
+    /// The tracks alive in the last frame b seen (including the corners just added there), with
+    /// their ids and observation counts.
+    pub fn tracks(&self) -> &[ActiveTrack] {
+        self.store.tracks()
+    }
+
+    /// Id of the last frame b seen (the frame `a` of the fast path's next call).
+    pub fn last_frame_id(&self) -> Option<u64> {
+        self.store.frame_id()
+    }
+}
+
+/// The grey image of a frame, after checking it against its intrinsics and the other frame.
+fn grey_of(frame: &PointmapFrame<'_>, which: &str) -> Result<ImageF32> {
+    frame.intrinsics.validate()?;
+    let img = frame.image;
+    if (img.width(), img.height())
+        != (
+            frame.intrinsics.width as usize,
+            frame.intrinsics.height as usize,
+        )
+    {
+        return Err(Error::size_mismatch(
+            format!(
+                "pointmap frame {which} (id {}): image against intrinsics",
+                frame.id
+            ),
+            format!("{}x{}", frame.intrinsics.width, frame.intrinsics.height),
+            format!("{}x{}", img.width(), img.height()),
+        ));
+    }
+    img.to_grey().map_err(|_| {
+        Error::invalid(
+            format!("pointmap frame {which} (id {})", frame.id),
+            format!(
+                "needs a grey (1-channel) or RGB (3-channel) image, got {} channels",
+                img.channels()
+            ),
+        )
+    })
+}
+
+/// Smallest side the front end accepts: a KLT window and the corner border must fit.
+fn min_side(config: &GeometricConfig) -> usize {
+    2 * (config.klt.window_radius + config.corners.border.max(config.corners.window_radius + 1)) + 2
+}
+
+/// The unit viewing ray of a pixel.
+fn ray(k: &Intrinsics, p: &Vector2<f64>) -> Vector3<f64> {
+    Vector3::new((p.x - k.cx) / k.fx, (p.y - k.cy) / k.fy, 1.0).normalize()
+}
+
+/// Parallax angle (radians) of a correspondence under rotation `r_ba` (module docs).
+fn parallax(r_ba: &Matrix3<f64>, ray_a: &Vector3<f64>, ray_b: &Vector3<f64>) -> f64 {
+    let ra = r_ba * ray_a;
+    ra.cross(ray_b).norm().atan2(ra.dot(ray_b))
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+fn to_f64(p: &Vector2<f32>) -> Vector2<f64> {
+    Vector2::new(f64::from(p.x), f64::from(p.y))
+}
+
+impl PointmapSource for Geometric {
+    fn pair(&mut self, a: &PointmapFrame<'_>, b: &PointmapFrame<'_>) -> Result<PairPointmap> {
+        let cfg = self.config;
+        if a.intrinsics != b.intrinsics {
+            return Err(Error::invalid(
+                format!("pointmap pair ({} -> {})", a.id, b.id),
+                "the geometric source needs one camera: the two frames' intrinsics differ",
+            ));
+        }
+        if a.id == b.id {
+            return Err(Error::invalid(
+                format!("pointmap pair ({} -> {})", a.id, b.id),
+                "a frame cannot be paired with itself (same id)",
+            ));
+        }
+        let grey_a = grey_of(a, "a")?;
+        let grey_b = grey_of(b, "b")?;
+        let side = min_side(&cfg);
+        if grey_a.width() < side || grey_a.height() < side {
+            return Err(Error::invalid(
+                format!("pointmap frame a (id {})", a.id),
+                format!(
+                    "{}x{} is too small: the geometric source needs at least {side}x{side}",
+                    grey_a.width(),
+                    grey_a.height()
+                ),
+            ));
+        }
+        let k = a.intrinsics;
+
+        let reused = self
+            .store
+            .ensure_at(a.id, &grey_a, cfg.pyramid_levels, &cfg.corners)?;
+        let matches = self.store.track_to(&grey_b, cfg.pyramid_levels, &cfg.klt)?;
+        let px_a: Vec<Vector2<f64>> = matches.iter().map(|m| to_f64(&m.from)).collect();
+        let px_b: Vec<Vector2<f64>> = matches.iter().map(|m| to_f64(&m.to)).collect();
+
+        let geometry = if matches.len() >= cfg.min_matches_for_geometry {
+            match estimate_relative_pose(&px_a, &px_b, &k, &cfg.essential) {
+                Ok(rel) => Some(rel),
+                Err(Error::Degenerate { .. }) => None,
+                Err(e) => return Err(e),
+            }
+        } else {
+            None
+        };
+
+        let mut out = PairPointmap::default();
+        let Some(rel) = geometry else {
+            tracing::debug!(
+                a = a.id,
+                b = b.id,
+                matches = matches.len(),
+                "pointmap geometric: no relative pose; correspondences without points"
+            );
+            out.correspondences = matches
+                .iter()
+                .map(|m| Correspondence {
+                    pixel_a: [f64::from(m.from.x), f64::from(m.from.y)],
+                    pixel_b: [f64::from(m.to.x), f64::from(m.to.y)],
+                    point_a: None,
+                    confidence: 1.0,
+                    track_id: Some(m.id),
+                })
+                .collect();
+            self.store.commit(b.id, &grey_b, &matches, &cfg.corners)?;
+            return Ok(out);
+        };
+
+        let t_ba: Se3 = rel.t_21;
+        let r_ba = *t_ba.rotation.matrix();
+        let kinv = k.inverse_k();
+        let f = kinv.transpose() * rel.essential * kinv;
+        let parallaxes: Vec<f64> = px_a
+            .iter()
+            .zip(&px_b)
+            .map(|(pa, pb)| parallax(&r_ba, &ray(&k, pa), &ray(&k, pb)))
+            .collect();
+        let mut inlier_parallax: Vec<f64> = parallaxes
+            .iter()
+            .zip(&rel.inliers)
+            .filter(|(_, inl)| **inl)
+            .map(|(p, _)| *p)
+            .collect();
+        let median_parallax_deg = median(&mut inlier_parallax).to_degrees();
+        let well_conditioned = median_parallax_deg >= cfg.min_median_parallax_deg;
+        let sigma2 = cfg.confidence_sigma_px * cfg.confidence_sigma_px;
+        let theta0 = cfg.confidence_parallax_deg.to_radians();
+        let min_point_parallax = cfg.min_point_parallax_deg.to_radians();
+        let poses = [Se3::identity(), t_ba];
+
+        let mut kept: Vec<TrackMatch> = Vec::with_capacity(rel.num_inliers);
+        let mut with_points = 0usize;
+        for (i, m) in matches.iter().enumerate() {
+            if !rel.inliers.get(i).copied().unwrap_or(false) {
+                continue;
+            }
+            kept.push(*m);
+            let (pa, pb) = (px_a[i], px_b[i]);
+            let d = sampson_distance(&f, &pa, &pb);
+            let mut c = Correspondence {
+                pixel_a: [pa.x, pa.y],
+                pixel_b: [pb.x, pb.y],
+                point_a: None,
+                confidence: (-(d * d) / (2.0 * sigma2)).exp() as f32,
+                track_id: Some(m.id),
+            };
+            let p = parallaxes[i];
+            if well_conditioned && p >= min_point_parallax {
+                // A failed triangulation (parallel rays) just leaves the point out.
+                if let Ok(tp) = triangulate_pixels(
+                    &k,
+                    &poses,
+                    &[pa, pb],
+                    TriangulationMethod::Dlt,
+                    cfg.triangulation_refine_iterations,
+                ) && tp.in_front
+                    && tp.max_reprojection_error_px <= cfg.max_reprojection_px
+                    && tp.point_w.iter().all(|v| v.is_finite())
+                {
+                    let e = tp.max_reprojection_error_px;
+                    let c_par = p * p / (p * p + theta0 * theta0);
+                    c.confidence = (c_par * (-(e * e) / (2.0 * sigma2)).exp()) as f32;
+                    c.point_a = Some([tp.point_w.x, tp.point_w.y, tp.point_w.z]);
+                    with_points += 1;
+                }
+            }
+            out.correspondences.push(c);
+        }
+        if well_conditioned {
+            let t = t_ba.translation;
+            out.relative_motion_ba = Some(RelativeMotion {
+                rotation_ba: t_ba.rotation,
+                translation_dir_ba: [t.x, t.y, t.z],
+                num_inliers: rel.num_inliers,
+                median_parallax_deg,
+            });
+        }
+        tracing::debug!(
+            a = a.id,
+            b = b.id,
+            reused_tracks = reused,
+            tracked = matches.len(),
+            inliers = rel.num_inliers,
+            with_points,
+            median_parallax_deg,
+            well_conditioned,
+            "pointmap geometric pair"
+        );
+        self.store.commit(b.id, &grey_b, &kept, &cfg.corners)?;
+        Ok(out)
+    }
+
+    fn name(&self) -> &str {
+        "geometric"
+    }
+}
