@@ -73,7 +73,14 @@ pub struct GeometricConfig {
 impl Default for GeometricConfig {
     fn default() -> Self {
         Self {
-            corners: CornerConfig::default(),
+            // Denser than the detector's own default: two-view geometry and PnP both gain from
+            // more, evenly spread matches (about 1500 candidates on a 1226x370 KITTI frame).
+            corners: CornerConfig {
+                cell_size: 20,
+                max_per_cell: 3,
+                min_distance: 7.0,
+                ..CornerConfig::default()
+            },
             klt: KltConfig::default(),
             pyramid_levels: 4,
             essential: EssentialConfig::default(),
@@ -386,5 +393,166 @@ impl PointmapSource for Geometric {
 
     fn name(&self) -> &str {
         "geometric"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth random texture (sum of sinusoids): well-conditioned corners everywhere.
+    fn texture(w: usize, h: usize, shift_x: usize) -> ImageF32 {
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = ((x + shift_x) as f32, y as f32);
+                let s = (0.21 * u + 0.05 * v).sin()
+                    + (0.07 * u - 0.19 * v).sin()
+                    + 0.6 * (0.13 * u * 0.7 + 0.31 * v).cos() * (0.05 * u).sin();
+                data.push(0.5 + 0.15 * s);
+            }
+        }
+        ImageF32::from_planar(w, h, 1, data).expect("texture")
+    }
+
+    fn k(w: usize, h: usize) -> Intrinsics {
+        Intrinsics::new(
+            200.0,
+            200.0,
+            w as f64 / 2.0,
+            h as f64 / 2.0,
+            w as u32,
+            h as u32,
+        )
+        .expect("k")
+    }
+
+    #[test]
+    fn rejects_mismatched_and_unsupported_frames() {
+        let mut src = Geometric::new(GeometricConfig::default()).expect("source");
+        let (a, b) = (texture(160, 120, 0), texture(150, 120, 0));
+        let fa = PointmapFrame {
+            id: 0,
+            image: &a,
+            intrinsics: k(160, 120),
+        };
+        // Image of another size than its (shared) intrinsics.
+        let fb = PointmapFrame {
+            id: 1,
+            image: &b,
+            intrinsics: k(160, 120),
+        };
+        assert!(matches!(
+            src.pair(&fa, &fb),
+            Err(Error::SizeMismatch { .. })
+        ));
+        // Differing intrinsics.
+        let fb = PointmapFrame {
+            id: 1,
+            image: &b,
+            intrinsics: k(150, 120),
+        };
+        assert!(matches!(
+            src.pair(&fa, &fb),
+            Err(Error::InvalidInput { .. })
+        ));
+        // Two channels.
+        let two = ImageF32::zeros(160, 120, 2).expect("2 channels");
+        let fb = PointmapFrame {
+            id: 1,
+            image: &two,
+            intrinsics: k(160, 120),
+        };
+        assert!(matches!(
+            src.pair(&fa, &fb),
+            Err(Error::InvalidInput { .. })
+        ));
+        // Too small for the tracker, and a frame paired with itself.
+        let tiny = texture(12, 12, 0);
+        let ft = PointmapFrame {
+            id: 2,
+            image: &tiny,
+            intrinsics: k(12, 12),
+        };
+        let ft2 = PointmapFrame { id: 3, ..ft };
+        assert!(matches!(
+            src.pair(&ft, &ft2),
+            Err(Error::InvalidInput { .. })
+        ));
+        assert!(matches!(
+            src.pair(&fa, &fa),
+            Err(Error::InvalidInput { .. })
+        ));
+        // Invalid config.
+        let mut cfg = GeometricConfig::default();
+        cfg.min_matches_for_geometry = 4;
+        assert!(Geometric::new(cfg).is_err());
+    }
+
+    #[test]
+    fn a_standing_camera_gives_matches_without_points() {
+        // The same image under two ids: zero motion, so no parallax, no points, no motion.
+        let img = texture(200, 150, 0);
+        let mut src = Geometric::new(GeometricConfig::default()).expect("source");
+        let fa = PointmapFrame {
+            id: 0,
+            image: &img,
+            intrinsics: k(200, 150),
+        };
+        let fb = PointmapFrame { id: 1, ..fa };
+        let out = src.pair(&fa, &fb).expect("pair");
+        assert!(
+            out.correspondences.len() >= 30,
+            "{}",
+            out.correspondences.len()
+        );
+        assert!(out.correspondences.iter().all(|c| c.point_a.is_none()));
+        assert!(out.relative_motion_ba.is_none());
+    }
+
+    #[test]
+    fn tracks_continue_along_consecutive_calls_and_restart_otherwise() {
+        // A texture shifted by whole pixels: a fronto-parallel plane seen by a camera moving
+        // sideways, exactly (no resampling).
+        let imgs: Vec<ImageF32> = (0..3).map(|i| texture(200, 150, 4 * i)).collect();
+        let kk = k(200, 150);
+        let frame = |i: usize| PointmapFrame {
+            id: i as u64,
+            image: &imgs[i],
+            intrinsics: kk,
+        };
+        let mut src = Geometric::new(GeometricConfig::default()).expect("source");
+        let first = src.pair(&frame(0), &frame(1)).expect("pair 0-1");
+        assert_eq!(src.last_frame_id(), Some(1));
+        let second = src.pair(&frame(1), &frame(2)).expect("pair 1-2");
+        let ids1: Vec<u64> = first
+            .correspondences
+            .iter()
+            .filter_map(|c| c.track_id)
+            .collect();
+        let again = second
+            .correspondences
+            .iter()
+            .filter(|c| c.track_id.is_some_and(|id| ids1.contains(&id)))
+            .count();
+        assert!(
+            again as f64 > 0.6 * ids1.len() as f64,
+            "{again} of {}",
+            ids1.len()
+        );
+        // Every match moved 4 px to the left.
+        for c in &second.correspondences {
+            assert!((c.pixel_b[0] - (c.pixel_a[0] - 4.0)).abs() < 0.1);
+            assert!((c.pixel_b[1] - c.pixel_a[1]).abs() < 0.1);
+        }
+        // A pair that does not start at the last frame restarts: all ids are new.
+        let max_id = src.tracks().iter().map(|t| t.id).max().expect("tracks");
+        let third = src.pair(&frame(0), &frame(1)).expect("restart");
+        assert!(
+            third
+                .correspondences
+                .iter()
+                .all(|c| c.track_id.is_some_and(|id| id > max_id))
+        );
     }
 }

@@ -3,5 +3,6 @@
 
 mod dataset;
 mod eval;
+mod pointmap;
 mod prereq;
 mod twoview;
