@@ -25,6 +25,7 @@ pub mod error;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
+pub mod render;
 pub mod time;
 
 pub use error::{Error, Result};

@@ -2,3 +2,6 @@
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
 mod prereq;
+
+#[cfg(feature = "gpu")]
+mod gpu_sort;

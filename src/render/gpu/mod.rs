@@ -1,0 +1,27 @@
+//! The wgpu foundation of the GPU rasterizer (feature `gpu`).
+//!
+//! - [`backend`]: which rasterizer runs (`auto`: a real GPU, else the CPU rasterizer; `gpu`: any wgpu
+//!   adapter, lavapipe included; `cpu`), and why, logged and returned.
+//! - [`context`]: the device and queue, the adapter's capability record, and error scopes that turn
+//!   wgpu's validation / out-of-memory / internal errors into [`crate::Error::Gpu`] instead of the
+//!   default handler's panic.
+//! - [`buffers`]: storage buffers that grow within the adapter's binding limit, and readback.
+//! - [`prefix_sum`] and [`sort`]: an exclusive scan of `u32` and a stable key-value radix sort, both
+//!   reduce-then-scan with no forward-progress or subgroup-size assumption (see `shaders/`).
+//!
+//! Everything here takes a [`GpuContext`]; one context (device + queue) is shared by every GPU
+//! object of a process, while the objects themselves (sorters, scans, buffers) belong to one thread.
+
+pub mod backend;
+pub mod buffers;
+pub mod context;
+mod kernel;
+pub mod prefix_sum;
+pub mod sort;
+
+pub use backend::{BackendChoice, BackendSelection, SelectedBackend, select_backend};
+pub use buffers::{GrowableBuffer, Readback, read_buffer};
+pub use context::{GpuCapabilities, GpuContext, SubgroupSizes};
+pub use kernel::workgroup_grid;
+pub use prefix_sum::PrefixSum;
+pub use sort::RadixSort;
