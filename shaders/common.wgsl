@@ -1,23 +1,24 @@
 // common.wgsl: constants and workgroup-wide scan/reduce helpers shared by the prefix-sum and
 // radix-sort stages. The host prepends this file to each stage's source (WGSL has no #include),
-// and checks in a unit test that the Rust mirrors of WORKGROUP_SIZE and BLOCK_SIZE agree.
+// and a unit test checks that its Rust mirrors of these constants agree.
 //
 // Layout choices:
-// - 256 threads x 4 elements = a block of 1024 elements per workgroup: big enough that the
-//   per-block bookkeeping (histograms, block sums) is small next to the data, small enough that a
-//   block's counts fit 16-bit fields (see below) and its workgroup memory stays under the 16 KiB
-//   WebGPU guarantees.
+// - 256 threads x 16 elements = a block of 4096 elements per workgroup. Per-workgroup overhead
+//   dominates on lavapipe (4 elements per thread made the sort 4x slower there), and long
+//   per-thread runs are the usual choice on GPUs too (Onesweep uses 15). The block needs ~25 KiB
+//   of workgroup memory; on an adapter with less than 32 KiB the host rewrites the
+//   ELEMENTS_PER_THREAD line below to 4 (~13 KiB, within the 16 KiB WebGPU guarantees).
+// - A block's digit counts fit 16-bit fields (see below) for any of these sizes.
 // - The helpers use only workgroup memory and barriers, never subgroup operations: they are
 //   correct for any subgroup size (lavapipe 8, NVIDIA 32, AMD 64) and on adapters without
 //   subgroups at all (GL llvmpipe). Every call must be in workgroup-uniform control flow.
 // - Radix-digit counters are packed two per u32 (16 bits each): 16 digits take 8 words, so one
-//   scan over 8 words ranks all 16 digits at once. A block has at most 1024 elements, so a
-//   field never carries into its neighbour.
+//   scan over 8 words ranks all 16 digits at once. A block has at most 4096 elements (asserted
+//   below < 65536), so a field never carries into its neighbour.
 
 const WORKGROUP_SIZE: u32 = 256u;
-const ELEMENTS_PER_THREAD: u32 = 4u;
-const BLOCK_SIZE: u32 = 1024u;
-const_assert BLOCK_SIZE == WORKGROUP_SIZE * ELEMENTS_PER_THREAD;
+const ELEMENTS_PER_THREAD: u32 = 16u;
+const BLOCK_SIZE: u32 = WORKGROUP_SIZE * ELEMENTS_PER_THREAD;
 const_assert BLOCK_SIZE < 65536u;
 
 const RADIX_BITS: u32 = 4u;
@@ -26,11 +27,6 @@ const RADIX: u32 = 16u;
 const PACKED_WORDS: u32 = 8u;
 // The helpers below spell the packed-counter array as array<u32, 8>.
 const_assert PACKED_WORDS == 8u && PACKED_WORDS * 2u == RADIX && RADIX == 1u << RADIX_BITS;
-
-// Scratch shared by the helpers: word w of thread t lives at w * WORKGROUP_SIZE + t, so a step
-// of the scan reads contiguous words across threads.
-var<workgroup> wg_words: array<u32, 2048>;
-const_assert PACKED_WORDS * WORKGROUP_SIZE == 2048u;
 
 // The linear index of this workgroup in a 2D dispatch grid (one dimension holds at most 65535
 // workgroups, so large inputs spread over y; the host sizes x so the surplus is under one row).
@@ -44,86 +40,142 @@ fn radix_digit(key: u32, shift: u32, mask: u32) -> u32 {
     return (key >> shift) & mask;
 }
 
-// Adds one to the 16-bit counter of `digit` in `counts`.
+// Adds one to the 16-bit counter of `digit` in `counts`. Every word is visited with a select
+// rather than indexed by the digit: an index that differs between threads forces the array out
+// of registers on GPUs (and into per-lane gathers on lavapipe), while constant indices after
+// unrolling keep it in registers.
 fn count_digit(counts: ptr<function, array<u32, 8>>, digit: u32) {
-    (*counts)[digit >> 1u] += 1u << ((digit & 1u) * 16u);
+    let word = digit >> 1u;
+    let one = 1u << ((digit & 1u) * 16u);
+    for (var w = 0u; w < PACKED_WORDS; w++) {
+        (*counts)[w] += select(0u, one, w == word);
+    }
 }
 
-// The 16-bit counter of `digit` in `counts`.
+// The 16-bit counter of `digit` in `counts` (selects, for the reason above).
 fn digit_count(counts: array<u32, 8>, digit: u32) -> u32 {
-    return (counts[digit >> 1u] >> ((digit & 1u) * 16u)) & 0xffffu;
+    let word = digit >> 1u;
+    var packed = 0u;
+    for (var w = 0u; w < PACKED_WORDS; w++) {
+        packed = select(packed, counts[w], w == word);
+    }
+    return (packed >> ((digit & 1u) * 16u)) & 0xffffu;
 }
 
-// Inclusive scan over the threads of the workgroup, word by word: thread t gets the sum of the
-// values of threads 0..=t. Hillis-Steele: log2(256) = 8 steps, each reading the value `offset`
-// threads back, with a barrier between the reads and the writes of a step.
+// Workgroup scans and reductions are "raking": after one barrier, a few threads each run
+// sequentially over a segment of 16 threads' values, then fewer still combine the 16 segment
+// totals. Three barriers per scan instead of the 16 of a Hillis-Steele scan; barriers are what
+// costs on lavapipe, which runs a workgroup as coroutines of 8 lanes switched at every barrier,
+// and they are not free on hardware either.
+const RAKE_SEGMENT: u32 = 16u;
+const RAKE_SEGMENTS: u32 = 16u;
+const_assert RAKE_SEGMENT * RAKE_SEGMENTS == WORKGROUP_SIZE;
+
+// Word w of thread t lives at scan_slot(w, t): one padding word after every segment, so the 16
+// raking threads of a word start on different memory banks (stride 17, odd).
+const SLOTS_PER_WORD: u32 = 272u;
+const_assert SLOTS_PER_WORD == WORKGROUP_SIZE + RAKE_SEGMENTS;
+var<workgroup> wg_words: array<u32, 2176>;
+const_assert PACKED_WORDS * SLOTS_PER_WORD == 2176u;
+// Per word and segment: the segment total, then its exclusive offset within the word.
+var<workgroup> wg_segments: array<u32, 128>;
+const_assert PACKED_WORDS * RAKE_SEGMENTS == 128u;
+
+fn scan_slot(w: u32, t: u32) -> u32 {
+    return w * SLOTS_PER_WORD + t + t / RAKE_SEGMENT;
+}
+
+// Phase 1 of the raking helpers over `words` words: thread r < words * 16 scans segment r % 16 of
+// word r / 16 in place (inclusive) and records its total. Call after the values are stored and a
+// barrier; uniform control flow is not needed inside (no barrier here).
+fn rake_segments(t: u32, words: u32, store_prefix: bool) {
+    if (t < words * RAKE_SEGMENTS) {
+        let w = t / RAKE_SEGMENTS;
+        let first = scan_slot(w, (t % RAKE_SEGMENTS) * RAKE_SEGMENT);
+        var acc = 0u;
+        for (var i = 0u; i < RAKE_SEGMENT; i++) {
+            acc += wg_words[first + i];
+            if (store_prefix) {
+                wg_words[first + i] = acc;
+            }
+        }
+        wg_segments[t] = acc;
+    }
+}
+
+// Inclusive scan over the threads of the workgroup, word by word: thread t gets, per word, the
+// sum of the values of threads 0..=t. Call at most once per dispatch (the result is read from
+// the scratch after the last barrier).
 fn workgroup_inclusive_scan_packed(t: u32, mine: array<u32, 8>) -> array<u32, 8> {
-    var acc = mine;
     for (var w = 0u; w < PACKED_WORDS; w++) {
-        wg_words[w * WORKGROUP_SIZE + t] = acc[w];
+        wg_words[scan_slot(w, t)] = mine[w];
     }
     workgroupBarrier();
-    for (var offset = 1u; offset < WORKGROUP_SIZE; offset <<= 1u) {
-        var add: array<u32, 8>;
-        if (t >= offset) {
-            for (var w = 0u; w < PACKED_WORDS; w++) {
-                add[w] = wg_words[w * WORKGROUP_SIZE + t - offset];
-            }
+    rake_segments(t, PACKED_WORDS, true);
+    workgroupBarrier();
+    if (t < PACKED_WORDS) {
+        var acc = 0u;
+        for (var s = 0u; s < RAKE_SEGMENTS; s++) {
+            let total = wg_segments[t * RAKE_SEGMENTS + s];
+            wg_segments[t * RAKE_SEGMENTS + s] = acc;
+            acc += total;
         }
-        workgroupBarrier();
-        for (var w = 0u; w < PACKED_WORDS; w++) {
-            acc[w] += add[w];
-            wg_words[w * WORKGROUP_SIZE + t] = acc[w];
-        }
-        workgroupBarrier();
     }
-    return acc;
+    workgroupBarrier();
+    var out: array<u32, 8>;
+    for (var w = 0u; w < PACKED_WORDS; w++) {
+        out[w] = wg_words[scan_slot(w, t)] + wg_segments[w * RAKE_SEGMENTS + t / RAKE_SEGMENT];
+    }
+    return out;
 }
 
-// The same scan for one u32 per thread (uses the first WORKGROUP_SIZE words of the scratch).
+// The same scan for one u32 per thread (word 0 of the scratch). At most once per dispatch.
 fn workgroup_inclusive_scan(t: u32, mine: u32) -> u32 {
-    var acc = mine;
-    wg_words[t] = acc;
+    wg_words[scan_slot(0u, t)] = mine;
     workgroupBarrier();
-    for (var offset = 1u; offset < WORKGROUP_SIZE; offset <<= 1u) {
-        var add = 0u;
-        if (t >= offset) {
-            add = wg_words[t - offset];
+    rake_segments(t, 1u, true);
+    workgroupBarrier();
+    if (t == 0u) {
+        var acc = 0u;
+        for (var s = 0u; s < RAKE_SEGMENTS; s++) {
+            let total = wg_segments[s];
+            wg_segments[s] = acc;
+            acc += total;
         }
-        workgroupBarrier();
-        acc += add;
-        wg_words[t] = acc;
-        workgroupBarrier();
     }
-    return acc;
+    workgroupBarrier();
+    return wg_words[scan_slot(0u, t)] + wg_segments[t / RAKE_SEGMENT];
 }
 
-// Sum over the threads of the workgroup, word by word (a tree: 8 halving steps); the totals are
-// left in wg_words[w * WORKGROUP_SIZE], readable by every thread after the final barrier.
-fn workgroup_reduce_packed(t: u32, mine: array<u32, 8>) {
+// Sum over the threads of the workgroup, word by word. The totals are returned to threads
+// t < 8 (thread t gets word t's total; other threads get 0). At most once per dispatch.
+fn workgroup_reduce_packed(t: u32, mine: array<u32, 8>) -> u32 {
     for (var w = 0u; w < PACKED_WORDS; w++) {
-        wg_words[w * WORKGROUP_SIZE + t] = mine[w];
+        wg_words[scan_slot(w, t)] = mine[w];
     }
     workgroupBarrier();
-    for (var stride = WORKGROUP_SIZE / 2u; stride > 0u; stride >>= 1u) {
-        if (t < stride) {
-            for (var w = 0u; w < PACKED_WORDS; w++) {
-                wg_words[w * WORKGROUP_SIZE + t] += wg_words[w * WORKGROUP_SIZE + t + stride];
-            }
+    rake_segments(t, PACKED_WORDS, false);
+    workgroupBarrier();
+    var total = 0u;
+    if (t < PACKED_WORDS) {
+        for (var s = 0u; s < RAKE_SEGMENTS; s++) {
+            total += wg_segments[t * RAKE_SEGMENTS + s];
         }
-        workgroupBarrier();
     }
+    return total;
 }
 
-// The same sum for one u32 per thread; every thread gets the total.
+// The same sum for one u32 per thread; the total is returned to thread 0 (others get 0).
 fn workgroup_reduce(t: u32, mine: u32) -> u32 {
-    wg_words[t] = mine;
+    wg_words[scan_slot(0u, t)] = mine;
     workgroupBarrier();
-    for (var stride = WORKGROUP_SIZE / 2u; stride > 0u; stride >>= 1u) {
-        if (t < stride) {
-            wg_words[t] += wg_words[t + stride];
+    rake_segments(t, 1u, false);
+    workgroupBarrier();
+    var total = 0u;
+    if (t == 0u) {
+        for (var s = 0u; s < RAKE_SEGMENTS; s++) {
+            total += wg_segments[s];
         }
-        workgroupBarrier();
     }
-    return wg_words[0];
+    return total;
 }

@@ -1,7 +1,7 @@
 // prefix_sum.wgsl: exclusive scan of u32 (output[i] = input[0] + ... + input[i-1], wrapping),
 // used by the radix sort for its histograms and by the rasterizer for tile offsets.
 //
-// Reduce-then-scan, one level per factor of BLOCK_SIZE (1024):
+// Reduce-then-scan, one level per factor of BLOCK_SIZE (4096, or 1024 on small adapters):
 //   1. `reduce`: each workgroup sums its block of input into block_sums[block];
 //   2. the host scans block_sums recursively with these same two entry points, into
 //      block_offsets (a level whose input fits one block runs only `scan_add`, has_offsets = 0);
@@ -9,9 +9,10 @@
 // Every workgroup only reads what earlier dispatches wrote, so no workgroup ever waits on
 // another one: no forward-progress assumption (unlike decoupled look-back), no global atomics.
 //
-// Inside a block, the 1024 elements are first staged in workgroup memory with coalesced loads
-// (element i*256 + t by thread t); each thread then owns a contiguous run of 4, sums it, and one
-// workgroup scan over the 256 run sums gives each run its starting offset.
+// Inside a block, the elements are first staged in workgroup memory with coalesced loads
+// (element i*256 + t by thread t); each thread then owns a contiguous run of
+// ELEMENTS_PER_THREAD, sums it, and one workgroup scan over the 256 run sums gives each run its
+// starting offset.
 
 struct ScanParams {
     n: u32,

@@ -1,13 +1,13 @@
 // sort_histogram.wgsl: pass 1 of 2 of one radix-sort digit (4 bits): per-block digit counts.
 //
-// Workgroup `block` counts the 16 digit values among keys[block * 1024 .. (block + 1) * 1024)
+// Workgroup `block` counts the 16 digit values among keys[block * BLOCK_SIZE ..][..BLOCK_SIZE]
 // (only indices < n) and writes them digit-major: histograms[digit * num_blocks + block].
 // Digit-major is what makes the global step a plain exclusive scan (prefix_sum.wgsl): the scan of
 // that array at (digit, block) is the number of keys with a smaller digit plus the keys with the
 // same digit in earlier blocks, i.e. where this block's keys of that digit go in the output.
 //
 // Loads are strided (thread t takes i * 256 + t) for coalescing; order does not matter for a
-// count. Counts are kept per thread in 16-bit packed counters and summed by a workgroup tree
+// count. Counts are kept per thread in 16-bit packed counters and summed by a raking workgroup
 // reduction, so there are no atomics at all (contended atomics are ~20x slower on lavapipe, and
 // keys with many ties would contend on one counter).
 
@@ -40,9 +40,10 @@ fn main(
             count_digit(&counts, radix_digit(keys[index], params.shift, params.digit_mask));
         }
     }
-    workgroup_reduce_packed(t, counts);
-    if (t < RADIX) {
-        let packed = wg_words[(t >> 1u) * WORKGROUP_SIZE];
-        histograms[t * params.num_blocks + block] = (packed >> ((t & 1u) * 16u)) & 0xffffu;
+    // Thread w < 8 holds the block's packed counters of digits 2w and 2w + 1.
+    let packed = workgroup_reduce_packed(t, counts);
+    if (t < PACKED_WORDS) {
+        histograms[(2u * t) * params.num_blocks + block] = packed & 0xffffu;
+        histograms[(2u * t + 1u) * params.num_blocks + block] = packed >> 16u;
     }
 }

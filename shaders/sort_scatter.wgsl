@@ -9,8 +9,8 @@
 //
 // How the rank is found without atomics or subgroup operations:
 // - keys are staged in workgroup memory with coalesced loads, then thread t owns the contiguous
-//   run of block positions [4t, 4t + 4), so "earlier in the block" = "in a lower thread, or
-//   earlier in my run";
+//   run of block positions [t E, (t + 1) E), E = ELEMENTS_PER_THREAD, so "earlier in the block"
+//   = "in a lower thread, or earlier in my run";
 // - each thread counts the digits of its run in 16-bit packed counters (8 words for 16 digits);
 // - one workgroup exclusive scan of those 8 words gives, for every digit at once, how many keys
 //   of that digit lower threads hold; walking the run in order adds the in-run part.
@@ -32,6 +32,8 @@ struct SortParams {
 @group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
 
 var<workgroup> wg_keys: array<u32, BLOCK_SIZE>;
+// This block's output start per digit, read once from `offsets`.
+var<workgroup> wg_digit_start: array<u32, RADIX>;
 
 @compute @workgroup_size(WORKGROUP_SIZE)
 fn main(
@@ -51,6 +53,9 @@ fn main(
             key = keys_in[index];
         }
         wg_keys[i * WORKGROUP_SIZE + t] = key;
+    }
+    if (t < RADIX) {
+        wg_digit_start[t] = offsets[t * params.num_blocks + block];
     }
     workgroupBarrier();
 
@@ -74,7 +79,7 @@ fn main(
         if (index < params.n) {
             let key = run_keys[i];
             let digit = radix_digit(key, params.shift, params.digit_mask);
-            let destination = offsets[digit * params.num_blocks + block] + digit_count(ranks, digit);
+            let destination = wg_digit_start[digit] + digit_count(ranks, digit);
             keys_out[destination] = key;
             values_out[destination] = values_in[index];
             count_digit(&ranks, digit);

@@ -15,18 +15,23 @@ use opengs_slam::render::gpu::{
 
 use crate::prereq;
 
-/// A device on the adapter the `gpu` backend choice takes, or a skip.
-fn context() -> Option<GpuContext> {
+/// The adapter the `gpu` backend choice takes, or a skip.
+fn adapter() -> Option<wgpu::Adapter> {
     match select_backend(BackendChoice::Gpu) {
         Ok(BackendSelection {
             backend: SelectedBackend::Gpu(adapter),
             ..
-        }) => match GpuContext::new(&adapter) {
-            Ok(ctx) => Some(ctx),
-            Err(e) => prereq::missing(&format!("wgpu adapter (device creation failed: {e})")),
-        },
+        }) => Some(adapter),
         Ok(_) => prereq::missing("wgpu adapter"),
         Err(e) => prereq::missing(&format!("wgpu adapter ({e})")),
+    }
+}
+
+/// A device with every limit of [`adapter`], or a skip.
+fn context() -> Option<GpuContext> {
+    match GpuContext::new(&adapter()?) {
+        Ok(ctx) => Some(ctx),
+        Err(e) => prereq::missing(&format!("wgpu adapter (device creation failed: {e})")),
     }
 }
 
@@ -265,6 +270,32 @@ fn prefix_sum_matches_cpu_scan() {
     scan.exclusive_scan(input_buffer.buffer(), output.buffer(), 5000)
         .expect("scan");
     let got: Vec<u32> = readback.read(&ctx, output.buffer(), 0, 5000).expect("read");
+    assert_eq!(got, cpu_exclusive_scan(&input));
+}
+
+#[test]
+fn sort_and_scan_run_within_webgpu_default_limits() {
+    let _lock = prereq::gpu_lock();
+    let Some(adapter) = adapter() else { return };
+    // A device limited to 16 KiB of workgroup memory (WebGPU's guarantee) gets the small blocks
+    // (4 elements per thread instead of 16), which must fit it and sort the same.
+    let limits = wgpu::Limits {
+        max_compute_workgroup_storage_size: 16 * 1024,
+        ..adapter.limits()
+    };
+    let ctx = GpuContext::with_limits(&adapter, limits).expect("limited device");
+    assert_eq!(ctx.capabilities().max_workgroup_storage_bytes, 16 * 1024);
+    let mut sorter = RadixSort::new(&ctx).expect("sorter with small blocks");
+    let mut rng = Rng(7);
+    let keys: Vec<u32> = (0..100_003).map(|_| rng.below(1 << 12)).collect();
+    assert_same_as_cpu(&ctx, &mut sorter, &keys, 12);
+    let mut scan = PrefixSum::new(&ctx).expect("scan with small blocks");
+    let input: Vec<u32> = (0..1_100_000).map(|_| rng.below(100)).collect();
+    let input_buffer = storage_buffer(&ctx, "scan input", &input);
+    let output = storage_buffer(&ctx, "scan output", &vec![0; input.len()]);
+    scan.exclusive_scan(input_buffer.buffer(), output.buffer(), input.len() as u32)
+        .expect("scan");
+    let got: Vec<u32> = read_buffer(&ctx, output.buffer(), input.len()).expect("read");
     assert_eq!(got, cpu_exclusive_scan(&input));
 }
 

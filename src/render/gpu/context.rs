@@ -135,9 +135,15 @@ impl GpuContext {
     /// Creates the device and queue on `adapter`, with every limit it offers and the
     /// [`WANTED_FEATURES`] it supports.
     pub fn new(adapter: &wgpu::Adapter) -> Result<Self> {
+        Self::with_limits(adapter, adapter.limits())
+    }
+
+    /// Like [`GpuContext::new`] with explicit `limits` (at most the adapter's), e.g.
+    /// `wgpu::Limits::default()` to check that the kernels run within what WebGPU guarantees
+    /// everywhere.
+    pub fn with_limits(adapter: &wgpu::Adapter, limits: wgpu::Limits) -> Result<Self> {
         let info = adapter.get_info();
         let features = adapter.features() & WANTED_FEATURES;
-        let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("opengs-slam"),
             required_features: features,

@@ -13,9 +13,44 @@ use crate::{Error, Result};
 /// (WGSL has no include mechanism).
 const COMMON_WGSL: &str = include_str!("../../../shaders/common.wgsl");
 
-/// Elements one workgroup of the scan and the sort handles (`BLOCK_SIZE` in `common.wgsl`,
-/// which asserts it is its 256 threads times 4 elements).
-pub(crate) const BLOCK_SIZE: u32 = 1024;
+/// Threads per workgroup of every stage (`WORKGROUP_SIZE` in `common.wgsl`).
+pub(crate) const WORKGROUP_SIZE: u32 = 256;
+
+/// The line of `common.wgsl` that [`Stage::new`] rewrites for adapters with little workgroup
+/// memory.
+const ELEMENTS_PER_THREAD_LINE: &str = "const ELEMENTS_PER_THREAD: u32 = 16u;";
+
+/// Workgroup memory the 16-elements-per-thread block needs (~25 KiB, see `common.wgsl`), rounded
+/// up to the value adapters report.
+const WIDE_BLOCK_WORKGROUP_BYTES: u32 = 32 * 1024;
+
+/// Elements per thread of the scan and sort stages on this device: 16, or 4 where workgroup
+/// memory is below 32 KiB (4 fits the 16 KiB WebGPU guarantees).
+pub(crate) fn elements_per_thread(ctx: &GpuContext) -> u32 {
+    if ctx.capabilities().max_workgroup_storage_bytes >= WIDE_BLOCK_WORKGROUP_BYTES {
+        16
+    } else {
+        4
+    }
+}
+
+/// Elements one workgroup of the scan and the sort handles on this device.
+pub(crate) fn block_size(ctx: &GpuContext) -> u32 {
+    WORKGROUP_SIZE * elements_per_thread(ctx)
+}
+
+/// `common.wgsl` followed by `source`, with the block size of this device.
+fn compose(ctx: &GpuContext, source: &str) -> String {
+    let common = COMMON_WGSL.replacen(
+        ELEMENTS_PER_THREAD_LINE,
+        &format!(
+            "const ELEMENTS_PER_THREAD: u32 = {}u;",
+            elements_per_thread(ctx)
+        ),
+        1,
+    );
+    format!("{common}\n{source}")
+}
 
 /// One entry point of a WGSL stage with its pipeline.
 pub(crate) struct Kernel {
@@ -41,7 +76,7 @@ impl Stage {
     ) -> Result<Self> {
         ctx.scoped(&format!("compiling shader stage '{label}'"), || {
             let device = ctx.device();
-            let code = format!("{COMMON_WGSL}\n{source}");
+            let code = compose(ctx, source);
             let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(label),
                 source: wgpu::ShaderSource::Wgsl(code.into()),
@@ -300,10 +335,12 @@ mod tests {
                 .parse()
                 .ok()
         };
-        assert_eq!(value("BLOCK_SIZE"), Some(BLOCK_SIZE));
+        assert_eq!(value("WORKGROUP_SIZE"), Some(WORKGROUP_SIZE));
         assert_eq!(
             value("RADIX_BITS"),
             Some(crate::render::gpu::sort::DIGIT_BITS)
         );
+        // The line the host rewrites exists exactly once.
+        assert_eq!(COMMON_WGSL.matches(ELEMENTS_PER_THREAD_LINE).count(), 1);
     }
 }

@@ -11,14 +11,15 @@ use bytemuck::{Pod, Zeroable};
 use super::GpuContext;
 use super::buffers::GrowableBuffer;
 use super::kernel::{
-    BLOCK_SIZE, BindGroupCache, Kernel, Stage, check_u32_buffer, dispatch, storage_binding,
+    BindGroupCache, Kernel, Stage, block_size, check_u32_buffer, dispatch, storage_binding,
     storage_entry, uniform_slot_binding, uniform_slot_entry, uniform_slot_size,
 };
 use crate::Result;
 
 const SHADER: &str = include_str!("../../../shaders/prefix_sum.wgsl");
 
-/// Levels needed for the largest `u32` length: 2^32 / 1024^3 = 4 elements at the top.
+/// Levels needed for the largest `u32` length with the smallest block: 2^32 / 1024^3 = 4
+/// elements at the top.
 const MAX_LEVELS: usize = 4;
 
 #[repr(C)]
@@ -38,11 +39,11 @@ struct Level {
 
 /// The element counts of the levels of a scan of `n` elements: `n`, then the block counts,
 /// ending with the first that fits one block.
-fn level_lengths(n: u32) -> Vec<u32> {
+fn level_lengths(n: u32, block: u32) -> Vec<u32> {
     let mut lengths = vec![n];
     let mut len = n;
-    while len > BLOCK_SIZE {
-        len = len.div_ceil(BLOCK_SIZE);
+    while len > block {
+        len = len.div_ceil(block);
         lengths.push(len);
     }
     lengths
@@ -51,6 +52,8 @@ fn level_lengths(n: u32) -> Vec<u32> {
 /// An exclusive scan of `u32` with its pipelines and scratch buffers.
 pub struct PrefixSum {
     ctx: GpuContext,
+    /// Elements per workgroup on this device.
+    block: u32,
     stage: Stage,
     reduce: Kernel,
     scan_add: Kernel,
@@ -91,6 +94,7 @@ impl PrefixSum {
         })?;
         Ok(PrefixSum {
             ctx: ctx.clone(),
+            block: block_size(ctx),
             stage,
             reduce,
             scan_add,
@@ -160,7 +164,7 @@ impl PrefixSum {
         if n == 0 {
             return Ok(());
         }
-        let lengths = level_lengths(n);
+        let lengths = level_lengths(n, self.block);
         self.prepare_levels(&lengths)?;
         if self.staged_n != Some(n) {
             self.stage_params(&lengths);
@@ -210,7 +214,8 @@ impl PrefixSum {
                 .collect()
         });
 
-        let blocks = |l: usize| lengths[l].div_ceil(BLOCK_SIZE);
+        let block = self.block;
+        let blocks = |l: usize| lengths[l].div_ceil(block);
         let offset = |l: usize| (l as u64 * slot_size) as u32;
         for l in 0..top {
             dispatch(ctx, pass, &self.reduce, &groups[l], offset(l), blocks(l))?;
@@ -225,7 +230,7 @@ impl PrefixSum {
         for (l, &len) in lengths.iter().enumerate() {
             // Level l's block sums: one per block of level l (the top level binds a minimal
             // pair it never touches, so its bind group has two distinct valid buffers).
-            let bytes = u64::from(len.div_ceil(BLOCK_SIZE)) * 4;
+            let bytes = u64::from(len.div_ceil(self.block)) * 4;
             if l == self.levels.len() {
                 let storage = wgpu::BufferUsages::STORAGE;
                 self.levels.push(Level {
@@ -250,7 +255,7 @@ impl PrefixSum {
         for (l, &n) in lengths.iter().enumerate() {
             let params = ScanParams {
                 n,
-                num_blocks: n.div_ceil(BLOCK_SIZE),
+                num_blocks: n.div_ceil(self.block),
                 has_offsets: u32::from(l < top),
                 _pad: 0,
             };
@@ -270,11 +275,13 @@ mod tests {
 
     #[test]
     fn levels_shrink_by_the_block_size_until_one_block() {
-        assert_eq!(level_lengths(1), vec![1]);
-        assert_eq!(level_lengths(1024), vec![1024]);
-        assert_eq!(level_lengths(1025), vec![1025, 2]);
-        assert_eq!(level_lengths(1_200_000), vec![1_200_000, 1172, 2]);
-        assert_eq!(level_lengths(1 << 30), vec![1 << 30, 1 << 20, 1024]);
-        assert_eq!(level_lengths(u32::MAX).len(), MAX_LEVELS);
+        assert_eq!(level_lengths(1, 1024), vec![1]);
+        assert_eq!(level_lengths(1024, 1024), vec![1024]);
+        assert_eq!(level_lengths(1025, 1024), vec![1025, 2]);
+        assert_eq!(level_lengths(1_200_000, 1024), vec![1_200_000, 1172, 2]);
+        assert_eq!(level_lengths(1 << 30, 1024), vec![1 << 30, 1 << 20, 1024]);
+        assert_eq!(level_lengths(u32::MAX, 1024).len(), MAX_LEVELS);
+        assert_eq!(level_lengths(1_200_000, 4096), vec![1_200_000, 293]);
+        assert!(level_lengths(u32::MAX, 4096).len() <= MAX_LEVELS);
     }
 }

@@ -19,7 +19,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::buffers::GrowableBuffer;
 use super::kernel::{
-    BLOCK_SIZE, BindGroupCache, Kernel, Stage, check_u32_buffer, dispatch, storage_binding,
+    BindGroupCache, Kernel, Stage, block_size, check_u32_buffer, dispatch, storage_binding,
     storage_entry, uniform_slot_binding, uniform_slot_entry, uniform_slot_size,
 };
 use super::{GpuContext, PrefixSum};
@@ -45,9 +45,10 @@ struct SortParams {
     digit_mask: u32,
 }
 
-/// The parameters of every digit round of a sort of `n` keys on their low `bits`.
-fn pass_params(n: u32, bits: u32) -> impl Iterator<Item = SortParams> {
-    let num_blocks = n.div_ceil(BLOCK_SIZE);
+/// The parameters of every digit round of a sort of `n` keys on their low `bits`, in blocks of
+/// `block` keys.
+fn pass_params(n: u32, bits: u32, block: u32) -> impl Iterator<Item = SortParams> {
+    let num_blocks = n.div_ceil(block);
     (0..bits.div_ceil(DIGIT_BITS)).map(move |p| {
         let shift = p * DIGIT_BITS;
         let width = (bits - shift).min(DIGIT_BITS);
@@ -63,6 +64,8 @@ fn pass_params(n: u32, bits: u32) -> impl Iterator<Item = SortParams> {
 /// A stable key-value radix sorter with its pipelines and scratch buffers (reused across calls).
 pub struct RadixSort {
     ctx: GpuContext,
+    /// Keys per workgroup on this device.
+    block: u32,
     histogram_stage: Stage,
     histogram: Kernel,
     scatter_stage: Stage,
@@ -124,6 +127,7 @@ impl RadixSort {
             histograms: GrowableBuffer::new(ctx, "radix_sort histograms", storage, 0)?,
             offsets: GrowableBuffer::new(ctx, "radix_sort digit offsets", storage, 0)?,
             ctx: ctx.clone(),
+            block: block_size(ctx),
             histogram_stage,
             histogram,
             scatter_stage,
@@ -185,7 +189,7 @@ impl RadixSort {
         bits: u32,
     ) -> Result<()> {
         let ctx = &self.ctx;
-        let num_blocks = n.div_ceil(BLOCK_SIZE);
+        let num_blocks = n.div_ceil(self.block);
         let histogram_len = RADIX * num_blocks;
         let bytes = u64::from(n) * 4;
         self.scratch_keys.reserve(ctx, bytes)?;
@@ -194,7 +198,7 @@ impl RadixSort {
         self.offsets.reserve(ctx, u64::from(histogram_len) * 4)?;
 
         let mut passes = 0usize;
-        for (p, params) in pass_params(n, bits).enumerate() {
+        for (p, params) in pass_params(n, bits, self.block).enumerate() {
             let start = p * self.slot_size as usize;
             self.param_bytes[start..start + std::mem::size_of::<SortParams>()]
                 .copy_from_slice(bytemuck::bytes_of(&params));
@@ -299,18 +303,20 @@ mod tests {
 
     #[test]
     fn rounds_cover_the_bits_with_a_narrow_last_digit() {
-        let p: Vec<SortParams> = pass_params(5000, 10).collect();
+        let p: Vec<SortParams> = pass_params(5000, 10, 1024).collect();
         assert_eq!(p.len(), 3);
         assert_eq!((p[0].shift, p[0].digit_mask), (0, 0xf));
         assert_eq!((p[1].shift, p[1].digit_mask), (4, 0xf));
         assert_eq!((p[2].shift, p[2].digit_mask), (8, 0x3));
         assert!(p.iter().all(|q| q.n == 5000 && q.num_blocks == 5));
-        let full: Vec<SortParams> = pass_params(1, 32).collect();
+        let full: Vec<SortParams> = pass_params(1, 32, 4096).collect();
         assert_eq!(full.len(), MAX_PASSES);
         assert_eq!((full[7].shift, full[7].digit_mask), (28, 0xf));
-        assert_eq!(pass_params(10, 0).count(), 0);
+        assert_eq!(pass_params(10, 0, 4096).count(), 0);
         assert_eq!(
-            pass_params(10, 1).map(|q| q.digit_mask).collect::<Vec<_>>(),
+            pass_params(10, 1, 4096)
+                .map(|q| q.digit_mask)
+                .collect::<Vec<_>>(),
             vec![1]
         );
     }
@@ -318,12 +324,12 @@ mod tests {
     #[test]
     fn the_rounds_masks_select_exactly_the_low_bits() {
         for bits in 0..=MAX_KEY_BITS {
-            let covered = pass_params(1, bits)
+            let covered = pass_params(1, bits, 4096)
                 .fold(0u64, |acc, q| acc | (u64::from(q.digit_mask) << q.shift));
             assert_eq!(covered, (1u64 << bits) - 1, "bits {bits}");
             assert_eq!(
                 RadixSort::passes(bits) as usize,
-                pass_params(1, bits).count()
+                pass_params(1, bits, 4096).count()
             );
         }
     }
