@@ -52,7 +52,7 @@ impl Rng {
     }
 
     fn below(&mut self, bound: u32) -> u32 {
-        ((self.next_u64() >> 32) * u64::from(bound) >> 32) as u32
+        (((self.next_u64() >> 32) * u64::from(bound)) >> 32) as u32
     }
 }
 
@@ -300,8 +300,36 @@ fn sort_and_scan_run_within_webgpu_default_limits() {
 }
 
 #[test]
-#[ignore = "GL llvmpipe takes ~450 s to compile these shaders with a cold Mesa cache (Vulkan: ~1 s); \
-            run with --ignored"]
+fn sort_and_scan_spill_over_the_workgroups_per_dimension_limit() {
+    let _lock = prereq::gpu_lock();
+    let Some(adapter) = adapter() else { return };
+    // Real inputs reach 65535 workgroups per dimension only beyond the binding limit of
+    // lavapipe; a device limited to 7 per dimension takes the same 2D path (x + y * x_count,
+    // surplus workgroups skipped) with small inputs.
+    let limits = wgpu::Limits {
+        max_compute_workgroups_per_dimension: 7,
+        ..adapter.limits()
+    };
+    let ctx = GpuContext::with_limits(&adapter, limits).expect("limited device");
+    let mut sorter = RadixSort::new(&ctx).expect("sorter");
+    let mut rng = Rng(8);
+    // 50 blocks of 1024 or 13 of 4096: a 7 x 8 or 7 x 2 grid with surplus.
+    let n = 50 * 1024 - 5;
+    let keys: Vec<u32> = (0..n).map(|_| rng.below(1 << 20)).collect();
+    assert_same_as_cpu(&ctx, &mut sorter, &keys, 20);
+    let mut scan = PrefixSum::new(&ctx).expect("scan");
+    let input: Vec<u32> = (0..n).map(|_| rng.below(100)).collect();
+    let input_buffer = storage_buffer(&ctx, "scan input", &input);
+    let output = storage_buffer(&ctx, "scan output", &vec![0; input.len()]);
+    scan.exclusive_scan(input_buffer.buffer(), output.buffer(), input.len() as u32)
+        .expect("scan");
+    let got: Vec<u32> = read_buffer(&ctx, output.buffer(), input.len()).expect("read");
+    assert_eq!(got, cpu_exclusive_scan(&input));
+}
+
+#[test]
+#[ignore = "GL llvmpipe needs over 15 min to compile these shaders with a cold Mesa cache \
+            (Vulkan lavapipe: about 1 s); run with --ignored"]
 fn sort_runs_on_an_adapter_without_subgroups() {
     let _lock = prereq::gpu_lock();
     // The GL backend (llvmpipe here) has no subgroup operations; the kernels do not need them.

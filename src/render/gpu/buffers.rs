@@ -125,7 +125,7 @@ impl GrowableBuffer {
         bytes: u64,
         keep_bytes: u64,
     ) -> Result<bool> {
-        if keep_bytes % 4 != 0 || keep_bytes > self.capacity() {
+        if !keep_bytes.is_multiple_of(4) || keep_bytes > self.capacity() {
             return Err(Error::invalid(
                 format!("bytes to keep of GPU buffer '{}'", self.label),
                 format!(
@@ -167,7 +167,7 @@ impl GrowableBuffer {
     /// The write happens before the next submission's commands.
     pub fn write<T: bytemuck::NoUninit>(&mut self, ctx: &GpuContext, data: &[T]) -> Result<()> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
-        if bytes.len() % 4 != 0 {
+        if !bytes.len().is_multiple_of(4) {
             return Err(Error::invalid(
                 format!("upload to GPU buffer '{}'", self.label),
                 format!("{} bytes is not a multiple of 4", bytes.len()),
@@ -232,7 +232,7 @@ impl Readback {
         if bytes == 0 {
             return Ok(());
         }
-        if byte_offset % 4 != 0 || bytes % 4 != 0 {
+        if !byte_offset.is_multiple_of(4) || !bytes.is_multiple_of(4) {
             return Err(Error::invalid(
                 "GPU readback range",
                 format!("offset {byte_offset} and size {bytes} must be multiples of 4"),

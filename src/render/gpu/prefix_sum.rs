@@ -217,11 +217,13 @@ impl PrefixSum {
         let block = self.block;
         let blocks = |l: usize| lengths[l].div_ceil(block);
         let offset = |l: usize| (l as u64 * slot_size) as u32;
-        for l in 0..top {
-            dispatch(ctx, pass, &self.reduce, &groups[l], offset(l), blocks(l))?;
+        // Up: block sums level by level; the top level fits one block and is scanned alone;
+        // down: every level adds the scanned sums of the level above.
+        for (l, group) in groups.iter().enumerate().take(top) {
+            dispatch(ctx, pass, &self.reduce, group, offset(l), blocks(l))?;
         }
-        for l in (0..=top).rev() {
-            dispatch(ctx, pass, &self.scan_add, &groups[l], offset(l), blocks(l))?;
+        for (l, group) in groups.iter().enumerate().rev() {
+            dispatch(ctx, pass, &self.scan_add, group, offset(l), blocks(l))?;
         }
         Ok(())
     }
