@@ -42,8 +42,8 @@ fn radix_digit(key: u32, shift: u32, mask: u32) -> u32 {
 
 // Adds one to the 16-bit counter of `digit` in `counts`. Every word is visited with a select
 // rather than indexed by the digit: an index that differs between threads forces the array out
-// of registers on GPUs (and into per-lane gathers on lavapipe), while constant indices after
-// unrolling keep it in registers.
+// of registers into local memory on GPUs, while constant indices after unrolling keep it in
+// registers (8 selects per key are cheap next to a local-memory round trip).
 fn count_digit(counts: ptr<function, array<u32, 8>>, digit: u32) {
     let word = digit >> 1u;
     let one = 1u << ((digit & 1u) * 16u);

@@ -1,9 +1,9 @@
 //! Exclusive prefix sum (scan) of `u32` on the GPU: `output[i] = input[0] + ... + input[i-1]`,
 //! wrapping modulo 2^32 like `u32::wrapping_add`.
 //!
-//! Reduce-then-scan over blocks of 1024 (see `shaders/prefix_sum.wgsl`): one `reduce` and one
-//! `scan_add` dispatch per level, a level per factor 1024 of the length (3 levels up to 2^30
-//! elements). Intermediate block sums live in buffers kept between calls, and bind groups are
+//! Reduce-then-scan over blocks of 4096 elements (1024 on adapters with under 32 KiB of
+//! workgroup memory; see `shaders/prefix_sum.wgsl`): one `reduce` and one `scan_add` dispatch per
+//! level, a level per factor of the block size (2 levels up to 16M elements, 3 up to 2^32). Intermediate block sums live in buffers kept between calls, and bind groups are
 //! cached while the buffers stay the same.
 
 use bytemuck::{Pod, Zeroable};

@@ -1,7 +1,8 @@
 //! A stable GPU radix sort of `(u32 key, u32 value)` pairs, least significant digit first.
 //!
 //! Each 4-bit digit is one reduce-then-scan round (see `shaders/`):
-//! 1. `sort_histogram`: every block of 1024 pairs counts its 16 digit values;
+//! 1. `sort_histogram`: every block of 4096 pairs (1024 on adapters with little workgroup
+//!    memory) counts its 16 digit values;
 //! 2. [`PrefixSum`] over the digit-major histograms: where each (digit, block) group starts;
 //! 3. `sort_scatter`: every block moves its pairs there, ranked in index order (stable).
 //!
