@@ -54,6 +54,8 @@
 //! opacity logits of `+-100`) render normally. Nothing non-finite reaches the outputs.
 
 pub mod cpu;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 
 use nalgebra::{Matrix6, Vector6};
 

@@ -6,3 +6,6 @@ mod eval;
 mod pointmap;
 mod prereq;
 mod twoview;
+
+#[cfg(feature = "gpu")]
+mod gpu_sort;
