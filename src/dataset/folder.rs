@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use super::calibration::{Calibration, INTRINSICS_FILE};
-use super::sequence::{FileFrame, FileSequence};
+use super::sequence::FileSequence;
 use super::times::{read_times_file, uniform_timestamps};
 use crate::error::{Error, Result};
 use crate::time::Timestamp;
@@ -92,22 +92,12 @@ pub fn open_folder(dir: &Path, options: &FolderOptions) -> Result<FileSequence> 
         ));
     }
     let times = timestamps_for(&dir.join("times.txt"), paths.len(), options.rate_hz)?;
-    let frames = paths
-        .into_iter()
-        .zip(times)
-        .enumerate()
-        .map(|(i, (path, timestamp))| FileFrame {
-            path,
-            source_index: i,
-            timestamp,
-            ground_truth_t_cw: None,
-        })
-        .collect();
-    FileSequence::new(
+    FileSequence::from_ordered_files(
         format!("image folder {}", dir.display()),
         calibration,
-        frames,
-        false,
+        paths,
+        times,
+        None,
     )
 }
 

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 
 use super::calibration::Calibration;
-use super::sequence::{FileFrame, FileSequence};
+use super::sequence::FileSequence;
 use super::text::{data_lines, parse_f64, read_text};
 use super::times::read_times_file;
 use crate::error::{Error, Result};
@@ -275,23 +275,12 @@ pub fn open_kitti(sequence_dir: &Path, camera: KittiCamera) -> Result<FileSequen
     )
     .map_err(|e| Error::parse(&calib_path, 0, e.to_string()))?;
 
-    let has_ground_truth = ground_truth.is_some();
-    let frames = paths
-        .into_iter()
-        .zip(times)
-        .enumerate()
-        .map(|(i, (path, timestamp))| FileFrame {
-            path,
-            source_index: i,
-            timestamp,
-            ground_truth_t_cw: ground_truth.as_ref().map(|g| g[i]),
-        })
-        .collect();
-    FileSequence::new(
+    FileSequence::from_ordered_files(
         format!("KITTI odometry {} ({})", dir.display(), camera.folder()),
         Calibration::pinhole(intrinsics),
-        frames,
-        has_ground_truth,
+        paths,
+        times,
+        ground_truth,
     )
 }
 

@@ -147,6 +147,48 @@ pub struct FileSequence {
 }
 
 impl FileSequence {
+    /// Builds a sequence from images listed in recording order, with one timestamp each and,
+    /// optionally, one ground-truth `T_cw` each; frame `i` keeps `i` as its source index. The
+    /// lists must have equal lengths. Then as [`FileSequence::new`].
+    pub fn from_ordered_files(
+        description: impl Into<String>,
+        calibration: Calibration,
+        paths: Vec<PathBuf>,
+        timestamps: Vec<Timestamp>,
+        ground_truth_t_cw: Option<Vec<Se3>>,
+    ) -> Result<Self> {
+        let description = description.into();
+        if timestamps.len() != paths.len() {
+            return Err(Error::size_mismatch(
+                format!("timestamps of {description}"),
+                paths.len(),
+                timestamps.len(),
+            ));
+        }
+        if let Some(gt) = &ground_truth_t_cw {
+            if gt.len() < paths.len() {
+                return Err(Error::size_mismatch(
+                    format!("ground-truth poses of {description}"),
+                    paths.len(),
+                    gt.len(),
+                ));
+            }
+        }
+        let has_ground_truth = ground_truth_t_cw.is_some();
+        let frames = paths
+            .into_iter()
+            .zip(timestamps)
+            .enumerate()
+            .map(|(i, (path, timestamp))| FileFrame {
+                path,
+                source_index: i,
+                timestamp,
+                ground_truth_t_cw: ground_truth_t_cw.as_ref().and_then(|g| g.get(i).copied()),
+            })
+            .collect();
+        Self::new(description, calibration, frames, has_ground_truth)
+    }
+
     /// Builds a sequence after checking it: a valid calibration, at least one frame, strictly
     /// increasing timestamps, and a first image whose header (read, not decoded) has the
     /// calibration's size, so a wrong `intrinsics.txt` fails at open rather than at frame 0.

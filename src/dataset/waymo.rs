@@ -25,7 +25,7 @@ use nalgebra::{Matrix3, Matrix4};
 
 use super::calibration::Calibration;
 use super::folder::{is_image_file, list_files, timestamps_for};
-use super::sequence::{FileFrame, FileSequence};
+use super::sequence::FileSequence;
 use super::text::{data_lines, parse_f64, parse_side, read_text};
 use crate::error::{Error, Result};
 use crate::geometry::{Intrinsics, RadialTangential, Se3, So3};
@@ -221,23 +221,12 @@ pub fn open_waymo(segment_dir: &Path, options: &WaymoOptions) -> Result<FileSequ
         images.len(),
         options.rate_hz,
     )?;
-    let has_ground_truth = ground_truth.is_some();
-    let frames = images
-        .into_iter()
-        .zip(times)
-        .enumerate()
-        .map(|(i, (path, timestamp))| FileFrame {
-            path,
-            source_index: i,
-            timestamp,
-            ground_truth_t_cw: ground_truth.as_ref().and_then(|g| g.get(i).copied()),
-        })
-        .collect();
-    FileSequence::new(
+    FileSequence::from_ordered_files(
         format!("Waymo segment {}", segment_dir.display()),
         calibration,
-        frames,
-        has_ground_truth,
+        images,
+        times,
+        ground_truth,
     )
 }
 
