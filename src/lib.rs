@@ -30,6 +30,7 @@ pub mod imgproc;
 pub mod optim;
 pub mod render;
 pub mod time;
+pub mod tracking;
 
 pub use error::{Error, Result};
 pub use time::Timestamp;
