@@ -173,6 +173,18 @@ impl PhotometricConfig {
         }
     }
 
+    /// Levenberg-Marquardt coarse to fine over three levels (2, 1, 0), the rest as
+    /// [`PhotometricConfig::reference`]. On the synthetic street it reaches Adam's accuracy in
+    /// about a third of the time; on the full-resolution level alone its basin is too narrow
+    /// for a 2 % / 2 degree start.
+    pub fn gauss_newton(scale: &SceneScale) -> Self {
+        Self {
+            solver: Solver::LevenbergMarquardt,
+            coarsest_level: 2,
+            ..Self::reference(scale)
+        }
+    }
+
     /// Checks every value (errors name the field).
     pub fn validate(&self) -> Result<()> {
         self.render.validate()?;
