@@ -318,3 +318,82 @@ fn the_l1_gradient_matches_finite_differences() {
     assert!((grad[6] - fa).abs() <= 0.02 * fa.abs() + 1e-6);
     assert!((grad[7] - fb).abs() <= 0.02 * fb.abs() + 1e-6);
 }
+
+fn textured_frame(w: usize, h: usize) -> PreparedFrame {
+    let mut img = ImageF32::zeros(w, h, 3).expect("image");
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let v = 0.5 + 0.4 * ((x as f32 * 0.7 + c as f32).sin() * (y as f32 * 0.45).cos());
+                img.set(x, y, c, v);
+            }
+        }
+    }
+    let k = crate::geometry::Intrinsics::new(30.0, 30.0, 15.5, 11.5, w as u32, h as u32)
+        .expect("intrinsics");
+    let cfg = FrameConfig {
+        pyramid_levels: 2,
+        ..FrameConfig::default()
+    };
+    FramePreparer::new(&k, None, &cfg)
+        .expect("preparer")
+        .prepare_image(img)
+        .expect("prepare")
+}
+
+#[test]
+fn an_empty_map_returns_the_prior_and_the_gate_calls_it_lost() {
+    let frame = textured_frame(32, 24);
+    let prior = Se3::new(
+        So3::exp(&Vector3::new(0.1, 0.0, 0.0)),
+        Vector3::new(0.0, 0.0, 1.0),
+    );
+    let map = GaussianMap::new();
+    for cfg in [
+        PhotometricConfig::default(),
+        PhotometricConfig::gauss_newton(&SceneScale::monocular()),
+    ] {
+        let res = refine(&map, &prior, &frame, &mut CpuRasterizer::new(), &cfg).expect("refine");
+        assert_eq!(res.coverage, 0.0);
+        assert_eq!(res.final_cost, 0.0);
+        let d = gate(&prior, &prior, &res, &GateConfig::default());
+        assert_eq!(d.state, TrackingState::Lost);
+        assert_eq!(d.t_cw, prior);
+    }
+}
+
+#[test]
+fn invalid_configurations_are_errors() {
+    let frame = textured_frame(32, 24);
+    let map = GaussianMap::new();
+    let mut bad = PhotometricConfig::default();
+    bad.adam.lr_rho = -1.0;
+    assert!(
+        refine(
+            &map,
+            &Se3::identity(),
+            &frame,
+            &mut CpuRasterizer::new(),
+            &bad
+        )
+        .is_err()
+    );
+    let mut bad = PhotometricConfig::default();
+    bad.lm.huber_delta = Some(0.0);
+    assert!(bad.validate().is_err());
+    let mut bad = PhotometricConfig::default();
+    bad.render.near = f32::NAN;
+    assert!(bad.validate().is_err());
+    // More levels than the frame has are clamped, not an error.
+    let mut deep = PhotometricConfig::default();
+    deep.coarsest_level = 7;
+    let res = refine(
+        &map,
+        &Se3::identity(),
+        &frame,
+        &mut CpuRasterizer::new(),
+        &deep,
+    )
+    .expect("clamped");
+    assert_eq!(res.levels.len(), 2);
+}
