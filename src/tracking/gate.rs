@@ -98,13 +98,18 @@ pub fn gate(
     let rotation_deviation_deg = (refined.t_cw.rotation * prior_t_cw.rotation.inverse())
         .angle()
         .to_degrees();
-    let reason = if !(refined.coverage >= config.min_coverage) {
+    // Each test is written so that a NaN fails it.
+    let covered = refined.coverage >= config.min_coverage;
+    let improved = refined.final_cost < refined.initial_cost;
+    let near_in_translation = translation_deviation <= translation_limit;
+    let near_in_rotation = rotation_deviation_deg <= config.max_rotation_deg;
+    let reason = if !covered {
         GateReason::LowCoverage
-    } else if !(refined.final_cost < refined.initial_cost) {
+    } else if !improved {
         GateReason::NoImprovement
-    } else if !(translation_deviation <= translation_limit) {
+    } else if !near_in_translation {
         GateReason::TranslationOutsideTrustRegion
-    } else if !(rotation_deviation_deg <= config.max_rotation_deg) {
+    } else if !near_in_rotation {
         GateReason::RotationOutsideTrustRegion
     } else {
         GateReason::Accepted

@@ -244,7 +244,8 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
             if !asserted {
                 continue;
             }
-            if !(res.final_cost < res.initial_cost) {
+            let dropped = res.final_cost < res.initial_cost;
+            if !dropped {
                 failures.push(format!("{name} {label}: cost did not drop"));
             }
             // Achieved (seed 0): Adam 0.29-0.41 % / 0.05-0.07 deg, LM 0.13-0.33 % / 0.08-0.18 deg;
@@ -385,8 +386,10 @@ fn invalid_configurations_are_errors() {
     bad.render.near = f32::NAN;
     assert!(bad.validate().is_err());
     // More levels than the frame has are clamped, not an error.
-    let mut deep = PhotometricConfig::default();
-    deep.coarsest_level = 7;
+    let deep = PhotometricConfig {
+        coarsest_level: 7,
+        ..PhotometricConfig::default()
+    };
     let res = refine(
         &map,
         &Se3::identity(),
