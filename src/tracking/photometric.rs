@@ -269,6 +269,14 @@ pub struct RefineResult {
     pub levels: Vec<LevelReport>,
 }
 
+/// What a solver reports for one level ([`refine`] adds the level, forwards and time).
+struct SolverOutcome {
+    iterations: usize,
+    initial_cost: f64,
+    final_cost: f64,
+    converged: bool,
+}
+
 /// One level's observation, mask and scratch buffers.
 pub(super) struct LevelData<'a> {
     observed: &'a ImageF32,
@@ -501,7 +509,7 @@ pub fn refine(
             data.render(raster, map, prior_t_cw, &config.render)?;
             initial_cost = Some(data.cost(0.0, 0.0));
         }
-        let report = match config.solver {
+        let outcome = match config.solver {
             Solver::Adam => adam_level(&mut data, map, raster, config, &mut t_cw, &mut exposure)?,
             Solver::LevenbergMarquardt => {
                 lm_level(&mut data, map, raster, config, &mut t_cw, &mut exposure)?
@@ -509,9 +517,12 @@ pub fn refine(
         };
         let report = LevelReport {
             level: l,
+            iterations: outcome.iterations,
             forwards: data.forwards,
+            initial_cost: outcome.initial_cost,
+            final_cost: outcome.final_cost,
+            converged: outcome.converged,
             seconds: started.elapsed().as_secs_f64(),
-            ..report
         };
         tracing::debug!(?report, solver = ?config.solver, "photometric level done");
         iterations += report.iterations;
@@ -555,7 +566,7 @@ fn adam_level(
     config: &PhotometricConfig,
     t_cw: &mut Se3,
     exposure: &mut (f64, f64),
-) -> Result<LevelReport> {
+) -> Result<SolverOutcome> {
     let c = &config.adam;
     let (r, t, e) = (c.lr_rho, c.lr_theta, c.lr_exposure);
     let mut adam = PoseExposureAdam::new([r, r, r, t, t, t, e, e], AdamHyper::TORCH_DEFAULT)?;
@@ -580,14 +591,11 @@ fn adam_level(
             break;
         }
     }
-    Ok(LevelReport {
-        level: 0,
+    Ok(SolverOutcome {
         iterations,
-        forwards: 0,
         initial_cost: initial_cost.unwrap_or(cost),
         final_cost: cost,
         converged,
-        seconds: 0.0,
     })
 }
 
@@ -628,7 +636,7 @@ fn lm_level(
     config: &PhotometricConfig,
     t_cw: &mut Se3,
     exposure: &mut (f64, f64),
-) -> Result<LevelReport> {
+) -> Result<SolverOutcome> {
     let c = &config.lm;
     let (mut cost, e) = lm_evaluate(data, map, raster, config, t_cw, *exposure)?;
     *exposure = e;
@@ -718,13 +726,10 @@ fn lm_level(
             }
         }
     }
-    Ok(LevelReport {
-        level: 0,
+    Ok(SolverOutcome {
         iterations,
-        forwards: 0,
         initial_cost,
         final_cost: cost,
         converged,
-        seconds: 0.0,
     })
 }
