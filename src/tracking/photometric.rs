@@ -464,6 +464,7 @@ pub(super) fn level_masks(frame: &PreparedFrame, levels: usize) -> Result<Vec<Im
     Ok(masks)
 }
 
+/// Whether a twist step is below both convergence thresholds.
 fn step_small(step: &Vector6<f64>, rho: f64, theta: f64) -> bool {
     step.fixed_rows::<3>(0).norm() < rho && step.fixed_rows::<3>(3).norm() < theta
 }
@@ -599,6 +600,7 @@ fn adam_level(
     })
 }
 
+/// The L1 subgradient: 0 at 0 (a pixel that matches exactly pulls nowhere).
 fn sign(v: f32) -> f32 {
     if v > 0.0 {
         1.0
