@@ -31,6 +31,7 @@ pub mod optim;
 pub mod pointmap;
 pub mod render;
 pub mod time;
+pub mod tracking;
 
 pub use error::{Error, Result};
 pub use time::Timestamp;
