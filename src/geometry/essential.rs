@@ -18,6 +18,7 @@
 
 use nalgebra::{DMatrix, Matrix3, SMatrix, SVD, Vector2, Vector3};
 
+use super::levenberg_marquardt::{LmSettings, minimise};
 use super::ransac::{RansacConfig, RansacProblem, ransac};
 use super::so3::hat;
 use super::triangulation::{TriangulationMethod, triangulate_two_view};
@@ -792,41 +793,25 @@ pub fn refine_relative_pose(
             .map(|i| sampson_distance(&f, &pixels1[i], &pixels2[i]).powi(2))
             .sum()
     };
-    let mut pose = Se3::new(t_21.rotation, t_21.translation.normalize());
-    let mut cost = cost_of(&pose);
-    let mut lambda = 1e-3;
-    for _ in 0..iterations {
+    let start = Se3::new(t_21.rotation, t_21.translation.normalize());
+    let settings = LmSettings {
+        iterations,
+        initial_lambda: 1e-3,
+        min_step_norm: 1e-12,
+    };
+    let normal_equations = |pose: &Se3| {
         let mut h = SMatrix::<f64, 5, 5>::zeros();
         let mut g = SMatrix::<f64, 5, 1>::zeros();
         for i in (0..pixels1.len()).filter(|&i| mask[i]) {
-            let (r, j) = residual_and_jacobian(&pose, &kinv, &pixels1[i], &pixels2[i]);
+            let (r, j) = residual_and_jacobian(pose, &kinv, &pixels1[i], &pixels2[i]);
             if r.is_finite() {
                 h += j.transpose() * j;
                 g += j.transpose() * r;
             }
         }
-        let mut damped = h;
-        for d in 0..5 {
-            damped[(d, d)] += lambda * h[(d, d)].max(1e-12);
-        }
-        let Some(chol) = damped.cholesky() else {
-            lambda *= 10.0;
-            continue;
-        };
-        let step = -chol.solve(&g);
-        let candidate = apply_step(&pose, &step);
-        let new_cost = cost_of(&candidate);
-        if new_cost < cost {
-            pose = candidate;
-            cost = new_cost;
-            lambda = (lambda * 0.1).max(1e-12);
-        } else {
-            lambda *= 10.0;
-        }
-        if step.norm() < 1e-12 {
-            break;
-        }
-    }
+        (h, g)
+    };
+    let pose = minimise(start, &settings, cost_of, normal_equations, apply_step);
     Ok(pose)
 }
 

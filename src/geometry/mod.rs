@@ -14,6 +14,7 @@
 pub mod distortion;
 pub mod essential;
 pub mod intrinsics;
+pub mod levenberg_marquardt;
 pub mod pnp;
 mod poly;
 pub mod ransac;

@@ -14,6 +14,7 @@
 
 use nalgebra::{Matrix2x3, Matrix3, Matrix6, SVD, Vector2, Vector3, Vector6};
 
+use super::levenberg_marquardt::{LmSettings, minimise};
 use super::poly;
 use super::ransac::{RansacConfig, RansacProblem, ransac};
 use super::{Intrinsics, Se3, So3};
@@ -450,21 +451,23 @@ pub fn refine_pose(
             })
             .sum()
     };
-    let mut pose = *t_cw;
-    let mut cost = cost_of(&pose);
-    if !cost.is_finite() {
+    if !cost_of(t_cw).is_finite() {
         return Err(Error::degenerate(
             "pose refinement",
             "a point is behind the initial camera",
         ));
     }
-    let mut lambda = 1e-4;
-    for _ in 0..iterations {
+    let settings = LmSettings {
+        iterations,
+        initial_lambda: 1e-4,
+        min_step_norm: 1e-10,
+    };
+    let normal_equations = |pose: &Se3| {
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
         for &i in indices {
             let Some((r, jr, jt)) =
-                reprojection_residual_jacobian(k, &pose, &points_w[i], &pixels[i])
+                reprojection_residual_jacobian(k, pose, &points_w[i], &pixels[i])
             else {
                 continue;
             };
@@ -474,28 +477,12 @@ pub fn refine_pose(
             h += j.transpose() * j;
             g += j.transpose() * r;
         }
-        let mut damped = h;
-        for d in 0..6 {
-            damped[(d, d)] += lambda * h[(d, d)].max(1e-12);
-        }
-        let Some(chol) = damped.cholesky() else {
-            lambda *= 10.0;
-            continue;
-        };
-        let step = -chol.solve(&g);
-        let candidate = Se3::exp(&step) * pose;
-        let new_cost = cost_of(&candidate);
-        if new_cost < cost {
-            pose = candidate;
-            cost = new_cost;
-            lambda = (lambda * 0.1).max(1e-12);
-        } else {
-            lambda *= 10.0;
-        }
-        if step.norm() < 1e-10 {
-            break;
-        }
-    }
+        (h, g)
+    };
+    // Left update, the crate's convention: T_cw <- Exp(tau) T_cw.
+    let pose = minimise(*t_cw, &settings, cost_of, normal_equations, |t, step| {
+        Se3::exp(step) * *t
+    });
     Ok(pose)
 }
 
