@@ -30,6 +30,7 @@ pub mod imgproc;
 pub mod optim;
 pub mod pointmap;
 pub mod render;
+pub mod system;
 pub mod time;
 pub mod tracking;
 

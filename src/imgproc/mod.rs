@@ -7,6 +7,7 @@ pub mod frame;
 pub mod image;
 pub mod klt;
 pub mod masks;
+pub mod pixels;
 pub mod pyramid;
 pub mod resample;
 pub mod ssim;
@@ -14,5 +15,6 @@ pub mod undistort;
 
 pub use self::frame::{FrameConfig, FramePreparer, PreparedFrame, PyramidLevel, WorkingSize};
 pub use self::image::ImageF32;
+pub use self::pixels::{ImageView, PixelFormat};
 pub use self::resample::AreaResampler;
 pub use self::undistort::UndistortMap;

@@ -1,0 +1,624 @@
+//! The one configuration of a SLAM instance: sections per stage, reference values as defaults,
+//! loadable from TOML, validated once (every error names the field as it is spelled in TOML).
+//!
+//! This is the stable surface that users, the CLI, the C API and the daemon set. The stage
+//! configurations (`TrackerConfig`, the mapper's, the frame preparer's) are derived from it in
+//! one place, so a stage's internal knobs can change without breaking a user's file.
+//!
+//! # Presets
+//! - `reference` (= `Default`): the reference implementation's values at a reduced working
+//!   resolution where the paper's full resolution is not needed for the method (see each field).
+//! - `paper`: the exact reference values (full resolution, Adam, 100 tracking iterations,
+//!   150 mapping iterations per keyframe).
+//! - `cpu`: the CPU profile: quarter-size mapping, Levenberg-Marquardt tracking on a 3-level
+//!   pyramid, capped iterations, aimed at a 51-frame KITTI run in about 15 minutes on 2 cores.
+//! - `ci`: tiny images and iteration counts for scenario tests.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::geometry::{Intrinsics, RadialTangential};
+
+/// Where the pose prior's 3D points come from (issue 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorMode {
+    /// 3D from the map's rendered depth at the previous frame (scale belongs to the map).
+    Map,
+    /// 3D from the pair pointmap times the chained scale (the paper).
+    Pointmap,
+    /// Constant velocity only (no PnP).
+    Motion,
+}
+
+/// Photometric refinement solver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverKind {
+    /// Levenberg-Marquardt on the rasterizer's pose normal equations.
+    Lm,
+    /// Adam on (rho, theta, a, b), the paper's.
+    Adam,
+}
+
+/// Which rasterizer runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackendKind {
+    /// A real GPU (discrete, then integrated) when one exists, else the CPU rasterizer.
+    Auto,
+    /// Any wgpu adapter (a CPU-type one such as lavapipe included).
+    Gpu,
+    /// The CPU rasterizer.
+    Cpu,
+}
+
+/// The pointmap front end.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum FrontendKind {
+    /// Corners + KLT + five-point geometry (no weights; the embedded default).
+    Geometric,
+    /// The XFeat network at `model` (feature `onnx`).
+    Xfeat {
+        /// Path of the ONNX model.
+        model: String,
+    },
+    /// DUSt3R/MASt3R exported to ONNX in `dir` (feature `onnx`).
+    Dust3r {
+        /// Directory of the exported graph(s).
+        dir: String,
+    },
+}
+
+/// The camera: pinhole intrinsics at native resolution and optional radial-tangential lens.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    /// Native image width, pixels.
+    pub width: u32,
+    /// Native image height, pixels.
+    pub height: u32,
+    /// Focal length x, pixels.
+    pub fx: f64,
+    /// Focal length y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels (top-left pixel centre at 0).
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+    /// OpenCV `k1 k2 p1 p2 k3`, or absent for an undistorted camera.
+    #[serde(default)]
+    pub distortion: Option<[f64; 5]>,
+    /// Camera-to-vehicle extrinsic `T_vc`, 16 numbers row-major, for external vehicle poses
+    /// (identity when absent).
+    #[serde(default)]
+    pub t_vehicle_camera: Option<[f64; 16]>,
+}
+
+impl Default for CameraSection {
+    /// KITTI 06's left grey camera (image_0) geometry, so a default config is usable.
+    fn default() -> Self {
+        Self {
+            width: 1226,
+            height: 370,
+            fx: 707.0912,
+            fy: 707.0912,
+            cx: 601.8873,
+            cy: 183.1104,
+            distortion: None,
+            t_vehicle_camera: None,
+        }
+    }
+}
+
+/// Frame preparation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FrameSection {
+    /// Tracking resolution as a factor of the native size (reference: 1).
+    pub tracking_scale: f64,
+    /// Mapping resolution as a factor of the native size (keyframe images are stored at it).
+    pub mapping_scale: f64,
+    /// Pyramid levels for coarse-to-fine tracking (1 = the paper's single level).
+    pub pyramid_levels: usize,
+}
+
+impl Default for FrameSection {
+    fn default() -> Self {
+        Self {
+            tracking_scale: 1.0,
+            mapping_scale: 1.0,
+            pyramid_levels: 1,
+        }
+    }
+}
+
+/// Tracking.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingSection {
+    /// Front end.
+    pub frontend: FrontendKind,
+    /// Pose prior source.
+    pub prior: PriorMode,
+    /// Constant-velocity fallback where PnP fails or is weak.
+    pub motion_fallback: bool,
+    /// Refinement solver.
+    pub solver: SolverKind,
+    /// Iteration cap per pyramid level (reference Adam: 100).
+    pub max_iterations: usize,
+    /// Gate: largest accepted correction as a fraction of the prior's step length.
+    pub gate_step_fraction: f64,
+    /// Gate: largest accepted rotation correction, degrees.
+    pub gate_max_rotation_deg: f64,
+}
+
+impl Default for TrackingSection {
+    fn default() -> Self {
+        Self {
+            frontend: FrontendKind::Geometric,
+            prior: PriorMode::Map,
+            motion_fallback: true,
+            solver: SolverKind::Adam,
+            max_iterations: 100,
+            gate_step_fraction: 0.3,
+            gate_max_rotation_deg: 2.0,
+        }
+    }
+}
+
+/// Mapping.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappingSection {
+    /// Keyframes in the local window (|W|).
+    pub window_size: usize,
+    /// Newest window poses optimised with the map (the first keyframe stays fixed).
+    pub pose_window: usize,
+    /// Iterations per new keyframe.
+    pub iterations_per_keyframe: usize,
+    /// Iterations of the initial BA when the window first fills.
+    pub initial_ba_iterations: usize,
+    /// Iterations fitting the initial map.
+    pub init_iterations: usize,
+    /// Random older keyframes added to every iteration.
+    pub random_older_keyframes: usize,
+    /// Weight of the isotropic regulariser (eq. 11-12).
+    pub lambda_iso: f64,
+    /// Adaptive learning rate from keyframe rotation (eq. 13).
+    pub adaptive_lr: bool,
+    /// Keyframes kept outside the window (memory cap).
+    pub max_stored_keyframes: usize,
+    /// A learnable background colour (sky model).
+    pub learn_background: bool,
+}
+
+impl Default for MappingSection {
+    fn default() -> Self {
+        Self {
+            window_size: 8,
+            pose_window: 3,
+            iterations_per_keyframe: 150,
+            initial_ba_iterations: 300,
+            init_iterations: 1050,
+            random_older_keyframes: 2,
+            lambda_iso: 10.0,
+            adaptive_lr: true,
+            max_stored_keyframes: 256,
+            learn_background: true,
+        }
+    }
+}
+
+/// The map's memory budget.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BudgetSection {
+    /// Most Gaussians the map may hold.
+    pub max_gaussians: usize,
+    /// Most bytes the map may take, optimiser state and GPU mirrors included.
+    pub max_bytes: u64,
+}
+
+impl Default for BudgetSection {
+    /// 2 million Gaussians and 2 GiB: room for a long drive at the reference density on an
+    /// edge computer with 8 GiB or more (a Gaussian with Adam state costs ~500 bytes).
+    fn default() -> Self {
+        Self {
+            max_gaussians: 2_000_000,
+            max_bytes: 2 << 30,
+        }
+    }
+}
+
+/// Threads, determinism and time budgets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeSection {
+    /// Rasterizer backend.
+    pub backend: BackendKind,
+    /// Map on a thread of its own (live use). Off: mapping runs inline after each keyframe.
+    pub async_mapping: bool,
+    /// Bit-identical results: CPU backend, inline mapping, fixed thread count, seeded RNG.
+    pub deterministic: bool,
+    /// Worker threads of the CPU rasterizer (0 = all cores; deterministic mode needs > 0).
+    pub threads: usize,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Largest accepted gap between two external poses used for interpolation, seconds.
+    pub max_external_pose_gap_s: f64,
+}
+
+impl Default for RuntimeSection {
+    fn default() -> Self {
+        Self {
+            backend: BackendKind::Auto,
+            async_mapping: true,
+            deterministic: false,
+            threads: 0,
+            seed: 0,
+            max_external_pose_gap_s: 0.5,
+        }
+    }
+}
+
+/// Everything a [`crate::system::Slam`] is built from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlamConfig {
+    /// The camera.
+    pub camera: CameraSection,
+    /// Frame preparation.
+    pub frame: FrameSection,
+    /// Tracking.
+    pub tracking: TrackingSection,
+    /// Mapping.
+    pub mapping: MappingSection,
+    /// Memory budget.
+    pub budget: BudgetSection,
+    /// Runtime.
+    pub runtime: RuntimeSection,
+}
+
+impl Default for SlamConfig {
+    fn default() -> Self {
+        Self {
+            camera: CameraSection::default(),
+            frame: FrameSection::default(),
+            tracking: TrackingSection::default(),
+            mapping: MappingSection::default(),
+            budget: BudgetSection::default(),
+            runtime: RuntimeSection::default(),
+        }
+    }
+}
+
+/// Named presets (module docs).
+pub const PRESETS: [&str; 4] = ["reference", "paper", "cpu", "ci"];
+
+impl SlamConfig {
+    /// The preset `name` (one of [`PRESETS`]) for `camera`.
+    pub fn preset(name: &str, camera: CameraSection) -> Result<Self> {
+        let mut c = SlamConfig {
+            camera,
+            ..SlamConfig::default()
+        };
+        match name {
+            "reference" => {}
+            "paper" => {
+                c.tracking.prior = PriorMode::Pointmap;
+                c.tracking.solver = SolverKind::Adam;
+                c.tracking.motion_fallback = false;
+            }
+            "cpu" => {
+                c.frame.tracking_scale = 0.5;
+                c.frame.mapping_scale = 0.5;
+                c.frame.pyramid_levels = 3;
+                c.tracking.solver = SolverKind::Lm;
+                c.tracking.max_iterations = 10;
+                c.mapping.iterations_per_keyframe = 60;
+                c.mapping.initial_ba_iterations = 100;
+                c.mapping.init_iterations = 200;
+                c.runtime.backend = BackendKind::Cpu;
+            }
+            "ci" => {
+                c.frame.pyramid_levels = 2;
+                c.tracking.solver = SolverKind::Lm;
+                c.tracking.max_iterations = 8;
+                c.mapping.iterations_per_keyframe = 30;
+                c.mapping.initial_ba_iterations = 40;
+                c.mapping.init_iterations = 100;
+                c.mapping.random_older_keyframes = 1;
+                c.runtime.backend = BackendKind::Cpu;
+                c.runtime.async_mapping = false;
+                c.runtime.deterministic = true;
+                c.runtime.threads = 2;
+                c.budget.max_gaussians = 200_000;
+            }
+            other => {
+                return Err(Error::invalid(
+                    "config preset",
+                    format!("unknown preset {other:?} (known: {})", PRESETS.join(", ")),
+                ));
+            }
+        }
+        Ok(c)
+    }
+
+    /// Parses TOML text (unknown keys are errors; absent keys take their defaults) and validates.
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let c: SlamConfig =
+            toml::from_str(text).map_err(|e| Error::invalid("config", e.to_string()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Reads and parses a TOML file.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml_str(&text)
+            .map_err(|e| Error::invalid(format!("config file {}", path.display()), e.to_string()))
+    }
+
+    /// The TOML text of this config (what [`SlamConfig::from_toml_str`] reads back).
+    pub fn to_toml_string(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| Error::invalid("config", e.to_string()))
+    }
+
+    /// A stable 64-bit hash of the TOML text (FNV-1a), stored in sessions to spot a resume with
+    /// a different configuration.
+    pub fn hash(&self) -> u64 {
+        let text = self.to_toml_string().unwrap_or_default();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        h
+    }
+
+    /// The native intrinsics.
+    pub fn intrinsics(&self) -> Result<Intrinsics> {
+        let c = &self.camera;
+        let k = Intrinsics {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            width: c.width,
+            height: c.height,
+        };
+        k.validate()
+            .map_err(|e| Error::invalid("config camera", e.to_string()))?;
+        Ok(k)
+    }
+
+    /// The lens model, if any.
+    pub fn distortion(&self) -> Option<RadialTangential> {
+        self.camera.distortion.map(|d| RadialTangential {
+            k1: d[0],
+            k2: d[1],
+            p1: d[2],
+            p2: d[3],
+            k3: d[4],
+        })
+    }
+
+    /// Checks every field; errors name it as `section.field`.
+    pub fn validate(&self) -> Result<()> {
+        fn bad(field: &str, why: String) -> Error {
+            Error::invalid(format!("config {field}"), why)
+        }
+        self.intrinsics()?;
+        if let Some(d) = self.camera.distortion
+            && !d.iter().all(|v| v.is_finite())
+        {
+            return Err(bad("camera.distortion", format!("{d:?} is not finite")));
+        }
+        if let Some(t) = self.camera.t_vehicle_camera {
+            crate::geometry::Se3::from_matrix(&nalgebra::Matrix4::from_row_slice(&t))
+                .map_err(|e| bad("camera.t_vehicle_camera", e.to_string()))?;
+        }
+        let f = &self.frame;
+        for (name, s) in [
+            ("frame.tracking_scale", f.tracking_scale),
+            ("frame.mapping_scale", f.mapping_scale),
+        ] {
+            if !(s.is_finite() && s > 0.0 && s <= 1.0) {
+                return Err(bad(name, format!("{s} is not in (0, 1]")));
+            }
+        }
+        if !(1..=6).contains(&f.pyramid_levels) {
+            return Err(bad(
+                "frame.pyramid_levels",
+                format!("{} is not in 1..=6", f.pyramid_levels),
+            ));
+        }
+        let t = &self.tracking;
+        if !(1..=10_000).contains(&t.max_iterations) {
+            return Err(bad(
+                "tracking.max_iterations",
+                format!("{} is not in 1..=10000", t.max_iterations),
+            ));
+        }
+        if !(t.gate_step_fraction.is_finite() && t.gate_step_fraction > 0.0) {
+            return Err(bad(
+                "tracking.gate_step_fraction",
+                format!("{} is not > 0", t.gate_step_fraction),
+            ));
+        }
+        if !(t.gate_max_rotation_deg.is_finite()
+            && t.gate_max_rotation_deg > 0.0
+            && t.gate_max_rotation_deg <= 180.0)
+        {
+            return Err(bad(
+                "tracking.gate_max_rotation_deg",
+                format!("{} is not in (0, 180]", t.gate_max_rotation_deg),
+            ));
+        }
+        match &t.frontend {
+            FrontendKind::Geometric => {}
+            FrontendKind::Xfeat { model } if model.is_empty() => {
+                return Err(bad("tracking.frontend.model", "is empty".into()));
+            }
+            FrontendKind::Dust3r { dir } if dir.is_empty() => {
+                return Err(bad("tracking.frontend.dir", "is empty".into()));
+            }
+            _ => {}
+        }
+        let m = &self.mapping;
+        if !(2..=64).contains(&m.window_size) {
+            return Err(bad(
+                "mapping.window_size",
+                format!("{} is not in 2..=64", m.window_size),
+            ));
+        }
+        if m.pose_window == 0 || m.pose_window >= m.window_size {
+            return Err(bad(
+                "mapping.pose_window",
+                format!(
+                    "{} is not in 1..window_size ({})",
+                    m.pose_window, m.window_size
+                ),
+            ));
+        }
+        for (name, v) in [
+            ("mapping.iterations_per_keyframe", m.iterations_per_keyframe),
+            ("mapping.initial_ba_iterations", m.initial_ba_iterations),
+            ("mapping.init_iterations", m.init_iterations),
+        ] {
+            if v > 100_000 {
+                return Err(bad(name, format!("{v} exceeds 100000")));
+            }
+        }
+        if m.init_iterations == 0 {
+            return Err(bad("mapping.init_iterations", "must be > 0".into()));
+        }
+        if m.random_older_keyframes > 16 {
+            return Err(bad(
+                "mapping.random_older_keyframes",
+                format!("{} exceeds 16", m.random_older_keyframes),
+            ));
+        }
+        if !(m.lambda_iso.is_finite() && m.lambda_iso >= 0.0) {
+            return Err(bad(
+                "mapping.lambda_iso",
+                format!("{} is not >= 0", m.lambda_iso),
+            ));
+        }
+        if m.max_stored_keyframes < m.window_size {
+            return Err(bad(
+                "mapping.max_stored_keyframes",
+                format!(
+                    "{} is below the window size {}",
+                    m.max_stored_keyframes, m.window_size
+                ),
+            ));
+        }
+        if self.budget.max_gaussians == 0 || self.budget.max_bytes == 0 {
+            return Err(bad(
+                "budget",
+                "max_gaussians and max_bytes must be > 0".into(),
+            ));
+        }
+        let r = &self.runtime;
+        if r.deterministic {
+            if r.async_mapping {
+                return Err(bad(
+                    "runtime.async_mapping",
+                    "must be false when runtime.deterministic is true".into(),
+                ));
+            }
+            if r.backend != BackendKind::Cpu {
+                return Err(bad(
+                    "runtime.backend",
+                    "must be \"cpu\" when runtime.deterministic is true".into(),
+                ));
+            }
+            if r.threads == 0 {
+                return Err(bad(
+                    "runtime.threads",
+                    "must be > 0 when runtime.deterministic is true".into(),
+                ));
+            }
+        }
+        if r.threads > 1024 {
+            return Err(bad(
+                "runtime.threads",
+                format!("{} exceeds 1024", r.threads),
+            ));
+        }
+        if !(r.max_external_pose_gap_s.is_finite() && r.max_external_pose_gap_s > 0.0) {
+            return Err(bad(
+                "runtime.max_external_pose_gap_s",
+                format!("{} is not > 0", r.max_external_pose_gap_s),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip_through_toml() {
+        for name in PRESETS {
+            let c = SlamConfig::preset(name, CameraSection::default()).unwrap();
+            c.validate().unwrap();
+            let text = c.to_toml_string().unwrap();
+            let back = SlamConfig::from_toml_str(&text).unwrap();
+            assert_eq!(back, c, "{name}");
+            assert_eq!(back.hash(), c.hash());
+        }
+        assert!(SlamConfig::preset("fast", CameraSection::default()).is_err());
+        let a = SlamConfig::preset("cpu", CameraSection::default()).unwrap();
+        let b = SlamConfig::preset("ci", CameraSection::default()).unwrap();
+        assert_ne!(a.hash(), b.hash());
+    }
+
+    #[test]
+    fn partial_files_take_defaults_and_errors_name_the_field() {
+        let c = SlamConfig::from_toml_str(
+            "[camera]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 239.5\n\
+             [mapping]\nwindow_size = 6\n[tracking.frontend]\nkind = \"xfeat\"\nmodel = \"x.onnx\"\n",
+        )
+        .unwrap();
+        assert_eq!(c.mapping.window_size, 6);
+        assert_eq!(c.mapping.pose_window, 3);
+        assert_eq!(
+            c.tracking.frontend,
+            FrontendKind::Xfeat {
+                model: "x.onnx".into()
+            }
+        );
+        let err = SlamConfig::from_toml_str("[mapping]\nwindow_size = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("mapping.window_size"), "{err}");
+        let err = SlamConfig::from_toml_str("[mapping]\nwindow = 8\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("window"), "{err}");
+        let err = SlamConfig::from_toml_str("[frame]\ntracking_scale = 1.5\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("frame.tracking_scale"), "{err}");
+        let err = SlamConfig::from_toml_str(
+            "[runtime]\ndeterministic = true\nasync_mapping = true\nbackend = \"cpu\"\nthreads = 2\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("runtime.async_mapping"), "{err}");
+        let err = SlamConfig::from_toml_str(
+            "[camera]\nwidth = 0\nheight = 1\nfx = 1.0\nfy = 1.0\ncx = 0.0\ncy = 0.0\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("camera"), "{err}");
+    }
+}

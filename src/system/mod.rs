@@ -1,0 +1,21 @@
+//! The SLAM system: [`Slam`], its configuration and what it reports.
+//!
+//! ```text
+//! push_frame(u8 image, timestamp, mask) ─▶ validate (size, layout, timestamp order, exposure)
+//!   ─▶ prepare (tracking resolution + pyramid, mapping resolution) ─▶ pipeline:
+//!      initialisation ─▶ tracking (caller's thread) ─▶ keyframe? ─▶ mapping (inline or own thread)
+//!   ◀─ FrameResult (T_wc, state, keyframe flag, metric flag)
+//! ```
+//! Every refusal happens before any state changes, so a bad frame is simply not there.
+
+pub mod config;
+mod pipeline;
+pub mod slam;
+pub mod types;
+
+pub use config::{
+    BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection,
+    PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
+};
+pub use slam::Slam;
+pub use types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageTimings};

@@ -1,0 +1,420 @@
+//! [`Slam`]: the library's front door. It validates every input before touching any state (a
+//! refused frame leaves the instance exactly as it was), converts and prepares frames, runs the
+//! pipeline and keeps the trajectory.
+//!
+//! Threading: a `Slam` is `Send`, not shared: one caller thread pushes frames (tracking runs in
+//! it); in asynchronous mode the mapper runs on a thread of its own and publishes map snapshots
+//! (`Arc<GaussianMap>`) that tracking and [`Slam::render`] read without holding a lock.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::Timestamp;
+use crate::error::{Error, Result};
+use crate::gaussians::GaussianMap;
+use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
+use crate::render::{Camera, RenderOptions};
+
+use super::config::SlamConfig;
+use super::pipeline::{FrameInput, Pipeline, PoseUpdate};
+use super::types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus};
+
+/// One RGB-only Gaussian-splatting SLAM instance for one camera.
+pub struct Slam {
+    config: SlamConfig,
+    native: Intrinsics,
+    track_preparer: FramePreparer,
+    map_preparer: FramePreparer,
+    pool: Option<rayon::ThreadPool>,
+    trajectory: Vec<FrameResult>,
+    pipeline: Pipeline,
+    rejected_frames: u64,
+    prepare_ms: f64,
+}
+
+impl std::fmt::Debug for Slam {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Slam")
+            .field("frames", &self.trajectory.len())
+            .field("native", &self.native)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Slam {
+    /// A SLAM instance for `config` (validated here; errors name the field).
+    pub fn new(config: SlamConfig) -> Result<Self> {
+        config.validate()?;
+        let native = config.intrinsics()?;
+        let distortion = config.distortion();
+        let track_cfg = FrameConfig {
+            working_size: WorkingSize::Scale(config.frame.tracking_scale),
+            pyramid_levels: config.frame.pyramid_levels,
+            ..FrameConfig::default()
+        };
+        let map_cfg = FrameConfig {
+            working_size: WorkingSize::Scale(config.frame.mapping_scale),
+            pyramid_levels: 1,
+            ..FrameConfig::default()
+        };
+        let track_preparer = FramePreparer::new(&native, distortion.as_ref(), &track_cfg)
+            .map_err(|e| Error::invalid("config frame (tracking resolution)", e.to_string()))?;
+        let map_preparer = FramePreparer::new(&native, distortion.as_ref(), &map_cfg)
+            .map_err(|e| Error::invalid("config frame (mapping resolution)", e.to_string()))?;
+        let pool = if config.runtime.threads > 0 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(config.runtime.threads)
+                    .build()
+                    .map_err(|e| Error::invalid("config runtime.threads", e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        let pipeline = Pipeline::new(
+            &config,
+            *track_preparer.native_intrinsics(),
+            map_preparer.level_intrinsics()[0],
+            track_preparer.level_intrinsics()[0],
+        )?;
+        tracing::info!(
+            width = native.width,
+            height = native.height,
+            tracking = ?track_preparer.level_intrinsics()[0],
+            mapping = ?map_preparer.level_intrinsics()[0],
+            "slam instance created"
+        );
+        Ok(Self {
+            config,
+            native,
+            track_preparer,
+            map_preparer,
+            pool,
+            trajectory: Vec::new(),
+            pipeline,
+            rejected_frames: 0,
+            prepare_ms: 0.0,
+        })
+    }
+
+    /// The configuration this instance runs with.
+    pub fn config(&self) -> &SlamConfig {
+        &self.config
+    }
+
+    /// The camera's native intrinsics (the size every pushed frame must have).
+    pub fn native_intrinsics(&self) -> &Intrinsics {
+        &self.native
+    }
+
+    /// Tracks one frame. `mask` (optional, gray8, native size) marks pixels to ignore with 0
+    /// (ego-vehicle hood, dynamic objects); tracking and mapping honour it.
+    ///
+    /// # Errors
+    /// A frame of the wrong size or layout, a timestamp not after the previous frame's, a mask of
+    /// the wrong size or format, an all-black or saturated frame: the frame is refused and the
+    /// instance is unchanged (the next good frame tracks as if this one never came).
+    pub fn push_frame(
+        &mut self,
+        image: &ImageView<'_>,
+        timestamp: Timestamp,
+        mask: Option<&ImageView<'_>>,
+    ) -> Result<FrameResult> {
+        let input = match self.prepare_input(image, timestamp, mask) {
+            Ok(i) => i,
+            Err(e) => {
+                self.rejected_frames += 1;
+                tracing::warn!(error = %e, "frame refused");
+                return Err(e);
+            }
+        };
+        self.run_pipeline(input, None)
+    }
+
+    /// Maps a frame at an externally known vehicle pose `t_w_vehicle` (GNSS/INS) instead of
+    /// tracking it; the camera pose is `t_w_vehicle * T_vc` with the config's extrinsic. External
+    /// poses fix the map's units to metres.
+    pub fn push_frame_with_pose(
+        &mut self,
+        image: &ImageView<'_>,
+        timestamp: Timestamp,
+        t_w_vehicle: &Se3,
+        mask: Option<&ImageView<'_>>,
+    ) -> Result<FrameResult> {
+        let finite = t_w_vehicle.translation.iter().all(|v| v.is_finite())
+            && t_w_vehicle.rotation.matrix().iter().all(|v| v.is_finite());
+        if !finite {
+            self.rejected_frames += 1;
+            return Err(Error::invalid("external pose t_w_vehicle", "not finite"));
+        }
+        let input = match self.prepare_input(image, timestamp, mask) {
+            Ok(i) => i,
+            Err(e) => {
+                self.rejected_frames += 1;
+                tracing::warn!(error = %e, "frame refused");
+                return Err(e);
+            }
+        };
+        let t_wc = *t_w_vehicle * self.t_vehicle_camera();
+        self.run_pipeline(input, Some(t_wc.inverse()))
+    }
+
+    fn t_vehicle_camera(&self) -> Se3 {
+        self.config
+            .camera
+            .t_vehicle_camera
+            .and_then(|t| Se3::from_matrix(&nalgebra::Matrix4::from_row_slice(&t)).ok())
+            .unwrap_or_else(Se3::identity)
+    }
+
+    /// Validation and preparation: everything that can refuse a frame, before any state changes.
+    fn prepare_input(
+        &mut self,
+        image: &ImageView<'_>,
+        timestamp: Timestamp,
+        mask: Option<&ImageView<'_>>,
+    ) -> Result<FrameInput> {
+        let start = Instant::now();
+        if (image.width, image.height) != (self.native.width, self.native.height) {
+            return Err(Error::size_mismatch(
+                "frame",
+                format!("{}x{}", self.native.width, self.native.height),
+                format!("{}x{}", image.width, image.height),
+            ));
+        }
+        if let Some(last) = self.trajectory.last()
+            && timestamp <= last.timestamp
+        {
+            return Err(Error::invalid(
+                "frame timestamp",
+                format!(
+                    "{} ns is not after the previous frame's {} ns",
+                    timestamp.nanos(),
+                    last.timestamp.nanos()
+                ),
+            ));
+        }
+        let rgb = image.to_rgb_f32()?;
+        check_exposure(&rgb)?;
+        let mask_native = match mask {
+            Some(m) => {
+                if (m.width, m.height) != (self.native.width, self.native.height) {
+                    return Err(Error::size_mismatch(
+                        "frame mask",
+                        format!("{}x{}", self.native.width, self.native.height),
+                        format!("{}x{}", m.width, m.height),
+                    ));
+                }
+                Some(m.to_mask_f32()?)
+            }
+            None => None,
+        };
+        let (tp, mp) = (&self.track_preparer, &self.map_preparer);
+        let prepare = || -> Result<_> {
+            let t = tp.prepare_image(rgb.clone())?;
+            let m = mp.prepare_image(rgb)?;
+            Ok((t, m))
+        };
+        let (tracking, mapping) = match &self.pool {
+            Some(pool) => pool.install(prepare)?,
+            None => prepare()?,
+        };
+        let (track_mask, map_mask) = match &mask_native {
+            Some(m) => (
+                Some(resize_mask(m, tracking.intrinsics())?),
+                Some(resize_mask(m, mapping.intrinsics())?),
+            ),
+            None => (None, None),
+        };
+        self.prepare_ms = start.elapsed().as_secs_f64() * 1e3;
+        Ok(FrameInput {
+            frame_id: self.trajectory.len() as u64,
+            timestamp,
+            tracking,
+            mapping,
+            track_mask,
+            map_mask,
+        })
+    }
+
+    fn run_pipeline(
+        &mut self,
+        input: FrameInput,
+        external_t_cw: Option<Se3>,
+    ) -> Result<FrameResult> {
+        let frame_id = input.frame_id;
+        let timestamp = input.timestamp;
+        // The new frame's record exists before the pipeline runs so that initialisation can
+        // revise it together with its predecessors.
+        self.trajectory.push(FrameResult {
+            frame_id,
+            timestamp,
+            t_wc: Se3::identity(),
+            state: FrameState::Initializing,
+            is_keyframe: false,
+            metric: self.pipeline.metric(),
+        });
+        let updates = {
+            let pipeline = &mut self.pipeline;
+            match &self.pool {
+                Some(pool) => pool.install(|| pipeline.process(input, external_t_cw)),
+                None => pipeline.process(input, external_t_cw),
+            }
+        };
+        let updates = match updates {
+            Ok(u) => u,
+            Err(e) => {
+                // The pipeline refuses atomically: drop the provisional record.
+                self.trajectory.pop();
+                self.rejected_frames += 1;
+                return Err(e);
+            }
+        };
+        self.apply(&updates);
+        self.trajectory
+            .last()
+            .copied()
+            .ok_or_else(|| Error::InvalidState("trajectory empty after a frame".into()))
+    }
+
+    fn apply(&mut self, updates: &[PoseUpdate]) {
+        let metric = self.pipeline.metric();
+        for u in updates {
+            if let Some(r) = self.trajectory.get_mut(u.frame_id as usize) {
+                r.t_wc = u.t_cw.inverse();
+                r.state = u.state;
+                r.is_keyframe |= u.is_keyframe;
+                r.metric = metric;
+            }
+        }
+    }
+
+    /// The result of frame `frame_id` as it stands now (mapping and initialisation may have
+    /// revised it since it was pushed), or `None` for an unknown id.
+    pub fn pose(&self, frame_id: u64) -> Option<FrameResult> {
+        self.trajectory.get(frame_id as usize).copied()
+    }
+
+    /// The latest frame's result.
+    pub fn latest(&self) -> Option<FrameResult> {
+        self.trajectory.last().copied()
+    }
+
+    /// Every frame's current result, in push order.
+    pub fn trajectory(&self) -> &[FrameResult] {
+        &self.trajectory
+    }
+
+    /// The keyframes with their current poses.
+    pub fn keyframes(&self) -> Vec<KeyframeInfo> {
+        self.pipeline.keyframes()
+    }
+
+    /// The latest map snapshot.
+    pub fn map(&self) -> Arc<GaussianMap> {
+        self.pipeline.map_snapshot()
+    }
+
+    /// Renders the latest map snapshot from `t_wc` with `intrinsics` (which carry the size).
+    pub fn render(&mut self, t_wc: &Se3, intrinsics: &Intrinsics) -> Result<RenderedView> {
+        let camera = Camera::new(t_wc.inverse(), *intrinsics);
+        camera.validate()?;
+        let map = self.pipeline.map_snapshot();
+        let options = RenderOptions {
+            background: self.pipeline.background(),
+            near: self.pipeline.near_plane(),
+            ..RenderOptions::default()
+        };
+        let pipeline = &mut self.pipeline;
+        let out = match &self.pool {
+            Some(pool) => pool.install(|| pipeline.render(&map, &camera, &options)),
+            None => pipeline.render(&map, &camera, &options),
+        }?;
+        let mut depth = out.depth.clone();
+        for (d, &a) in depth.data_mut().iter_mut().zip(out.opacity.data()) {
+            *d = if a > 1e-3 { *d / a } else { 0.0 };
+        }
+        Ok(RenderedView {
+            color: out.color,
+            depth,
+            opacity: out.opacity,
+        })
+    }
+
+    /// Writes the latest map snapshot as a 3DGS PLY.
+    pub fn export_map(&self, path: &Path) -> Result<()> {
+        crate::gaussians::ply::save_ply(&self.pipeline.map_snapshot(), path)
+    }
+
+    /// Waits until the mapper has processed every keyframe handed to it (a no-op when mapping
+    /// runs inline). Call before reading final results of an asynchronous run.
+    pub fn finish(&mut self) -> Result<()> {
+        let updates = self.pipeline.finish()?;
+        self.apply(&updates);
+        Ok(())
+    }
+
+    /// Counters, latencies and the mapper's state.
+    pub fn status(&self) -> SlamStatus {
+        let mut s = self.pipeline.status();
+        s.frames = self.trajectory.len() as u64;
+        s.rejected_frames = self.rejected_frames;
+        s.timings.prepare_ms = self.prepare_ms;
+        s
+    }
+}
+
+/// Refuses frames that carry no image: all black, or saturated (nothing to track or map).
+fn check_exposure(rgb: &ImageF32) -> Result<()> {
+    let n = rgb.data().len().max(1) as f64;
+    let (mut dark, mut bright) = (0usize, 0usize);
+    for &v in rgb.data() {
+        if v <= 2.0 / 255.0 {
+            dark += 1;
+        } else if v >= 253.0 / 255.0 {
+            bright += 1;
+        }
+    }
+    if dark as f64 / n > 0.995 {
+        return Err(Error::invalid("frame", "all black (no image content)"));
+    }
+    if bright as f64 / n > 0.995 {
+        return Err(Error::invalid("frame", "saturated (no image content)"));
+    }
+    Ok(())
+}
+
+/// A 0/1 mask at native size resampled to `target`'s size: a working pixel stays valid only when
+/// every native pixel it covers is valid (nearest-footprint minimum), so a masked object never
+/// leaks into the loss through a blend.
+fn resize_mask(mask: &ImageF32, target: &Intrinsics) -> Result<ImageF32> {
+    let (w, h) = (target.width as usize, target.height as usize);
+    if (mask.width(), mask.height()) == (w, h) {
+        return Ok(mask.clone());
+    }
+    let (sw, sh) = (mask.width(), mask.height());
+    let mut out = ImageF32::zeros(w, h, 1)?;
+    let src = mask.data();
+    let dst = out.data_mut();
+    for y in 0..h {
+        let y0 = y * sh / h;
+        let y1 = (((y + 1) * sh).div_ceil(h)).min(sh).max(y0 + 1);
+        for x in 0..w {
+            let x0 = x * sw / w;
+            let x1 = (((x + 1) * sw).div_ceil(w)).min(sw).max(x0 + 1);
+            let mut v = 1.0f32;
+            'outer: for yy in y0..y1 {
+                for xx in x0..x1 {
+                    if src[yy * sw + xx] < 0.5 {
+                        v = 0.0;
+                        break 'outer;
+                    }
+                }
+            }
+            dst[y * w + x] = v;
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,131 @@
+//! What the [`crate::system::Slam`] API hands back: per-frame results, keyframe summaries,
+//! renders and the instance's status.
+
+use crate::Timestamp;
+use crate::geometry::Se3;
+use crate::imgproc::ImageF32;
+
+/// How a frame's pose was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FrameState {
+    /// Before the map exists: the pose is provisional (identity or predicted) and is replaced
+    /// once initialisation has tracked the frame.
+    Initializing,
+    /// Tracked and accepted by the gate.
+    Ok,
+    /// Tracked, but the refinement was rejected or the prior was weak: the pose is the prior.
+    Weak,
+    /// Tracking failed: the pose is the motion model's prediction, flagged.
+    Lost,
+    /// Given by the caller (external localisation), not tracked.
+    External,
+}
+
+impl FrameState {
+    /// Lower-case name for logs and files.
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameState::Initializing => "initializing",
+            FrameState::Ok => "ok",
+            FrameState::Weak => "weak",
+            FrameState::Lost => "lost",
+            FrameState::External => "external",
+        }
+    }
+
+    /// The C API's / IPC's numeric code (stable: append only).
+    pub fn code(self) -> u32 {
+        match self {
+            FrameState::Initializing => 0,
+            FrameState::Ok => 1,
+            FrameState::Weak => 2,
+            FrameState::Lost => 3,
+            FrameState::External => 4,
+        }
+    }
+}
+
+/// The outcome of one pushed frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameResult {
+    /// Id the instance gave the frame (0, 1, 2, ... in push order).
+    pub frame_id: u64,
+    /// The caller's timestamp.
+    pub timestamp: Timestamp,
+    /// World-from-camera pose ("where is the camera"), in map units.
+    pub t_wc: Se3,
+    /// How the pose was obtained.
+    pub state: FrameState,
+    /// Whether the frame became a keyframe.
+    pub is_keyframe: bool,
+    /// Whether map units are metres (external poses gave the scale) or up to scale (monocular).
+    pub metric: bool,
+}
+
+/// A keyframe's summary.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeInfo {
+    /// Keyframe id (0, 1, ... in creation order).
+    pub keyframe_id: u32,
+    /// The frame it was made from.
+    pub frame_id: u64,
+    /// Its timestamp.
+    pub timestamp: Timestamp,
+    /// Its current (mapping-refined) world-from-camera pose.
+    pub t_wc: Se3,
+    /// Whether it is in the local window now.
+    pub in_window: bool,
+}
+
+/// A render of the map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedView {
+    /// Linear RGB in [0, 1], 3 planes (background included).
+    pub color: ImageF32,
+    /// Expected depth in map units (`sum z alpha T / opacity`; 0 where opacity < 1e-3), 1 plane.
+    pub depth: ImageF32,
+    /// Accumulated opacity, 1 plane.
+    pub opacity: ImageF32,
+}
+
+/// Latest wall times of the stages, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageTimings {
+    /// Conversion, undistortion, resizing, pyramid.
+    pub prepare_ms: f64,
+    /// Front end (pointmap source).
+    pub frontend_ms: f64,
+    /// Pose prior (render + PnP).
+    pub prior_ms: f64,
+    /// Photometric refinement.
+    pub refine_ms: f64,
+    /// The last keyframe's mapping (insertion + BA).
+    pub mapping_ms: f64,
+}
+
+/// What [`crate::system::Slam::status`] reports.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SlamStatus {
+    /// Frames pushed and accepted.
+    pub frames: u64,
+    /// Frames refused (bad input); the state is unchanged after each.
+    pub rejected_frames: u64,
+    /// Keyframes made.
+    pub keyframes: u32,
+    /// Gaussians in the latest map snapshot.
+    pub gaussians: usize,
+    /// Bytes of the latest map snapshot, optimiser state included.
+    pub map_bytes: u64,
+    /// Whether the map has been initialised.
+    pub initialized: bool,
+    /// Whether the mapper is working on a keyframe now (asynchronous mode).
+    pub mapper_busy: bool,
+    /// Keyframes the mapper has finished.
+    pub keyframes_mapped: u32,
+    /// Latest stage timings.
+    pub timings: StageTimings,
+    /// The last error the mapping thread reported, if any (it keeps running).
+    pub mapper_error: Option<String>,
+    /// Whether map units are metres.
+    pub metric: bool,
+}
