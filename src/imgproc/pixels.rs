@@ -163,6 +163,38 @@ impl<'a> ImageView<'a> {
     }
 }
 
+/// A 0/1 mask resampled to `w x h` (a reduction): a working pixel stays valid only when
+/// every native pixel it covers is valid (nearest-footprint minimum), so a masked object never
+/// leaks into the loss through a blend.
+pub fn downsample_mask_min(mask: &ImageF32, w: usize, h: usize) -> Result<ImageF32> {
+    if (mask.width(), mask.height()) == (w, h) {
+        return Ok(mask.clone());
+    }
+    let (sw, sh) = (mask.width(), mask.height());
+    let mut out = ImageF32::zeros(w, h, 1)?;
+    let src = mask.data();
+    let dst = out.data_mut();
+    for y in 0..h {
+        let y0 = y * sh / h;
+        let y1 = (((y + 1) * sh).div_ceil(h)).min(sh).max(y0 + 1);
+        for x in 0..w {
+            let x0 = x * sw / w;
+            let x1 = (((x + 1) * sw).div_ceil(w)).min(sw).max(x0 + 1);
+            let mut v = 1.0f32;
+            'outer: for yy in y0..y1 {
+                for xx in x0..x1 {
+                    if src[yy * sw + xx] < 0.5 {
+                        v = 0.0;
+                        break 'outer;
+                    }
+                }
+            }
+            dst[y * w + x] = v;
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

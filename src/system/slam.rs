@@ -14,6 +14,7 @@ use crate::Timestamp;
 use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
 use crate::render::{Camera, RenderOptions};
 
@@ -223,8 +224,16 @@ impl Slam {
         };
         let (track_mask, map_mask) = match &mask_native {
             Some(m) => (
-                Some(resize_mask(m, tracking.intrinsics())?),
-                Some(resize_mask(m, mapping.intrinsics())?),
+                Some(downsample_mask_min(
+                    m,
+                    tracking.intrinsics().width as usize,
+                    tracking.intrinsics().height as usize,
+                )?),
+                Some(downsample_mask_min(
+                    m,
+                    mapping.intrinsics().width as usize,
+                    mapping.intrinsics().height as usize,
+                )?),
             ),
             None => (None, None),
         };
@@ -356,6 +365,23 @@ impl Slam {
         Ok(())
     }
 
+    /// The intrinsics of the mapping resolution (keyframe images, evaluation renders).
+    pub fn mapping_intrinsics(&self) -> Intrinsics {
+        self.map_preparer.level_intrinsics()[0]
+    }
+
+    /// The intrinsics of the tracking resolution (pyramid level 0).
+    pub fn tracking_intrinsics(&self) -> Intrinsics {
+        self.track_preparer.level_intrinsics()[0]
+    }
+
+    /// `image` as the mapper sees it (undistorted, at the mapping resolution, planar RGB): the
+    /// reference a render from [`Slam::mapping_intrinsics`] is compared with.
+    pub fn observed_at_mapping_resolution(&self, image: &ImageView<'_>) -> Result<ImageF32> {
+        let rgb = image.to_rgb_f32()?;
+        Ok(self.map_preparer.prepare_image(rgb)?.color().clone())
+    }
+
     /// Counters, latencies and the mapper's state.
     pub fn status(&self) -> SlamStatus {
         let mut s = self.pipeline.status();
@@ -384,37 +410,4 @@ fn check_exposure(rgb: &ImageF32) -> Result<()> {
         return Err(Error::invalid("frame", "saturated (no image content)"));
     }
     Ok(())
-}
-
-/// A 0/1 mask at native size resampled to `target`'s size: a working pixel stays valid only when
-/// every native pixel it covers is valid (nearest-footprint minimum), so a masked object never
-/// leaks into the loss through a blend.
-fn resize_mask(mask: &ImageF32, target: &Intrinsics) -> Result<ImageF32> {
-    let (w, h) = (target.width as usize, target.height as usize);
-    if (mask.width(), mask.height()) == (w, h) {
-        return Ok(mask.clone());
-    }
-    let (sw, sh) = (mask.width(), mask.height());
-    let mut out = ImageF32::zeros(w, h, 1)?;
-    let src = mask.data();
-    let dst = out.data_mut();
-    for y in 0..h {
-        let y0 = y * sh / h;
-        let y1 = (((y + 1) * sh).div_ceil(h)).min(sh).max(y0 + 1);
-        for x in 0..w {
-            let x0 = x * sw / w;
-            let x1 = (((x + 1) * sw).div_ceil(w)).min(sw).max(x0 + 1);
-            let mut v = 1.0f32;
-            'outer: for yy in y0..y1 {
-                for xx in x0..x1 {
-                    if src[yy * sw + xx] < 0.5 {
-                        v = 0.0;
-                        break 'outer;
-                    }
-                }
-            }
-            dst[y * w + x] = v;
-        }
-    }
-    Ok(out)
 }

@@ -4,7 +4,11 @@
 
 use clap::{Parser, Subcommand};
 
+mod demo_cmd;
 mod eval_cmd;
+mod render_cmd;
+mod report;
+mod run_cmd;
 mod synth_cmd;
 
 #[derive(Parser)]
@@ -21,6 +25,13 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     // Subcommands are added here, one module each.
+    /// Run the embedded default end to end (synthetic street, geometric front end) and print
+    /// its ATE and PSNR.
+    Demo(demo_cmd::DemoArgs),
+    /// Run a dataset through the SLAM system and write a results directory with a report.
+    Run(Box<run_cmd::RunArgs>),
+    /// Render a saved map from a pose.
+    Render(render_cmd::RenderArgs),
     /// Evaluate results against ground truth (trajectory error).
     Eval(eval_cmd::EvalArgs),
     /// Write the synthetic street sequence (images, depth, ground truth) to a directory.
@@ -37,6 +48,9 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result: anyhow_like::Result = match cli.command {
+        Command::Demo(args) => demo_cmd::run(args),
+        Command::Run(args) => run_cmd::run(*args),
+        Command::Render(args) => render_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::Synth(args) => synth_cmd::run(args),
     };

@@ -1,0 +1,53 @@
+//! `opengs demo`: the embedded default end to end — the synthetic street, the geometric front end,
+//! the automatic backend (a real GPU if present, else the CPU rasterizer) — and its ATE and PSNR.
+//! Needs no GPU, no model file and no network.
+
+use std::path::PathBuf;
+
+use opengs_slam::experiment::compute_metrics;
+
+use crate::{report, run_cmd};
+
+/// Arguments of `opengs demo`.
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// Output directory for the report.
+    #[arg(long, default_value = "opengs-demo")]
+    out: PathBuf,
+    /// Frames of the synthetic street (10 Hz; the turn starts after ~30 frames).
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Frame size, WxH.
+    #[arg(long, default_value = "320x192")]
+    size: String,
+    /// Preset (ci is sized for a few minutes on 2 cores).
+    #[arg(long, default_value = "ci")]
+    preset: String,
+}
+
+/// Runs the subcommand.
+pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
+    let run_args = run_cmd::RunArgs {
+        dataset: "synthetic".into(),
+        format: None,
+        out: args.out.clone(),
+        config: None,
+        preset: args.preset,
+        frames: None,
+        frontend: Some("geometric".into()),
+        backend: Some("auto".into()),
+        poses: None,
+        resolution_scale: None,
+        async_mapping: false,
+        synthetic_frames: args.frames,
+        synthetic_size: args.size,
+        eval_stride: 1,
+    };
+    let source = run_cmd::open_source(&run_args)?;
+    let config = run_cmd::build_config(&run_args, source.sequence())?;
+    let outcome = run_cmd::execute(&source, &config, false, 1)?;
+    let metrics = compute_metrics(&outcome, None)?;
+    report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
+    run_cmd::print_summary(&metrics, &args.out);
+    Ok(())
+}

@@ -1,0 +1,331 @@
+//! The results directory of a run: trajectories (TUM and KITTI, all frames and keyframes), the
+//! map, evaluation renders beside the input, `metrics.json`, and `report.md` with PNG plots
+//! (trajectory against ground truth from above, ATE over time, map size over time).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use nalgebra::Vector3;
+use opengs_slam::dataset::Sequence;
+use opengs_slam::eval::{AlignMode, AteOptions, Trajectory, ate, write_kitti, write_tum};
+use opengs_slam::experiment::{RunMetrics, RunOutcome};
+use opengs_slam::imgproc::ImageF32;
+use plotters::prelude::*;
+
+type Res = Result<(), Box<dyn std::error::Error>>;
+
+/// Writes everything (module docs) into `out`.
+pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetrics) -> Res {
+    std::fs::create_dir_all(out.join("renders"))
+        .map_err(|e| format!("creating {}: {e}", out.display()))?;
+    let fonts = register_font();
+    write_trajectories(out, run)?;
+    opengs_slam::gaussians::ply::save_ply(&run.map, &out.join("map.ply"))?;
+    std::fs::write(out.join("config.toml"), run.config.to_toml_string()?)?;
+    std::fs::write(out.join("metrics.json"), serde_json::to_string_pretty(m)?)?;
+    for r in &run.renders {
+        side_by_side(&r.observed, &r.rendered)
+            .save(out.join(format!("renders/frame_{:06}.png", r.index)))?;
+    }
+    let mut plots = Vec::new();
+    if let Some(aligned) = aligned_positions(run) {
+        plot_top_view(&out.join("trajectory_top.png"), &aligned, fonts)?;
+        plots.push((
+            "Trajectory from above (Sim(3)-aligned)",
+            "trajectory_top.png",
+        ));
+        plot_series(
+            &out.join("ate_over_time.png"),
+            "translation error after Sim(3) alignment",
+            &aligned.errors,
+            fonts,
+        )?;
+        plots.push(("ATE over time", "ate_over_time.png"));
+    }
+    let sizes: Vec<(f64, f64)> = run
+        .frames
+        .iter()
+        .map(|f| (f.index as f64, f.gaussians as f64))
+        .collect();
+    plot_series(&out.join("map_size.png"), "Gaussians", &sizes, fonts)?;
+    plots.push(("Map size over time", "map_size.png"));
+    std::fs::write(out.join("report.md"), report_md(seq, run, m, &plots))?;
+    Ok(())
+}
+
+fn write_trajectories(out: &Path, run: &RunOutcome) -> Res {
+    let ts: Vec<_> = run.frames.iter().map(|f| f.result.timestamp).collect();
+    let wc: Vec<_> = run.frames.iter().map(|f| f.result.t_wc).collect();
+    let idx: Vec<usize> = run.frames.iter().map(|f| f.source_index).collect();
+    let all = Trajectory::from_t_wc(ts, wc)?.with_frame_indices(idx)?;
+    write_tum(&out.join("trajectory_tum.txt"), &all)?;
+    write_kitti(&out.join("trajectory_kitti.txt"), &all)?;
+    let kf: Vec<_> = run.frames.iter().filter(|f| f.result.is_keyframe).collect();
+    if !kf.is_empty() {
+        let t = Trajectory::from_t_wc(
+            kf.iter().map(|f| f.result.timestamp).collect(),
+            kf.iter().map(|f| f.result.t_wc).collect(),
+        )?
+        .with_frame_indices(kf.iter().map(|f| f.source_index).collect())?;
+        write_tum(&out.join("keyframes_tum.txt"), &t)?;
+        write_kitti(&out.join("keyframes_kitti.txt"), &t)?;
+    }
+    Ok(())
+}
+
+struct Aligned {
+    gt: Vec<Vector3<f64>>,
+    est: Vec<Vector3<f64>>,
+    errors: Vec<(f64, f64)>,
+}
+
+fn aligned_positions(run: &RunOutcome) -> Option<Aligned> {
+    let with_gt: Vec<_> = run
+        .frames
+        .iter()
+        .filter_map(|f| f.ground_truth_t_cw.map(|g| (f, g.inverse())))
+        .collect();
+    if with_gt.len() < 3 {
+        return None;
+    }
+    let ts: Vec<_> = with_gt.iter().map(|(f, _)| f.result.timestamp).collect();
+    let gt = Trajectory::from_t_wc(ts.clone(), with_gt.iter().map(|(_, g)| *g).collect()).ok()?;
+    let est =
+        Trajectory::from_t_wc(ts, with_gt.iter().map(|(f, _)| f.result.t_wc).collect()).ok()?;
+    let r = ate(
+        &gt,
+        &est,
+        &AteOptions {
+            align: AlignMode::Sim3,
+            ..Default::default()
+        },
+    )
+    .ok()?;
+    let gt_p: Vec<_> = r
+        .pairs
+        .iter()
+        .map(|p| gt.t_wc()[p.gt].translation)
+        .collect();
+    let est_p: Vec<_> = r
+        .pairs
+        .iter()
+        .map(|p| r.alignment.transform_point(&est.t_wc()[p.est].translation))
+        .collect();
+    let errors = r
+        .pairs
+        .iter()
+        .zip(&r.errors)
+        .map(|(p, &e)| (with_gt[p.est].0.index as f64, e))
+        .collect();
+    Some(Aligned {
+        gt: gt_p,
+        est: est_p,
+        errors,
+    })
+}
+
+/// Registers DejaVu Sans for plot labels (plotters' `ab_glyph` backend needs a font at run
+/// time); `OPENGS_FONT` overrides the path. Returns whether text can be drawn.
+fn register_font() -> bool {
+    let candidates = [
+        std::env::var("OPENGS_FONT").unwrap_or_default(),
+        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf".into(),
+        "/usr/share/fonts/TTF/DejaVuSans.ttf".into(),
+        "/usr/share/fonts/dejavu/DejaVuSans.ttf".into(),
+    ];
+    for path in candidates.iter().filter(|p| !p.is_empty()) {
+        if let Ok(bytes) = std::fs::read(path) {
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                return true;
+            }
+        }
+    }
+    tracing::warn!("no DejaVu Sans font found (set OPENGS_FONT): plots are drawn without labels");
+    false
+}
+
+fn plot_top_view(path: &Path, a: &Aligned, fonts: bool) -> Res {
+    let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
+    root.fill(&WHITE)?;
+    // World frame of the first camera: x right, z forward; the ground plane is (x, z).
+    let all: Vec<(f64, f64)> = a.gt.iter().chain(&a.est).map(|p| (p.x, p.z)).collect();
+    let (mut x0, mut x1, mut z0, mut z1) = bounds(&all);
+    let span = (x1 - x0).max(z1 - z0).max(1e-6) * 0.55;
+    let (cx, cz) = ((x0 + x1) / 2.0, (z0 + z1) / 2.0);
+    (x0, x1, z0, z1) = (cx - span, cx + span, cz - span, cz + span);
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20);
+    if fonts {
+        builder
+            .caption("trajectory from above (x, z)", ("sans-serif", 24))
+            .x_label_area_size(40)
+            .y_label_area_size(60);
+    }
+    let mut chart = builder.build_cartesian_2d(x0..x1, z0..z1)?;
+    if fonts {
+        chart.configure_mesh().x_desc("x").y_desc("z").draw()?;
+    }
+    let gt_line = LineSeries::new(a.gt.iter().map(|p| (p.x, p.z)), BLACK.stroke_width(2));
+    let est_line = LineSeries::new(a.est.iter().map(|p| (p.x, p.z)), RED.stroke_width(2));
+    if fonts {
+        chart
+            .draw_series(gt_line)?
+            .label("ground truth")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+        chart
+            .draw_series(est_line)?
+            .label("estimate (Sim(3)-aligned)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    } else {
+        chart.draw_series(gt_line)?;
+        chart.draw_series(est_line)?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn plot_series(path: &Path, what: &str, points: &[(f64, f64)], fonts: bool) -> Res {
+    let root = BitMapBackend::new(path, (900, 400)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (x0, x1, y0, y1) = bounds(points);
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20);
+    if fonts {
+        builder
+            .caption(what, ("sans-serif", 22))
+            .x_label_area_size(40)
+            .y_label_area_size(70);
+    }
+    let mut chart =
+        builder.build_cartesian_2d(x0..x1.max(x0 + 1.0), 0f64.min(y0)..(y1 * 1.1).max(1e-9))?;
+    if fonts {
+        chart.configure_mesh().x_desc("frame").draw()?;
+    }
+    chart.draw_series(LineSeries::new(
+        points.iter().copied(),
+        BLUE.stroke_width(2),
+    ))?;
+    root.present()?;
+    Ok(())
+}
+
+fn bounds(points: &[(f64, f64)]) -> (f64, f64, f64, f64) {
+    let mut b = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for &(x, y) in points {
+        b = (b.0.min(x), b.1.max(x), b.2.min(y), b.3.max(y));
+    }
+    if !b.0.is_finite() {
+        return (0.0, 1.0, 0.0, 1.0);
+    }
+    b
+}
+
+/// Observed | rendered, one 8-bit image.
+fn side_by_side(observed: &ImageF32, rendered: &ImageF32) -> image::RgbImage {
+    let (w, h) = (observed.width() as u32, observed.height() as u32);
+    let a = observed.to_rgb8();
+    let b = rendered.to_rgb8();
+    let mut out = image::RgbImage::new(2 * w + 4, h);
+    for (x, y, p) in a.enumerate_pixels() {
+        out.put_pixel(x, y, *p);
+    }
+    for (x, y, p) in b.enumerate_pixels() {
+        out.put_pixel(x + w + 4, y, *p);
+    }
+    out
+}
+
+fn report_md(
+    seq: &dyn Sequence,
+    run: &RunOutcome,
+    m: &RunMetrics,
+    plots: &[(&str, &str)],
+) -> String {
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "n/a".into());
+    let mut s = String::new();
+    let _ = writeln!(s, "# opengs-slam run\n");
+    let _ = writeln!(s, "Sequence: {} ({} frames)\n", seq.description(), m.frames);
+    let _ = writeln!(s, "| metric | value |\n|---|---|");
+    let rows: Vec<(&str, String)> = vec![
+        ("ATE Sim(3), all frames", f(m.ate_all.map(|a| a.rmse))),
+        ("ATE Sim(3), keyframes", f(m.ate_keyframes.map(|a| a.rmse))),
+        (
+            "ATE of the constant-velocity baseline",
+            f(m.ate_constant_velocity.map(|a| a.rmse)),
+        ),
+        (
+            "RPE translation RMSE (consecutive)",
+            f(m.rpe_translation_rmse),
+        ),
+        ("RPE rotation RMSE, deg", f(m.rpe_rotation_rmse_deg)),
+        (
+            "step scale ratio median [p10, p90]",
+            m.step_scale_ratio
+                .map(|r| format!("{:.3} [{:.3}, {:.3}]", r.median, r.p10, r.p90))
+                .unwrap_or_else(|| "n/a".into()),
+        ),
+        (
+            "frames ok / weak / lost / initializing / external",
+            format!(
+                "{} / {} / {} / {} / {}",
+                m.states.ok, m.states.weak, m.states.lost, m.states.initializing, m.states.external
+            ),
+        ),
+        ("keyframes", m.keyframes.to_string()),
+        ("non-keyframes scored", m.frames_scored.to_string()),
+        ("PSNR, dB", f(m.psnr_db)),
+        ("PSNR without sky, dB", f(m.psnr_no_sky_db)),
+        ("SSIM", f(m.ssim)),
+        ("LPIPS", f(m.lpips)),
+        (
+            "mapping iterations per keyframe",
+            m.mapping_iterations_per_keyframe.to_string(),
+        ),
+        ("frames per second", format!("{:.3}", m.frames_per_second)),
+        ("mean push time, ms", format!("{:.1}", m.mean_push_ms)),
+        (
+            "peak RSS, MiB",
+            m.peak_rss_bytes
+                .map(|b| (b >> 20).to_string())
+                .unwrap_or_else(|| "n/a".into()),
+        ),
+        ("Gaussians", m.gaussians.to_string()),
+    ];
+    for (k, v) in rows {
+        let _ = writeln!(s, "| {k} | {v} |");
+    }
+    if m.frames_scored < 10 {
+        let _ = writeln!(
+            s,
+            "\n**Image metrics are not meaningful: only {} non-keyframes were scored (at least \
+             10 are needed).**",
+            m.frames_scored
+        );
+    }
+    for (title, file) in plots {
+        let _ = writeln!(s, "\n## {title}\n\n![{title}]({file})");
+    }
+    if !run.renders.is_empty() {
+        let _ = writeln!(s, "\n## Renders (observed | rendered)\n");
+        for r in &run.renders {
+            let _ = writeln!(s, "![frame {0}](renders/frame_{0:06}.png)", r.index);
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nConfig: `config.toml`; trajectories: `trajectory_tum.txt`, `trajectory_kitti.txt` \
+         (one line per pushed frame), `keyframes_*.txt`; map: `map.ply`."
+    );
+    s
+}

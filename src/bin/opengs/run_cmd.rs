@@ -1,0 +1,298 @@
+//! `opengs run`: a dataset (or the synthetic street) through the SLAM system, with a progress bar,
+//! and a results directory: trajectories, map, renders, metrics.json, report.md with plots.
+
+use std::path::{Path, PathBuf};
+
+use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+use opengs_slam::dataset::{DatasetFormat, FrameList, Sequence, open_sequence};
+use opengs_slam::experiment::{
+    Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
+};
+use opengs_slam::system::{BackendKind, CameraSection, FrontendKind, SlamConfig};
+
+use crate::report;
+
+/// Arguments of `opengs run`.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Dataset directory, or `synthetic` for the embedded synthetic street.
+    pub dataset: String,
+    /// Dataset layout (detected when absent).
+    #[arg(long)]
+    pub format: Option<String>,
+    /// Output directory (created if needed).
+    #[arg(long, default_value = "opengs-out")]
+    pub out: PathBuf,
+    /// A TOML config file; the preset is applied first, then the file's keys.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Preset: reference, paper, cpu, ci.
+    #[arg(long, default_value = "cpu")]
+    pub preset: String,
+    /// Replay only the frame indices in this file, re-timestamped uniformly.
+    #[arg(long)]
+    pub frames: Option<PathBuf>,
+    /// Front end: geometric, xfeat:PATH, dust3r:DIR.
+    #[arg(long)]
+    pub frontend: Option<String>,
+    /// Rasterizer: auto, gpu, cpu.
+    #[arg(long)]
+    pub backend: Option<String>,
+    /// `gt`: map with the ground-truth poses instead of tracking (rendering-quality reference).
+    #[arg(long)]
+    pub poses: Option<String>,
+    /// Scales the tracking and mapping resolutions of the preset by this factor.
+    #[arg(long)]
+    pub resolution_scale: Option<f64>,
+    /// Map on a thread of its own, as live use does (results depend on machine load).
+    #[arg(long = "async")]
+    pub async_mapping: bool,
+    /// Frames of the synthetic street.
+    #[arg(long, default_value_t = 40)]
+    pub synthetic_frames: usize,
+    /// Size of the synthetic street's frames, WxH.
+    #[arg(long, default_value = "320x192")]
+    pub synthetic_size: String,
+    /// Score every n-th non-keyframe.
+    #[arg(long, default_value_t = 1)]
+    pub eval_stride: usize,
+}
+
+/// The sequence a run reads, with the sky masks it knows.
+pub enum Source {
+    /// A recorded dataset.
+    Recorded(Box<dyn Sequence>),
+    /// The synthetic street (ground-truth sky masks).
+    Synthetic(SyntheticStreet),
+}
+
+impl Source {
+    pub fn sequence(&self) -> &dyn Sequence {
+        match self {
+            Source::Recorded(s) => s.as_ref(),
+            Source::Synthetic(s) => s,
+        }
+    }
+}
+
+pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>> {
+    let source = if args.dataset == "synthetic" {
+        let (w, h) = parse_size(&args.synthetic_size)?;
+        Source::Synthetic(SyntheticStreet::new(SyntheticConfig {
+            width: w,
+            height: h,
+            frames: args.synthetic_frames,
+            ..SyntheticConfig::default()
+        })?)
+    } else {
+        let format = args
+            .format
+            .as_deref()
+            .map(str::parse::<DatasetFormat>)
+            .transpose()?;
+        let seq = open_sequence(Path::new(&args.dataset), format)?;
+        match &args.frames {
+            Some(list) => Source::Recorded(Box::new(FrameList::read(list)?.apply(seq)?)),
+            None => Source::Recorded(Box::new(seq)),
+        }
+    };
+    if args.frames.is_some() && matches!(source, Source::Synthetic(_)) {
+        return Err("--frames applies to recorded datasets only".into());
+    }
+    Ok(source)
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), Box<dyn std::error::Error>> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("size {s:?} is not WxH"))?;
+    Ok((w.trim().parse()?, h.trim().parse()?))
+}
+
+/// The config of a run: preset for the sequence's camera, then the file, then the flags.
+pub fn build_config(
+    args: &RunArgs,
+    sequence: &dyn Sequence,
+) -> Result<SlamConfig, Box<dyn std::error::Error>> {
+    let cal = sequence.calibration();
+    let k = cal.intrinsics;
+    let camera = CameraSection {
+        width: k.width,
+        height: k.height,
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        distortion: cal.distortion.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
+        t_vehicle_camera: None,
+    };
+    let mut config = SlamConfig::preset(&args.preset, camera.clone())?;
+    if let Some(path) = &args.config {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| format!("config {}: {e}", path.display()))?;
+        // The file is layered over the preset: parse it as a table and merge.
+        let preset_text = config.to_toml_string()?;
+        let mut base: toml::Table = toml::from_str(&preset_text)?;
+        let over: toml::Table =
+            toml::from_str(&text).map_err(|e| format!("config {}: {e}", path.display()))?;
+        merge(&mut base, over);
+        config = SlamConfig::from_toml_str(&toml::to_string(&base)?)
+            .map_err(|e| format!("config {}: {e}", path.display()))?;
+        if args.dataset != "synthetic" && config.camera != camera {
+            tracing::warn!(
+                "the config's [camera] differs from the dataset's calibration; using the config's"
+            );
+        }
+    }
+    if let Some(f) = &args.frontend {
+        config.tracking.frontend = match f.split_once(':') {
+            None if f == "geometric" => FrontendKind::Geometric,
+            Some(("xfeat", p)) => FrontendKind::Xfeat { model: p.into() },
+            Some(("dust3r", d)) => FrontendKind::Dust3r { dir: d.into() },
+            _ => {
+                return Err(format!(
+                    "--frontend {f:?} is none of geometric, xfeat:PATH, dust3r:DIR"
+                )
+                .into());
+            }
+        };
+    }
+    if let Some(b) = &args.backend {
+        config.runtime.backend = match b.as_str() {
+            "auto" => BackendKind::Auto,
+            "gpu" => BackendKind::Gpu,
+            "cpu" => BackendKind::Cpu,
+            other => return Err(format!("--backend {other:?} is none of auto, gpu, cpu").into()),
+        };
+        if config.runtime.backend != BackendKind::Cpu {
+            config.runtime.deterministic = false;
+        }
+    }
+    if let Some(s) = args.resolution_scale {
+        config.frame.tracking_scale *= s;
+        config.frame.mapping_scale *= s;
+    }
+    if args.async_mapping {
+        config.runtime.async_mapping = true;
+        config.runtime.deterministic = false;
+    } else {
+        // `opengs run` maps inline by default: its figures must not depend on machine load.
+        config.runtime.async_mapping = false;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Runs the subcommand.
+pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
+    let source = open_source(&args)?;
+    let config = build_config(&args, source.sequence())?;
+    let gt_poses = match args.poses.as_deref() {
+        None => false,
+        Some("gt") => true,
+        Some(other) => return Err(format!("--poses {other:?}: only `gt` is known").into()),
+    };
+    let outcome = execute(&source, &config, gt_poses, args.eval_stride)?;
+    let metrics = compute_metrics(&outcome, None)?;
+    report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
+    print_summary(&metrics, &args.out);
+    if metrics.frames_scored < 10 {
+        return Err(format!(
+            "only {} non-keyframes could be scored (at least 10 are needed for image metrics \
+             worth reporting); see {}",
+            metrics.frames_scored,
+            args.out.join("report.md").display()
+        )
+        .into());
+    }
+    Ok(())
+}
+
+/// Runs `source` with a progress bar.
+pub fn execute(
+    source: &Source,
+    config: &SlamConfig,
+    gt_poses: bool,
+    eval_stride: usize,
+) -> Result<RunOutcome, Box<dyn std::error::Error>> {
+    let seq = source.sequence();
+    let bar = indicatif::ProgressBar::new(seq.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "run {bar:30} {pos}/{len} frames {per_sec} eta {eta} | {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut on_progress = |p: &Progress<'_>| {
+        bar.set_position(p.done as u64);
+        bar.set_message(format!(
+            "{} kf={} gaussians={}",
+            p.latest.state.name(),
+            p.latest.is_keyframe as u8,
+            p.gaussians
+        ));
+    };
+    let options = RunOptions {
+        poses_from_ground_truth: gt_poses,
+        eval_stride,
+        ..RunOptions::default()
+    };
+    let sky = |i: usize| -> opengs_slam::Result<Option<Vec<bool>>> {
+        match source {
+            Source::Synthetic(s) => Ok(Some(s.render(i)?.sky_mask())),
+            Source::Recorded(_) => Ok(None),
+        }
+    };
+    let outcome = run_sequence(seq, config, &options, Some(&sky), &mut on_progress)?;
+    bar.finish_and_clear();
+    Ok(outcome)
+}
+
+/// One screen of figures.
+pub fn print_summary(m: &RunMetrics, out: &Path) {
+    let f = |v: Option<f64>, unit: &str| match v {
+        Some(x) => format!("{x:.4}{unit}"),
+        None => "n/a".into(),
+    };
+    println!(
+        "frames {} (ok {}, weak {}, lost {}, initializing {}, external {}), keyframes {}",
+        m.frames,
+        m.states.ok,
+        m.states.weak,
+        m.states.lost,
+        m.states.initializing,
+        m.states.external,
+        m.keyframes
+    );
+    println!(
+        "ATE (Sim3) {}  keyframes {}  constant-velocity baseline {}",
+        f(m.ate_all.map(|a| a.rmse), ""),
+        f(m.ate_keyframes.map(|a| a.rmse), ""),
+        f(m.ate_constant_velocity.map(|a| a.rmse), "")
+    );
+    println!(
+        "PSNR {} (no sky {})  SSIM {}  on {} non-keyframes",
+        f(m.psnr_db, " dB"),
+        f(m.psnr_no_sky_db, " dB"),
+        f(m.ssim, ""),
+        m.frames_scored
+    );
+    println!(
+        "{:.2} frames/s, {} Gaussians, peak RSS {} MiB; results in {}",
+        m.frames_per_second,
+        m.gaussians,
+        m.peak_rss_bytes.map(|b| b / (1 << 20)).unwrap_or(0),
+        out.display()
+    );
+}

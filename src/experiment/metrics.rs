@@ -1,0 +1,303 @@
+//! The figures of a run, all from the same run: trajectory errors (with the in-run
+//! constant-velocity baseline beside them), image quality on non-keyframes, speed and memory.
+
+use serde::Serialize;
+
+use crate::Timestamp;
+use crate::error::Result;
+use crate::eval::{AlignMode, AteOptions, RpeDelta, RpeOptions, RpeScale, Trajectory, ate, rpe};
+use crate::geometry::Se3;
+use crate::system::FrameState;
+
+use super::run::RunOutcome;
+
+/// Summary of one ATE evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AteSummary {
+    /// RMSE of the aligned translation errors (ground-truth units).
+    pub rmse: f64,
+    /// Mean error.
+    pub mean: f64,
+    /// Largest error.
+    pub max: f64,
+    /// Associated poses.
+    pub matched: usize,
+    /// The Sim(3) alignment's scale.
+    pub scale: f64,
+}
+
+/// Distribution of a per-step quantity.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Spread {
+    /// Median.
+    pub median: f64,
+    /// 10th percentile.
+    pub p10: f64,
+    /// 90th percentile.
+    pub p90: f64,
+}
+
+/// Frames per tracking state.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct StateCounts {
+    /// Still provisional at the end (initialisation never covered them).
+    pub initializing: usize,
+    /// Tracked and accepted.
+    pub ok: usize,
+    /// Tracked, prior kept.
+    pub weak: usize,
+    /// Lost (predicted pose).
+    pub lost: usize,
+    /// External poses.
+    pub external: usize,
+}
+
+/// Everything `metrics.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunMetrics {
+    /// Frames pushed.
+    pub frames: usize,
+    /// Keyframes at the end.
+    pub keyframes: usize,
+    /// Frames per state.
+    pub states: StateCounts,
+    /// Fraction of frames `ok`.
+    pub ok_fraction: f64,
+    /// ATE (Sim(3)) over all frames; `None` without ground truth.
+    pub ate_all: Option<AteSummary>,
+    /// ATE (Sim(3)) over keyframes.
+    pub ate_keyframes: Option<AteSummary>,
+    /// ATE (Sim(3)) of the SE(3) constant-velocity baseline from the first two ground-truth
+    /// poses, on the same frames.
+    pub ate_constant_velocity: Option<AteSummary>,
+    /// RPE between consecutive frames after Sim(3) scaling: translation RMSE.
+    pub rpe_translation_rmse: Option<f64>,
+    /// RPE between consecutive frames: rotation RMSE, degrees.
+    pub rpe_rotation_rmse_deg: Option<f64>,
+    /// Per step: estimated step length (Sim(3)-scaled) over the true step length.
+    pub step_scale_ratio: Option<Spread>,
+    /// Non-keyframes scored.
+    pub frames_scored: usize,
+    /// Mean PSNR over the scored frames, dB.
+    pub psnr_db: Option<f64>,
+    /// Mean PSNR without sky pixels, dB (where a sky mask exists).
+    pub psnr_no_sky_db: Option<f64>,
+    /// Mean SSIM.
+    pub ssim: Option<f64>,
+    /// Mean LPIPS (when a model was configured).
+    pub lpips: Option<f64>,
+    /// Mapping iterations per keyframe (configured).
+    pub mapping_iterations_per_keyframe: usize,
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Frames per second over the run.
+    pub frames_per_second: f64,
+    /// Mean push time, milliseconds.
+    pub mean_push_ms: f64,
+    /// Peak resident memory of the process, bytes (Linux `VmHWM`; `None` elsewhere).
+    pub peak_rss_bytes: Option<u64>,
+    /// Gaussians at the end.
+    pub gaussians: usize,
+    /// Bytes of the map at the end.
+    pub map_bytes: u64,
+}
+
+/// Computes the run's metrics. Trajectory metrics need ground truth on at least 3 frames whose
+/// centres are not collinear; where they are undefined they are `None` (and logged).
+pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetrics> {
+    let mut states = StateCounts::default();
+    for f in &run.frames {
+        match f.result.state {
+            FrameState::Initializing => states.initializing += 1,
+            FrameState::Ok => states.ok += 1,
+            FrameState::Weak => states.weak += 1,
+            FrameState::Lost => states.lost += 1,
+            FrameState::External => states.external += 1,
+        }
+    }
+    let with_gt: Vec<_> = run
+        .frames
+        .iter()
+        .filter_map(|f| f.ground_truth_t_cw.map(|g| (f, g)))
+        .collect();
+    let timestamps: Vec<Timestamp> = with_gt.iter().map(|(f, _)| f.result.timestamp).collect();
+    let gt_wc: Vec<Se3> = with_gt.iter().map(|(_, g)| g.inverse()).collect();
+    let est_wc: Vec<Se3> = with_gt.iter().map(|(f, _)| f.result.t_wc).collect();
+    let kf: Vec<usize> = (0..with_gt.len())
+        .filter(|&i| with_gt[i].0.result.is_keyframe)
+        .collect();
+
+    let (mut ate_all, mut ate_kf, mut ate_cv, mut rpe_t, mut rpe_r, mut ratio) =
+        (None, None, None, None, None, None);
+    if with_gt.len() >= 3 {
+        let gt = Trajectory::from_t_wc(timestamps.clone(), gt_wc.clone())?;
+        let est = Trajectory::from_t_wc(timestamps.clone(), est_wc.clone())?;
+        ate_all = summarise_ate(&gt, &est, "all frames");
+        if kf.len() >= 3 {
+            let pick = |v: &[Se3]| kf.iter().map(|&i| v[i]).collect::<Vec<_>>();
+            let ts: Vec<Timestamp> = kf.iter().map(|&i| timestamps[i]).collect();
+            let gt_k = Trajectory::from_t_wc(ts.clone(), pick(&gt_wc))?;
+            let est_k = Trajectory::from_t_wc(ts, pick(&est_wc))?;
+            ate_kf = summarise_ate(&gt_k, &est_k, "keyframes");
+        }
+        let cv = constant_velocity(&gt_wc, &timestamps);
+        let cv_traj = Trajectory::from_t_wc(timestamps.clone(), cv)?;
+        ate_cv = summarise_ate(&gt, &cv_traj, "constant velocity");
+        let rpe_opts = RpeOptions {
+            association: Default::default(),
+            delta: RpeDelta::Frames(1),
+            scale: RpeScale::Sim3Aligned,
+        };
+        match rpe(&gt, &est, &rpe_opts) {
+            Ok(r) => {
+                rpe_t = Some(r.translation.rmse);
+                rpe_r = Some(r.rotation_deg.rmse);
+                let mut ratios: Vec<f64> = (1..gt_wc.len())
+                    .filter_map(|i| {
+                        let g = (gt_wc[i].translation - gt_wc[i - 1].translation).norm();
+                        let e = (est_wc[i].translation - est_wc[i - 1].translation).norm();
+                        (g > 1e-9).then_some(e * r.scale / g)
+                    })
+                    .collect();
+                ratio = spread(&mut ratios);
+            }
+            Err(e) => tracing::warn!(error = %e, "RPE undefined for this run"),
+        }
+    }
+    let n_scored = run.image_scores.len();
+    let mean = |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let psnr = mean(
+        run.image_scores
+            .iter()
+            .map(|s| s.psnr_db.min(100.0))
+            .collect(),
+    );
+    let psnr_ns = mean(
+        run.image_scores
+            .iter()
+            .filter_map(|s| s.psnr_no_sky_db.map(|p| p.min(100.0)))
+            .collect(),
+    );
+    let ssim = mean(run.image_scores.iter().map(|s| s.ssim).collect());
+    let frames = run.frames.len();
+    let mean_push_ms = mean(run.frames.iter().map(|f| f.push_ms).collect()).unwrap_or(0.0);
+    Ok(RunMetrics {
+        frames,
+        keyframes: run.keyframes.len(),
+        states,
+        ok_fraction: if frames > 0 {
+            states.ok as f64 / frames as f64
+        } else {
+            0.0
+        },
+        ate_all,
+        ate_keyframes: ate_kf,
+        ate_constant_velocity: ate_cv,
+        rpe_translation_rmse: rpe_t,
+        rpe_rotation_rmse_deg: rpe_r,
+        step_scale_ratio: ratio,
+        frames_scored: n_scored,
+        psnr_db: psnr,
+        psnr_no_sky_db: psnr_ns,
+        ssim,
+        lpips,
+        mapping_iterations_per_keyframe: run.config.mapping.iterations_per_keyframe,
+        seconds: run.seconds,
+        frames_per_second: if run.seconds > 0.0 {
+            frames as f64 / run.seconds
+        } else {
+            0.0
+        },
+        mean_push_ms,
+        peak_rss_bytes: peak_rss_bytes(),
+        gaussians: run.status.gaussians,
+        map_bytes: run.status.map_bytes,
+    })
+}
+
+fn summarise_ate(gt: &Trajectory, est: &Trajectory, what: &str) -> Option<AteSummary> {
+    let opts = AteOptions {
+        align: AlignMode::Sim3,
+        ..Default::default()
+    };
+    match ate(gt, est, &opts) {
+        Ok(r) => Some(AteSummary {
+            rmse: r.rmse(),
+            mean: r.stats.mean,
+            max: r.stats.max,
+            matched: r.matched(),
+            scale: r.scale(),
+        }),
+        Err(e) => {
+            tracing::warn!(error = %e, "ATE undefined for {what}");
+            None
+        }
+    }
+}
+
+/// The SE(3) constant-velocity baseline: the body twist of the first two ground-truth poses,
+/// per second, extrapolated over every timestamp (`T_wc(t) = T_wc0 Exp(xi (t - t0))`).
+pub fn constant_velocity(gt_t_wc: &[Se3], timestamps: &[Timestamp]) -> Vec<Se3> {
+    if gt_t_wc.len() < 2 || timestamps.len() != gt_t_wc.len() {
+        return gt_t_wc.to_vec();
+    }
+    let dt = (timestamps[1].as_secs_f64() - timestamps[0].as_secs_f64()).max(1e-9);
+    let xi = (gt_t_wc[0].inverse() * gt_t_wc[1]).log() / dt;
+    timestamps
+        .iter()
+        .map(|t| gt_t_wc[0] * Se3::exp(&(xi * (t.as_secs_f64() - timestamps[0].as_secs_f64()))))
+        .collect()
+}
+
+fn spread(v: &mut [f64]) -> Option<Spread> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Some(Spread {
+        median: q(0.5),
+        p10: q(0.1),
+        p90: q(0.9),
+    })
+}
+
+/// The process's peak resident set size (Linux `/proc/self/status` `VmHWM`).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = text.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector6;
+
+    #[test]
+    fn constant_velocity_reproduces_a_constant_twist_with_uneven_timestamps() {
+        let xi = Vector6::new(1.0, 0.1, 0.3, 0.01, 0.05, -0.02);
+        let times = [0.0, 0.1, 0.25, 0.3, 0.7];
+        let t0 = Se3::exp(&Vector6::new(3.0, -1.0, 2.0, 0.2, -0.1, 0.4));
+        let ts: Vec<Timestamp> = times
+            .iter()
+            .map(|&t| Timestamp::from_secs_f64(100.0 + t).unwrap())
+            .collect();
+        let gt: Vec<Se3> = times.iter().map(|&t| t0 * Se3::exp(&(xi * t))).collect();
+        let cv = constant_velocity(&gt, &ts);
+        for (a, b) in cv.iter().zip(&gt) {
+            assert!((a.translation - b.translation).norm() < 1e-6);
+            assert!((a.inverse() * *b).log().norm() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn spread_of_known_values() {
+        let mut v: Vec<f64> = (0..=10).map(|i| i as f64).collect();
+        v.reverse();
+        let s = spread(&mut v).unwrap();
+        assert_eq!((s.p10, s.median, s.p90), (1.0, 5.0, 9.0));
+        assert!(spread(&mut []).is_none());
+    }
+}

@@ -1,0 +1,13 @@
+//! Experiments: a recorded sequence run through [`crate::system::Slam`] and scored, as the CLI's
+//! `opengs run` / `opengs demo` and the end-to-end tests do. A shell over the system layer (it
+//! uses `dataset` and `eval`; nothing below `system` knows it).
+
+pub mod metrics;
+pub mod run;
+
+pub use metrics::{
+    AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
+};
+pub use run::{
+    EvalRender, FrameRecord, ImageScore, Progress, RunOptions, RunOutcome, run_sequence,
+};

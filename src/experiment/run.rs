@@ -1,0 +1,264 @@
+//! Running a recorded sequence through [`Slam`]: every frame pushed in order (or its ground-truth
+//! pose for mapping-only runs), per-frame timings and map sizes recorded, and after the last
+//! frame the evaluation renders of non-keyframes taken from the final map.
+
+use std::time::Instant;
+
+use crate::dataset::Sequence;
+use crate::error::{Error, Result};
+use crate::geometry::Se3;
+use crate::imgproc::pixels::downsample_mask_min;
+use crate::imgproc::{ImageF32, ImageView, PixelFormat};
+use crate::system::{FrameResult, KeyframeInfo, Slam, SlamConfig, SlamStatus};
+
+/// What [`run_sequence`] does besides tracking.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunOptions {
+    /// Feed the ground-truth poses as external poses (mapping only: the upper reference for
+    /// rendering quality). Errors when the sequence has no ground truth.
+    pub poses_from_ground_truth: bool,
+    /// Score every `eval_stride`-th non-keyframe (1 = all).
+    pub eval_stride: usize,
+    /// Keep at most this many evaluation renders in memory for pictures (the metrics use all).
+    pub keep_renders: usize,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self {
+            poses_from_ground_truth: false,
+            eval_stride: 1,
+            keep_renders: 6,
+        }
+    }
+}
+
+/// One pushed frame with what the run measured about it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRecord {
+    /// The frame's position in the sequence.
+    pub index: usize,
+    /// Its index in the original recording.
+    pub source_index: usize,
+    /// The final result (after the run, so revised poses count).
+    pub result: FrameResult,
+    /// Ground-truth `T_cw`, when known.
+    pub ground_truth_t_cw: Option<Se3>,
+    /// Wall time of `push_frame`, milliseconds.
+    pub push_ms: f64,
+    /// Gaussians after the frame.
+    pub gaussians: usize,
+}
+
+/// An evaluation render of a non-keyframe from the final map at its tracked pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalRender {
+    /// Sequence index of the frame.
+    pub index: usize,
+    /// The render (mapping resolution).
+    pub rendered: ImageF32,
+    /// The observed frame at the mapping resolution.
+    pub observed: ImageF32,
+    /// `true` = pixel scored (not sky), when a sky mask exists.
+    pub non_sky: Option<Vec<bool>>,
+}
+
+/// Everything a run produced.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    /// Per frame, in push order.
+    pub frames: Vec<FrameRecord>,
+    /// The keyframes at the end.
+    pub keyframes: Vec<KeyframeInfo>,
+    /// The final status.
+    pub status: SlamStatus,
+    /// Scores per evaluated frame: (index, PSNR full frame, PSNR without sky, SSIM).
+    pub image_scores: Vec<ImageScore>,
+    /// A few evaluation renders for pictures.
+    pub renders: Vec<EvalRender>,
+    /// Wall time of the whole run (pushes + finish), seconds.
+    pub seconds: f64,
+    /// The config the run used.
+    pub config: SlamConfig,
+    /// The final map.
+    pub map: std::sync::Arc<crate::gaussians::GaussianMap>,
+}
+
+/// Image-quality scores of one evaluated frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageScore {
+    /// Sequence index.
+    pub index: usize,
+    /// PSNR over the whole frame, dB.
+    pub psnr_db: f64,
+    /// PSNR without sky pixels, dB (where a sky mask exists).
+    pub psnr_no_sky_db: Option<f64>,
+    /// SSIM over the whole frame.
+    pub ssim: f64,
+}
+
+/// Progress report after each frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress<'a> {
+    /// Frames done.
+    pub done: usize,
+    /// Frames in the run.
+    pub total: usize,
+    /// The latest frame's result.
+    pub latest: &'a FrameResult,
+    /// Gaussians in the map.
+    pub gaussians: usize,
+}
+
+/// A per-frame sky mask at native resolution (`true` = sky), for sequences that know it.
+pub type SkyMaskFn<'a> = dyn Fn(usize) -> Result<Option<Vec<bool>>> + 'a;
+
+/// Pushes every frame of `sequence` through a new [`Slam`] built from `config`, then scores the
+/// non-keyframes' renders from the final map.
+pub fn run_sequence(
+    sequence: &dyn Sequence,
+    config: &SlamConfig,
+    options: &RunOptions,
+    sky_mask: Option<&SkyMaskFn<'_>>,
+    progress: &mut dyn FnMut(&Progress<'_>),
+) -> Result<RunOutcome> {
+    if options.eval_stride == 0 {
+        return Err(Error::invalid("run eval_stride", "must be > 0"));
+    }
+    if options.poses_from_ground_truth && !sequence.has_ground_truth() {
+        return Err(Error::invalid(
+            "run --poses gt",
+            format!("{} has no ground truth", sequence.description()),
+        ));
+    }
+    let start = Instant::now();
+    let mut slam = Slam::new(config.clone())?;
+    let total = sequence.len();
+    let mut frames = Vec::with_capacity(total);
+    for index in 0..total {
+        let frame = sequence.frame(index)?;
+        let (w, h) = frame.image.dimensions();
+        let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
+        let t0 = Instant::now();
+        let result = if options.poses_from_ground_truth {
+            let t_cw = frame.ground_truth_t_cw.ok_or_else(|| {
+                Error::invalid(
+                    "run --poses gt",
+                    format!("frame {index} has no ground-truth pose"),
+                )
+            })?;
+            slam.push_frame_with_pose(&view, frame.timestamp, &t_cw.inverse(), None)?
+        } else {
+            slam.push_frame(&view, frame.timestamp, None)?
+        };
+        let push_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let gaussians = slam.status().gaussians;
+        progress(&Progress {
+            done: index + 1,
+            total,
+            latest: &result,
+            gaussians,
+        });
+        frames.push(FrameRecord {
+            index,
+            source_index: frame.source_index,
+            result,
+            ground_truth_t_cw: frame.ground_truth_t_cw,
+            push_ms,
+            gaussians,
+        });
+    }
+    slam.finish()?;
+    for rec in &mut frames {
+        if let Some(r) = slam.pose(rec.result.frame_id) {
+            rec.result = r;
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let (image_scores, renders) = score_images(&mut slam, sequence, &frames, options, sky_mask)?;
+    Ok(RunOutcome {
+        keyframes: slam.keyframes(),
+        status: slam.status(),
+        frames,
+        image_scores,
+        renders,
+        seconds,
+        config: config.clone(),
+        map: slam.map(),
+    })
+}
+
+/// Renders every `eval_stride`-th non-keyframe from the final map at its final pose and scores
+/// it against the observed frame at the mapping resolution.
+fn score_images(
+    slam: &mut Slam,
+    sequence: &dyn Sequence,
+    frames: &[FrameRecord],
+    options: &RunOptions,
+    sky_mask: Option<&SkyMaskFn<'_>>,
+) -> Result<(Vec<ImageScore>, Vec<EvalRender>)> {
+    let k = slam.mapping_intrinsics();
+    let mut scores = Vec::new();
+    let mut renders = Vec::new();
+    let candidates: Vec<&FrameRecord> = frames
+        .iter()
+        .filter(|f| {
+            !f.result.is_keyframe && f.result.state != crate::system::FrameState::Initializing
+        })
+        .collect();
+    for rec in candidates.iter().step_by(options.eval_stride) {
+        let frame = sequence.frame(rec.index)?;
+        let (w, h) = frame.image.dimensions();
+        let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
+        let observed = slam.observed_at_mapping_resolution(&view)?;
+        let rendered = slam.render(&rec.result.t_wc, &k)?.color;
+        let psnr_db =
+            crate::eval::psnr(&rendered, &observed, &crate::eval::PsnrOptions::default())?;
+        let ssim = crate::eval::image_metrics::ssim(&rendered, &observed, true)?;
+        let non_sky = match sky_mask {
+            Some(f) => match f(rec.index)? {
+                Some(sky) => Some(non_sky_at(&sky, w as usize, h as usize, &observed)?),
+                None => None,
+            },
+            None => None,
+        };
+        let psnr_no_sky_db = match &non_sky {
+            Some(mask) if mask.iter().any(|&m| m) => Some(crate::eval::psnr(
+                &rendered,
+                &observed,
+                &crate::eval::PsnrOptions {
+                    pixel_mask: Some(mask),
+                    ..Default::default()
+                },
+            )?),
+            _ => None,
+        };
+        scores.push(ImageScore {
+            index: rec.index,
+            psnr_db,
+            psnr_no_sky_db,
+            ssim,
+        });
+        if renders.len() < options.keep_renders {
+            renders.push(EvalRender {
+                index: rec.index,
+                rendered,
+                observed,
+                non_sky,
+            });
+        }
+    }
+    Ok((scores, renders))
+}
+
+/// The native sky mask reduced to the mapping resolution: a working pixel is scored only when
+/// no native pixel under it is sky.
+fn non_sky_at(sky: &[bool], w: usize, h: usize, target: &ImageF32) -> Result<Vec<bool>> {
+    if sky.len() != w * h {
+        return Err(Error::size_mismatch("sky mask", w * h, sky.len()));
+    }
+    let valid: Vec<f32> = sky.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
+    let img = ImageF32::from_planar(w, h, 1, valid)?;
+    let small = downsample_mask_min(&img, target.width(), target.height())?;
+    Ok(small.data().iter().map(|&v| v > 0.5).collect())
+}
