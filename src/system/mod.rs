@@ -8,7 +8,9 @@
 //! ```
 //! Every refusal happens before any state changes, so a bad frame is simply not there.
 
+mod backend;
 pub mod config;
+mod mapper_thread;
 mod pipeline;
 pub mod slam;
 pub mod types;

@@ -1,18 +1,41 @@
 //! The pipeline behind [`super::Slam`]: initialisation, tracking, keyframe selection and mapping,
-//! wired from the stage modules. It owns the rasterizer, the tracker, the mapper (inline or on
-//! its own thread) and the latest map snapshot.
+//! wired from the stage modules. It owns the tracking rasterizer, the pointmap source, the tracker,
+//! the mapper (inline, or on its own thread: [`super::mapper_thread`]) and the latest map snapshot.
+//!
+//! # States
+//! 1. *Initialising*: frames are buffered (at most `InitializerConfig::max_frames`) while the
+//!    two-view initialiser looks for a frame `k*` with enough parallax to the reference. Their
+//!    poses are provisional ([`FrameState::Initializing`]).
+//! 2. At `k*`: the mapper fits the initial map on the reference and `k*`; the buffered frames
+//!    between them are tracked against it, so every frame gets a pose.
+//! 3. *Tracking*: each frame is tracked; the keyframe policy decides; keyframes go to the mapper,
+//!    whose refined keyframe poses flow back into the trajectory and the tracker.
+//!
+//! External poses (`push_frame_with_pose`) replace tracking: the same initialisation with the
+//! known relative pose (metric units), then keyframes by the same policy, mapped with their
+//! poses fixed.
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use crate::Timestamp;
-use crate::error::Result;
-use crate::gaussians::GaussianMap;
+use crate::error::{Error, Result};
+use crate::gaussians::{GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
-use crate::render::{Camera, Rasterizer, RenderOptions, RenderOutput, cpu::CpuRasterizer};
+use crate::mapping::initializer::{InitializerConfig, TwoViewInitializer, TwoViewStart};
+use crate::mapping::mapper::{MapperConfig, NewKeyframe};
+use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
+use crate::render::{Camera, Rasterizer, RenderOptions, RenderOutput};
+use crate::tracking::keyframe_policy::{
+    KeyframeInputs, KeyframePolicyConfig, centre_distance, decide_keyframe,
+};
+use crate::tracking::{Tracker, TrackerConfig, TrackingState};
 
-use super::config::SlamConfig;
-use super::types::{FrameState, KeyframeInfo, SlamStatus};
+use super::backend::{make_rasterizer, make_source};
+use super::config::{PriorMode, SlamConfig, SolverKind};
+use super::mapper_thread::MapperHandle;
+use super::types::{FrameState, KeyframeInfo, SlamStatus, StageTimings};
 
 /// A validated, prepared frame.
 pub(crate) struct FrameInput {
@@ -28,38 +51,106 @@ pub(crate) struct FrameInput {
     pub map_mask: Option<ImageF32>,
 }
 
-/// A revised pose of one frame (the newest, or earlier ones after initialisation).
+/// A revised pose of one frame (the newest, or earlier ones after initialisation and mapping).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct PoseUpdate {
     pub frame_id: u64,
     pub t_cw: Se3,
-    pub state: FrameState,
+    /// `None` keeps the frame's state (a keyframe's pose refined by mapping).
+    pub state: Option<FrameState>,
     pub is_keyframe: bool,
 }
 
+struct Buffered {
+    input: FrameInput,
+    external_t_cw: Option<Se3>,
+    /// Track observations of this frame (track id, pixel at the tracking resolution).
+    observations: Vec<(u64, [f64; 2])>,
+}
+
+struct LastKeyframe {
+    t_cw: Se3,
+    touched: Vec<u32>,
+}
+
 pub(crate) struct Pipeline {
+    config: SlamConfig,
+    k_track: Intrinsics,
+    k_map: Intrinsics,
     raster: Box<dyn Rasterizer>,
-    map: Arc<GaussianMap>,
-    metric: bool,
+    backend_reason: String,
+    source: Box<dyn PointmapSource>,
+    tracker: Option<Tracker>,
+    mapper: Option<MapperHandle>,
+    snapshot: Arc<GaussianMap>,
     background: [f32; 3],
-    near: f32,
+    scale: Option<SceneScale>,
+    metric: bool,
+    external_mode: Option<bool>,
+    initializer: TwoViewInitializer,
+    buffer: Vec<Buffered>,
+    last_keyframe: Option<LastKeyframe>,
+    /// The previous frame when poses are external (pairs for track observations).
+    previous_external: Option<(u64, ImageF32, Se3)>,
+    frames_since_keyframe: u64,
+    keyframes: Vec<KeyframeInfo>,
+    timings: StageTimings,
+    mapper_error: Option<String>,
+    keyframes_mapped: u32,
+    render_out: Option<RenderOutput>,
 }
 
 impl Pipeline {
     pub fn new(
         config: &SlamConfig,
         _native: Intrinsics,
-        _mapping: Intrinsics,
-        _tracking: Intrinsics,
+        mapping: Intrinsics,
+        tracking: Intrinsics,
     ) -> Result<Self> {
-        let _ = config;
+        let (raster, backend_reason) = make_rasterizer(config.runtime.backend)?;
+        let source = make_source(&config.tracking.frontend, config.runtime.seed)?;
+        tracing::info!(
+            backend = raster.name(),
+            reason = %backend_reason,
+            frontend = source.name(),
+            "pipeline created"
+        );
         Ok(Self {
-            raster: Box::new(CpuRasterizer::new()),
-            map: Arc::new(GaussianMap::new()),
-            metric: false,
+            config: config.clone(),
+            k_track: tracking,
+            k_map: mapping,
+            raster,
+            backend_reason,
+            source,
+            tracker: None,
+            mapper: None,
+            snapshot: Arc::new(GaussianMap::new()),
             background: [0.0; 3],
-            near: 0.2,
+            scale: None,
+            metric: false,
+            external_mode: None,
+            initializer: TwoViewInitializer::new(InitializerConfig {
+                essential: crate::geometry::essential::EssentialConfig {
+                    seed: config.runtime.seed,
+                    ..Default::default()
+                },
+                ..InitializerConfig::default()
+            })?,
+            buffer: Vec::new(),
+            last_keyframe: None,
+            previous_external: None,
+            frames_since_keyframe: 0,
+            keyframes: Vec::new(),
+            timings: StageTimings::default(),
+            mapper_error: None,
+            keyframes_mapped: 0,
+            render_out: None,
         })
+    }
+
+    /// Why this rasterizer backend was chosen.
+    pub fn backend_reason(&self) -> &str {
+        &self.backend_reason
     }
 
     pub fn process(
@@ -67,16 +158,541 @@ impl Pipeline {
         input: FrameInput,
         external_t_cw: Option<Se3>,
     ) -> Result<Vec<PoseUpdate>> {
-        let (t_cw, state) = match external_t_cw {
-            Some(t) => (t, FrameState::External),
-            None => (Se3::identity(), FrameState::Initializing),
+        // One instance runs in one mode: mixing tracked and external frames would mix units.
+        let external = external_t_cw.is_some();
+        if let Some(mode) = self.external_mode
+            && mode != external
+        {
+            return Err(Error::InvalidState(format!(
+                "this instance runs with {} poses; a frame {} a pose cannot be mixed in",
+                if mode { "external" } else { "tracked" },
+                if external { "with" } else { "without" }
+            )));
+        }
+        let mut updates = self.collect_mapper_results()?;
+        let mut new = if self.scale.is_none() {
+            self.initialise_step(input, external_t_cw)?
+        } else if let Some(t_cw) = external_t_cw {
+            self.external_step(input, t_cw)?
+        } else {
+            self.track_step(input)?
         };
-        Ok(vec![PoseUpdate {
-            frame_id: input.frame_id,
-            t_cw,
-            state,
+        self.external_mode = Some(external);
+        updates.append(&mut new);
+        Ok(updates)
+    }
+
+    fn pm_frame<'a>(&self, id: u64, frame: &'a PreparedFrame) -> PointmapFrame<'a> {
+        PointmapFrame {
+            id,
+            image: frame.color(),
+            intrinsics: *frame.intrinsics(),
+        }
+    }
+
+    /// Tracking-resolution pixel to mapping-resolution pixel (half-pixel convention).
+    fn to_mapping_px(&self, p: [f64; 2]) -> [f64; 2] {
+        let sx = self.k_map.width as f64 / self.k_track.width as f64;
+        let sy = self.k_map.height as f64 / self.k_track.height as f64;
+        [(p[0] + 0.5) * sx - 0.5, (p[1] + 0.5) * sy - 0.5]
+    }
+
+    fn observations_b(pair: &PairPointmap) -> Vec<(u64, [f64; 2])> {
+        pair.correspondences
+            .iter()
+            .filter_map(|c| c.track_id.map(|t| (t, c.pixel_b)))
+            .collect()
+    }
+
+    fn initialise_step(
+        &mut self,
+        input: FrameInput,
+        external_t_cw: Option<Se3>,
+    ) -> Result<Vec<PoseUpdate>> {
+        let id = input.frame_id;
+        let provisional = PoseUpdate {
+            frame_id: id,
+            t_cw: external_t_cw.unwrap_or_else(Se3::identity),
+            state: Some(if external_t_cw.is_some() {
+                FrameState::External
+            } else {
+                FrameState::Initializing
+            }),
             is_keyframe: false,
-        }])
+        };
+        let Some(prev) = self.buffer.last() else {
+            self.initializer.restart(id);
+            self.buffer.push(Buffered {
+                input,
+                external_t_cw,
+                observations: Vec::new(),
+            });
+            return Ok(vec![provisional]);
+        };
+        let t0 = Instant::now();
+        let pair = {
+            let a = self.pm_frame(prev.input.frame_id, &prev.input.tracking);
+            let b = self.pm_frame(id, &input.tracking);
+            self.source.pair(&a, &b)?
+        };
+        self.timings.frontend_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let prev_id = prev.input.frame_id;
+        let known = match (external_t_cw, self.buffer.first().and_then(|b| b.external_t_cw)) {
+            (Some(cur), Some(reference)) => Some(cur * reference.inverse()),
+            _ => None,
+        };
+        let start = self
+            .initializer
+            .observe(&pair, prev_id, id, &self.k_track, known.as_ref())?;
+        if self.buffer.len() == 1 {
+            // The reference frame's own observations are the first pair's `pixel_a`.
+            self.buffer[0].observations = pair
+                .correspondences
+                .iter()
+                .filter_map(|c| c.track_id.map(|t| (t, c.pixel_a)))
+                .collect();
+        }
+        self.buffer.push(Buffered {
+            input,
+            external_t_cw,
+            observations: Self::observations_b(&pair),
+        });
+        if let Some(start) = start {
+            return self.start_map(start);
+        }
+        if self.initializer.exhausted() {
+            // Start over from the newest frame: the reference saw too little.
+            let last = self.buffer.pop();
+            self.buffer.clear();
+            if let Some(mut last) = last {
+                self.initializer.restart(last.input.frame_id);
+                last.observations.clear();
+                self.buffer.push(last);
+            }
+            tracing::info!("initialisation: reference moved to frame {id}");
+        }
+        Ok(vec![provisional])
+    }
+
+    fn tracker_config(&self, scale: &SceneScale) -> Result<TrackerConfig> {
+        let mut c = TrackerConfig::for_scale(scale);
+        let t = &self.config.tracking;
+        c.prior_mode = match t.prior {
+            PriorMode::Map => crate::tracking::PriorMode::Map,
+            PriorMode::Pointmap => crate::tracking::PriorMode::Pointmap,
+            PriorMode::Motion => crate::tracking::PriorMode::MotionOnly,
+        };
+        c.motion_fallback = t.motion_fallback;
+        c.photometric = match t.solver {
+            SolverKind::Lm => crate::tracking::PhotometricConfig::gauss_newton(scale),
+            SolverKind::Adam => crate::tracking::PhotometricConfig::reference(scale),
+        };
+        c.photometric.coarsest_level = self.config.frame.pyramid_levels.saturating_sub(1);
+        c.photometric.set_max_iterations(t.max_iterations);
+        c.gate.max_step_fraction = t.gate_step_fraction;
+        c.gate.max_rotation_deg = t.gate_max_rotation_deg;
+        c.validate()?;
+        Ok(c)
+    }
+
+    fn mapper_config(&self, scale: &SceneScale, fixed_poses: bool) -> Result<MapperConfig> {
+        let m = &self.config.mapping;
+        let mut c = MapperConfig::reference(scale);
+        c.ba.window_size = m.window_size;
+        c.ba.pose_window = if fixed_poses { 0 } else { m.pose_window };
+        c.ba.iterations_per_keyframe = m.iterations_per_keyframe;
+        c.ba.initial_iterations = m.initial_ba_iterations;
+        c.ba.random_older_views = m.random_older_keyframes;
+        c.ba.isotropic_weight = m.lambda_iso as f32;
+        c.ba.seed = self.config.runtime.seed;
+        c.ba.background.learn = m.learn_background;
+        c.store.window.window_size = m.window_size;
+        c.store.max_outside_window = m.max_stored_keyframes.saturating_sub(m.window_size);
+        c.store.seed = self.config.runtime.seed;
+        if !m.adaptive_lr {
+            c.adaptive_lr = None;
+        }
+        c.budget = MapBudget::new(self.config.budget.max_gaussians, self.config.budget.max_bytes);
+        c.init_iterations = m.init_iterations;
+        c.validate()?;
+        Ok(c)
+    }
+
+    fn policy_config(&self) -> KeyframePolicyConfig {
+        KeyframePolicyConfig {
+            window_size: self.config.mapping.window_size,
+            ..KeyframePolicyConfig::reference()
+        }
+    }
+
+    fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: (f64, f64)) -> NewKeyframe {
+        NewKeyframe {
+            frame_id: b.input.frame_id,
+            timestamp: b.input.timestamp,
+            t_cw,
+            exposure,
+            image: b.input.mapping.color().clone(),
+            intrinsics: self.k_map,
+            mask: b.input.map_mask.clone(),
+            observations: b
+                .observations
+                .iter()
+                .map(|&(t, p)| (t, self.to_mapping_px(p)))
+                .collect(),
+        }
+    }
+
+    /// Builds the map from a two-view start and gives every buffered frame a pose.
+    fn start_map(&mut self, start: TwoViewStart) -> Result<Vec<PoseUpdate>> {
+        let buffer = std::mem::take(&mut self.buffer);
+        let external = buffer.first().and_then(|b| b.external_t_cw).is_some();
+        let (Some(first), Some(last)) = (buffer.first(), buffer.last()) else {
+            return Err(Error::InvalidState("initialisation without frames".into()));
+        };
+        let scale = if external {
+            let mut d: Vec<f32> = start.points_ref.iter().map(|p| p[2]).collect();
+            d.sort_by(f32::total_cmp);
+            SceneScale::metric(d[d.len() / 2])?
+        } else {
+            SceneScale::monocular()
+        };
+        let t_cw_ref = first.external_t_cw.unwrap_or_else(Se3::identity);
+        let t_cw_k = last
+            .external_t_cw
+            .unwrap_or_else(|| start.t_kr * t_cw_ref);
+        let colors: Vec<[f32; 3]> = start
+            .pixels_ref
+            .iter()
+            .map(|p| {
+                let q = self.to_mapping_px(*p);
+                sample_rgb(first.input.mapping.color(), q[0], q[1]).unwrap_or([0.5; 3])
+            })
+            .collect();
+        let mapper_config = self.mapper_config(&scale, external)?;
+        let (raster, _) = make_rasterizer(self.config.runtime.backend)?;
+        let mut mapper = MapperHandle::new(
+            mapper_config,
+            scale,
+            raster,
+            self.config.runtime.async_mapping,
+        )?;
+        let kf0 = self.keyframe_of(first, t_cw_ref, (0.0, 0.0));
+        let kf1 = self.keyframe_of(last, t_cw_k, (0.0, 0.0));
+        let t0 = Instant::now();
+        let init = mapper.initialise(kf0, kf1, start.points_ref, colors, start.confidences)?;
+        self.timings.mapping_ms = t0.elapsed().as_secs_f64() * 1e3;
+        self.snapshot = init.snapshot;
+        self.background = init.background;
+        self.keyframes_mapped += 2;
+        self.scale = Some(scale);
+        self.metric = external;
+        tracing::info!(
+            reference = start.reference_id,
+            frame = start.frame_id,
+            parallax_deg = start.median_parallax_deg,
+            points = init.report.inserted,
+            "map started"
+        );
+        let refined = |frame_id: u64| init.pose_of(frame_id);
+        let ref_pose = refined(first.input.frame_id).unwrap_or(t_cw_ref);
+        let k_pose = refined(last.input.frame_id).unwrap_or(t_cw_k);
+        let mut updates = vec![PoseUpdate {
+            frame_id: first.input.frame_id,
+            t_cw: ref_pose,
+            state: Some(if external {
+                FrameState::External
+            } else {
+                FrameState::Ok
+            }),
+            is_keyframe: true,
+        }];
+        self.mapper = Some(mapper);
+        if external {
+            for b in &buffer[1..] {
+                let t = if b.input.frame_id == last.input.frame_id {
+                    k_pose
+                } else {
+                    b.external_t_cw.unwrap_or(ref_pose)
+                };
+                updates.push(PoseUpdate {
+                    frame_id: b.input.frame_id,
+                    t_cw: t,
+                    state: Some(FrameState::External),
+                    is_keyframe: b.input.frame_id == last.input.frame_id,
+                });
+            }
+            self.previous_external = Some((
+                last.input.frame_id,
+                last.input.tracking.color().clone(),
+                k_pose,
+            ));
+        } else {
+            let mut tracker = Tracker::new(self.tracker_config(&scale)?)?;
+            tracker.seed(
+                &first.input.tracking,
+                first.input.frame_id,
+                first.input.timestamp,
+                ref_pose,
+            )?;
+            for b in &buffer[1..] {
+                let is_k = b.input.frame_id == last.input.frame_id;
+                let out = tracker.track(
+                    &b.input.tracking,
+                    b.input.frame_id,
+                    b.input.timestamp,
+                    &self.snapshot,
+                    self.raster.as_mut(),
+                    self.source.as_mut(),
+                    None,
+                );
+                let (t_cw, state) = match out {
+                    Ok(o) => (o.t_cw, state_of(o.state)),
+                    Err(e) => {
+                        tracing::warn!(error = %e, frame = b.input.frame_id, "tracking an initialisation frame failed");
+                        (if is_k { k_pose } else { ref_pose }, FrameState::Lost)
+                    }
+                };
+                let t_cw = if is_k {
+                    tracker.set_previous_pose(k_pose)?;
+                    k_pose
+                } else {
+                    t_cw
+                };
+                updates.push(PoseUpdate {
+                    frame_id: b.input.frame_id,
+                    t_cw,
+                    state: Some(if is_k { FrameState::Ok } else { state }),
+                    is_keyframe: is_k,
+                });
+            }
+            self.tracker = Some(tracker);
+        }
+        self.last_keyframe = Some(LastKeyframe {
+            t_cw: k_pose,
+            touched: self.touched_at(&k_pose)?,
+        });
+        self.frames_since_keyframe = 0;
+        self.refresh_keyframes(&init.keyframe_poses_full);
+        Ok(updates)
+    }
+
+    /// Touched counts of the current snapshot seen from `t_cw` at the tracking resolution.
+    fn touched_at(&mut self, t_cw: &Se3) -> Result<Vec<u32>> {
+        let cam = Camera::new(*t_cw, self.k_track);
+        let mut out = match self.render_out.take() {
+            Some(o) => o,
+            None => RenderOutput::new(cam.width(), cam.height())?,
+        };
+        self.raster
+            .forward(&self.snapshot, &cam, &self.render_options(), &mut out)?;
+        let touched = out.touched.clone();
+        self.render_out = Some(out);
+        Ok(touched)
+    }
+
+    fn render_options(&self) -> RenderOptions {
+        RenderOptions {
+            background: self.background,
+            near: self.near_plane(),
+            ..RenderOptions::default()
+        }
+    }
+
+    fn track_step(&mut self, input: FrameInput) -> Result<Vec<PoseUpdate>> {
+        let id = input.frame_id;
+        let tracker = self
+            .tracker
+            .as_mut()
+            .ok_or_else(|| Error::InvalidState("tracking before initialisation".into()))?;
+        let out = tracker.track(
+            &input.tracking,
+            id,
+            input.timestamp,
+            &self.snapshot,
+            self.raster.as_mut(),
+            self.source.as_mut(),
+            None,
+        )?;
+        self.timings.frontend_ms = out.timings.front_end_s * 1e3;
+        self.timings.prior_ms = (out.timings.prior_render_s + out.timings.pnp_s) * 1e3;
+        self.timings.refine_ms = out.timings.refine_s * 1e3;
+        let state = state_of(out.state);
+        self.frames_since_keyframe += 1;
+        let observations = out
+            .pointmap
+            .as_ref()
+            .map(Self::observations_b)
+            .unwrap_or_default();
+        let buffered = Buffered {
+            input,
+            external_t_cw: None,
+            observations,
+        };
+        let is_kf = state != FrameState::Lost && self.wants_keyframe(&out.t_cw, &out.touched, out.median_depth);
+        if !is_kf {
+            return Ok(vec![PoseUpdate {
+                frame_id: id,
+                t_cw: out.t_cw,
+                state: Some(state),
+                is_keyframe: false,
+            }]);
+        }
+        let kf = self.keyframe_of(&buffered, out.t_cw, out.refine.exposure);
+        let mut updates = self.map_keyframe(kf)?;
+        let t_cw = updates
+            .iter()
+            .find(|u| u.frame_id == id)
+            .map(|u| u.t_cw)
+            .unwrap_or(out.t_cw);
+        if let Some(tracker) = self.tracker.as_mut() {
+            tracker.set_previous_pose(t_cw)?;
+            tracker.invalidate_render();
+        }
+        updates.retain(|u| u.frame_id != id);
+        updates.push(PoseUpdate {
+            frame_id: id,
+            t_cw,
+            state: Some(state),
+            is_keyframe: true,
+        });
+        Ok(updates)
+    }
+
+    fn external_step(&mut self, input: FrameInput, t_cw: Se3) -> Result<Vec<PoseUpdate>> {
+        let id = input.frame_id;
+        let observations = match &self.previous_external {
+            Some((pid, img, _)) => {
+                let a = PointmapFrame {
+                    id: *pid,
+                    image: img,
+                    intrinsics: self.k_track,
+                };
+                let b = self.pm_frame(id, &input.tracking);
+                let pair = self.source.pair(&a, &b)?;
+                Self::observations_b(&pair)
+            }
+            None => Vec::new(),
+        };
+        self.previous_external = Some((id, input.tracking.color().clone(), t_cw));
+        self.frames_since_keyframe += 1;
+        let touched = self.touched_at(&t_cw)?;
+        let median = self
+            .render_out
+            .as_ref()
+            .and_then(crate::tracking::tracker::median_rendered_depth_of);
+        let buffered = Buffered {
+            input,
+            external_t_cw: Some(t_cw),
+            observations,
+        };
+        if !self.wants_keyframe(&t_cw, &touched, median) {
+            return Ok(vec![PoseUpdate {
+                frame_id: id,
+                t_cw,
+                state: Some(FrameState::External),
+                is_keyframe: false,
+            }]);
+        }
+        let kf = self.keyframe_of(&buffered, t_cw, (0.0, 0.0));
+        let mut updates = self.map_keyframe(kf)?;
+        updates.retain(|u| u.frame_id != id);
+        updates.push(PoseUpdate {
+            frame_id: id,
+            t_cw,
+            state: Some(FrameState::External),
+            is_keyframe: true,
+        });
+        Ok(updates)
+    }
+
+    fn wants_keyframe(&self, t_cw: &Se3, touched: &[u32], median_depth: Option<f64>) -> bool {
+        let (Some(last), Some(scale), Some(mapper)) =
+            (&self.last_keyframe, &self.scale, &self.mapper)
+        else {
+            return false;
+        };
+        let decision = decide_keyframe(
+            &self.policy_config(),
+            &KeyframeInputs {
+                touched_current: touched,
+                touched_last_keyframe: &last.touched,
+                translation: centre_distance(t_cw, &last.t_cw),
+                median_depth,
+                scene: *scale,
+                frames_since_keyframe: self.frames_since_keyframe,
+                window_len: mapper.window_len(),
+                mapper_busy: mapper.busy(),
+            },
+        );
+        tracing::debug!(?decision, "keyframe policy");
+        decision.is_keyframe
+    }
+
+    /// Hands a keyframe to the mapper; inline mode returns the refined poses at once.
+    fn map_keyframe(&mut self, kf: NewKeyframe) -> Result<Vec<PoseUpdate>> {
+        let t_cw = kf.t_cw;
+        let mapper = self
+            .mapper
+            .as_mut()
+            .ok_or_else(|| Error::InvalidState("mapping before initialisation".into()))?;
+        mapper.submit(kf)?;
+        self.frames_since_keyframe = 0;
+        let updates = self.collect_mapper_results()?;
+        // The policy compares against the newest keyframe as the current map shows it.
+        let pose = updates.iter().rev().find(|u| u.is_keyframe).map(|u| u.t_cw).unwrap_or(t_cw);
+        self.last_keyframe = Some(LastKeyframe {
+            t_cw: pose,
+            touched: self.touched_at(&pose)?,
+        });
+        Ok(updates)
+    }
+
+    /// Applies what the mapper finished: new snapshot, refined keyframe poses.
+    fn collect_mapper_results(&mut self) -> Result<Vec<PoseUpdate>> {
+        let Some(mapper) = self.mapper.as_mut() else {
+            return Ok(Vec::new());
+        };
+        let mut updates = Vec::new();
+        for done in mapper.poll() {
+            match done {
+                Ok(d) => {
+                    self.snapshot = d.snapshot;
+                    self.background = d.background;
+                    self.timings.mapping_ms = d.report.seconds * 1e3;
+                    self.keyframes_mapped += 1;
+                    for &(frame_id, t_cw) in &d.keyframe_poses {
+                        updates.push(PoseUpdate {
+                            frame_id,
+                            t_cw,
+                            state: None,
+                            is_keyframe: true,
+                        });
+                    }
+                    self.refresh_keyframes(&d.keyframe_poses_full);
+                    if let Some(t) = self.tracker.as_mut() {
+                        t.invalidate_render();
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "mapping a keyframe failed; the map is unchanged");
+                    self.mapper_error = Some(e.to_string());
+                }
+            }
+        }
+        Ok(updates)
+    }
+
+    fn refresh_keyframes(&mut self, full: &[(u32, u64, Timestamp, Se3, bool)]) {
+        self.keyframes = full
+            .iter()
+            .map(|&(keyframe_id, frame_id, timestamp, t_cw, in_window)| KeyframeInfo {
+                keyframe_id,
+                frame_id,
+                timestamp,
+                t_wc: t_cw.inverse(),
+                in_window,
+            })
+            .collect();
     }
 
     pub fn metric(&self) -> bool {
@@ -84,11 +700,11 @@ impl Pipeline {
     }
 
     pub fn keyframes(&self) -> Vec<KeyframeInfo> {
-        Vec::new()
+        self.keyframes.clone()
     }
 
     pub fn map_snapshot(&self) -> Arc<GaussianMap> {
-        Arc::clone(&self.map)
+        Arc::clone(&self.snapshot)
     }
 
     pub fn background(&self) -> [f32; 3] {
@@ -96,7 +712,9 @@ impl Pipeline {
     }
 
     pub fn near_plane(&self) -> f32 {
-        self.near
+        self.scale
+            .map(|s| s.near_plane())
+            .unwrap_or(RenderOptions::default().near)
     }
 
     pub fn render(
@@ -109,15 +727,52 @@ impl Pipeline {
     }
 
     pub fn finish(&mut self) -> Result<Vec<PoseUpdate>> {
-        Ok(Vec::new())
+        if let Some(m) = self.mapper.as_mut() {
+            m.wait_idle()?;
+        }
+        self.collect_mapper_results()
     }
 
     pub fn status(&self) -> SlamStatus {
         SlamStatus {
-            gaussians: self.map.len(),
-            map_bytes: self.map.size_in_bytes(0),
+            keyframes: self.keyframes.len() as u32,
+            gaussians: self.snapshot.len(),
+            map_bytes: self
+                .snapshot
+                .size_in_bytes(crate::mapping::mapper::extra_bytes_per_gaussian()),
+            initialized: self.scale.is_some(),
+            mapper_busy: self.mapper.as_ref().is_some_and(|m| m.busy()),
+            keyframes_mapped: self.keyframes_mapped,
+            timings: self.timings,
+            mapper_error: self.mapper_error.clone(),
             metric: self.metric,
             ..SlamStatus::default()
         }
     }
+}
+
+fn state_of(s: TrackingState) -> FrameState {
+    match s {
+        TrackingState::Ok => FrameState::Ok,
+        TrackingState::Weak => FrameState::Weak,
+        TrackingState::Lost => FrameState::Lost,
+    }
+}
+
+/// Bilinear RGB at `(u, v)`, `None` outside.
+fn sample_rgb(img: &ImageF32, u: f64, v: f64) -> Option<[f32; 3]> {
+    let (w, h) = (img.width(), img.height());
+    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
+        return None;
+    }
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+    let mut out = [0.0f32; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let p = |x, y| img.get(x, y, c);
+        *o = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x1, y0))
+            + fy * ((1.0 - fx) * p(x0, y1) + fx * p(x1, y1));
+    }
+    Some(out)
 }

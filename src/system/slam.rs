@@ -293,7 +293,9 @@ impl Slam {
         for u in updates {
             if let Some(r) = self.trajectory.get_mut(u.frame_id as usize) {
                 r.t_wc = u.t_cw.inverse();
-                r.state = u.state;
+                if let Some(state) = u.state {
+                    r.state = state;
+                }
                 r.is_keyframe |= u.is_keyframe;
                 r.metric = metric;
             }

@@ -1,0 +1,621 @@
+//! The mapper: what happens when the tracker hands over a keyframe (paper sec. III-C/D).
+//!
+//! Per keyframe, in order:
+//! 1. adaptive learning rate (eq. 13): the rotation to the previous keyframe rewinds the
+//!    position-lr counter of the bundle adjustment ([`super::lr`]);
+//! 2. the keyframe joins the window (eviction by overlap coefficient and distance, [`super::keyframes`]);
+//! 3. new geometry in map scale: the persistent tracks seen by the window's keyframes are
+//!    triangulated with the window's (map-scale) poses ([`super::triangulate`]) and the new
+//!    points, expressed in the new keyframe's camera, go through the insertion policy
+//!    ([`super::insertion`]: only what the map does not explain, voxel-subsampled, under the
+//!    budget);
+//! 4. local-window bundle adjustment ([`super::ba`]): the initial BA when the window first
+//!    fills, the per-keyframe schedule otherwise;
+//! 5. the refined poses and exposures go back to the keyframe store; the map snapshot is what
+//!    the tracker renders next.
+//!
+//! Initialisation ([`Mapper::initialise`]) takes two keyframes and the points triangulated
+//! between them (already normalised so that the first keyframe's median depth is 1) and fits the
+//! initial map for the configured number of iterations with the first keyframe fixed.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::Timestamp;
+use crate::error::{Error, Result};
+use crate::gaussians::coarsen::CoarsenInputs;
+use crate::gaussians::{BudgetGate, GaussianMap, MapBudget, SceneScale};
+use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::ImageF32;
+use crate::render::{Camera, Rasterizer, RenderOutput};
+
+use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
+use super::insertion::{FramePoints, InsertionConfig, InsertionContext, MapView, insert_points};
+use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
+use super::lr::{AdaptiveLr, AdaptiveLrConfig};
+use super::triangulate::{TrackObservation, TriangulationConfig, triangulate_tracks};
+use super::window::Visibility;
+
+/// Everything the mapper is configured with.
+#[derive(Debug, Clone)]
+pub struct MapperConfig {
+    /// Bundle adjustment (iterations, pose window, lrs, densify/prune, background).
+    pub ba: BaConfig,
+    /// Insertion policy.
+    pub insertion: InsertionConfig,
+    /// Multi-view triangulation of persistent tracks.
+    pub triangulation: TriangulationConfig,
+    /// The keyframe store and window.
+    pub store: KeyframeStoreConfig,
+    /// Adaptive learning rate (eq. 13); `None` switches it off.
+    pub adaptive_lr: Option<AdaptiveLrConfig>,
+    /// Map budget.
+    pub budget: MapBudget,
+    /// Iterations fitting the initial map.
+    pub init_iterations: usize,
+}
+
+impl MapperConfig {
+    /// Reference values in `scale`'s units.
+    pub fn reference(scale: &SceneScale) -> Self {
+        Self {
+            ba: BaConfig::reference(scale),
+            insertion: InsertionConfig::default(),
+            triangulation: TriangulationConfig {
+                min_depth: scale.near_plane() as f64,
+                ..TriangulationConfig::default()
+            },
+            store: KeyframeStoreConfig::default(),
+            adaptive_lr: Some(AdaptiveLrConfig::default()),
+            budget: MapBudget::default(),
+            init_iterations: 1050,
+        }
+    }
+
+    /// Checks every part.
+    pub fn validate(&self) -> Result<()> {
+        self.ba.validate()?;
+        self.insertion.validate()?;
+        self.triangulation.validate()?;
+        self.store.validate()?;
+        if let Some(lr) = &self.adaptive_lr {
+            lr.validate()?;
+        }
+        if self.init_iterations == 0 {
+            return Err(Error::invalid("mapper.init_iterations", "must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// A keyframe as the tracker hands it over.
+#[derive(Debug, Clone)]
+pub struct NewKeyframe {
+    /// The frame it is made from.
+    pub frame_id: u64,
+    /// Its timestamp.
+    pub timestamp: Timestamp,
+    /// Tracked camera-from-world pose (map units).
+    pub t_cw: Se3,
+    /// Tracked exposure `(a, b)`.
+    pub exposure: (f64, f64),
+    /// The frame at the mapping resolution, RGB.
+    pub image: ImageF32,
+    /// Intrinsics of `image`.
+    pub intrinsics: Intrinsics,
+    /// The caller's mask at the mapping resolution (1 = use), if any.
+    pub mask: Option<ImageF32>,
+    /// Persistent track observations in this frame, pixels of `image`.
+    pub observations: Vec<(u64, [f64; 2])>,
+}
+
+/// What one mapper step did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MapperReport {
+    /// Keyframe id made.
+    pub keyframe_id: KeyframeId,
+    /// Tracks triangulated.
+    pub triangulated: usize,
+    /// Gaussians inserted.
+    pub inserted: usize,
+    /// Gaussians removed by coarsening to stay in budget.
+    pub coarsened: usize,
+    /// BA iterations run.
+    pub iterations: usize,
+    /// BA loss at start and end.
+    pub loss: (f64, f64),
+    /// Map size after the step.
+    pub gaussians: usize,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// The mapper (module docs).
+pub struct Mapper {
+    config: MapperConfig,
+    scale: SceneScale,
+    map: GaussianMap,
+    store: KeyframeStore,
+    ba: LocalBundleAdjuster,
+    lr: Option<AdaptiveLr>,
+    gate: BudgetGate,
+    raster: Box<dyn Rasterizer>,
+    /// Every observation of the stored keyframes (pruned with them).
+    observations: Vec<TrackObservation>,
+    /// Tracks already turned into Gaussians.
+    inserted_tracks: BTreeSet<u64>,
+    initial_ba_done: bool,
+    fixed_keyframe: Option<KeyframeId>,
+    render: Option<RenderOutput>,
+}
+
+impl std::fmt::Debug for Mapper {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Mapper")
+            .field("gaussians", &self.map.len())
+            .field("keyframes", &self.store.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Mapper {
+    /// An empty mapper with its own rasterizer instance.
+    pub fn new(config: MapperConfig, scale: SceneScale, raster: Box<dyn Rasterizer>) -> Result<Self> {
+        config.validate()?;
+        let lr = match &config.adaptive_lr {
+            Some(c) => Some(AdaptiveLr::new(config.ba.position_schedule, *c)?),
+            None => None,
+        };
+        Ok(Self {
+            ba: LocalBundleAdjuster::new(config.ba.clone(), 0)?,
+            store: KeyframeStore::new(config.store)?,
+            gate: BudgetGate::new(config.budget).with_extra_bytes(extra_bytes_per_gaussian()),
+            config,
+            scale,
+            map: GaussianMap::new(),
+            lr,
+            raster,
+            observations: Vec::new(),
+            inserted_tracks: BTreeSet::new(),
+            initial_ba_done: false,
+            fixed_keyframe: None,
+            render: None,
+        })
+    }
+
+    /// The map.
+    pub fn map(&self) -> &GaussianMap {
+        &self.map
+    }
+
+    /// A snapshot of the map for the tracker and the API.
+    pub fn snapshot(&self) -> Arc<GaussianMap> {
+        Arc::new(self.map.clone())
+    }
+
+    /// The map's units.
+    pub fn scale(&self) -> &SceneScale {
+        &self.scale
+    }
+
+    /// The learned background colour.
+    pub fn background(&self) -> [f32; 3] {
+        self.ba.background().color()
+    }
+
+    /// The keyframes: (keyframe id, frame id, timestamp, current T_cw, in window).
+    pub fn keyframes(&self) -> Vec<(KeyframeId, u64, Timestamp, Se3, bool)> {
+        let window: BTreeSet<KeyframeId> = self.store.window_ids().iter().copied().collect();
+        self.store
+            .iter()
+            .map(|k| {
+                (
+                    k.id(),
+                    k.frame_id(),
+                    k.timestamp(),
+                    *k.t_cw(),
+                    window.contains(&k.id()),
+                )
+            })
+            .collect()
+    }
+
+    /// Number of stored keyframes.
+    pub fn keyframe_count(&self) -> usize {
+        self.store.len()
+    }
+
+    /// Window size now.
+    pub fn window_len(&self) -> usize {
+        self.store.window_ids().len()
+    }
+
+    /// Current pose of the keyframe made from `frame_id`.
+    pub fn keyframe_pose(&self, frame_id: u64) -> Option<Se3> {
+        self.store
+            .iter()
+            .find(|k| k.frame_id() == frame_id)
+            .map(|k| *k.t_cw())
+    }
+
+    /// Bytes of the map with the optimiser state.
+    pub fn map_bytes(&self) -> u64 {
+        self.gate.bytes_used(&self.map)
+    }
+
+    /// Starts the map from two keyframes and `points_c0` (in `first`'s camera, map units) with
+    /// their colours and confidences, then fits it for `init_iterations` with `first` fixed.
+    pub fn initialise(
+        &mut self,
+        first: NewKeyframe,
+        second: NewKeyframe,
+        points_c0: &[[f32; 3]],
+        colors: &[[f32; 3]],
+        confidences: &[f32],
+    ) -> Result<MapperReport> {
+        if self.store.len() > 0 {
+            return Err(Error::InvalidState("mapper: already initialised".into()));
+        }
+        let start = Instant::now();
+        let id0 = self.push_keyframe(first, None)?;
+        let id1 = self.push_keyframe(second, None)?;
+        self.fixed_keyframe = Some(id0);
+        let kf0 = self
+            .store
+            .get(id0)
+            .ok_or_else(|| Error::InvalidState("mapper: first keyframe missing".into()))?;
+        let frame0 = kf0.frame_id();
+        let cam0 = Camera::new(*kf0.t_cw(), *kf0.intrinsics());
+        let empty = RenderOutput::new(cam0.width(), cam0.height())?;
+        let inserted = self.insert(frame0, &cam0, &empty, points_c0, colors, confidences, id0)?;
+        self.store.set_initialised();
+        let (iterations, loss) = self.optimise(self.config.init_iterations, true)?;
+        self.refresh_visibility(id1)?;
+        self.refresh_visibility(id0)?;
+        let report = MapperReport {
+            keyframe_id: id1,
+            triangulated: points_c0.len(),
+            inserted: inserted.0,
+            coarsened: inserted.1,
+            iterations,
+            loss,
+            gaussians: self.map.len(),
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        tracing::info!(?report, "map initialised");
+        Ok(report)
+    }
+
+    /// Maps one new keyframe (module docs).
+    pub fn add_keyframe(&mut self, keyframe: NewKeyframe) -> Result<MapperReport> {
+        if self.store.is_empty() {
+            return Err(Error::InvalidState("mapper: not initialised".into()));
+        }
+        let start = Instant::now();
+        if let (Some(lr), Some(prev)) = (self.lr.as_mut(), self.store.newest()) {
+            let adj = lr.on_keyframe(&prev.t_cw().rotation, &keyframe.t_cw.rotation);
+            self.ba.set_iteration_count(lr.lr_step());
+            tracing::debug!(?adj, "adaptive learning rate");
+        }
+        // What the map shows at the new keyframe: the visibility set for the window's eviction
+        // rule and the "already explained" test of insertion.
+        let cam = Camera::new(keyframe.t_cw, keyframe.intrinsics);
+        let render = self.render_at(&cam)?;
+        let id = self.push_keyframe(keyframe, Some(Visibility::from_touched(&render.touched)?))?;
+        let (triangulated, inserted, coarsened) = self.insert_tracks(id, &cam, &render)?;
+        self.render = Some(render);
+        let window_full = self.store.is_window_full();
+        let initial = window_full && !self.initial_ba_done;
+        let iterations = if initial {
+            self.config.ba.initial_iterations
+        } else {
+            self.config.ba.iterations_per_keyframe
+        };
+        let (iterations, loss) = self.optimise(iterations, initial)?;
+        if initial {
+            self.initial_ba_done = true;
+        }
+        self.refresh_visibility(id)?;
+        let report = MapperReport {
+            keyframe_id: id,
+            triangulated,
+            inserted,
+            coarsened,
+            iterations,
+            loss,
+            gaussians: self.map.len(),
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            keyframe = id,
+            gaussians = report.gaussians,
+            inserted = report.inserted,
+            triangulated = report.triangulated,
+            iterations = report.iterations,
+            seconds = report.seconds,
+            "keyframe mapped"
+        );
+        Ok(report)
+    }
+
+    fn push_keyframe(&mut self, k: NewKeyframe, visibility: Option<Visibility>) -> Result<KeyframeId> {
+        let id = self
+            .store
+            .next_id()
+            .ok_or_else(|| Error::InvalidState("mapper: keyframe ids exhausted".into()))?;
+        let median_depth = self.scale.reference_depth() as f64;
+        let obs: Vec<super::keyframes::TrackObservation> = k
+            .observations
+            .iter()
+            .map(|&(track_id, pixel)| super::keyframes::TrackObservation { track_id, pixel })
+            .collect();
+        let mut kf = Keyframe::new(
+            id,
+            k.frame_id,
+            k.timestamp,
+            k.t_cw,
+            k.image,
+            k.intrinsics,
+            median_depth,
+        )?
+        .with_exposure(k.exposure)?
+        .with_observations(obs)?;
+        if let Some(m) = k.mask {
+            kf = kf.with_mask(m)?;
+        }
+        let report = self
+            .store
+            .insert(kf, visibility.unwrap_or_default())?;
+        for gone in &report.dropped {
+            tracing::debug!(keyframe = gone, "keyframe dropped from the store");
+        }
+        let kept: BTreeSet<u64> = self.store.iter().map(|k| k.frame_id()).collect();
+        self.observations.retain(|o| kept.contains(&o.frame_id));
+        self.observations.extend(k.observations.iter().map(|&(track_id, pixel)| {
+            TrackObservation {
+                track_id,
+                frame_id: k.frame_id,
+                pixel,
+            }
+        }));
+        Ok(id)
+    }
+
+    fn render_at(&mut self, cam: &Camera) -> Result<RenderOutput> {
+        let mut out = self
+            .render
+            .take()
+            .map(Ok)
+            .unwrap_or_else(|| RenderOutput::new(cam.width(), cam.height()))?;
+        let options = self.config.ba.render_options_with(self.background());
+        self.raster.forward(&self.map, cam, &options, &mut out)?;
+        Ok(out)
+    }
+
+    /// Triangulates the window's tracks not yet in the map and inserts them from the new
+    /// keyframe's camera. Returns (triangulated, inserted, coarsened).
+    fn insert_tracks(
+        &mut self,
+        id: KeyframeId,
+        cam: &Camera,
+        render: &RenderOutput,
+    ) -> Result<(usize, usize, usize)> {
+        let window: BTreeSet<u64> = self
+            .store
+            .window_ids()
+            .iter()
+            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
+            .collect();
+        let obs: Vec<TrackObservation> = self
+            .observations
+            .iter()
+            .filter(|o| window.contains(&o.frame_id) && !self.inserted_tracks.contains(&o.track_id))
+            .copied()
+            .collect();
+        let poses = self.pose_table();
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: new keyframe missing".into()));
+        };
+        let frame_id = kf.frame_id();
+        let (points, _stats) =
+            triangulate_tracks(&obs, &poses, kf.intrinsics(), &self.config.triangulation)?;
+        let image = kf.image().clone();
+        let k = *kf.intrinsics();
+        let mut pts = Vec::with_capacity(points.len());
+        let mut cols = Vec::with_capacity(points.len());
+        let mut conf = Vec::with_capacity(points.len());
+        for p in &points {
+            let pw = nalgebra::Vector3::new(p.point_w[0], p.point_w[1], p.point_w[2]);
+            let pc = cam.t_cw.transform_point(&pw);
+            if pc.z <= 0.0 {
+                continue;
+            }
+            let u = k.fx * pc.x / pc.z + k.cx;
+            let v = k.fy * pc.y / pc.z + k.cy;
+            let color = sample_rgb(&image, u, v).unwrap_or([0.5; 3]);
+            pts.push([pc.x as f32, pc.y as f32, pc.z as f32]);
+            cols.push(color);
+            conf.push(p.confidence);
+            self.inserted_tracks.insert(p.track_id);
+        }
+        let (inserted, coarsened) = self.insert(frame_id, cam, render, &pts, &cols, &conf, id)?;
+        Ok((points.len(), inserted, coarsened))
+    }
+
+    fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
+        self.store.iter().map(|k| (k.frame_id(), *k.t_cw())).collect()
+    }
+
+    /// Inserts points in frame `frame_id`'s camera; returns (inserted, coarsened away).
+    #[allow(clippy::too_many_arguments)]
+    fn insert(
+        &mut self,
+        frame_id: u64,
+        cam: &Camera,
+        render: &RenderOutput,
+        points_c: &[[f32; 3]],
+        colors: &[[f32; 3]],
+        confidences: &[f32],
+        keyframe: KeyframeId,
+    ) -> Result<(usize, usize)> {
+        if points_c.is_empty() {
+            return Ok((0, 0));
+        }
+        let poses = self.pose_table();
+        let view = MapView::new(frame_id, *cam, render)?;
+        let observations = vec![1u32; self.map.len()];
+        let report = {
+            let ctx = InsertionContext {
+                poses: &poses,
+                scale: &self.scale,
+                gate: &self.gate,
+                coarsen_inputs: CoarsenInputs {
+                    observations: &observations,
+                    window_centres: &[],
+                },
+                keyframe,
+            };
+            insert_points(
+                &mut self.map,
+                &FramePoints {
+                    frame_id,
+                    points_c,
+                    colors,
+                    confidences,
+                },
+                &view,
+                &ctx,
+                &self.config.insertion,
+            )?
+        };
+        let removed = report.coarsen.removed;
+        if let Some(keep) = &report.coarsen.keep {
+            self.ba.retain(keep)?;
+            self.store.retain_gaussians(keep)?;
+        }
+        Ok((report.inserted.len(), removed))
+    }
+
+    /// Runs the BA over the window (newest first) plus random older keyframes.
+    fn optimise(&mut self, iterations: usize, initial: bool) -> Result<(usize, (f64, f64))> {
+        if iterations == 0 {
+            return Ok((0, (0.0, 0.0)));
+        }
+        let window_ids: Vec<KeyframeId> = self.store.window_ids().to_vec();
+        let mut older_ids = Vec::new();
+        self.store
+            .sample_outside(self.config.ba.random_older_views * iterations.min(64), &mut older_ids);
+        older_ids.sort_unstable();
+        older_ids.dedup();
+        let (report, states) = {
+            let views: Vec<BaView<'_>> = window_ids
+                .iter()
+                .filter_map(|id| self.store.get(*id))
+                .map(ba_view)
+                .collect();
+            let mut states: Vec<ViewState> = window_ids
+                .iter()
+                .filter_map(|id| self.store.get(*id))
+                .map(view_state)
+                .collect();
+            let older: Vec<BaView<'_>> = older_ids
+                .iter()
+                .filter_map(|id| self.store.get(*id))
+                .map(ba_view)
+                .collect();
+            let older_states: Vec<ViewState> = older_ids
+                .iter()
+                .filter_map(|id| self.store.get(*id))
+                .map(view_state)
+                .collect();
+            let mut run = if initial {
+                BaRun::initial(&self.config.ba, self.fixed_keyframe)
+            } else {
+                BaRun::per_keyframe(&self.config.ba, self.fixed_keyframe)
+            };
+            run.iterations = iterations;
+            let report = self.ba.run(
+                self.raster.as_mut(),
+                &mut self.map,
+                &self.gate,
+                &views,
+                &mut states,
+                &older,
+                &older_states,
+                &run,
+            )?;
+            (report, states)
+        };
+        for (id, s) in window_ids.iter().zip(&states) {
+            self.store.set_pose(*id, s.t_cw)?;
+            self.store.set_exposure(*id, (s.exposure[0], s.exposure[1]))?;
+        }
+        if let Some(keep) = &report.keep {
+            self.store.retain_gaussians(keep)?;
+        }
+        if let Some(lr) = self.lr.as_mut() {
+            for _ in 0..report.iterations {
+                lr.step();
+            }
+        }
+        Ok((report.iterations, (report.initial_loss, report.final_loss)))
+    }
+
+    /// Re-renders keyframe `id` at its refined pose for its visibility set and median depth.
+    fn refresh_visibility(&mut self, id: KeyframeId) -> Result<()> {
+        let Some(kf) = self.store.get(id) else {
+            return Ok(());
+        };
+        let cam = Camera::new(*kf.t_cw(), *kf.intrinsics());
+        let render = self.render_at(&cam)?;
+        self.store
+            .set_visibility(id, Visibility::from_touched(&render.touched)?)?;
+        if let Some(d) = super::insertion::median_rendered_depth(&render) {
+            self.store.set_median_depth(id, d as f64)?;
+        }
+        self.render = Some(render);
+        Ok(())
+    }
+}
+
+fn ba_view(k: &Keyframe) -> BaView<'_> {
+    BaView {
+        keyframe_id: k.id(),
+        image: k.image(),
+        mask: k.mask(),
+        sky: None,
+        intrinsics: *k.intrinsics(),
+    }
+}
+
+fn view_state(k: &Keyframe) -> ViewState {
+    let mut s = ViewState::new(*k.t_cw());
+    let (a, b) = k.exposure();
+    s.exposure = [a, b];
+    s
+}
+
+/// Bytes a Gaussian costs besides its parameters: Adam's two moments and the gradient (3 x the
+/// 14 parameter floats) and the densification statistics.
+pub fn extra_bytes_per_gaussian() -> u64 {
+    3 * 14 * 4 + 8
+}
+
+/// Bilinear RGB at `(u, v)` (pixel centres at integers), `None` outside.
+fn sample_rgb(img: &ImageF32, u: f64, v: f64) -> Option<[f32; 3]> {
+    let (w, h) = (img.width(), img.height());
+    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
+        return None;
+    }
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+    let mut out = [0.0f32; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let p = |x, y| img.get(x, y, c);
+        *o = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x1, y0))
+            + fy * ((1.0 - fx) * p(x0, y1) + fx * p(x1, y1));
+    }
+    Some(out)
+}

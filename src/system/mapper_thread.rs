@@ -1,0 +1,236 @@
+//! The mapper, inline or on a thread of its own, behind one handle.
+//!
+//! Inline (deterministic mode, `opengs run`): a submitted keyframe is mapped at once in the
+//! caller's thread. Asynchronous (live use): the mapper owns a thread; a keyframe is sent over a
+//! channel and the result (a new immutable map snapshot and the refined keyframe poses) is picked
+//! up by the next [`MapperHandle::poll`]: the tracker never waits for mapping and never holds a
+//! lock on the map. At most one keyframe is in flight (the keyframe policy refuses new ones
+//! while the mapper is busy), so the channel never grows.
+
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::thread::JoinHandle;
+
+use crate::Timestamp;
+use crate::error::{Error, Result};
+use crate::gaussians::{GaussianMap, SceneScale};
+use crate::geometry::Se3;
+use crate::mapping::mapper::{Mapper, MapperConfig, MapperReport, NewKeyframe};
+use crate::render::Rasterizer;
+
+/// What the mapper hands back after a keyframe.
+pub(crate) struct MapperDone {
+    pub report: MapperReport,
+    pub snapshot: Arc<GaussianMap>,
+    pub background: [f32; 3],
+    /// (frame id, refined T_cw) of the window's keyframes.
+    pub keyframe_poses: Vec<(u64, Se3)>,
+    /// Every stored keyframe: (keyframe id, frame id, timestamp, T_cw, in window).
+    pub keyframe_poses_full: Vec<(u32, u64, Timestamp, Se3, bool)>,
+}
+
+fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
+    let full = mapper.keyframes();
+    MapperDone {
+        report,
+        snapshot: mapper.snapshot(),
+        background: mapper.background(),
+        keyframe_poses: full
+            .iter()
+            .filter(|k| k.4)
+            .map(|k| (k.1, k.3))
+            .collect(),
+        keyframe_poses_full: full,
+    }
+}
+
+enum Mode {
+    Inline(Box<Mapper>),
+    Async {
+        jobs: Option<Sender<NewKeyframe>>,
+        results: Receiver<Result<MapperDone>>,
+        thread: Option<JoinHandle<()>>,
+        in_flight: usize,
+    },
+    /// Only while switching from inline to asynchronous.
+    Switching,
+}
+
+pub(crate) struct MapperHandle {
+    mode: Mode,
+    go_async: bool,
+    ready: Vec<Result<MapperDone>>,
+    window_len: usize,
+}
+
+/// The initial map (always built synchronously: nothing can be tracked before it exists).
+pub(crate) struct InitDone {
+    pub report: MapperReport,
+    pub snapshot: Arc<GaussianMap>,
+    pub background: [f32; 3],
+    pub keyframe_poses_full: Vec<(u32, u64, Timestamp, Se3, bool)>,
+}
+
+impl InitDone {
+    /// Refined pose of the keyframe made from `frame_id`.
+    pub fn pose_of(&self, frame_id: u64) -> Option<Se3> {
+        self.keyframe_poses_full
+            .iter()
+            .find(|k| k.1 == frame_id)
+            .map(|k| k.3)
+    }
+}
+
+impl MapperHandle {
+    /// A mapper; with `asynchronous` it moves to its own thread once the map is initialised.
+    pub fn new(
+        config: MapperConfig,
+        scale: SceneScale,
+        raster: Box<dyn Rasterizer>,
+        asynchronous: bool,
+    ) -> Result<Self> {
+        Ok(Self {
+            mode: Mode::Inline(Box::new(Mapper::new(config, scale, raster)?)),
+            go_async: asynchronous,
+            ready: Vec::new(),
+            window_len: 0,
+        })
+    }
+
+    pub fn initialise(
+        &mut self,
+        first: NewKeyframe,
+        second: NewKeyframe,
+        points: Vec<[f32; 3]>,
+        colors: Vec<[f32; 3]>,
+        confidences: Vec<f32>,
+    ) -> Result<InitDone> {
+        let Mode::Inline(mapper) = &mut self.mode else {
+            return Err(Error::InvalidState("mapper: already running".into()));
+        };
+        let report = mapper.initialise(first, second, &points, &colors, &confidences)?;
+        let d = done_of(mapper, report);
+        self.window_len = mapper.window_len();
+        if self.go_async {
+            self.start_thread()?;
+        }
+        Ok(InitDone {
+            report: d.report,
+            snapshot: d.snapshot,
+            background: d.background,
+            keyframe_poses_full: d.keyframe_poses_full,
+        })
+    }
+
+    fn start_thread(&mut self) -> Result<()> {
+        let Mode::Inline(mut mapper) = std::mem::replace(&mut self.mode, Mode::Switching) else {
+            return Err(Error::InvalidState("mapper: already asynchronous".into()));
+        };
+        let (job_tx, job_rx) = channel::<NewKeyframe>();
+        let (res_tx, res_rx) = channel::<Result<MapperDone>>();
+        let thread = std::thread::Builder::new()
+            .name("opengs-mapper".into())
+            .spawn(move || {
+                while let Ok(kf) = job_rx.recv() {
+                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        mapper.add_keyframe(kf).map(|rep| done_of(&mapper, rep))
+                    }))
+                    .unwrap_or_else(|_| {
+                        Err(Error::InvalidState(
+                            "the mapper panicked on a keyframe".into(),
+                        ))
+                    });
+                    if res_tx.send(r).is_err() {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| Error::InvalidState(format!("cannot start the mapper thread: {e}")))?;
+        self.mode = Mode::Async {
+            jobs: Some(job_tx),
+            results: res_rx,
+            thread: Some(thread),
+            in_flight: 0,
+        };
+        Ok(())
+    }
+
+    /// Maps `kf` now (inline) or hands it to the mapper thread.
+    pub fn submit(&mut self, kf: NewKeyframe) -> Result<()> {
+        match &mut self.mode {
+            Mode::Inline(mapper) => {
+                let r = mapper.add_keyframe(kf).map(|rep| done_of(mapper, rep));
+                self.window_len = mapper.window_len();
+                self.ready.push(r);
+                Ok(())
+            }
+            Mode::Async {
+                jobs, in_flight, ..
+            } => {
+                jobs.as_ref()
+                    .and_then(|j| j.send(kf).ok())
+                    .ok_or_else(|| Error::InvalidState("the mapper thread has stopped".into()))?;
+                *in_flight += 1;
+                Ok(())
+            }
+            Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),
+        }
+    }
+
+    /// Results finished since the last call, oldest first.
+    pub fn poll(&mut self) -> Vec<Result<MapperDone>> {
+        if let Mode::Async {
+            results, in_flight, ..
+        } = &mut self.mode
+        {
+            while let Ok(r) = results.try_recv() {
+                *in_flight = in_flight.saturating_sub(1);
+                self.ready.push(r);
+            }
+        }
+        let out = std::mem::take(&mut self.ready);
+        for d in out.iter().flatten() {
+            self.window_len = d.keyframe_poses.len();
+        }
+        out
+    }
+
+    /// Blocks until no keyframe is in flight; the results stay queued for [`Self::poll`].
+    pub fn wait_idle(&mut self) -> Result<()> {
+        if let Mode::Async {
+            results, in_flight, ..
+        } = &mut self.mode
+        {
+            while *in_flight > 0 {
+                let r = results
+                    .recv()
+                    .map_err(|_| Error::InvalidState("the mapper thread has stopped".into()))?;
+                *in_flight -= 1;
+                self.ready.push(r);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether a keyframe is being mapped now.
+    pub fn busy(&self) -> bool {
+        matches!(self.mode, Mode::Async { in_flight, .. } if in_flight > 0)
+    }
+
+    /// Keyframes in the window after the last finished step.
+    pub fn window_len(&self) -> usize {
+        self.window_len
+    }
+}
+
+impl Drop for MapperHandle {
+    fn drop(&mut self) {
+        if let Mode::Async { jobs, thread, .. } = &mut self.mode {
+            // Closing the channel ends the thread's loop after its current keyframe.
+            drop(jobs.take());
+            if let Some(t) = thread.take() {
+                let _ = t.join();
+            }
+        }
+    }
+}
