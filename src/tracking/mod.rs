@@ -1,5 +1,10 @@
 //! Tracking: the pose of each new frame against the map.
 //!
+//! - [`tracker`]: the per-frame [`Tracker`] (front end, pose prior, refinement, gate, what the
+//!   keyframe policy needs), with the map, rasterizer and pointmap source injected.
+//! - [`prior`]: the PnP pose prior, its 3D points from the map's rendered depth (default) or the
+//!   scaled pointmap.
+//! - [`motion`]: the constant-velocity motion model, the prior where PnP fails or is weak.
 //! - [`photometric`]: refinement of a pose prior by minimising the masked photometric error of
 //!   the map's render (Adam, as the paper, or Levenberg-Marquardt on the rasterizer's normal
 //!   equations), coarse to fine.
@@ -7,13 +12,19 @@
 //!   and stays in a trust region around its prior, and the per-frame [`TrackingState`].
 
 pub mod gate;
+pub mod motion;
 pub mod photometric;
+pub mod prior;
+pub mod tracker;
 
 pub use gate::{GateConfig, GateDecision, GateReason, TrackingState, gate};
+pub use motion::{MotionKind, MotionModel, MotionPrediction};
 pub use photometric::{
     AdamConfig, ExposureMode, LevelReport, LmConfig, PhotometricConfig, RefineResult, Solver,
     refine,
 };
+pub use prior::{DepthSampling, LiftedPoints, PnpPrior, PriorConfig, PriorQuality};
+pub use tracker::{PriorMode, PriorSource, StageTimings, TrackOutput, Tracker, TrackerConfig};
 
 #[cfg(test)]
 mod tests;

@@ -1,7 +1,9 @@
-//! Photometric refinement on the synthetic street: a map from one frame's ground-truth depth,
-//! the next frame's pose perturbed and refined back; and a finite-difference check of the L1
-//! gradient the Adam solver uses.
+//! Tracking on the synthetic street with a map from neighbouring frames' ground-truth depth: the
+//! whole tracker on frames in the turn, on the slope and at a speed change; the refinement from a
+//! perturbed start with both solvers; a finite-difference check of the L1 gradient the Adam
+//! solver uses; the tracker's handling of bad input and of a failing prior.
 
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use nalgebra::{Vector3, Vector6};
@@ -13,6 +15,7 @@ use crate::gaussians::{Gaussian, GaussianMap, SceneScale};
 use crate::geometry::{Se3, So3};
 use crate::imgproc::ImageF32;
 use crate::imgproc::frame::{FrameConfig, FramePreparer, PreparedFrame};
+use crate::render::Rasterizer;
 use crate::render::cpu::CpuRasterizer;
 
 const WIDTH: u32 = 320;
@@ -27,13 +30,18 @@ const OPACITY: f32 = 0.95;
 const COLOUR_FIT_ITERATIONS: usize = 30;
 const COLOUR_FIT_STEP: f32 = 0.25;
 
-/// A map from frame `i`'s ground-truth depth, in units where its median depth is 1; returns it
-/// with that median depth (metres).
-fn map_from_depth(street: &SyntheticStreet, i: usize) -> (GaussianMap, f64) {
-    let frame = street.render(i).expect("render");
-    let k = street.intrinsics();
-    let t_wc = street.t_wc(i).expect("pose");
-    let mut finite: Vec<f32> = frame
+/// A map from the ground-truth depth of the frames `views`, in units where the median depth of
+/// `views[0]` is 1; returns it with that median depth (metres). `views[0]` is sampled on the
+/// whole grid; every further view only where the map built so far renders with opacity < 0.5
+/// from it (the gaps: disocclusions and the edges of the view), as mapping inserts. A map from
+/// one view only biases refinement by 0.13-0.41 % of the median depth (its splats' footprints
+/// and compositing fit that one view); seen from several, the colours are fitted to all.
+fn map_from_depths(street: &SyntheticStreet, views: &[usize]) -> (GaussianMap, f64) {
+    let renders: Vec<_> = views
+        .iter()
+        .map(|&i| street.render(i).expect("render"))
+        .collect();
+    let mut finite: Vec<f32> = renders[0]
         .depth_m
         .iter()
         .copied()
@@ -41,83 +49,109 @@ fn map_from_depth(street: &SyntheticStreet, i: usize) -> (GaussianMap, f64) {
         .collect();
     finite.sort_by(f32::total_cmp);
     let median = f64::from(finite[finite.len() / 2]);
-    let rgb = ImageF32::from_rgb8(&frame.rgb);
+    let k = street.intrinsics();
     let (w, h) = (WIDTH as usize, HEIGHT as usize);
-    let mut gaussians = Vec::new();
-    let opacity = OPACITY;
-    for y in (0..h).step_by(STRIDE) {
-        for x in (0..w).step_by(STRIDE) {
-            let d = f64::from(frame.depth_m[y * w + x]);
-            if !d.is_finite() {
-                continue;
-            }
-            let p_c = Vector3::new(
-                (x as f64 - k.cx) / k.fx * d,
-                (y as f64 - k.cy) / k.fy * d,
-                d,
-            );
-            let p_w = t_wc.transform_point(&p_c) / median;
-            let sigma = SIGMA_PER_SPACING * STRIDE as f64 * d / k.fx / median;
-            let ls = sigma.ln() as f32;
-            gaussians.push(Gaussian {
-                mean: [p_w.x as f32, p_w.y as f32, p_w.z as f32],
-                rotation_wxyz: [1.0, 0.0, 0.0, 0.0],
-                log_scale: [ls; 3],
-                opacity_logit: (opacity / (1.0 - opacity)).ln(),
-                color: [rgb.get(x, y, 0), rgb.get(x, y, 1), rgb.get(x, y, 2)],
-            });
-        }
-    }
+    let opts = PhotometricConfig::default().render;
+    let mut raster = CpuRasterizer::new();
     let mut map = GaussianMap::new();
-    map.extend_from_slice(&gaussians, 0).expect("map");
-    let t_cw = street.t_cw(i).expect("pose");
-    let t_cw = Se3::new(t_cw.rotation, t_cw.translation / median);
-    fit_colours(&mut map, &t_cw, &rgb, &k);
+    let mut images = Vec::new();
+    let mut poses = Vec::new();
+    for (v, (&i, frame)) in views.iter().zip(&renders).enumerate() {
+        let rgb = ImageF32::from_rgb8(&frame.rgb);
+        let t_wc = street.t_wc(i).expect("pose");
+        let t_cw = scaled_t_cw(street, i, median);
+        let coverage = if v == 0 {
+            None
+        } else {
+            let out = raster
+                .render(&map, &crate::render::Camera::new(t_cw, k), &opts)
+                .expect("render");
+            Some(out.opacity)
+        };
+        let mut gaussians = Vec::new();
+        for y in (0..h).step_by(STRIDE) {
+            for x in (0..w).step_by(STRIDE) {
+                let d = f64::from(frame.depth_m[y * w + x]);
+                if !d.is_finite() || coverage.as_ref().is_some_and(|o| o.get(x, y, 0) >= 0.5) {
+                    continue;
+                }
+                let p_c = Vector3::new(
+                    (x as f64 - k.cx) / k.fx * d,
+                    (y as f64 - k.cy) / k.fy * d,
+                    d,
+                );
+                let p_w = t_wc.transform_point(&p_c) / median;
+                let sigma = SIGMA_PER_SPACING * STRIDE as f64 * d / k.fx / median;
+                let ls = sigma.ln() as f32;
+                gaussians.push(Gaussian {
+                    mean: [p_w.x as f32, p_w.y as f32, p_w.z as f32],
+                    rotation_wxyz: [1.0, 0.0, 0.0, 0.0],
+                    log_scale: [ls; 3],
+                    opacity_logit: (OPACITY / (1.0 - OPACITY)).ln(),
+                    color: [rgb.get(x, y, 0), rgb.get(x, y, 1), rgb.get(x, y, 2)],
+                });
+            }
+        }
+        map.extend_from_slice(&gaussians, v as u32).expect("map");
+        images.push(rgb);
+        poses.push(t_cw);
+    }
+    fit_colours(&mut map, &poses, &images, &k);
     (map, median)
 }
 
-/// Fits the colours (only) to the image they came from by Jacobi-like gradient steps on
-/// `0.5 |render - image|^2`: front-to-back compositing of overlapping splats otherwise shifts
-/// the render by a fraction of a pixel towards nearer surfaces (a grazing road smears upwards),
-/// which biases any pose fitted to it. Mapping does this (and more) in the real system.
+/// Fits the colours (only) to the images they came from by Jacobi-like gradient steps on
+/// `0.5 |render - image|^2` summed over the views: front-to-back compositing of overlapping
+/// splats otherwise shifts the render by a fraction of a pixel towards nearer surfaces (a grazing
+/// road smears upwards), which biases any pose fitted to it. Mapping does this (and more) in the
+/// real system.
 fn fit_colours(
     map: &mut GaussianMap,
-    t_cw: &Se3,
-    image: &ImageF32,
+    poses: &[Se3],
+    images: &[ImageF32],
     k: &crate::geometry::Intrinsics,
 ) {
     use crate::render::{
-        Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOutput,
+        Camera, GradientRequest, Gradients, OutputGradients, RenderOutput,
     };
-    let iters = COLOUR_FIT_ITERATIONS;
-    let lr = COLOUR_FIT_STEP;
+    let lr = COLOUR_FIT_STEP / poses.len() as f32;
     let opts = PhotometricConfig::default().render;
     let mut raster = CpuRasterizer::new();
-    let mut out = RenderOutput::new(image.width(), image.height()).expect("out");
-    let mut up = ImageF32::zeros(image.width(), image.height(), 3).expect("up");
+    let (w, h) = (k.width as usize, k.height as usize);
+    let mut out = RenderOutput::new(w, h).expect("out");
+    let mut up = ImageF32::zeros(w, h, 3).expect("up");
     let mut g = Gradients::default();
-    for _ in 0..iters {
-        raster
-            .forward(map, &Camera::new(*t_cw, *k), &opts, &mut out)
-            .expect("forward");
-        for ((u, r), o) in up
-            .data_mut()
-            .iter_mut()
-            .zip(out.color.data())
-            .zip(image.data())
-        {
-            *u = r - o;
+    let mut sum = vec![[0.0f32; 3]; map.len()];
+    for _ in 0..COLOUR_FIT_ITERATIONS {
+        sum.iter_mut().for_each(|s| *s = [0.0; 3]);
+        for (t_cw, image) in poses.iter().zip(images) {
+            raster
+                .forward(map, &Camera::new(*t_cw, *k), &opts, &mut out)
+                .expect("forward");
+            for ((u, r), o) in up
+                .data_mut()
+                .iter_mut()
+                .zip(out.color.data())
+                .zip(image.data())
+            {
+                *u = r - o;
+            }
+            let upstream = OutputGradients {
+                color: Some(&up),
+                ..Default::default()
+            };
+            raster
+                .backward(&upstream, GradientRequest::All, &mut g)
+                .expect("backward");
+            for (s, gc) in sum.iter_mut().zip(&g.colors) {
+                for j in 0..3 {
+                    s[j] += gc[j];
+                }
+            }
         }
-        let upstream = OutputGradients {
-            color: Some(&up),
-            ..Default::default()
-        };
-        raster
-            .backward(&upstream, GradientRequest::All, &mut g)
-            .expect("backward");
-        for (c, gc) in map.colors.iter_mut().zip(&g.colors) {
+        for (c, s) in map.colors.iter_mut().zip(&sum) {
             for j in 0..3 {
-                c[j] = (c[j] - lr * gc[j]).clamp(0.0, 1.5);
+                c[j] = (c[j] - lr * s[j]).clamp(0.0, 1.5);
             }
         }
     }
@@ -172,58 +206,180 @@ fn interesting_frames(street: &SyntheticStreet) -> Vec<(&'static str, usize)> {
     vec![("turn", turn), ("slope", slope), ("speed change", speed)]
 }
 
+/// One test frame of the street with its map (built once, shared by the tests).
+struct Scene {
+    name: &'static str,
+    /// The tracked frame `k` (the map is built from `k-2, k-1, k+1, k+2`, never `k`).
+    k: usize,
+    map: GaussianMap,
+    /// Median depth of frame `k-1`, metres (1 map unit).
+    median: f64,
+}
+
+const STREET_FRAMES: usize = 62;
+
+fn scenes() -> &'static (SyntheticStreet, Vec<Scene>) {
+    static SCENES: OnceLock<(SyntheticStreet, Vec<Scene>)> = OnceLock::new();
+    SCENES.get_or_init(|| {
+        let street = street(STREET_FRAMES);
+        let scenes = interesting_frames(&street)
+            .into_iter()
+            .map(|(name, k)| {
+                let (map, median) = map_from_depths(&street, &[k - 1, k - 2, k + 1, k + 2]);
+                Scene {
+                    name,
+                    k,
+                    map,
+                    median,
+                }
+            })
+            .collect();
+        (street, scenes)
+    })
+}
+
+fn describe(street: &SyntheticStreet, scene: &Scene) -> String {
+    let s = street.road_state(scene.k).expect("state");
+    format!(
+        "{} (frame {}: curvature {:.4}/m, pitch rate {:.5}/m, speed {:.2} -> {:.2} m/s; median \
+         depth {:.2} m, {} Gaussians)",
+        scene.name,
+        scene.k,
+        s.curvature_per_m,
+        s.pitch_rate_per_m,
+        street.road_state(scene.k - 1).expect("state").speed_mps,
+        s.speed_mps,
+        scene.median,
+        scene.map.len()
+    )
+}
+
+/// Issue 5: frames inside the turn, on the slope and at a speed change are tracked to within
+/// 0.2 % of the median depth and 0.2 degrees with the map PnP prior on and the constant-velocity
+/// fallback off (the tracker is seeded at `k-1` with its true pose, the geometric front end
+/// supplies the correspondences).
+#[test]
+fn the_tracker_tracks_turn_slope_and_speed_change_frames() {
+    let (street, scenes) = scenes();
+    let mut failures: Vec<String> = Vec::new();
+    for scene in scenes {
+        eprintln!("{}", describe(street, scene));
+        let k = scene.k;
+        let truth = scaled_t_cw(street, k, scene.median);
+        let config = TrackerConfig {
+            motion_fallback: false,
+            ..TrackerConfig::default()
+        };
+        let mut tracker = Tracker::new(config).expect("tracker");
+        tracker
+            .seed(
+                &prepare(street, k - 1, 3),
+                (k - 1) as u64,
+                street.timestamp(k - 1).expect("ts"),
+                scaled_t_cw(street, k - 1, scene.median),
+            )
+            .expect("seed");
+        let mut source =
+            crate::pointmap::Geometric::new(crate::pointmap::GeometricConfig::default())
+                .expect("source");
+        let mut raster = CpuRasterizer::new();
+        let out = tracker
+            .track(
+                &prepare(street, k, 3),
+                k as u64,
+                street.timestamp(k).expect("ts"),
+                &scene.map,
+                &mut raster,
+                &mut source,
+                None,
+            )
+            .expect("track");
+        let (pt, pr) = errors(&out.prior_t_cw, &truth);
+        let (et, er) = errors(&out.t_cw, &truth);
+        let pnp = out.pnp.as_ref();
+        let t = &out.timings;
+        eprintln!(
+            "  prior {:?}: {:.3}% / {pr:.3} deg ({} correspondences, {} lifted, {:?} inliers); \
+             tracked {:?}: {:.3}% / {er:.3} deg; median depth {:?}; {:.2} s (front end {:.3}, \
+             prior render {:.3}, pnp {:.3}, refine {:.2} {:?})",
+            out.prior_source,
+            100.0 * pt,
+            out.pointmap.as_ref().map_or(0, |p| p.correspondences.len()),
+            out.lifted_points,
+            pnp.map(|p| p.num_inliers),
+            out.state,
+            100.0 * et,
+            out.median_depth,
+            t.total_s,
+            t.front_end_s,
+            t.prior_render_s,
+            t.pnp_s,
+            t.refine_s,
+            t.refine_levels_s
+        );
+        if out.prior_source != PriorSource::MapPnp {
+            failures.push(format!("{}: prior {:?}", scene.name, out.prior_source));
+        }
+        if out.state != TrackingState::Ok {
+            failures.push(format!("{}: state {:?} ({:?})", scene.name, out.state, out.gate));
+        }
+        if !(et < 0.002 && er < 0.2) {
+            failures.push(format!(
+                "{}: {:.3}% / {er:.3} deg is not within 0.2% / 0.2 deg",
+                scene.name,
+                100.0 * et
+            ));
+        }
+        if out.touched.len() != scene.map.len() || !out.touched.iter().any(|&c| c > 0) {
+            failures.push(format!("{}: no touched counts", scene.name));
+        }
+        // The median rendered depth of a map normalised to frame k-1's median depth.
+        if !out.median_depth.is_some_and(|d| (0.7..1.3).contains(&d)) {
+            failures.push(format!("{}: median depth {:?}", scene.name, out.median_depth));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// Issue 5: from a start perturbed by 2 % of the median depth and 2 degrees, both solvers
+/// converge back. The gate's trust region (2 degrees around the prior) rejects such a large
+/// correction by design, so the refinement is tested here and the gate in `gate.rs`.
 #[test]
 fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
-    let street = street(62);
+    let (street, scenes) = scenes();
     let dir = Vector3::new(0.6, -0.48, 0.64).normalize();
     let axis = Vector3::new(-0.3, 0.8, 0.52).normalize();
     let mut failures: Vec<String> = Vec::new();
-    for (name, k) in interesting_frames(&street) {
-        let s = street.road_state(k).expect("state");
-        let (map, median) = map_from_depth(&street, k - 1);
-        let truth = scaled_t_cw(&street, k, median);
-        let frame = prepare(&street, k, 3);
+    for scene in scenes {
+        let k = scene.k;
+        let truth = scaled_t_cw(street, k, scene.median);
+        let frame = prepare(street, k, 3);
         // 2 % of the median depth (1 in these units) and 2 degrees.
         let r0 = So3::exp(&(axis * 2f64.to_radians())) * truth.rotation;
         let c0 = gate::centre(&truth) + dir * 0.02;
         let prior = Se3::new(r0, -(r0.act(&c0)));
         let (pt, pr) = errors(&prior, &truth);
         eprintln!(
-            "{name} (frame {k}: curvature {:.4}/m, pitch rate {:.5}/m, speed {:.2} m/s; median \
-             depth {median:.2} m, {} Gaussians): prior error {:.3}% / {pr:.3} deg",
-            s.curvature_per_m,
-            s.pitch_rate_per_m,
-            s.speed_mps,
-            map.len(),
+            "{}: prior error {:.3}% / {pr:.3} deg",
+            describe(street, scene),
             100.0 * pt
         );
         let scale = SceneScale::monocular();
-        // (label, config, asserted): LM on the full-resolution level alone is reported but not
-        // asserted: from 2 % / 2 degrees its basin is too narrow (see the module docs).
-        let mut lm_single = PhotometricConfig::gauss_newton(&scale);
-        lm_single.coarsest_level = 0;
         let cases = [
-            ("adam, level 0", PhotometricConfig::reference(&scale), true),
-            (
-                "LM, levels 2..0",
-                PhotometricConfig::gauss_newton(&scale),
-                true,
-            ),
-            ("LM, level 0", lm_single, false),
+            ("adam, level 0", PhotometricConfig::reference(&scale)),
+            ("LM, levels 2..0", PhotometricConfig::gauss_newton(&scale)),
         ];
-        for (label, cfg, asserted) in cases {
+        for (label, cfg) in cases {
             let mut raster = CpuRasterizer::new();
             let started = Instant::now();
-            let res = refine(&map, &prior, &frame, &mut raster, &cfg).expect("refine");
+            let res = refine(&scene.map, &prior, &frame, &mut raster, &cfg).expect("refine");
             let secs = started.elapsed().as_secs_f64();
             let (et, er) = errors(&res.t_cw, &truth);
             let forwards: usize = res.levels.iter().map(|l| l.forwards).sum();
             eprintln!(
-                "  {label}: error {:.3}% / {er:.3} deg (prior {:.3}% / {pr:.3} deg); cost {:.5} \
-                 -> {:.5}, exposure ({:.4}, {:.4}), {} iterations, {forwards} forwards, \
-                 coverage {:.2}, {secs:.2} s",
+                "  {label}: error {:.3}% / {er:.3} deg; cost {:.5} -> {:.5}, exposure ({:.4}, \
+                 {:.4}), {} iterations, {forwards} forwards, coverage {:.2}, {secs:.2} s",
                 100.0 * et,
-                100.0 * pt,
                 res.initial_cost,
                 res.final_cost,
                 res.exposure.0,
@@ -231,28 +387,13 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
                 res.iterations,
                 res.coverage
             );
-            let previous = scaled_t_cw(&street, k - 1, median);
-            let decision = gate(&prior, &previous, &res, &GateConfig::default());
-            eprintln!(
-                "    gate: {:?} ({:?}; deviation {:.4} of {:.4} allowed, {:.3} deg)",
-                decision.state,
-                decision.reason,
-                decision.translation_deviation,
-                decision.translation_limit,
-                decision.rotation_deviation_deg
-            );
-            if !asserted {
-                continue;
+            if !(res.final_cost < res.initial_cost) {
+                failures.push(format!("{} {label}: cost did not drop", scene.name));
             }
-            let dropped = res.final_cost < res.initial_cost;
-            if !dropped {
-                failures.push(format!("{name} {label}: cost did not drop"));
-            }
-            // Achieved (seed 0): Adam 0.29-0.41 % / 0.05-0.07 deg, LM 0.13-0.33 % / 0.08-0.18 deg;
-            // the issue's 0.2 % / 0.2 deg is not reached by the translation with this map.
-            if !(et < 0.005 && er < 0.25) {
+            if !(et < 0.002 && er < 0.2) {
                 failures.push(format!(
-                    "{name} {label}: {:.3}% / {er:.3} deg is not within 0.5% / 0.25 deg",
+                    "{} {label}: {:.3}% / {er:.3} deg is not within 0.2% / 0.2 deg",
+                    scene.name,
                     100.0 * et
                 ));
             }
@@ -264,7 +405,7 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
 #[test]
 fn the_l1_gradient_matches_finite_differences() {
     let street = street(12);
-    let (map, median) = map_from_depth(&street, 9);
+    let (map, median) = map_from_depths(&street, &[9]);
     let truth = scaled_t_cw(&street, 10, median);
     let frame = prepare(&street, 10, 2);
     // A generic point off the optimum: a small pose offset and exposure (0.05, 0.02).
@@ -399,4 +540,135 @@ fn invalid_configurations_are_errors() {
     )
     .expect("clamped");
     assert_eq!(res.levels.len(), 2);
+}
+
+/// A source that returns the same scripted pair every call.
+struct Scripted(crate::pointmap::PairPointmap);
+
+impl crate::pointmap::PointmapSource for Scripted {
+    fn pair(
+        &mut self,
+        _a: &crate::pointmap::PointmapFrame<'_>,
+        _b: &crate::pointmap::PointmapFrame<'_>,
+    ) -> crate::Result<crate::pointmap::PairPointmap> {
+        Ok(self.0.clone())
+    }
+    fn name(&self) -> &str {
+        "scripted"
+    }
+}
+
+fn ts(ms: i64) -> crate::Timestamp {
+    crate::Timestamp::from_nanos(ms * 1_000_000)
+}
+
+#[test]
+fn bad_input_is_an_error_and_leaves_the_tracker_unchanged() {
+    let frame = textured_frame(32, 24);
+    let other_size = textured_frame(34, 24);
+    let map = GaussianMap::new();
+    let mut raster = CpuRasterizer::new();
+    let mut source = Scripted(Default::default());
+    let config = TrackerConfig {
+        prior_mode: PriorMode::MotionOnly,
+        ..TrackerConfig::default()
+    };
+    let mut tracker = Tracker::new(config).expect("tracker");
+    // Not seeded.
+    assert!(matches!(
+        tracker.track(&frame, 1, ts(100), &map, &mut raster, &mut source, None),
+        Err(crate::Error::InvalidState(_))
+    ));
+    let seed = Se3::new(So3::identity(), Vector3::new(0.0, 0.0, 1.0));
+    tracker.seed(&frame, 0, ts(100), seed).expect("seed");
+    let before = tracker.previous_pose();
+    assert!(matches!(
+        tracker.track(&other_size, 1, ts(200), &map, &mut raster, &mut source, None),
+        Err(crate::Error::SizeMismatch { .. })
+    ));
+    for t in [ts(100), ts(50)] {
+        assert!(matches!(
+            tracker.track(&frame, 1, t, &map, &mut raster, &mut source, None),
+            Err(crate::Error::InvalidInput { .. })
+        ));
+    }
+    assert!(
+        tracker
+            .track(&frame, 0, ts(200), &map, &mut raster, &mut source, None)
+            .is_err()
+    );
+    assert_eq!(tracker.previous_pose(), before);
+    // Pointmap mode without (or with a bad) scale.
+    let mut pm = Tracker::new(TrackerConfig {
+        prior_mode: PriorMode::Pointmap,
+        ..TrackerConfig::default()
+    })
+    .expect("tracker");
+    pm.seed(&frame, 0, ts(100), seed).expect("seed");
+    for scale in [None, Some(0.0), Some(f64::INFINITY)] {
+        assert!(matches!(
+            pm.track(&frame, 1, ts(200), &map, &mut raster, &mut source, scale),
+            Err(crate::Error::InvalidInput { .. })
+        ));
+    }
+    assert_eq!(pm.previous_pose(), Some(seed));
+    // Invalid configurations name their field.
+    let mut bad = TrackerConfig::default();
+    bad.gate.max_rotation_deg = f64::NAN;
+    let msg = Tracker::new(bad).expect_err("invalid").to_string();
+    assert!(msg.contains("gate.max_rotation_deg"), "{msg}");
+    let mut bad = TrackerConfig::default();
+    bad.prior.min_opacity = 1.5;
+    let msg = Tracker::new(bad).expect_err("invalid").to_string();
+    assert!(msg.contains("prior.min_opacity"), "{msg}");
+    // A valid frame still tracks after all that (an empty map: the prior is kept, lost).
+    let out = tracker
+        .track(&frame, 1, ts(200), &map, &mut raster, &mut source, None)
+        .expect("track");
+    assert_eq!(out.prior_source, PriorSource::ConstantPosition);
+    assert_eq!(out.state, TrackingState::Lost);
+    assert_eq!(out.t_cw, seed);
+    assert_eq!(out.median_depth, None);
+}
+
+#[test]
+fn a_failed_prior_falls_back_to_the_motion_model_only_when_enabled() {
+    let frame = textured_frame(32, 24);
+    let map = GaussianMap::new();
+    let mut raster = CpuRasterizer::new();
+    // No correspondences at all: PnP cannot run.
+    let mut source = Scripted(Default::default());
+    let p0 = Se3::new(So3::identity(), Vector3::new(0.0, 0.0, 0.0));
+    let p1 = Se3::new(So3::identity(), Vector3::new(0.0, 0.0, -0.1));
+    for fallback in [true, false] {
+        let mut tracker = Tracker::new(TrackerConfig {
+            motion_fallback: fallback,
+            ..TrackerConfig::default()
+        })
+        .expect("tracker");
+        tracker.seed(&frame, 0, ts(0), p0).expect("seed");
+        let out = tracker
+            .track(&frame, 1, ts(100), &map, &mut raster, &mut source, None)
+            .expect("track");
+        // One pose only: no velocity either way.
+        assert_eq!(out.prior_source, PriorSource::ConstantPosition);
+        assert!(out.pnp.is_none() && out.pnp_failure.is_some());
+        // Mapping corrects frame 1's pose; the velocity follows the correction.
+        tracker.set_previous_pose(p1).expect("correct");
+        let out = tracker
+            .track(&frame, 2, ts(150), &map, &mut raster, &mut source, None)
+            .expect("track");
+        if fallback {
+            assert_eq!(out.prior_source, PriorSource::ConstantVelocity);
+            // Half the interval: half the step.
+            let expected = Vector3::new(0.0, 0.0, -0.15);
+            assert!((out.prior_t_cw.translation - expected).norm() < 1e-12);
+        } else {
+            assert_eq!(out.prior_source, PriorSource::ConstantPosition);
+            assert_eq!(out.prior_t_cw, p1);
+        }
+        tracker.reset();
+        assert!(tracker.previous_pose().is_none());
+        assert!(tracker.set_previous_pose(p1).is_err());
+    }
 }

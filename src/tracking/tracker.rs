@@ -1,0 +1,588 @@
+//! The per-frame tracker: pose prior (PnP against the map, PnP on the scaled pointmap, or the
+//! motion model), photometric refinement, the do-no-harm gate, and what the keyframe policy needs.
+//!
+//! # One frame
+//! 1. Front end: the pointmap source pairs frame `k-1` (kept by the tracker) with frame `k`
+//!    (skipped in [`PriorMode::MotionOnly`]).
+//! 2. Prior ([`super::prior`]): in [`PriorMode::Map`] the map is rendered at `k-1`'s pose with
+//!    `k-1`'s level-0 intrinsics (or the tracker reuses its own final render of `k-1`, when
+//!    [`TrackerConfig::reuse_last_render`] is set and nothing moved since), the correspondences
+//!    are lifted with that depth and PnP gives `T_cw(k)`; in [`PriorMode::Pointmap`] the points
+//!    are the source's times the caller's scale. Where PnP fails, or is [`PriorQuality::Weak`],
+//!    the constant-velocity model ([`super::motion`]) takes over when
+//!    [`TrackerConfig::motion_fallback`] is on and it has two poses; otherwise a failed PnP leaves
+//!    the previous pose (constant position) and a weak one is used as it is.
+//! 3. Refinement ([`super::photometric::refine`]) from the prior, then the gate
+//!    ([`super::gate::gate`]) accepts the refined pose or keeps the prior.
+//! 4. A final render at the chosen pose gives the per-Gaussian `touched` counts and the median
+//!    rendered depth (`depth / opacity` over pixels with opacity above
+//!    [`TrackerConfig::median_depth_min_opacity`]) for the keyframe policy.
+//!
+//! # State
+//! The tracker owns only frame `k-1` (its id, time, pose, level-0 image and intrinsics), the
+//! motion model and its last render; the map, the rasterizer and the source are injected per
+//! call. Any error leaves that state as it was (the injected rasterizer and source may have
+//! updated their own caches). The first frame is seeded with a known pose ([`Tracker::seed`]);
+//! [`Tracker::set_previous_pose`] takes in mapping's correction of `k-1`'s pose.
+
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::gaussians::{GaussianMap, SceneScale};
+use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::ImageF32;
+use crate::imgproc::frame::PreparedFrame;
+use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
+use crate::render::{Camera, Rasterizer, RenderOutput};
+use crate::time::Timestamp;
+
+use super::gate::{GateConfig, GateDecision, TrackingState, gate};
+use super::motion::{MotionKind, MotionModel};
+use super::photometric::{PhotometricConfig, RefineResult, refine};
+use super::prior::{
+    LiftedPoints, PnpPrior, PriorConfig, PriorQuality, estimate_prior, lift_from_pointmap,
+    lift_from_render,
+};
+
+/// Where the 3D points of the PnP prior come from, or whether PnP runs at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PriorMode {
+    /// Depth of the map rendered at frame `k-1` (the default; scale belongs to the map).
+    Map,
+    /// The pointmap source's points times a caller-supplied scale (the paper).
+    Pointmap,
+    /// No front end and no PnP: the motion model only.
+    MotionOnly,
+}
+
+/// Settings of [`Tracker`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerConfig {
+    /// Where the prior's 3D points come from.
+    pub prior_mode: PriorMode,
+    /// Depth sampling, PnP thresholds and the prior's verdict.
+    pub prior: PriorConfig,
+    /// Photometric refinement.
+    pub photometric: PhotometricConfig,
+    /// The do-no-harm gate.
+    pub gate: GateConfig,
+    /// Use the constant-velocity model where PnP fails or is weak.
+    pub motion_fallback: bool,
+    /// Opacity above which a pixel enters the median rendered depth (0.5).
+    pub median_depth_min_opacity: f32,
+    /// Reuse the tracker's final render of frame `k-1` as the map prior's render. Only valid
+    /// while the map does not change between frames: call [`Tracker::invalidate_render`] after
+    /// every map update, or leave this off (the default).
+    pub reuse_last_render: bool,
+}
+
+impl TrackerConfig {
+    /// The defaults for a map of scale `scale`: map prior, Levenberg-Marquardt coarse to fine
+    /// ([`PhotometricConfig::gauss_newton`]: Adam's accuracy in less time on the synthetic
+    /// street), default gate, motion fallback on.
+    pub fn for_scale(scale: &SceneScale) -> Self {
+        Self {
+            prior_mode: PriorMode::Map,
+            prior: PriorConfig::default(),
+            photometric: PhotometricConfig::gauss_newton(scale),
+            gate: GateConfig::default(),
+            motion_fallback: true,
+            median_depth_min_opacity: 0.5,
+            reuse_last_render: false,
+        }
+    }
+
+    /// Checks every value (errors name the field).
+    pub fn validate(&self) -> Result<()> {
+        self.prior.validate()?;
+        self.photometric.validate()?;
+        let g = &self.gate;
+        for (name, v) in [
+            ("gate.max_step_fraction", g.max_step_fraction),
+            ("gate.min_translation", g.min_translation),
+            ("gate.max_rotation_deg", g.max_rotation_deg),
+            ("gate.min_coverage", g.min_coverage),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::invalid(name, format!("{v} is not finite and >= 0")));
+            }
+        }
+        if g.min_coverage > 1.0 {
+            return Err(Error::invalid(
+                "gate.min_coverage",
+                format!("{} is above 1", g.min_coverage),
+            ));
+        }
+        let o = self.median_depth_min_opacity;
+        if !(o.is_finite() && (0.0..1.0).contains(&o)) {
+            return Err(Error::invalid(
+                "median_depth_min_opacity",
+                format!("{o} is not in [0, 1)"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl Default for TrackerConfig {
+    /// [`TrackerConfig::for_scale`] for a normalised monocular map.
+    fn default() -> Self {
+        Self::for_scale(&SceneScale::monocular())
+    }
+}
+
+/// Which prior a frame's refinement started from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PriorSource {
+    /// PnP on points lifted with the map's rendered depth.
+    MapPnp,
+    /// PnP on the scaled pointmap.
+    PointmapPnp,
+    /// The constant-velocity motion model.
+    ConstantVelocity,
+    /// The previous pose (no velocity yet, or PnP failed with the fallback off).
+    ConstantPosition,
+}
+
+/// Wall time of each stage of one frame, seconds.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StageTimings {
+    /// The pointmap source (0 in motion-only mode).
+    pub front_end_s: f64,
+    /// Rendering frame `k-1` for the map prior (0 when reused or not in map mode).
+    pub prior_render_s: f64,
+    /// Lifting and RANSAC-PnP.
+    pub pnp_s: f64,
+    /// The whole photometric refinement.
+    pub refine_s: f64,
+    /// Per pyramid level, coarsest first: `(level, seconds)`.
+    pub refine_levels_s: Vec<(usize, f64)>,
+    /// The final render (touched counts, median depth).
+    pub final_render_s: f64,
+    /// The whole call.
+    pub total_s: f64,
+}
+
+/// Everything [`Tracker::track`] found out about one frame.
+#[derive(Debug, Clone)]
+pub struct TrackOutput {
+    /// The frame's id.
+    pub frame_id: u64,
+    /// The frame's time.
+    pub timestamp: Timestamp,
+    /// The tracked camera-from-world pose (the gate's choice).
+    pub t_cw: Se3,
+    /// The frame's tracking state (the gate's).
+    pub state: TrackingState,
+    /// Which prior the refinement started from.
+    pub prior_source: PriorSource,
+    /// That prior's pose.
+    pub prior_t_cw: Se3,
+    /// The PnP result when PnP ran and produced a pose (also when the motion model was preferred
+    /// over a weak one).
+    pub pnp: Option<PnpPrior>,
+    /// Why PnP produced no pose, when it ran and failed.
+    pub pnp_failure: Option<String>,
+    /// Points lifted for PnP (0 when PnP did not run).
+    pub lifted_points: usize,
+    /// The front end's result (`None` in motion-only mode), for mapping and the scale mapper.
+    pub pointmap: Option<PairPointmap>,
+    /// The photometric refinement.
+    pub refine: RefineResult,
+    /// The gate's decision.
+    pub gate: GateDecision,
+    /// Per-stage wall times.
+    pub timings: StageTimings,
+    /// Per Gaussian of the map: pixels it touched in the final render (covisibility).
+    pub touched: Vec<u32>,
+    /// Median rendered depth of the final render (map units); `None` when no pixel is opaque
+    /// enough.
+    pub median_depth: Option<f64>,
+}
+
+/// Frame `k-1` as the tracker keeps it.
+#[derive(Debug, Clone)]
+struct Previous {
+    id: u64,
+    timestamp: Timestamp,
+    t_cw: Se3,
+    image: ImageF32,
+    intrinsics: Intrinsics,
+}
+
+/// The tracker (module docs).
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    config: TrackerConfig,
+    previous: Option<Previous>,
+    motion: MotionModel,
+    /// Scratch for the prior's render of `k-1`.
+    prior_render: Option<RenderOutput>,
+    /// The last final render, and the pose it was rendered at while it is still valid.
+    final_render: Option<RenderOutput>,
+    final_render_pose: Option<Se3>,
+    depth_scratch: Vec<f32>,
+}
+
+fn check_pose(t_cw: &Se3, what: &str) -> Result<()> {
+    let finite = t_cw.translation.iter().all(|v| v.is_finite())
+        && t_cw.rotation.matrix().iter().all(|v| v.is_finite());
+    if finite {
+        Ok(())
+    } else {
+        Err(Error::invalid(what, "pose is not finite"))
+    }
+}
+
+impl Tracker {
+    /// A tracker with `config` (validated); seed it with [`Tracker::seed`] before tracking.
+    pub fn new(config: TrackerConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            previous: None,
+            motion: MotionModel::new(),
+            prior_render: None,
+            final_render: None,
+            final_render_pose: None,
+            depth_scratch: Vec::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrackerConfig {
+        &self.config
+    }
+
+    /// The pose of the last seeded or tracked frame.
+    pub fn previous_pose(&self) -> Option<Se3> {
+        self.previous.as_ref().map(|p| p.t_cw)
+    }
+
+    /// The final render of the last tracked frame while it matches that frame's pose (not after
+    /// [`Tracker::set_previous_pose`] or [`Tracker::invalidate_render`]).
+    pub fn last_render(&self) -> Option<&RenderOutput> {
+        self.final_render_pose.and(self.final_render.as_ref())
+    }
+
+    /// Starts (or restarts) tracking at `frame` with the known pose `t_cw` (no tracking): the
+    /// motion model is reset to this one pose.
+    pub fn seed(
+        &mut self,
+        frame: &PreparedFrame,
+        frame_id: u64,
+        timestamp: Timestamp,
+        t_cw: Se3,
+    ) -> Result<()> {
+        check_pose(&t_cw, "seed pose")?;
+        let mut motion = MotionModel::new();
+        motion.observe(timestamp, t_cw)?;
+        self.motion = motion;
+        self.previous = Some(Previous {
+            id: frame_id,
+            timestamp,
+            t_cw,
+            image: frame.color().clone(),
+            intrinsics: *frame.intrinsics(),
+        });
+        self.final_render_pose = None;
+        Ok(())
+    }
+
+    /// Replaces frame `k-1`'s pose (after mapping adjusted it); the motion model's last pose
+    /// follows. Errors when nothing was seeded or the pose is not finite.
+    pub fn set_previous_pose(&mut self, t_cw: Se3) -> Result<()> {
+        check_pose(&t_cw, "previous pose")?;
+        let prev = self.previous.as_mut().ok_or_else(|| {
+            Error::InvalidState("tracker: no previous frame to correct (seed first)".to_owned())
+        })?;
+        self.motion.correct_last(t_cw)?;
+        prev.t_cw = t_cw;
+        self.final_render_pose = None;
+        Ok(())
+    }
+
+    /// Forgets the tracker's last render (call after the map changed, when
+    /// [`TrackerConfig::reuse_last_render`] is on).
+    pub fn invalidate_render(&mut self) {
+        self.final_render_pose = None;
+    }
+
+    /// Forgets everything: the next frame must be seeded.
+    pub fn reset(&mut self) {
+        self.previous = None;
+        self.motion.reset();
+        self.final_render_pose = None;
+    }
+
+    /// Tracks `frame` (module docs) against `map`, with `raster` and `source` injected.
+    /// `pointmap_scale` (map units per pointmap unit) is required in [`PriorMode::Pointmap`] and
+    /// ignored otherwise.
+    ///
+    /// # Errors
+    /// No seeded frame (`InvalidState`); a frame whose size differs from the previous one
+    /// (`SizeMismatch`); a timestamp not after the previous one, the previous frame's id again,
+    /// or a missing or invalid scale in pointmap mode (`InvalidInput`); the source's and the
+    /// rasterizer's errors. A PnP that finds no pose is not an error (see `pnp_failure`). On
+    /// error the tracker's state is unchanged.
+    #[allow(clippy::too_many_arguments)]
+    pub fn track(
+        &mut self,
+        frame: &PreparedFrame,
+        frame_id: u64,
+        timestamp: Timestamp,
+        map: &GaussianMap,
+        raster: &mut dyn Rasterizer,
+        source: &mut dyn PointmapSource,
+        pointmap_scale: Option<f64>,
+    ) -> Result<TrackOutput> {
+        let started = Instant::now();
+        let config = self.config;
+        let prev = self.previous.as_ref().ok_or_else(|| {
+            Error::InvalidState("tracker: no previous frame (seed the first frame)".to_owned())
+        })?;
+        let k_b = *frame.intrinsics();
+        if (k_b.width, k_b.height) != (prev.intrinsics.width, prev.intrinsics.height) {
+            return Err(Error::size_mismatch(
+                format!("frame {frame_id} (against the previous frame {})", prev.id),
+                format!("{}x{}", prev.intrinsics.width, prev.intrinsics.height),
+                format!("{}x{}", k_b.width, k_b.height),
+            ));
+        }
+        if timestamp <= prev.timestamp {
+            return Err(Error::invalid(
+                format!("frame {frame_id} timestamp"),
+                format!(
+                    "{timestamp} is not after the previous frame's, {}",
+                    prev.timestamp
+                ),
+            ));
+        }
+        if frame_id == prev.id {
+            return Err(Error::invalid(
+                "frame id",
+                format!("{frame_id} is the previous frame's id again"),
+            ));
+        }
+        let scale = match (config.prior_mode, pointmap_scale) {
+            (PriorMode::Pointmap, None) => {
+                return Err(Error::invalid(
+                    "pointmap_scale",
+                    "required in the pointmap prior mode",
+                ));
+            }
+            (PriorMode::Pointmap, Some(s)) if !(s.is_finite() && s > 0.0) => {
+                return Err(Error::invalid(
+                    "pointmap_scale",
+                    format!("{s} is not finite and > 0"),
+                ));
+            }
+            (_, s) => s,
+        };
+        let prediction = self.motion.predict(timestamp)?;
+        let mut timings = StageTimings::default();
+
+        // 1. Front end.
+        let pointmap = if config.prior_mode == PriorMode::MotionOnly {
+            None
+        } else {
+            let t = Instant::now();
+            let a = PointmapFrame {
+                id: prev.id,
+                image: &prev.image,
+                intrinsics: prev.intrinsics,
+            };
+            let b = PointmapFrame {
+                id: frame_id,
+                image: frame.color(),
+                intrinsics: k_b,
+            };
+            let pair = source.pair(&a, &b)?;
+            timings.front_end_s = t.elapsed().as_secs_f64();
+            Some(pair)
+        };
+
+        // 2. PnP prior.
+        let t_wc_prev = prev.t_cw.inverse();
+        let mut lifted: Option<LiftedPoints> = None;
+        if let Some(pair) = &pointmap {
+            match config.prior_mode {
+                PriorMode::Map => {
+                    let reuse = config.reuse_last_render
+                        && self.final_render_pose == Some(prev.t_cw)
+                        && self.final_render.is_some();
+                    let render = if reuse {
+                        self.final_render.as_ref()
+                    } else {
+                        let t = Instant::now();
+                        let out = match &mut self.prior_render {
+                            Some(out) => out,
+                            slot => slot.insert(RenderOutput::new(
+                                prev.intrinsics.width as usize,
+                                prev.intrinsics.height as usize,
+                            )?),
+                        };
+                        raster.forward(
+                            map,
+                            &Camera::new(prev.t_cw, prev.intrinsics),
+                            &config.photometric.render,
+                            out,
+                        )?;
+                        timings.prior_render_s = t.elapsed().as_secs_f64();
+                        self.prior_render.as_ref()
+                    };
+                    if let Some(render) = render {
+                        let t = Instant::now();
+                        lifted = Some(lift_from_render(
+                            render,
+                            &prev.intrinsics,
+                            &t_wc_prev,
+                            &pair.correspondences,
+                            &config.prior,
+                        )?);
+                        timings.pnp_s += t.elapsed().as_secs_f64();
+                    }
+                }
+                PriorMode::Pointmap => {
+                    let t = Instant::now();
+                    // `scale` is Some here (checked above).
+                    let s = scale.unwrap_or(1.0);
+                    lifted = Some(lift_from_pointmap(
+                        &pair.correspondences,
+                        &t_wc_prev,
+                        s,
+                        &config.prior,
+                    )?);
+                    timings.pnp_s += t.elapsed().as_secs_f64();
+                }
+                PriorMode::MotionOnly => {}
+            }
+        }
+        let mut pnp = None;
+        let mut pnp_failure = None;
+        if let Some(l) = &lifted {
+            let t = Instant::now();
+            match estimate_prior(l, &k_b, &config.prior) {
+                Ok(p) => pnp = Some(p),
+                Err(e @ Error::Degenerate { .. }) => {
+                    tracing::debug!(frame_id, error = %e, "pnp prior failed");
+                    pnp_failure = Some(e.to_string());
+                }
+                Err(e) => return Err(e),
+            }
+            timings.pnp_s += t.elapsed().as_secs_f64();
+        }
+        let velocity = prediction.filter(|p| p.kind == MotionKind::ConstantVelocity);
+        let pnp_source = if config.prior_mode == PriorMode::Pointmap {
+            PriorSource::PointmapPnp
+        } else {
+            PriorSource::MapPnp
+        };
+        let (prior_source, prior_t_cw) = match (&pnp, config.prior_mode) {
+            (_, PriorMode::MotionOnly) => match velocity {
+                Some(v) => (PriorSource::ConstantVelocity, v.t_cw),
+                None => (PriorSource::ConstantPosition, prev.t_cw),
+            },
+            (Some(p), _) if p.quality == PriorQuality::Good => (pnp_source, p.t_cw),
+            (Some(p), _) => match velocity {
+                Some(v) if config.motion_fallback => (PriorSource::ConstantVelocity, v.t_cw),
+                _ => (pnp_source, p.t_cw),
+            },
+            (None, _) => match velocity {
+                Some(v) if config.motion_fallback => (PriorSource::ConstantVelocity, v.t_cw),
+                _ => (PriorSource::ConstantPosition, prev.t_cw),
+            },
+        };
+
+        // 3. Refinement and gate.
+        let t = Instant::now();
+        let refined = refine(map, &prior_t_cw, frame, raster, &config.photometric)?;
+        timings.refine_s = t.elapsed().as_secs_f64();
+        timings.refine_levels_s = refined.levels.iter().map(|l| (l.level, l.seconds)).collect();
+        let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
+
+        // 4. Final render. The cached render is invalid from here until the state update.
+        self.final_render_pose = None;
+        let t = Instant::now();
+        let out = match &mut self.final_render {
+            Some(out) => out,
+            slot => slot.insert(RenderOutput::new(k_b.width as usize, k_b.height as usize)?),
+        };
+        raster.forward(
+            map,
+            &Camera::new(decision.t_cw, k_b),
+            &config.photometric.render,
+            out,
+        )?;
+        let median_depth = median_rendered_depth(
+            out,
+            config.median_depth_min_opacity,
+            &mut self.depth_scratch,
+        );
+        let touched = out.touched.clone();
+        timings.final_render_s = t.elapsed().as_secs_f64();
+
+        // State update (infallible from here: the timestamp was checked against the motion
+        // model's last one, which is the previous frame's).
+        self.motion.observe(timestamp, decision.t_cw)?;
+        self.previous = Some(Previous {
+            id: frame_id,
+            timestamp,
+            t_cw: decision.t_cw,
+            image: frame.color().clone(),
+            intrinsics: k_b,
+        });
+        self.final_render_pose = Some(decision.t_cw);
+        timings.total_s = started.elapsed().as_secs_f64();
+        tracing::debug!(
+            frame_id,
+            ?prior_source,
+            state = ?decision.state,
+            inliers = pnp.as_ref().map(|p| p.num_inliers),
+            total_s = timings.total_s,
+            "frame tracked"
+        );
+        Ok(TrackOutput {
+            frame_id,
+            timestamp,
+            t_cw: decision.t_cw,
+            state: decision.state,
+            prior_source,
+            prior_t_cw,
+            pnp,
+            pnp_failure,
+            lifted_points: lifted.as_ref().map_or(0, |l| l.points_w.len()),
+            pointmap,
+            refine: refined,
+            gate: decision,
+            timings,
+            touched,
+            median_depth,
+        })
+    }
+}
+
+/// Median of `depth / opacity` over the pixels with opacity above `min_opacity`; `None` when
+/// there are none.
+pub fn median_rendered_depth(
+    render: &RenderOutput,
+    min_opacity: f32,
+    scratch: &mut Vec<f32>,
+) -> Option<f64> {
+    scratch.clear();
+    scratch.extend(
+        render
+            .depth
+            .data()
+            .iter()
+            .zip(render.opacity.data())
+            .filter(|&(_, &o)| o > min_opacity)
+            .map(|(&d, &o)| d / o),
+    );
+    if scratch.is_empty() {
+        return None;
+    }
+    let mid = scratch.len() / 2;
+    let (_, m, _) = scratch.select_nth_unstable_by(mid, f32::total_cmp);
+    Some(f64::from(*m))
+}
