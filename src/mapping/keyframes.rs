@@ -1,0 +1,843 @@
+//! Keyframes and the store that holds them: the local window `W` the bundle adjustment works on,
+//! and the older keyframes it samples from.
+//!
+//! A [`Keyframe`] keeps what the mapper needs to render and compare it without the tracker: its
+//! image at the mapping resolution with that image's intrinsics, its pose `T_cw` and affine
+//! exposure `(a, b)` (the render is compared as `exp(a) I + b`), an optional pixel mask, its
+//! median rendered depth, and optionally the sparse feature-track observations that multi-view
+//! triangulation of new points needs.
+//!
+//! [`KeyframeStore`] owns every keyframe by id:
+//! - the window, newest first as the reference keeps it (`window_ids()[0]` is the newest), with
+//!   each member's [`Visibility`]; a new keyframe joins at the front and at most one member
+//!   leaves per insertion, by the rule of [`super::window`];
+//! - the evicted keyframes ("outside the window"), kept up to
+//!   [`KeyframeStoreConfig::max_outside_window`] (the reference keeps all of them; the cap bounds
+//!   memory on long runs). Beyond the cap the oldest (smallest id) is dropped and reported;
+//! - a seeded generator for the two random older keyframes the BA adds to each iteration
+//!   ([`KeyframeStore::sample_outside`]), so runs are reproducible.
+//!
+//! Visibility sets are only kept for window members: the mapper refreshes them from its renders
+//! ([`KeyframeStore::set_visibility`]), and pruning remaps them
+//! ([`KeyframeStore::retain_gaussians`]); an evicted keyframe's set would go stale, so it is
+//! dropped.
+
+use std::collections::BTreeMap;
+
+use nalgebra::Vector3;
+
+use super::window::{EvictionReason, Visibility, WindowConfig, WindowMember, select_eviction};
+use crate::Timestamp;
+use crate::error::{Error, Result};
+use crate::geometry::ransac::Pcg32;
+use crate::geometry::{Intrinsics, Se3};
+use crate::imgproc::ImageF32;
+
+/// Keyframe identifier: assigned in increasing order, never reused.
+pub type KeyframeId = u32;
+
+/// Where a persistent feature track was observed in a keyframe's image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackObservation {
+    /// The pointmap source's persistent track id.
+    pub track_id: u64,
+    /// Pixel in the keyframe's (mapping-resolution) image.
+    pub pixel: [f64; 2],
+}
+
+/// One keyframe; see the module docs. Fields are private so that every keyframe in a store is
+/// valid: finite pose and exposure, an RGB image matching its intrinsics, a mask of the same size.
+#[derive(Debug, Clone)]
+pub struct Keyframe {
+    id: KeyframeId,
+    frame_id: u64,
+    timestamp: Timestamp,
+    t_cw: Se3,
+    exposure: (f64, f64),
+    image: ImageF32,
+    intrinsics: Intrinsics,
+    mask: Option<ImageF32>,
+    median_depth: f64,
+    observations: Option<Vec<TrackObservation>>,
+}
+
+fn check_pose(what: &str, t_cw: &Se3) -> Result<()> {
+    let finite = t_cw.translation.iter().all(|v| v.is_finite())
+        && t_cw.rotation.matrix().iter().all(|v| v.is_finite());
+    if finite {
+        Ok(())
+    } else {
+        Err(Error::invalid(what, "pose contains NaN or infinity"))
+    }
+}
+
+fn check_exposure(what: &str, exposure: (f64, f64)) -> Result<()> {
+    if exposure.0.is_finite() && exposure.1.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            what,
+            format!("exposure {exposure:?} is not finite"),
+        ))
+    }
+}
+
+fn check_median_depth(what: &str, d: f64) -> Result<()> {
+    if d.is_finite() && d > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            what,
+            format!("median depth must be finite and > 0, got {d}"),
+        ))
+    }
+}
+
+impl Keyframe {
+    /// A keyframe with exposure `(0, 0)`, no mask and no track observations.
+    ///
+    /// `image` is the frame at the mapping resolution (3 planes, RGB), `intrinsics` that image's
+    /// camera, `median_depth` the median rendered depth at the keyframe (map units).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for a non-finite pose, a non-RGB image, invalid intrinsics or a
+    /// median depth that is not finite and positive; [`Error::SizeMismatch`] when the image and
+    /// the intrinsics disagree in size.
+    pub fn new(
+        id: KeyframeId,
+        frame_id: u64,
+        timestamp: Timestamp,
+        t_cw: Se3,
+        image: ImageF32,
+        intrinsics: Intrinsics,
+        median_depth: f64,
+    ) -> Result<Self> {
+        check_pose("keyframe.t_cw", &t_cw)?;
+        intrinsics.validate()?;
+        if image.channels() != 3 {
+            return Err(Error::invalid(
+                "keyframe.image",
+                format!("must have 3 planes (RGB), has {}", image.channels()),
+            ));
+        }
+        let (w, h) = (image.width(), image.height());
+        if w != intrinsics.width as usize || h != intrinsics.height as usize {
+            return Err(Error::size_mismatch(
+                "keyframe.image vs keyframe.intrinsics",
+                format!("{}x{}", intrinsics.width, intrinsics.height),
+                format!("{w}x{h}"),
+            ));
+        }
+        check_median_depth("keyframe.median_depth", median_depth)?;
+        Ok(Self {
+            id,
+            frame_id,
+            timestamp,
+            t_cw,
+            exposure: (0.0, 0.0),
+            image,
+            intrinsics,
+            mask: None,
+            median_depth,
+            observations: None,
+        })
+    }
+
+    /// Sets the initial exposure `(a, b)` (e.g. the tracker's).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] when not finite.
+    pub fn with_exposure(mut self, exposure: (f64, f64)) -> Result<Self> {
+        check_exposure("keyframe.exposure", exposure)?;
+        self.exposure = exposure;
+        Ok(self)
+    }
+
+    /// Adds a pixel mask (1 plane, same size as the image; pixels with value `> 0.5` count).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for a mask that is not single-plane, [`Error::SizeMismatch`] for
+    /// one of another size.
+    pub fn with_mask(mut self, mask: ImageF32) -> Result<Self> {
+        if mask.channels() != 1 {
+            return Err(Error::invalid(
+                "keyframe.mask",
+                format!("must have 1 plane, has {}", mask.channels()),
+            ));
+        }
+        if mask.width() != self.image.width() || mask.height() != self.image.height() {
+            return Err(Error::size_mismatch(
+                "keyframe.mask",
+                format!("{}x{}", self.image.width(), self.image.height()),
+                format!("{}x{}", mask.width(), mask.height()),
+            ));
+        }
+        self.mask = Some(mask);
+        Ok(self)
+    }
+
+    /// Adds sparse track observations (any order; stored sorted by track id).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for a repeated track id or a pixel that is not finite.
+    pub fn with_observations(mut self, mut observations: Vec<TrackObservation>) -> Result<Self> {
+        if let Some(o) = observations
+            .iter()
+            .find(|o| !(o.pixel[0].is_finite() && o.pixel[1].is_finite()))
+        {
+            return Err(Error::invalid(
+                "keyframe.observations",
+                format!("track {} has a non-finite pixel {:?}", o.track_id, o.pixel),
+            ));
+        }
+        observations.sort_unstable_by_key(|o| o.track_id);
+        if let Some(w) = observations
+            .windows(2)
+            .find(|w| w[0].track_id == w[1].track_id)
+        {
+            return Err(Error::invalid(
+                "keyframe.observations",
+                format!("track {} is observed twice", w[0].track_id),
+            ));
+        }
+        self.observations = Some(observations);
+        Ok(self)
+    }
+
+    /// The keyframe id.
+    pub fn id(&self) -> KeyframeId {
+        self.id
+    }
+
+    /// Id of the source frame (the tracker's frame counter).
+    pub fn frame_id(&self) -> u64 {
+        self.frame_id
+    }
+
+    /// Capture time.
+    pub fn timestamp(&self) -> Timestamp {
+        self.timestamp
+    }
+
+    /// Camera-from-world pose.
+    pub fn t_cw(&self) -> &Se3 {
+        &self.t_cw
+    }
+
+    /// Camera centre in world coordinates, `-R^T t`.
+    pub fn centre(&self) -> Vector3<f64> {
+        -(self.t_cw.rotation.inverse().act(&self.t_cw.translation))
+    }
+
+    /// Affine exposure `(a, b)`: the render is compared as `exp(a) I + b`.
+    pub fn exposure(&self) -> (f64, f64) {
+        self.exposure
+    }
+
+    /// The image at the mapping resolution (3 planes, RGB).
+    pub fn image(&self) -> &ImageF32 {
+        &self.image
+    }
+
+    /// Intrinsics of [`Keyframe::image`].
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.intrinsics
+    }
+
+    /// The pixel mask, if any (1 plane; `> 0.5` counts).
+    pub fn mask(&self) -> Option<&ImageF32> {
+        self.mask.as_ref()
+    }
+
+    /// Median rendered depth, map units.
+    pub fn median_depth(&self) -> f64 {
+        self.median_depth
+    }
+
+    /// Sparse track observations sorted by track id, if the source tracks features.
+    pub fn observations(&self) -> Option<&[TrackObservation]> {
+        self.observations.as_deref()
+    }
+
+    /// Pixel where track `track_id` was observed, if it was.
+    pub fn observation(&self, track_id: u64) -> Option<[f64; 2]> {
+        let obs = self.observations.as_deref()?;
+        obs.binary_search_by_key(&track_id, |o| o.track_id)
+            .ok()
+            .map(|k| obs[k].pixel)
+    }
+}
+
+/// Settings of a [`KeyframeStore`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeStoreConfig {
+    /// The window and its eviction rule.
+    pub window: WindowConfig,
+    /// Evicted keyframes kept for the BA's random older views (256; the reference keeps all,
+    /// and its Waymo segments have far fewer keyframes than this, so the cap does not bind there).
+    pub max_outside_window: usize,
+    /// Seed of the random choice of older keyframes.
+    pub seed: u64,
+}
+
+impl Default for KeyframeStoreConfig {
+    fn default() -> Self {
+        Self {
+            window: WindowConfig::default(),
+            max_outside_window: 256,
+            seed: 0,
+        }
+    }
+}
+
+impl KeyframeStoreConfig {
+    /// Checks every field; errors name it.
+    pub fn validate(&self) -> Result<()> {
+        self.window.validate()
+    }
+}
+
+/// What [`KeyframeStore::insert`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InsertReport {
+    /// The inserted keyframe.
+    pub id: KeyframeId,
+    /// The window member that left the window, if one did, and why.
+    pub evicted: Option<(KeyframeId, EvictionReason)>,
+    /// Keyframes dropped from the store entirely (beyond the outside-window cap), oldest first.
+    pub dropped: Vec<KeyframeId>,
+}
+
+#[derive(Debug, Clone)]
+struct Entry {
+    keyframe: Keyframe,
+    /// `Some` exactly for window members.
+    visibility: Option<Visibility>,
+}
+
+/// All keyframes: the window and the retained older ones; see the module docs.
+#[derive(Debug, Clone)]
+pub struct KeyframeStore {
+    config: KeyframeStoreConfig,
+    entries: BTreeMap<KeyframeId, Entry>,
+    /// Newest first.
+    window: Vec<KeyframeId>,
+    /// Increasing ids.
+    outside: Vec<KeyframeId>,
+    initialised: bool,
+    next_id: Option<KeyframeId>,
+    rng: Pcg32,
+}
+
+impl KeyframeStore {
+    /// An empty store.
+    ///
+    /// # Errors
+    /// The config's validation errors.
+    pub fn new(config: KeyframeStoreConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            entries: BTreeMap::new(),
+            window: Vec::with_capacity(config.window.size + 1),
+            outside: Vec::new(),
+            initialised: false,
+            next_id: Some(0),
+            rng: Pcg32::new(config.seed),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &KeyframeStoreConfig {
+        &self.config
+    }
+
+    /// The id the next keyframe must carry (ids increase by one), or `None` once `u32::MAX` was
+    /// used.
+    pub fn next_id(&self) -> Option<KeyframeId> {
+        self.next_id
+    }
+
+    /// Marks the map initialised (the initial BA ran): the eviction cut-off switches from the
+    /// pre-initialisation value to [`WindowConfig::overlap_cutoff`].
+    pub fn set_initialised(&mut self) {
+        self.initialised = true;
+    }
+
+    /// Whether [`KeyframeStore::set_initialised`] was called.
+    pub fn is_initialised(&self) -> bool {
+        self.initialised
+    }
+
+    /// Adds `keyframe` at the front of the window with what it sees (from the tracker's render),
+    /// evicts at most one member and enforces the outside-window cap.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] if `keyframe.id()` is not [`KeyframeStore::next_id`]; the store is
+    /// unchanged.
+    pub fn insert(&mut self, keyframe: Keyframe, visibility: Visibility) -> Result<InsertReport> {
+        let id = keyframe.id();
+        if self.next_id != Some(id) {
+            return Err(Error::invalid(
+                "keyframe.id",
+                format!("expected {:?}, got {id}", self.next_id),
+            ));
+        }
+        self.next_id = id.checked_add(1);
+        self.entries.insert(
+            id,
+            Entry {
+                keyframe,
+                visibility: Some(visibility),
+            },
+        );
+        self.window.insert(0, id);
+
+        let choice = {
+            let empty = Visibility::default();
+            let members: Vec<WindowMember<'_>> = self
+                .window
+                .iter()
+                .filter_map(|k| self.entries.get(k))
+                .map(|e| WindowMember {
+                    centre: e.keyframe.centre(),
+                    visibility: e.visibility.as_ref().unwrap_or(&empty),
+                })
+                .collect();
+            select_eviction(&members, self.initialised, &self.config.window)
+        };
+        let evicted = choice.map(|(k, reason)| {
+            let gone = self.window.remove(k);
+            if let Some(e) = self.entries.get_mut(&gone) {
+                e.visibility = None;
+            }
+            let at = self.outside.partition_point(|&o| o < gone);
+            self.outside.insert(at, gone);
+            tracing::debug!(keyframe = gone, ?reason, "keyframe left the window");
+            (gone, reason)
+        });
+        let mut dropped = Vec::new();
+        while self.outside.len() > self.config.max_outside_window {
+            let oldest = self.outside.remove(0);
+            self.entries.remove(&oldest);
+            dropped.push(oldest);
+        }
+        if !dropped.is_empty() {
+            tracing::debug!(?dropped, "keyframes dropped beyond the outside-window cap");
+        }
+        Ok(InsertReport {
+            id,
+            evicted,
+            dropped,
+        })
+    }
+
+    /// The keyframe `id`, if the store still holds it.
+    pub fn get(&self, id: KeyframeId) -> Option<&Keyframe> {
+        self.entries.get(&id).map(|e| &e.keyframe)
+    }
+
+    /// Window member ids, newest first.
+    pub fn window_ids(&self) -> &[KeyframeId] {
+        &self.window
+    }
+
+    /// The newest keyframe.
+    pub fn newest(&self) -> Option<&Keyframe> {
+        self.window.first().and_then(|id| self.get(*id))
+    }
+
+    /// True once the window holds [`WindowConfig::size`] keyframes.
+    pub fn is_window_full(&self) -> bool {
+        self.window.len() >= self.config.window.size
+    }
+
+    /// Ids of the retained keyframes outside the window, increasing.
+    pub fn outside_ids(&self) -> &[KeyframeId] {
+        &self.outside
+    }
+
+    /// Number of keyframes held (window and outside).
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// True when no keyframe is held.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Every held keyframe in increasing id order.
+    pub fn iter(&self) -> impl Iterator<Item = &Keyframe> {
+        self.entries.values().map(|e| &e.keyframe)
+    }
+
+    /// What window member `id` sees; `None` for keyframes outside the window.
+    pub fn visibility(&self, id: KeyframeId) -> Option<&Visibility> {
+        self.entries.get(&id).and_then(|e| e.visibility.as_ref())
+    }
+
+    fn entry_mut(&mut self, id: KeyframeId, what: &str) -> Result<&mut Entry> {
+        self.entries
+            .get_mut(&id)
+            .ok_or_else(|| Error::invalid(what, format!("no keyframe {id} in the store")))
+    }
+
+    /// Replaces window member `id`'s visibility (the mapper's render of it).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] when `id` is not in the window.
+    pub fn set_visibility(&mut self, id: KeyframeId, visibility: Visibility) -> Result<()> {
+        let e = self.entry_mut(id, "keyframe visibility")?;
+        match e.visibility.as_mut() {
+            Some(v) => {
+                *v = visibility;
+                Ok(())
+            }
+            None => Err(Error::invalid(
+                "keyframe visibility",
+                format!("keyframe {id} is outside the window"),
+            )),
+        }
+    }
+
+    /// Follows a pruning of the map (`GaussianMap::retain(keep)`): every stored visibility set is
+    /// remapped to the compacted indices. Call it with the same `keep` mask, right after.
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] if a set refers to a Gaussian beyond `keep` (it was computed on
+    /// another map); nothing is changed then.
+    pub fn retain_gaussians(&mut self, keep: &[bool]) -> Result<()> {
+        for (id, e) in &self.entries {
+            if let Some(v) = &e.visibility
+                && v.required_map_len() > keep.len()
+            {
+                return Err(Error::size_mismatch(
+                    format!("keep mask for keyframe {id}'s visibility"),
+                    format!(">= {}", v.required_map_len()),
+                    keep.len(),
+                ));
+            }
+        }
+        let mut next = 0u32;
+        let new_index: Vec<Option<u32>> = keep
+            .iter()
+            .map(|&k| {
+                k.then(|| {
+                    let n = next;
+                    next = next.saturating_add(1);
+                    n
+                })
+            })
+            .collect();
+        for e in self.entries.values_mut() {
+            if let Some(v) = e.visibility.as_mut() {
+                v.remap(&new_index);
+            }
+        }
+        Ok(())
+    }
+
+    /// Sets keyframe `id`'s pose (after the BA moved it).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for an unknown id or a non-finite pose.
+    pub fn set_pose(&mut self, id: KeyframeId, t_cw: Se3) -> Result<()> {
+        check_pose("keyframe pose update", &t_cw)?;
+        self.entry_mut(id, "keyframe pose update")?.keyframe.t_cw = t_cw;
+        Ok(())
+    }
+
+    /// Sets keyframe `id`'s exposure `(a, b)`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for an unknown id or a non-finite exposure.
+    pub fn set_exposure(&mut self, id: KeyframeId, exposure: (f64, f64)) -> Result<()> {
+        check_exposure("keyframe exposure update", exposure)?;
+        self.entry_mut(id, "keyframe exposure update")?
+            .keyframe
+            .exposure = exposure;
+        Ok(())
+    }
+
+    /// Sets keyframe `id`'s median rendered depth (after the BA changed the map).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for an unknown id or a depth that is not finite and positive.
+    pub fn set_median_depth(&mut self, id: KeyframeId, median_depth: f64) -> Result<()> {
+        check_median_depth("keyframe median depth update", median_depth)?;
+        self.entry_mut(id, "keyframe median depth update")?
+            .keyframe
+            .median_depth = median_depth;
+        Ok(())
+    }
+
+    /// Writes up to `count` distinct random keyframes from outside the window to `out` (cleared
+    /// first): all of them, in id order, when there are at most `count`. Draws come from the
+    /// store's seeded generator, so a run is reproducible.
+    pub fn sample_outside(&mut self, count: usize, out: &mut Vec<KeyframeId>) {
+        out.clear();
+        let n = self.outside.len();
+        if n <= count {
+            out.extend_from_slice(&self.outside);
+            return;
+        }
+        // n > count >= 0 and n fits u32 in practice; the rejection loop ends since count < n.
+        let bound = u32::try_from(n).unwrap_or(u32::MAX);
+        while out.len() < count {
+            let id = self.outside[self.rng.below(bound) as usize];
+            if !out.contains(&id) {
+                out.push(id);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::So3;
+
+    fn image() -> (ImageF32, Intrinsics) {
+        (
+            ImageF32::filled(4, 3, 3, 0.5).unwrap(),
+            Intrinsics::new(4.0, 4.0, 1.5, 1.0, 4, 3).unwrap(),
+        )
+    }
+
+    /// A keyframe at camera centre `(x, 0, 0)` looking down +z.
+    fn kf(id: KeyframeId, x: f64) -> Keyframe {
+        let (img, k) = image();
+        let t_cw = Se3::new(So3::identity(), Vector3::new(-x, 0.0, 0.0));
+        Keyframe::new(
+            id,
+            u64::from(id) * 5,
+            Timestamp(i64::from(id)),
+            t_cw,
+            img,
+            k,
+            1.0,
+        )
+        .unwrap()
+    }
+
+    fn vis(ids: std::ops::Range<u32>) -> Visibility {
+        Visibility::from_sorted_indices(ids.collect()).unwrap()
+    }
+
+    #[test]
+    fn keyframe_validation() {
+        let (img, k) = image();
+        let t = Se3::identity();
+        let mk = |img: ImageF32, d: f64| Keyframe::new(0, 0, Timestamp(0), t, img, k, d);
+        assert!(mk(img.clone(), 1.0).is_ok());
+        assert!(mk(img.clone(), 0.0).is_err());
+        assert!(mk(img.clone(), f64::NAN).is_err());
+        assert!(mk(ImageF32::filled(4, 3, 1, 0.5).unwrap(), 1.0).is_err());
+        let e = mk(ImageF32::filled(5, 3, 3, 0.5).unwrap(), 1.0).unwrap_err();
+        assert!(matches!(e, Error::SizeMismatch { .. }), "{e}");
+        let bad_pose = Se3::new(So3::identity(), Vector3::new(f64::NAN, 0.0, 0.0));
+        assert!(Keyframe::new(0, 0, Timestamp(0), bad_pose, img.clone(), k, 1.0).is_err());
+        let ok = mk(img, 1.0).unwrap();
+        assert!(
+            ok.clone()
+                .with_mask(ImageF32::filled(4, 2, 1, 1.0).unwrap())
+                .is_err()
+        );
+        assert!(
+            ok.clone()
+                .with_mask(ImageF32::filled(4, 3, 1, 1.0).unwrap())
+                .is_ok()
+        );
+        assert!(ok.clone().with_exposure((f64::INFINITY, 0.0)).is_err());
+    }
+
+    #[test]
+    fn observations_are_sorted_and_looked_up() {
+        let obs = vec![
+            TrackObservation {
+                track_id: 9,
+                pixel: [1.0, 2.0],
+            },
+            TrackObservation {
+                track_id: 3,
+                pixel: [0.5, 0.25],
+            },
+        ];
+        let k = kf(0, 0.0).with_observations(obs.clone()).unwrap();
+        assert_eq!(k.observation(3), Some([0.5, 0.25]));
+        assert_eq!(k.observation(9), Some([1.0, 2.0]));
+        assert_eq!(k.observation(4), None);
+        assert_eq!(k.observations().unwrap()[0].track_id, 3);
+        let mut dup = obs;
+        dup[1].track_id = 9;
+        assert!(kf(0, 0.0).with_observations(dup).is_err());
+        assert_eq!(kf(0, 0.0).observation(3), None);
+    }
+
+    #[test]
+    fn ids_must_increase_by_one() {
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        assert!(s.insert(kf(1, 0.0), vis(0..10)).is_err());
+        assert!(s.is_empty());
+        s.insert(kf(0, 0.0), vis(0..10)).unwrap();
+        assert!(s.insert(kf(0, 0.0), vis(0..10)).is_err());
+        assert_eq!(s.next_id(), Some(1));
+    }
+
+    /// Scripted covisibility: each keyframe sees a sliding range of 100 Gaussians shifted by 20 per
+    /// keyframe, on a straight line 1 unit apart. Overlap with the newest of member `i` steps back
+    /// `d` keyframes is `(100 - 20 d) / 100`: <= 0.3 from `d = 4` on, so the window stabilises at
+    /// the 4 newest keyframes, always evicting the one 4 steps back.
+    #[test]
+    fn eviction_order_on_a_sliding_covisibility_script() {
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        s.set_initialised();
+        let mut evicted = Vec::new();
+        for id in 0..10u32 {
+            let r = s
+                .insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+                .unwrap();
+            if let Some((gone, reason)) = r.evicted {
+                let EvictionReason::LowOverlap { overlap } = reason else {
+                    panic!("{reason:?}");
+                };
+                assert!((overlap - 0.2).abs() < 1e-12, "{overlap}");
+                evicted.push(gone);
+            }
+        }
+        assert_eq!(evicted, vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(s.window_ids(), &[9, 8, 7, 6]);
+        assert_eq!(s.outside_ids(), &[0, 1, 2, 3, 4, 5]);
+        assert!(s.visibility(0).is_none());
+        assert!(s.visibility(9).is_some());
+    }
+
+    /// Full covisibility (nothing is evicted for overlap): once the window exceeds 8, the distance
+    /// rule removes one member per insertion, checked against a brute-force argmax of the score.
+    /// Keyframes 2 and 3 sit 0.02 apart, so the first distance eviction takes one of them.
+    #[test]
+    fn a_full_window_evicts_by_distance_and_stays_bounded() {
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        let xs = [0.0, 1.0, 2.0, 2.02, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0];
+        let mut evicted = Vec::new();
+        for (id, &x) in xs.iter().enumerate() {
+            let id = id as u32;
+            let centres_before: Vec<f64> = std::iter::once(x)
+                .chain(s.window_ids().iter().map(|k| s.get(*k).unwrap().centre().x))
+                .collect();
+            let r = s.insert(kf(id, x), vis(0..50)).unwrap();
+            assert!(s.window_ids().len() <= 8);
+            if centres_before.len() > 8 {
+                // Brute force over the unprotected members.
+                let score = |i: usize| {
+                    let sum: f64 = (2..centres_before.len())
+                        .filter(|&j| j != i)
+                        .map(|j| 1.0 / ((centres_before[i] - centres_before[j]).abs() + 1e-6))
+                        .sum();
+                    (centres_before[i] - centres_before[0]).abs().sqrt() * sum
+                };
+                let best = (2..centres_before.len())
+                    .max_by(|&a, &b| score(a).total_cmp(&score(b)))
+                    .unwrap();
+                let (gone, reason) = r.evicted.unwrap();
+                assert!(matches!(reason, EvictionReason::Distance { .. }));
+                assert_eq!(
+                    s.get(gone).unwrap().centre().x,
+                    centres_before[best],
+                    "keyframe {id}"
+                );
+                evicted.push(gone);
+            } else {
+                assert!(r.evicted.is_none());
+            }
+        }
+        assert_eq!(evicted.len(), 3);
+        assert!([2, 3].contains(&evicted[0]), "{evicted:?}");
+    }
+
+    #[test]
+    fn the_outside_cap_drops_the_oldest() {
+        let config = KeyframeStoreConfig {
+            max_outside_window: 2,
+            ..Default::default()
+        };
+        let mut s = KeyframeStore::new(config).unwrap();
+        s.set_initialised();
+        let mut dropped = Vec::new();
+        for id in 0..10u32 {
+            let r = s
+                .insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+                .unwrap();
+            dropped.extend(r.dropped);
+        }
+        assert_eq!(dropped, vec![0, 1, 2, 3]);
+        assert_eq!(s.outside_ids(), &[4, 5]);
+        assert!(s.get(0).is_none());
+        assert_eq!(s.len(), 6);
+    }
+
+    #[test]
+    fn sampling_is_seeded_distinct_and_covers_the_outside() {
+        let run = |seed: u64| {
+            let config = KeyframeStoreConfig {
+                seed,
+                ..Default::default()
+            };
+            let mut s = KeyframeStore::new(config).unwrap();
+            s.set_initialised();
+            for id in 0..14u32 {
+                s.insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+                    .unwrap();
+            }
+            let mut out = Vec::new();
+            let mut draws = Vec::new();
+            let mut seen = std::collections::BTreeSet::new();
+            for _ in 0..200 {
+                s.sample_outside(2, &mut out);
+                assert_eq!(out.len(), 2);
+                assert_ne!(out[0], out[1]);
+                for id in &out {
+                    assert!(s.outside_ids().contains(id));
+                    seen.insert(*id);
+                }
+                draws.extend_from_slice(&out);
+            }
+            assert_eq!(seen.len(), s.outside_ids().len(), "every keyframe drawn");
+            // Asking for more than there are gives all of them.
+            s.sample_outside(100, &mut out);
+            assert_eq!(out, s.outside_ids());
+            draws
+        };
+        assert_eq!(run(7), run(7));
+        assert_ne!(run(7), run(8));
+    }
+
+    #[test]
+    fn updates_and_gaussian_pruning() {
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        s.insert(kf(0, 0.0), vis(0..4)).unwrap();
+        s.insert(kf(1, 1.0), vis(2..6)).unwrap();
+        let t = Se3::new(So3::exp(&Vector3::new(0.0, 0.1, 0.0)), Vector3::zeros());
+        s.set_pose(1, t).unwrap();
+        assert_eq!(s.get(1).unwrap().t_cw(), &t);
+        s.set_exposure(0, (0.1, -0.02)).unwrap();
+        assert_eq!(s.get(0).unwrap().exposure(), (0.1, -0.02));
+        s.set_median_depth(0, 2.5).unwrap();
+        assert_eq!(s.get(0).unwrap().median_depth(), 2.5);
+        assert!(s.set_pose(5, t).is_err());
+        assert!(s.set_exposure(0, (f64::NAN, 0.0)).is_err());
+        assert!(s.set_median_depth(0, -1.0).is_err());
+        // Remove Gaussians 1 and 3 of 7.
+        let keep = [true, false, true, false, true, true, true];
+        s.retain_gaussians(&keep).unwrap();
+        assert_eq!(s.visibility(0).unwrap().indices(), &[0, 1]);
+        assert_eq!(s.visibility(1).unwrap().indices(), &[1, 2, 3]);
+        // A mask shorter than what a set refers to is refused, and nothing changes.
+        assert!(s.retain_gaussians(&[true, true]).is_err());
+        assert_eq!(s.visibility(1).unwrap().indices(), &[1, 2, 3]);
+        s.set_visibility(1, vis(0..1)).unwrap();
+        assert_eq!(s.visibility(1).unwrap().len(), 1);
+        assert!(s.set_visibility(7, vis(0..1)).is_err());
+    }
+}

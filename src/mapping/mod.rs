@@ -1,0 +1,55 @@
+//! Mapping: the paper's second half (sections III-C/D), run per keyframe on the mapper's thread
+//! (or inline in deterministic mode).
+//!
+//! # What happens at a keyframe
+//! ```text
+//! tracker ──keyframe (image at mapping resolution, T_cw, exposure, touched counts)──▶
+//!   1. window        KeyframeStore::insert: the keyframe joins the local window W (|W| = 8);
+//!                    at most one window keyframe is evicted (overlap coefficient <= 0.3 against
+//!                    the newest, else the DSO-style distance score); evicted keyframes stay
+//!                    available, up to a cap, as the "random older keyframes" of the BA
+//!   2. learning rate AdaptiveLr::on_keyframe: the rotation since the previous keyframe moves the
+//!                    position-lr counter back (eq. 10 of the paper)
+//!   3. scale         new geometry in map units: a robust per-keyframe fit of pointmap depth to
+//!                    rendered depth (default), or the paper's chained scale mapper (eq. 9-10)
+//!   4. insertion     confident points where the map does not explain the pixel, hierarchically
+//!                    subsampled, through the budget gate
+//!   5. local BA      Gaussians + the newest window poses + exposures over the window and two
+//!                    random older keyframes per iteration, L1 + lambda_iso L_iso; densify/prune
+//!   6. visibility    the window keyframes' touched sets are refreshed from the BA's renders
+//!                    (KeyframeStore::set_visibility) and remapped when Gaussians are pruned
+//!                    (KeyframeStore::retain_gaussians)
+//! ```
+//! The mapper then publishes a map snapshot for the tracker.
+//!
+//! # Modules
+//! - [`keyframes`]: [`Keyframe`] (image, intrinsics, pose, exposure, mask, median depth, sparse
+//!   track observations) and [`KeyframeStore`] (the window, the retained older keyframes, seeded
+//!   sampling, the pose/exposure update API).
+//! - [`window`]: the window's eviction rule on per-Gaussian visibility sets ([`Visibility`],
+//!   [`WindowConfig`], [`select_eviction`]).
+//! - [`lr`]: the adaptive learning rate of eq. 10 ([`AdaptiveLr`]).
+//! - [`scale`]: scale of new geometry ([`fit_depth_scale`], [`ChainedScaleMapper`]).
+//!
+//! The keyframe *decision* belongs to the tracker (`crate::tracking::keyframe_policy`): it sees the
+//! frame first and must not wait for the mapper.
+//!
+//! # Units
+//! Every length here is in map units (`gaussians::SceneScale`); thresholds on translations are
+//! fractions of the live median rendered depth, so they need no scale of their own.
+
+pub mod keyframes;
+pub mod lr;
+pub mod scale;
+pub mod window;
+
+pub use keyframes::{InsertReport, Keyframe, KeyframeId, KeyframeStore, TrackObservation};
+pub use lr::{AdaptiveLr, AdaptiveLrConfig, LrAdjustment, adjusted_counter, rotation_angle_deg};
+pub use scale::{
+    ChainedScaleConfig, ChainedScaleMapper, DepthSample, DepthScaleConfig, RobustScaleConfig,
+    ScaleEstimate, ScalePoint, ScaleVerdict, WeakReason, collect_dense_depth_samples,
+    fit_depth_scale,
+};
+pub use window::{
+    EvictionReason, Visibility, WindowConfig, distance_scores, overlap_coefficient, select_eviction,
+};
