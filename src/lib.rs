@@ -28,6 +28,7 @@ pub mod experiment;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
+pub mod mapping;
 pub mod optim;
 pub mod pointmap;
 pub mod render;
