@@ -53,3 +53,11 @@ pub use scale::{
 pub use window::{
     EvictionReason, Visibility, WindowConfig, distance_scores, overlap_coefficient, select_eviction,
 };
+//! Mapping: the local-window bundle adjustment ([`ba`]), densification and pruning
+//! ([`densify`]), the isotropic regulariser ([`iso`]) and the background model
+//! ([`background`]).
+
+pub mod ba;
+pub mod background;
+pub mod densify;
+pub mod iso;
