@@ -27,6 +27,7 @@ pub mod eval;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
+pub mod mapping;
 pub mod optim;
 pub mod pointmap;
 pub mod render;
