@@ -96,7 +96,9 @@ impl Tree<'_> {
             ((mid + 1, hi), (lo, mid))
         };
         self.query(near.0, near.1, q, skip, best);
-        if diff * diff <= best.worst() {
+        // Strict: a point at exactly the current k-th distance would not enter the list anyway,
+        // and this keeps duplicate-heavy sets from visiting every duplicate.
+        if diff * diff < best.worst() {
             self.query(far.0, far.1, q, skip, best);
         }
     }
