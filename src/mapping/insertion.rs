@@ -39,7 +39,8 @@
 //! subsampling the spacing *is* the cell, so [`InitialScale::HalfCell`] (`sigma = cell / 2`)
 //! covers the surface without holes from the start, and grows with the level offset when the
 //! budget forces coarser cells. The test `half_cell_covers_better_than_the_reference_rule`
-//! measures the difference (PSNR of the unoptimised render).
+//! measures the difference: unoptimised non-sky PSNR 21.6 dB (half cell) against 12.3 dB
+//! (reference rule) on two keyframes of the synthetic street at 160 x 96.
 
 use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
