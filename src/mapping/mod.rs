@@ -23,6 +23,12 @@
 //! The mapper then publishes a map snapshot for the tracker.
 //!
 //! # Modules
+//! - [`mapper`]: [`mapper::Mapper`], the per-keyframe orchestration of everything below, and
+//!   [`initializer`], the two-view start of a sparse map.
+//! - [`ba`]: the local-window bundle adjustment; [`densify`] (clone/split/prune), [`iso`] (the
+//!   isotropic regulariser, eq. 11-12), [`background`] (the learnable background colour).
+//! - [`insertion`]: the insertion policy; [`triangulate`]: multi-view triangulation of persistent
+//!   tracks with the window's map-scale poses; [`sky`]: far-field Gaussians for the sky.
 //! - [`keyframes`]: [`Keyframe`] (image, intrinsics, pose, exposure, mask, median depth, sparse
 //!   track observations) and [`KeyframeStore`] (the window, the retained older keyframes, seeded
 //!   sampling, the pose/exposure update API).
@@ -38,12 +44,22 @@
 //! Every length here is in map units (`gaussians::SceneScale`); thresholds on translations are
 //! fractions of the live median rendered depth, so they need no scale of their own.
 
+pub mod ba;
+pub mod background;
+pub mod densify;
+pub mod initializer;
+pub mod insertion;
+pub mod iso;
 pub mod keyframes;
+mod knn;
 pub mod lr;
+pub mod mapper;
 pub mod scale;
+pub mod sky;
+pub mod triangulate;
 pub mod window;
 
-pub use keyframes::{InsertReport, Keyframe, KeyframeId, KeyframeStore, TrackObservation};
+pub use keyframes::{InsertReport, Keyframe, KeyframeId, KeyframeStore};
 pub use lr::{AdaptiveLr, AdaptiveLrConfig, LrAdjustment, adjusted_counter, rotation_angle_deg};
 pub use scale::{
     ChainedScaleConfig, ChainedScaleMapper, DepthSample, DepthScaleConfig, RobustScaleConfig,
@@ -53,11 +69,7 @@ pub use scale::{
 pub use window::{
     EvictionReason, Visibility, WindowConfig, distance_scores, overlap_coefficient, select_eviction,
 };
-//! Mapping: the local-window bundle adjustment ([`ba`]), densification and pruning
-//! ([`densify`]), the isotropic regulariser ([`iso`]) and the background model
-//! ([`background`]).
-
-pub mod ba;
-pub mod background;
-pub mod densify;
-pub mod iso;
+pub use insertion::{
+    FramePoints, InitialScale, InsertionConfig, InsertionContext, InsertionReport, MapView,
+    PoseLookup, insert_points,
+};
