@@ -271,8 +271,7 @@ impl Mapper {
         let inserted = self.insert(frame0, &cam0, &empty, points_c0, colors, confidences, id0)?;
         self.store.set_initialised();
         let (iterations, loss) = self.optimise(self.config.init_iterations, true)?;
-        self.refresh_visibility(id1)?;
-        self.refresh_visibility(id0)?;
+        self.refresh_window_visibility()?;
         let report = MapperReport {
             keyframe_id: id1,
             triangulated: points_c0.len(),
@@ -316,7 +315,7 @@ impl Mapper {
         if initial {
             self.initial_ba_done = true;
         }
-        self.refresh_visibility(id)?;
+        self.refresh_window_visibility()?;
         let report = MapperReport {
             keyframe_id: id,
             triangulated,
@@ -388,7 +387,10 @@ impl Mapper {
             .take()
             .map(Ok)
             .unwrap_or_else(|| RenderOutput::new(cam.width(), cam.height()))?;
-        let options = self.config.ba.render_options_with(self.background());
+        let options = crate::render::RenderOptions {
+            background: self.background(),
+            ..self.config.ba.render
+        };
         self.raster.forward(&self.map, cam, &options, &mut out)?;
         Ok(out)
     }
@@ -464,15 +466,24 @@ impl Mapper {
         }
         let poses = self.pose_table();
         let view = MapView::new(frame_id, *cam, render)?;
-        let observations = vec![1u32; self.map.len()];
+        let centres: Vec<[f64; 3]> = self
+            .store
+            .window_ids()
+            .iter()
+            .filter_map(|id| self.store.get(*id))
+            .map(|k| {
+                let c = k.centre();
+                [c.x, c.y, c.z]
+            })
+            .collect();
         let report = {
             let ctx = InsertionContext {
                 poses: &poses,
                 scale: &self.scale,
                 gate: &self.gate,
                 coarsen_inputs: CoarsenInputs {
-                    observations: &observations,
-                    window_centres: &[],
+                    window_centres_w: &centres,
+                    distance_scale: self.scale.scene_extent(),
                 },
                 keyframe,
             };
@@ -490,9 +501,9 @@ impl Mapper {
             )?
         };
         let removed = report.coarsen.removed;
-        if let Some(keep) = &report.coarsen.keep {
-            self.ba.retain(keep)?;
-            self.store.retain_gaussians(keep)?;
+        if report.coarsen.removed > 0 {
+            self.ba.retain(&report.coarsen.keep)?;
+            self.store.retain_gaussians(&report.coarsen.keep)?;
         }
         Ok((report.inserted.len(), removed))
     }
@@ -551,15 +562,22 @@ impl Mapper {
             self.store.set_pose(*id, s.t_cw)?;
             self.store.set_exposure(*id, (s.exposure[0], s.exposure[1]))?;
         }
-        if let Some(keep) = &report.keep {
-            self.store.retain_gaussians(keep)?;
-        }
         if let Some(lr) = self.lr.as_mut() {
             for _ in 0..report.iterations {
                 lr.step();
             }
         }
         Ok((report.iterations, (report.initial_loss, report.final_loss)))
+    }
+
+    /// Densification and pruning renumber the Gaussians, so after a BA every window keyframe's
+    /// visibility set is rebuilt from a render at its refined pose.
+    fn refresh_window_visibility(&mut self) -> Result<()> {
+        let ids: Vec<KeyframeId> = self.store.window_ids().to_vec();
+        for id in ids {
+            self.refresh_visibility(id)?;
+        }
+        Ok(())
     }
 
     /// Re-renders keyframe `id` at its refined pose for its visibility set and median depth.

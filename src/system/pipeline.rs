@@ -288,7 +288,8 @@ impl Pipeline {
             SolverKind::Adam => crate::tracking::PhotometricConfig::reference(scale),
         };
         c.photometric.coarsest_level = self.config.frame.pyramid_levels.saturating_sub(1);
-        c.photometric.set_max_iterations(t.max_iterations);
+        c.photometric.adam.max_iterations = t.max_iterations;
+        c.photometric.lm.max_iterations = t.max_iterations;
         c.gate.max_step_fraction = t.gate_step_fraction;
         c.gate.max_rotation_deg = t.gate_max_rotation_deg;
         c.validate()?;
@@ -305,8 +306,8 @@ impl Pipeline {
         c.ba.random_older_views = m.random_older_keyframes;
         c.ba.isotropic_weight = m.lambda_iso as f32;
         c.ba.seed = self.config.runtime.seed;
-        c.ba.background.learn = m.learn_background;
-        c.store.window.window_size = m.window_size;
+        c.ba.background.learnable = m.learn_background;
+        c.store.window.size = m.window_size;
         c.store.max_outside_window = m.max_stored_keyframes.saturating_sub(m.window_size);
         c.store.seed = self.config.runtime.seed;
         if !m.adaptive_lr {
@@ -381,7 +382,7 @@ impl Pipeline {
         let t0 = Instant::now();
         let init = mapper.initialise(kf0, kf1, start.points_ref, colors, start.confidences)?;
         self.timings.mapping_ms = t0.elapsed().as_secs_f64() * 1e3;
-        self.snapshot = init.snapshot;
+        self.snapshot = Arc::clone(&init.snapshot);
         self.background = init.background;
         self.keyframes_mapped += 2;
         self.scale = Some(scale);
@@ -579,7 +580,7 @@ impl Pipeline {
         let median = self
             .render_out
             .as_ref()
-            .and_then(crate::tracking::tracker::median_rendered_depth_of);
+            .and_then(|r| crate::tracking::tracker::median_rendered_depth(r, 0.5, &mut Vec::new()));
         let buffered = Buffered {
             input,
             external_t_cw: Some(t_cw),
@@ -612,7 +613,6 @@ impl Pipeline {
             return false;
         };
         let decision = decide_keyframe(
-            &self.policy_config(),
             &KeyframeInputs {
                 touched_current: touched,
                 touched_last_keyframe: &last.touched,
@@ -623,6 +623,7 @@ impl Pipeline {
                 window_len: mapper.window_len(),
                 mapper_busy: mapper.busy(),
             },
+            &self.policy_config(),
         );
         tracing::debug!(?decision, "keyframe policy");
         decision.is_keyframe
