@@ -322,7 +322,7 @@ impl Pipeline {
     fn policy_config(&self) -> KeyframePolicyConfig {
         KeyframePolicyConfig {
             window_size: self.config.mapping.window_size,
-            ..KeyframePolicyConfig::reference()
+            ..KeyframePolicyConfig::default()
         }
     }
 
