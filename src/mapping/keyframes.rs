@@ -442,6 +442,11 @@ impl KeyframeStore {
         &self.window
     }
 
+    /// Window members, newest first.
+    pub fn window_keyframes(&self) -> impl Iterator<Item = &Keyframe> {
+        self.window.iter().filter_map(|id| self.get(*id))
+    }
+
     /// The newest keyframe.
     pub fn newest(&self) -> Option<&Keyframe> {
         self.window.first().and_then(|id| self.get(*id))

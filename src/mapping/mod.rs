@@ -43,13 +43,16 @@ pub mod lr;
 pub mod scale;
 pub mod window;
 
-pub use keyframes::{InsertReport, Keyframe, KeyframeId, KeyframeStore, TrackObservation};
+pub use keyframes::{
+    InsertReport, Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig, TrackObservation,
+};
 pub use lr::{AdaptiveLr, AdaptiveLrConfig, LrAdjustment, adjusted_counter, rotation_angle_deg};
 pub use scale::{
     ChainedScaleConfig, ChainedScaleMapper, DepthSample, DepthScaleConfig, RobustScaleConfig,
     ScaleEstimate, ScalePoint, ScaleVerdict, WeakReason, collect_dense_depth_samples,
-    fit_depth_scale,
+    fit_depth_scale, rendered_depth_at,
 };
 pub use window::{
-    EvictionReason, Visibility, WindowConfig, distance_scores, overlap_coefficient, select_eviction,
+    EvictionReason, Visibility, WindowConfig, WindowMember, distance_scores, overlap_coefficient,
+    select_eviction,
 };

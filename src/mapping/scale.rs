@@ -179,7 +179,7 @@ struct LogSample {
 fn weighted_median(samples: &mut [LogSample]) -> Option<f64> {
     samples.sort_unstable_by(|a, b| a.value.total_cmp(&b.value));
     let total: f64 = samples.iter().map(|s| s.weight).sum();
-    if !(total > 0.0) {
+    if !total.is_finite() || total <= 0.0 {
         return None;
     }
     let mut acc = 0.0;
@@ -230,7 +230,7 @@ fn robust_location(
             num += s.weight * h * s.value;
             den += s.weight * h;
         }
-        if !(den > 0.0) {
+        if den.is_nan() || den <= 0.0 {
             break;
         }
         let next = num / den;
@@ -266,7 +266,10 @@ fn judge(
         ScaleVerdict::Weak(WeakReason::TooFewSamples)
     } else if (loc.inliers as f64) < config.min_inlier_fraction * support as f64 {
         ScaleVerdict::Weak(WeakReason::TooFewInliers)
-    } else if !(loc.sigma <= config.max_spread) || !(fitted.is_finite() && fitted > 0.0) {
+    } else if loc.sigma.is_nan()
+        || loc.sigma > config.max_spread
+        || !(fitted.is_finite() && fitted > 0.0)
+    {
         ScaleVerdict::Weak(WeakReason::TooMuchSpread)
     } else {
         ScaleVerdict::Ok
@@ -366,7 +369,7 @@ pub fn rendered_depth_at(
     }
     let (x, y) = (x as usize, y as usize);
     let opacity = render_opacity.get(x, y, 0);
-    if !(opacity >= min_opacity) {
+    if opacity.is_nan() || opacity < min_opacity {
         return None;
     }
     let d = f64::from(render_depth.get(x, y, 0)) / f64::from(opacity);
@@ -810,6 +813,7 @@ mod tests {
         let e = fit_depth_scale(&samples, 1.0, &DepthScaleConfig::default().robust);
         assert_eq!(e.verdict, ScaleVerdict::Ok, "{e:?}");
         let err = (e.scale / truth - 1.0).abs();
+        println!("depth fit, 30 % outliers: relative scale error {err:.2e}, {e:?}");
         assert!(err < 0.01, "relative error {err}: {e:?}");
         assert!(e.inliers >= 400 && e.inliers <= 440, "{e:?}");
         // The mean ratio (the reference's estimator) is far off on the same data.
@@ -1025,6 +1029,7 @@ mod tests {
             assert_eq!(e.verdict, ScaleVerdict::Ok, "{e:?}");
             errors.push((e.scale / (1.3 / 0.45) - 1.0).abs());
         }
+        println!("chained step, 30 % bad points: relative errors {errors:.2e?}");
         assert!(errors.iter().all(|&e| e < 0.01), "{errors:?}");
     }
 
