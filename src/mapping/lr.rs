@@ -22,6 +22,10 @@
 //!   separate from the monotonic iteration count ([`AdaptiveLr::iteration`]) that schedules should
 //!   use.
 //!
+//! The reference advances the counter in every mapping iteration, the initial map fit's included,
+//! and sets the position rate to `schedule(counter)` after each; [`AdaptiveLr::step`] and
+//! [`AdaptiveLr::position_lr`] are those two halves.
+//!
 //! As in the reference, only the position rate follows the counter; the other Gaussian rates are
 //! constant. The angle is taken between the *tracked* (pre-BA) rotations of the two keyframes,
 //! as the reference does; which poses to pass is the caller's choice.

@@ -1029,7 +1029,7 @@ mod tests {
             assert_eq!(e.verdict, ScaleVerdict::Ok, "{e:?}");
             errors.push((e.scale / (1.3 / 0.45) - 1.0).abs());
         }
-        println!("chained step, 30 % bad points: relative errors {errors:.2e?}");
+        println!("chained step, 30 % bad points: relative errors {errors:?}");
         assert!(errors.iter().all(|&e| e < 0.01), "{errors:?}");
     }
 
