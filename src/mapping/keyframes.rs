@@ -404,6 +404,7 @@ impl KeyframeStore {
                     visibility: e.visibility.as_ref().unwrap_or(&empty),
                 })
                 .collect();
+            debug_assert_eq!(members.len(), self.window.len(), "window ids without entries");
             select_eviction(&members, self.initialised, &self.config.window)
         };
         let evicted = choice.map(|(k, reason)| {
@@ -759,6 +760,36 @@ mod tests {
         }
         assert_eq!(evicted.len(), 3);
         assert!([2, 3].contains(&evicted[0]), "{evicted:?}");
+    }
+
+    /// Random covisibility and positions over 300 insertions: the window never exceeds its size,
+    /// the two newest keyframes are never evicted, every keyframe is either in the window or
+    /// outside it, and the outside list stays sorted.
+    #[test]
+    fn invariants_hold_on_random_scripts() {
+        let mut rng = Pcg32::new(21);
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        for id in 0..300u32 {
+            if id == 40 {
+                s.set_initialised();
+            }
+            let lo = rng.below(200);
+            let len = 1 + rng.below(150);
+            let x = f64::from(id) + f64::from(rng.below(100)) / 50.0;
+            let previous_newest = s.window_ids().first().copied();
+            let r = s.insert(kf(id, x), vis(lo..lo + len)).unwrap();
+            assert!(s.window_ids().len() <= 8);
+            assert_eq!(s.window_ids()[0], id);
+            if let Some((gone, _)) = r.evicted {
+                assert_ne!(gone, id);
+                assert_ne!(Some(gone), previous_newest, "the second newest is protected");
+                assert!(!s.window_ids().contains(&gone));
+            }
+            assert_eq!(s.window_ids().len() + s.outside_ids().len(), s.len());
+            assert!(s.outside_ids().windows(2).all(|w| w[0] < w[1]));
+            assert!(s.window_ids().iter().all(|k| s.visibility(*k).is_some()));
+        }
+        assert_eq!(s.window_keyframes().count(), s.window_ids().len());
     }
 
     #[test]

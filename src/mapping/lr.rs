@@ -81,9 +81,8 @@ impl AdaptiveLrConfig {
 /// the quaternion of `r0^T r1` taken with `w >= 0` (accurate at every angle, unlike `acos` of the
 /// trace). The result is the same for camera-from-world and world-from-camera rotations.
 pub fn rotation_angle_deg(r0: &So3, r1: &So3) -> f64 {
-    let q = (r0.inverse() * *r1).quaternion_wxyz();
-    let v = (q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-    (2.0 * v.atan2(q[0].abs())).to_degrees()
+    // `So3::angle` is exactly this formula.
+    (r0.inverse() * *r1).angle().to_degrees()
 }
 
 /// Eq. 10 with the fixes of the module docs: the counter after a rotation of `theta_deg`.
