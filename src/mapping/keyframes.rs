@@ -404,7 +404,11 @@ impl KeyframeStore {
                     visibility: e.visibility.as_ref().unwrap_or(&empty),
                 })
                 .collect();
-            debug_assert_eq!(members.len(), self.window.len(), "window ids without entries");
+            debug_assert_eq!(
+                members.len(),
+                self.window.len(),
+                "window ids without entries"
+            );
             select_eviction(&members, self.initialised, &self.config.window)
         };
         let evicted = choice.map(|(k, reason)| {
@@ -782,7 +786,11 @@ mod tests {
             assert_eq!(s.window_ids()[0], id);
             if let Some((gone, _)) = r.evicted {
                 assert_ne!(gone, id);
-                assert_ne!(Some(gone), previous_newest, "the second newest is protected");
+                assert_ne!(
+                    Some(gone),
+                    previous_newest,
+                    "the second newest is protected"
+                );
                 assert!(!s.window_ids().contains(&gone));
             }
             assert_eq!(s.window_ids().len() + s.outside_ids().len(), s.len());
