@@ -259,6 +259,20 @@ impl Keyframe {
         self.observations.as_deref()
     }
 
+    /// Heap bytes held (image, mask, observations), for memory reports.
+    pub fn size_in_bytes(&self) -> usize {
+        let image = self.image.data().len() * std::mem::size_of::<f32>();
+        let mask = self
+            .mask
+            .as_ref()
+            .map_or(0, |m| m.data().len() * std::mem::size_of::<f32>());
+        let obs = self
+            .observations
+            .as_ref()
+            .map_or(0, |o| o.len() * std::mem::size_of::<TrackObservation>());
+        image + mask + obs
+    }
+
     /// Pixel where track `track_id` was observed, if it was.
     pub fn observation(&self, track_id: u64) -> Option<[f64; 2]> {
         let obs = self.observations.as_deref()?;
@@ -475,6 +489,19 @@ impl KeyframeStore {
     /// True when no keyframe is held.
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
+    }
+
+    /// Heap bytes held by the keyframes and the window's visibility sets.
+    pub fn size_in_bytes(&self) -> usize {
+        self.entries
+            .values()
+            .map(|e| {
+                e.keyframe.size_in_bytes()
+                    + e.visibility
+                        .as_ref()
+                        .map_or(0, |v| v.len() * std::mem::size_of::<u32>())
+            })
+            .sum()
     }
 
     /// Every held keyframe in increasing id order.
@@ -816,6 +843,8 @@ mod tests {
             dropped.extend(r.dropped);
         }
         assert_eq!(dropped, vec![0, 1, 2, 3]);
+        // 6 keyframes of 4x3x3 f32 pixels, 4 window sets of 100 indices.
+        assert_eq!(s.size_in_bytes(), 6 * 36 * 4 + 4 * 100 * 4);
         assert_eq!(s.outside_ids(), &[4, 5]);
         assert!(s.get(0).is_none());
         assert_eq!(s.len(), 6);
