@@ -261,11 +261,11 @@ impl Keyframe {
 
     /// Heap bytes held (image, mask, observations), for memory reports.
     pub fn size_in_bytes(&self) -> usize {
-        let image = self.image.data().len() * std::mem::size_of::<f32>();
+        let image = std::mem::size_of_val(self.image.data());
         let mask = self
             .mask
             .as_ref()
-            .map_or(0, |m| m.data().len() * std::mem::size_of::<f32>());
+            .map_or(0, |m| std::mem::size_of_val(m.data()));
         let obs = self
             .observations
             .as_ref()
@@ -499,7 +499,7 @@ impl KeyframeStore {
                 e.keyframe.size_in_bytes()
                     + e.visibility
                         .as_ref()
-                        .map_or(0, |v| v.len() * std::mem::size_of::<u32>())
+                        .map_or(0, |v| std::mem::size_of_val(v.indices()))
             })
             .sum()
     }
