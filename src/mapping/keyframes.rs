@@ -259,6 +259,20 @@ impl Keyframe {
         self.observations.as_deref()
     }
 
+    /// Heap bytes held (image, mask, observations), for memory reports.
+    pub fn size_in_bytes(&self) -> usize {
+        let image = std::mem::size_of_val(self.image.data());
+        let mask = self
+            .mask
+            .as_ref()
+            .map_or(0, |m| std::mem::size_of_val(m.data()));
+        let obs = self
+            .observations
+            .as_ref()
+            .map_or(0, |o| o.len() * std::mem::size_of::<TrackObservation>());
+        image + mask + obs
+    }
+
     /// Pixel where track `track_id` was observed, if it was.
     pub fn observation(&self, track_id: u64) -> Option<[f64; 2]> {
         let obs = self.observations.as_deref()?;
@@ -404,6 +418,11 @@ impl KeyframeStore {
                     visibility: e.visibility.as_ref().unwrap_or(&empty),
                 })
                 .collect();
+            debug_assert_eq!(
+                members.len(),
+                self.window.len(),
+                "window ids without entries"
+            );
             select_eviction(&members, self.initialised, &self.config.window)
         };
         let evicted = choice.map(|(k, reason)| {
@@ -442,6 +461,11 @@ impl KeyframeStore {
         &self.window
     }
 
+    /// Window members, newest first.
+    pub fn window_keyframes(&self) -> impl Iterator<Item = &Keyframe> {
+        self.window.iter().filter_map(|id| self.get(*id))
+    }
+
     /// The newest keyframe.
     pub fn newest(&self) -> Option<&Keyframe> {
         self.window.first().and_then(|id| self.get(*id))
@@ -465,6 +489,19 @@ impl KeyframeStore {
     /// True when no keyframe is held.
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
+    }
+
+    /// Heap bytes held by the keyframes and the window's visibility sets.
+    pub fn size_in_bytes(&self) -> usize {
+        self.entries
+            .values()
+            .map(|e| {
+                e.keyframe.size_in_bytes()
+                    + e.visibility
+                        .as_ref()
+                        .map_or(0, |v| std::mem::size_of_val(v.indices()))
+            })
+            .sum()
     }
 
     /// Every held keyframe in increasing id order.
@@ -756,6 +793,40 @@ mod tests {
         assert!([2, 3].contains(&evicted[0]), "{evicted:?}");
     }
 
+    /// Random covisibility and positions over 300 insertions: the window never exceeds its size,
+    /// the two newest keyframes are never evicted, every keyframe is either in the window or
+    /// outside it, and the outside list stays sorted.
+    #[test]
+    fn invariants_hold_on_random_scripts() {
+        let mut rng = Pcg32::new(21);
+        let mut s = KeyframeStore::new(KeyframeStoreConfig::default()).unwrap();
+        for id in 0..300u32 {
+            if id == 40 {
+                s.set_initialised();
+            }
+            let lo = rng.below(200);
+            let len = 1 + rng.below(150);
+            let x = f64::from(id) + f64::from(rng.below(100)) / 50.0;
+            let previous_newest = s.window_ids().first().copied();
+            let r = s.insert(kf(id, x), vis(lo..lo + len)).unwrap();
+            assert!(s.window_ids().len() <= 8);
+            assert_eq!(s.window_ids()[0], id);
+            if let Some((gone, _)) = r.evicted {
+                assert_ne!(gone, id);
+                assert_ne!(
+                    Some(gone),
+                    previous_newest,
+                    "the second newest is protected"
+                );
+                assert!(!s.window_ids().contains(&gone));
+            }
+            assert_eq!(s.window_ids().len() + s.outside_ids().len(), s.len());
+            assert!(s.outside_ids().windows(2).all(|w| w[0] < w[1]));
+            assert!(s.window_ids().iter().all(|k| s.visibility(*k).is_some()));
+        }
+        assert_eq!(s.window_keyframes().count(), s.window_ids().len());
+    }
+
     #[test]
     fn the_outside_cap_drops_the_oldest() {
         let config = KeyframeStoreConfig {
@@ -772,6 +843,8 @@ mod tests {
             dropped.extend(r.dropped);
         }
         assert_eq!(dropped, vec![0, 1, 2, 3]);
+        // 6 keyframes of 4x3x3 f32 pixels, 4 window sets of 100 indices.
+        assert_eq!(s.size_in_bytes(), 6 * 36 * 4 + 4 * 100 * 4);
         assert_eq!(s.outside_ids(), &[4, 5]);
         assert!(s.get(0).is_none());
         assert_eq!(s.len(), 6);
