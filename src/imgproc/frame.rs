@@ -200,6 +200,28 @@ impl PreparedFrame {
         &self.edge_mask
     }
 
+    /// Excludes the pixels where `mask` (1 plane, working size, 1 = use) is below 0.5 from the
+    /// RGB-boundary and edge masks, so tracking ignores them (ego-vehicle hood, dynamic
+    /// objects). Errors when the size differs.
+    pub fn restrict_to(&mut self, mask: &ImageF32) -> Result<()> {
+        let (w, h) = (self.rgb_mask.width(), self.rgb_mask.height());
+        if (mask.width(), mask.height(), mask.channels()) != (w, h, 1) {
+            return Err(Error::size_mismatch(
+                "frame mask",
+                format!("{w}x{h}x1"),
+                format!("{}x{}x{}", mask.width(), mask.height(), mask.channels()),
+            ));
+        }
+        for m in [&mut self.rgb_mask, &mut self.edge_mask] {
+            for (v, &u) in m.data_mut().iter_mut().zip(mask.data()) {
+                if u < 0.5 {
+                    *v = 0.0;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// All pyramid levels, finest (the working image) first.
     pub fn levels(&self) -> &[PyramidLevel] {
         &self.levels

@@ -41,11 +41,12 @@ pub struct InitializerConfig {
 }
 
 impl Default for InitializerConfig {
-    /// 100 matches, 60 inliers, 1 degree median parallax, 2 px, 20 frames.
+    /// 40 matches, 30 inliers (what the geometric front end keeps over a few frames at
+    /// 320x192), 1 degree median parallax, 2 px, 20 frames.
     fn default() -> Self {
         Self {
-            min_matches: 100,
-            min_inliers: 60,
+            min_matches: 40,
+            min_inliers: 30,
             min_median_parallax_deg: 1.0,
             max_reprojection_px: 2.0,
             max_frames: 20,
@@ -73,7 +74,10 @@ impl InitializerConfig {
             ));
         }
         if !(self.max_reprojection_px.is_finite() && self.max_reprojection_px > 0.0) {
-            return Err(Error::invalid("initializer.max_reprojection_px", "must be > 0"));
+            return Err(Error::invalid(
+                "initializer.max_reprojection_px",
+                "must be > 0",
+            ));
         }
         if self.max_frames < 2 {
             return Err(Error::invalid("initializer.max_frames", "must be >= 2"));
@@ -157,7 +161,9 @@ impl TwoViewInitializer {
         t_br_known: Option<&Se3>,
     ) -> Result<Option<TwoViewStart>> {
         let Some(reference) = self.reference else {
-            return Err(Error::InvalidState("initializer: no reference frame".into()));
+            return Err(Error::InvalidState(
+                "initializer: no reference frame".into(),
+            ));
         };
         if a_id == reference {
             self.first_pixels.clear();
@@ -181,7 +187,11 @@ impl TwoViewInitializer {
             }
         }
         if ids.len() < self.config.min_matches {
-            tracing::debug!(matches = ids.len(), frame = b_id, "initialisation: too few matches");
+            tracing::debug!(
+                matches = ids.len(),
+                frame = b_id,
+                "initialisation: too few matches"
+            );
             return Ok(None);
         }
         let (t_br, inliers) = match t_br_known {
@@ -204,8 +214,13 @@ impl TwoViewInitializer {
             if !inliers[i] {
                 continue;
             }
-            let Ok(tp) = triangulate_pixels(k, &poses, &[p0[i], p1[i]], TriangulationMethod::default(), 3)
-            else {
+            let Ok(tp) = triangulate_pixels(
+                k,
+                &poses,
+                &[p0[i], p1[i]],
+                TriangulationMethod::default(),
+                3,
+            ) else {
                 continue;
             };
             if !tp.in_front || tp.max_reprojection_error_px > self.config.max_reprojection_px {
@@ -218,7 +233,11 @@ impl TwoViewInitializer {
             obs_ref.push((ids[i], [p0[i].x, p0[i].y]));
         }
         if pts.len() < self.config.min_inliers {
-            tracing::debug!(inliers = pts.len(), frame = b_id, "initialisation: too few inliers");
+            tracing::debug!(
+                inliers = pts.len(),
+                frame = b_id,
+                "initialisation: too few inliers"
+            );
             return Ok(None);
         }
         let median_parallax = median(&mut parallax.clone());
@@ -333,7 +352,11 @@ mod tests {
             for j in 0..10 {
                 let x = -6.0 + i as f64 * 0.6;
                 let z = 6.0 + j as f64 * 1.5 + (i % 3) as f64 * 0.7;
-                let y = if j % 2 == 0 { 1.5 } else { -1.0 + 0.2 * (i % 4) as f64 };
+                let y = if j % 2 == 0 {
+                    1.5
+                } else {
+                    -1.0 + 0.2 * (i % 4) as f64
+                };
                 pts.push(Vector3::new(x, y, z));
             }
         }
@@ -351,7 +374,11 @@ mod tests {
         init.restart(0);
         // The first pair records the tracks' start; the motion is tiny, nothing qualifies.
         let small = Se3::new(So3::identity(), Vector3::new(0.0, 0.0, -0.01));
-        assert!(init.observe(&pair(&pts, &small, true, 0), 0, 1, &k(), None).unwrap().is_none());
+        assert!(
+            init.observe(&pair(&pts, &small, true, 0), 0, 1, &k(), None)
+                .unwrap()
+                .is_none()
+        );
         let start = init
             .observe(&pair(&pts, &t_br, false, 0), 1, 2, &k(), None)
             .unwrap()
@@ -391,7 +418,7 @@ mod tests {
         }
         let mut init = TwoViewInitializer::new(InitializerConfig::default()).unwrap();
         init.restart(0);
-        let few = pair(&pts[..50], &t_br, true, 0);
+        let few = pair(&pts[..30], &t_br, true, 0);
         assert!(init.observe(&few, 0, 1, &k(), None).unwrap().is_none());
         assert!(
             TwoViewInitializer::new(InitializerConfig {

@@ -161,7 +161,11 @@ impl std::fmt::Debug for Mapper {
 
 impl Mapper {
     /// An empty mapper with its own rasterizer instance.
-    pub fn new(config: MapperConfig, scale: SceneScale, raster: Box<dyn Rasterizer>) -> Result<Self> {
+    pub fn new(
+        config: MapperConfig,
+        scale: SceneScale,
+        raster: Box<dyn Rasterizer>,
+    ) -> Result<Self> {
         config.validate()?;
         let lr = match &config.adaptive_lr {
             Some(c) => Some(AdaptiveLr::new(config.ba.position_schedule, *c)?),
@@ -338,7 +342,11 @@ impl Mapper {
         Ok(report)
     }
 
-    fn push_keyframe(&mut self, k: NewKeyframe, visibility: Option<Visibility>) -> Result<KeyframeId> {
+    fn push_keyframe(
+        &mut self,
+        k: NewKeyframe,
+        visibility: Option<Visibility>,
+    ) -> Result<KeyframeId> {
         let id = self
             .store
             .next_id()
@@ -363,21 +371,22 @@ impl Mapper {
         if let Some(m) = k.mask {
             kf = kf.with_mask(m)?;
         }
-        let report = self
-            .store
-            .insert(kf, visibility.unwrap_or_default())?;
+        let report = self.store.insert(kf, visibility.unwrap_or_default())?;
         for gone in &report.dropped {
             tracing::debug!(keyframe = gone, "keyframe dropped from the store");
         }
         let kept: BTreeSet<u64> = self.store.iter().map(|k| k.frame_id()).collect();
         self.observations.retain(|o| kept.contains(&o.frame_id));
-        self.observations.extend(k.observations.iter().map(|&(track_id, pixel)| {
-            TrackObservation {
-                track_id,
-                frame_id: k.frame_id,
-                pixel,
-            }
-        }));
+        self.observations
+            .extend(
+                k.observations
+                    .iter()
+                    .map(|&(track_id, pixel)| TrackObservation {
+                        track_id,
+                        frame_id: k.frame_id,
+                        pixel,
+                    }),
+            );
         Ok(id)
     }
 
@@ -446,7 +455,10 @@ impl Mapper {
     }
 
     fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
-        self.store.iter().map(|k| (k.frame_id(), *k.t_cw())).collect()
+        self.store
+            .iter()
+            .map(|k| (k.frame_id(), *k.t_cw()))
+            .collect()
     }
 
     /// Inserts points in frame `frame_id`'s camera; returns (inserted, coarsened away).
@@ -515,8 +527,10 @@ impl Mapper {
         }
         let window_ids: Vec<KeyframeId> = self.store.window_ids().to_vec();
         let mut older_ids = Vec::new();
-        self.store
-            .sample_outside(self.config.ba.random_older_views * iterations.min(64), &mut older_ids);
+        self.store.sample_outside(
+            self.config.ba.random_older_views * iterations.min(64),
+            &mut older_ids,
+        );
         older_ids.sort_unstable();
         older_ids.dedup();
         let (report, states) = {
@@ -560,7 +574,8 @@ impl Mapper {
         };
         for (id, s) in window_ids.iter().zip(&states) {
             self.store.set_pose(*id, s.t_cw)?;
-            self.store.set_exposure(*id, (s.exposure[0], s.exposure[1]))?;
+            self.store
+                .set_exposure(*id, (s.exposure[0], s.exposure[1]))?;
         }
         if let Some(lr) = self.lr.as_mut() {
             for _ in 0..report.iterations {

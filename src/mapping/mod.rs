@@ -59,6 +59,10 @@ pub mod sky;
 pub mod triangulate;
 pub mod window;
 
+pub use insertion::{
+    FramePoints, InitialScale, InsertionConfig, InsertionContext, InsertionReport, MapView,
+    PoseLookup, insert_points,
+};
 pub use keyframes::{
     InsertReport, Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig, TrackObservation,
 };
@@ -71,8 +75,4 @@ pub use scale::{
 pub use window::{
     EvictionReason, Visibility, WindowConfig, WindowMember, distance_scores, overlap_coefficient,
     select_eviction,
-};
-pub use insertion::{
-    FramePoints, InitialScale, InsertionConfig, InsertionContext, InsertionReport, MapView,
-    PoseLookup, insert_points,
 };

@@ -35,11 +35,7 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
         report,
         snapshot: mapper.snapshot(),
         background: mapper.background(),
-        keyframe_poses: full
-            .iter()
-            .filter(|k| k.4)
-            .map(|k| (k.1, k.3))
-            .collect(),
+        keyframe_poses: full.iter().filter(|k| k.4).map(|k| (k.1, k.3)).collect(),
         keyframe_poses_full: full,
     }
 }

@@ -45,8 +45,6 @@ pub(crate) struct FrameInput {
     pub tracking: PreparedFrame,
     /// At the mapping resolution.
     pub mapping: PreparedFrame,
-    /// The caller's mask at the tracking resolution (1 = use).
-    pub track_mask: Option<ImageF32>,
     /// The caller's mask at the mapping resolution.
     pub map_mask: Option<ImageF32>,
 }
@@ -148,11 +146,6 @@ impl Pipeline {
         })
     }
 
-    /// Why this rasterizer backend was chosen.
-    pub fn backend_reason(&self) -> &str {
-        &self.backend_reason
-    }
-
     pub fn process(
         &mut self,
         input: FrameInput,
@@ -237,7 +230,10 @@ impl Pipeline {
         };
         self.timings.frontend_ms = t0.elapsed().as_secs_f64() * 1e3;
         let prev_id = prev.input.frame_id;
-        let known = match (external_t_cw, self.buffer.first().and_then(|b| b.external_t_cw)) {
+        let known = match (
+            external_t_cw,
+            self.buffer.first().and_then(|b| b.external_t_cw),
+        ) {
             (Some(cur), Some(reference)) => Some(cur * reference.inverse()),
             _ => None,
         };
@@ -313,7 +309,10 @@ impl Pipeline {
         if !m.adaptive_lr {
             c.adaptive_lr = None;
         }
-        c.budget = MapBudget::new(self.config.budget.max_gaussians, self.config.budget.max_bytes);
+        c.budget = MapBudget::new(
+            self.config.budget.max_gaussians,
+            self.config.budget.max_bytes,
+        );
         c.init_iterations = m.init_iterations;
         c.validate()?;
         Ok(c)
@@ -358,9 +357,7 @@ impl Pipeline {
             SceneScale::monocular()
         };
         let t_cw_ref = first.external_t_cw.unwrap_or_else(Se3::identity);
-        let t_cw_k = last
-            .external_t_cw
-            .unwrap_or_else(|| start.t_kr * t_cw_ref);
+        let t_cw_k = last.external_t_cw.unwrap_or_else(|| start.t_kr * t_cw_ref);
         let colors: Vec<[f32; 3]> = start
             .pixels_ref
             .iter()
@@ -529,7 +526,8 @@ impl Pipeline {
             external_t_cw: None,
             observations,
         };
-        let is_kf = state != FrameState::Lost && self.wants_keyframe(&out.t_cw, &out.touched, out.median_depth);
+        let is_kf = state != FrameState::Lost
+            && self.wants_keyframe(&out.t_cw, &out.touched, out.median_depth);
         if !is_kf {
             return Ok(vec![PoseUpdate {
                 frame_id: id,
@@ -640,7 +638,12 @@ impl Pipeline {
         self.frames_since_keyframe = 0;
         let updates = self.collect_mapper_results()?;
         // The policy compares against the newest keyframe as the current map shows it.
-        let pose = updates.iter().rev().find(|u| u.is_keyframe).map(|u| u.t_cw).unwrap_or(t_cw);
+        let pose = updates
+            .iter()
+            .rev()
+            .find(|u| u.is_keyframe)
+            .map(|u| u.t_cw)
+            .unwrap_or(t_cw);
         self.last_keyframe = Some(LastKeyframe {
             t_cw: pose,
             touched: self.touched_at(&pose)?,
@@ -686,13 +689,15 @@ impl Pipeline {
     fn refresh_keyframes(&mut self, full: &[(u32, u64, Timestamp, Se3, bool)]) {
         self.keyframes = full
             .iter()
-            .map(|&(keyframe_id, frame_id, timestamp, t_cw, in_window)| KeyframeInfo {
-                keyframe_id,
-                frame_id,
-                timestamp,
-                t_wc: t_cw.inverse(),
-                in_window,
-            })
+            .map(
+                |&(keyframe_id, frame_id, timestamp, t_cw, in_window)| KeyframeInfo {
+                    keyframe_id,
+                    frame_id,
+                    timestamp,
+                    t_wc: t_cw.inverse(),
+                    in_window,
+                },
+            )
             .collect();
     }
 
@@ -747,6 +752,7 @@ impl Pipeline {
             timings: self.timings,
             mapper_error: self.mapper_error.clone(),
             metric: self.metric,
+            backend: format!("{} ({})", self.raster.name(), self.backend_reason),
             ..SlamStatus::default()
         }
     }

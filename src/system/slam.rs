@@ -222,20 +222,21 @@ impl Slam {
             Some(pool) => pool.install(prepare)?,
             None => prepare()?,
         };
-        let (track_mask, map_mask) = match &mask_native {
-            Some(m) => (
-                Some(downsample_mask_min(
+        let (mut tracking, mut mapping) = (tracking, mapping);
+        let map_mask = match &mask_native {
+            Some(m) => {
+                let k = *tracking.intrinsics();
+                tracking.restrict_to(&downsample_mask_min(
                     m,
-                    tracking.intrinsics().width as usize,
-                    tracking.intrinsics().height as usize,
-                )?),
-                Some(downsample_mask_min(
-                    m,
-                    mapping.intrinsics().width as usize,
-                    mapping.intrinsics().height as usize,
-                )?),
-            ),
-            None => (None, None),
+                    k.width as usize,
+                    k.height as usize,
+                )?)?;
+                let k = *mapping.intrinsics();
+                let mm = downsample_mask_min(m, k.width as usize, k.height as usize)?;
+                mapping.restrict_to(&mm)?;
+                Some(mm)
+            }
+            None => None,
         };
         self.prepare_ms = start.elapsed().as_secs_f64() * 1e3;
         Ok(FrameInput {
@@ -243,7 +244,6 @@ impl Slam {
             timestamp,
             tracking,
             mapping,
-            track_mask,
             map_mask,
         })
     }

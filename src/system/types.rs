@@ -128,4 +128,6 @@ pub struct SlamStatus {
     pub mapper_error: Option<String>,
     /// Whether map units are metres.
     pub metric: bool,
+    /// The tracking rasterizer and why it was chosen.
+    pub backend: String,
 }

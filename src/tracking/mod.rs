@@ -14,17 +14,17 @@
 //!   against the median rendered depth), as a pure function of what the tracker measured.
 
 pub mod gate;
-pub mod motion;
 pub mod keyframe_policy;
+pub mod motion;
 pub mod photometric;
 pub mod prior;
 pub mod tracker;
 
 pub use gate::{GateConfig, GateDecision, GateReason, TrackingState, gate};
-pub use motion::{MotionKind, MotionModel, MotionPrediction};
 pub use keyframe_policy::{
     KeyframeDecision, KeyframeInputs, KeyframePolicyConfig, KeyframeReason, decide_keyframe,
 };
+pub use motion::{MotionKind, MotionModel, MotionPrediction};
 pub use photometric::{
     AdamConfig, ExposureMode, LevelReport, LmConfig, PhotometricConfig, RefineResult, Solver,
     refine,

@@ -118,7 +118,10 @@ impl PriorConfig {
         if self.min_points < PNP_MIN_POINTS {
             return Err(Error::invalid(
                 "prior.min_points",
-                format!("{} is below PnP's minimum {PNP_MIN_POINTS}", self.min_points),
+                format!(
+                    "{} is below PnP's minimum {PNP_MIN_POINTS}",
+                    self.min_points
+                ),
             ));
         }
         if !(self.good_min_inlier_ratio.is_finite()

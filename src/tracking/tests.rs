@@ -111,9 +111,7 @@ fn fit_colours(
     images: &[ImageF32],
     k: &crate::geometry::Intrinsics,
 ) {
-    use crate::render::{
-        Camera, GradientRequest, Gradients, OutputGradients, RenderOutput,
-    };
+    use crate::render::{Camera, GradientRequest, Gradients, OutputGradients, RenderOutput};
     let lr = COLOUR_FIT_STEP / poses.len() as f32;
     let opts = PhotometricConfig::default().render;
     let mut raster = CpuRasterizer::new();
@@ -321,7 +319,10 @@ fn the_tracker_tracks_turn_slope_and_speed_change_frames() {
             failures.push(format!("{}: prior {:?}", scene.name, out.prior_source));
         }
         if out.state != TrackingState::Ok {
-            failures.push(format!("{}: state {:?} ({:?})", scene.name, out.state, out.gate));
+            failures.push(format!(
+                "{}: state {:?} ({:?})",
+                scene.name, out.state, out.gate
+            ));
         }
         if !(et < 0.002 && er < 0.2) {
             failures.push(format!(
@@ -335,7 +336,10 @@ fn the_tracker_tracks_turn_slope_and_speed_change_frames() {
         }
         // The median rendered depth of a map normalised to frame k-1's median depth.
         if !out.median_depth.is_some_and(|d| (0.7..1.3).contains(&d)) {
-            failures.push(format!("{}: median depth {:?}", scene.name, out.median_depth));
+            failures.push(format!(
+                "{}: median depth {:?}",
+                scene.name, out.median_depth
+            ));
         }
     }
     assert!(failures.is_empty(), "{failures:#?}");
@@ -583,7 +587,15 @@ fn bad_input_is_an_error_and_leaves_the_tracker_unchanged() {
     tracker.seed(&frame, 0, ts(100), seed).expect("seed");
     let before = tracker.previous_pose();
     assert!(matches!(
-        tracker.track(&other_size, 1, ts(200), &map, &mut raster, &mut source, None),
+        tracker.track(
+            &other_size,
+            1,
+            ts(200),
+            &map,
+            &mut raster,
+            &mut source,
+            None
+        ),
         Err(crate::Error::SizeMismatch { .. })
     ));
     for t in [ts(100), ts(50)] {

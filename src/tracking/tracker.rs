@@ -498,7 +498,11 @@ impl Tracker {
         let t = Instant::now();
         let refined = refine(map, &prior_t_cw, frame, raster, &config.photometric)?;
         timings.refine_s = t.elapsed().as_secs_f64();
-        timings.refine_levels_s = refined.levels.iter().map(|l| (l.level, l.seconds)).collect();
+        timings.refine_levels_s = refined
+            .levels
+            .iter()
+            .map(|l| (l.level, l.seconds))
+            .collect();
         let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
 
         // 4. Final render. The cached render is invalid from here until the state update.

@@ -41,8 +41,14 @@ fn synthetic_street_beats_constant_velocity_and_renders() {
     let seq = street(40, 320, 192);
     let config = SlamConfig::preset("ci", camera_of(&seq)).unwrap();
     let sky = |i: usize| Ok(Some(seq.render(i)?.sky_mask()));
-    let run = run_sequence(&seq, &config, &RunOptions::default(), Some(&sky), &mut |_| {})
-        .expect("run");
+    let run = run_sequence(
+        &seq,
+        &config,
+        &RunOptions::default(),
+        Some(&sky),
+        &mut |_| {},
+    )
+    .expect("run");
     let m = compute_metrics(&run, None).unwrap();
     let ate = m.ate_all.expect("ATE").rmse;
     let cv = m.ate_constant_velocity.expect("constant-velocity ATE").rmse;
@@ -60,7 +66,11 @@ fn synthetic_street_beats_constant_velocity_and_renders() {
         m.seconds
     );
     assert!(ate < 0.5 * cv, "ATE {ate} not below half the baseline {cv}");
-    assert!(m.ok_fraction >= 0.8, "only {:.2} of frames ok", m.ok_fraction);
+    assert!(
+        m.ok_fraction >= 0.8,
+        "only {:.2} of frames ok",
+        m.ok_fraction
+    );
     assert!(m.keyframes >= 3, "{} keyframes", m.keyframes);
     assert!(m.frames_scored >= 10, "{} frames scored", m.frames_scored);
     let psnr = m.psnr_no_sky_db.expect("PSNR without sky");
@@ -132,7 +142,11 @@ fn deterministic_mode_repeats_bit_for_bit() {
         runs[0].2,
         runs[0].1.len()
     );
-    assert!(runs[0].2 >= 2, "need at least 2 keyframes, got {}", runs[0].2);
+    assert!(
+        runs[0].2 >= 2,
+        "need at least 2 keyframes, got {}",
+        runs[0].2
+    );
     assert!(runs[0].0 == runs[1].0, "trajectories differ");
     assert!(runs[0].1 == runs[1].1, "maps differ");
 }
@@ -148,7 +162,8 @@ fn bad_frames_are_refused_and_leave_the_state_unchanged() {
         ImageView::packed(w, h, PixelFormat::Rgb8, frames[i].image.as_raw())
     };
     for i in 0..4 {
-        slam.push_frame(&view(i), frames[i].timestamp, None).unwrap();
+        slam.push_frame(&view(i), frames[i].timestamp, None)
+            .unwrap();
     }
     let before = slam.trajectory().to_vec();
     let status_before = slam.status();
@@ -200,14 +215,24 @@ fn bad_frames_are_refused_and_leave_the_state_unchanged() {
         .unwrap_err();
     assert!(matches!(e, Error::SizeMismatch { .. }), "{e}");
     assert_eq!(slam.trajectory(), &before[..]);
-    assert_eq!(slam.status().rejected_frames, status_before.rejected_frames + 7);
+    assert_eq!(
+        slam.status().rejected_frames,
+        status_before.rejected_frames + 7
+    );
     // The next good frame is accepted as if nothing happened.
-    let r = slam.push_frame(&view(4), frames[4].timestamp, None).unwrap();
+    let r = slam
+        .push_frame(&view(4), frames[4].timestamp, None)
+        .unwrap();
     assert_eq!(r.frame_id, 4);
     assert_eq!(slam.trajectory().len(), 5);
     // Mixing external poses into a tracked run is refused.
     let e = slam
-        .push_frame_with_pose(&view(5), frames[5].timestamp, &opengs_slam::geometry::Se3::identity(), None)
+        .push_frame_with_pose(
+            &view(5),
+            frames[5].timestamp,
+            &opengs_slam::geometry::Se3::identity(),
+            None,
+        )
         .unwrap_err();
     assert!(matches!(e, Error::InvalidState(_)), "{e}");
     assert_eq!(slam.trajectory().len(), 5);
@@ -230,7 +255,11 @@ fn ground_truth_poses_map_without_tracking_in_metres() {
         assert_eq!(f.result.state, FrameState::External);
         let gt = f.ground_truth_t_cw.unwrap().inverse();
         let err = (gt.translation - f.result.t_wc.translation).norm();
-        assert!(err < 1e-9, "frame {}: external pose moved by {err}", f.index);
+        assert!(
+            err < 1e-9,
+            "frame {}: external pose moved by {err}",
+            f.index
+        );
     }
     let m = compute_metrics(&run, None).unwrap();
     eprintln!(
