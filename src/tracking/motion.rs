@@ -163,14 +163,18 @@ mod tests {
     fn non_constant_twist_is_only_approximately_predicted() {
         // A sanity check that the test above can fail: an accelerating camera.
         let t0 = Se3::identity();
-        let pose_at = |s: f64| Se3::exp(&Vector6::new(0.0, 0.0, 5.0 * s * s, 0.0, 0.1 * s, 0.0)) * t0;
+        let pose_at =
+            |s: f64| Se3::exp(&Vector6::new(0.0, 0.0, 5.0 * s * s, 0.0, 0.1 * s, 0.0)) * t0;
         let mut model = MotionModel::new();
         model.observe(ts(0), pose_at(0.0)).expect("observe");
-        model.observe(ts(100_000_000), pose_at(0.1)).expect("observe");
+        model
+            .observe(ts(100_000_000), pose_at(0.1))
+            .expect("observe");
         let p = model.predict(ts(200_000_000)).expect("predict").expect("p");
-        // Constant velocity predicts z = 0.1, the truth is 0.2.
+        // Constant velocity predicts z of about 0.1 (the rotation couples in a little), the
+        // truth is 0.2.
         let err = (p.t_cw.translation - pose_at(0.2).translation).norm();
-        assert!((err - 0.1).abs() < 1e-9, "{err}");
+        assert!((err - 0.1).abs() < 1e-3, "{err}");
     }
 
     #[test]

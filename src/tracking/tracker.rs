@@ -183,8 +183,8 @@ pub struct TrackOutput {
     pub pnp: Option<PnpPrior>,
     /// Why PnP produced no pose, when it ran and failed.
     pub pnp_failure: Option<String>,
-    /// Points lifted for PnP (0 when PnP did not run).
-    pub lifted_points: usize,
+    /// The points lifted for PnP and why the others were dropped (`None` when PnP did not run).
+    pub lifted: Option<LiftedPoints>,
     /// The front end's result (`None` in motion-only mode), for mapping and the scale mapper.
     pub pointmap: Option<PairPointmap>,
     /// The photometric refinement.
@@ -498,7 +498,11 @@ impl Tracker {
         let t = Instant::now();
         let refined = refine(map, &prior_t_cw, frame, raster, &config.photometric)?;
         timings.refine_s = t.elapsed().as_secs_f64();
-        timings.refine_levels_s = refined.levels.iter().map(|l| (l.level, l.seconds)).collect();
+        timings.refine_levels_s = refined
+            .levels
+            .iter()
+            .map(|l| (l.level, l.seconds))
+            .collect();
         let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
 
         // 4. Final render. The cached render is invalid from here until the state update.
@@ -551,7 +555,7 @@ impl Tracker {
             prior_t_cw,
             pnp,
             pnp_failure,
-            lifted_points: lifted.as_ref().map_or(0, |l| l.points_w.len()),
+            lifted,
             pointmap,
             refine: refined,
             gate: decision,

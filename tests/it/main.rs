@@ -5,6 +5,7 @@ mod dataset;
 mod eval;
 mod pointmap;
 mod prereq;
+mod tracking;
 mod twoview;
 
 #[cfg(feature = "gpu")]
