@@ -377,7 +377,8 @@ impl Tracker {
                     format!("{s} is not finite and > 0"),
                 ));
             }
-            (_, s) => s,
+            (PriorMode::Pointmap, s) => s,
+            _ => None,
         };
         let prediction = self.motion.predict(timestamp)?;
         let mut timings = StageTimings::default();
@@ -444,16 +445,17 @@ impl Tracker {
                     }
                 }
                 PriorMode::Pointmap => {
-                    let t = Instant::now();
-                    // `scale` is Some here (checked above).
-                    let s = scale.unwrap_or(1.0);
-                    lifted = Some(lift_from_pointmap(
-                        &pair.correspondences,
-                        &t_wc_prev,
-                        s,
-                        &config.prior,
-                    )?);
-                    timings.pnp_s += t.elapsed().as_secs_f64();
+                    // `scale` is `Some` in this mode (checked above).
+                    if let Some(s) = scale {
+                        let t = Instant::now();
+                        lifted = Some(lift_from_pointmap(
+                            &pair.correspondences,
+                            &t_wc_prev,
+                            s,
+                            &config.prior,
+                        )?);
+                        timings.pnp_s += t.elapsed().as_secs_f64();
+                    }
                 }
                 PriorMode::MotionOnly => {}
             }
