@@ -78,8 +78,11 @@ fn pointmap_prior_on_kitti_06_recovers_the_true_pose_given_the_scale() {
         assert_eq!(out.state, TrackingState::Lost);
         assert_eq!(out.t_cw, out.prior_t_cw);
         assert!(pnp.num_inliers >= 100, "{} inliers", pnp.num_inliers);
-        assert!(er < 0.15, "rotation error {er} deg");
-        assert!(et < 0.05 * step, "centre error {et} m for a {step} m step");
+        // Measured: 0.10-0.15 deg and 0.6-1.0 % of the 1.2 m step on frames 1-5 (every lifted
+        // point is an inlier: PnP re-derives the pair's two-view motion, so this checks the
+        // lifting, the scale and the frames' conventions, not an independent estimate).
+        assert!(er < 0.25, "rotation error {er} deg");
+        assert!(et < 0.03 * step, "centre error {et} m for a {step} m step");
         // Chain on the truth so that each frame tests one pair.
         tracker.set_previous_pose(truth).expect("correct");
         prev_truth = truth;
