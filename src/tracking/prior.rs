@@ -216,7 +216,8 @@ pub fn lift_from_render(
         let mut opaque = true;
         for (zj, &(x, y)) in z.iter_mut().zip(&support) {
             let o = opacity[y * w + x];
-            if !(o > config.min_opacity) {
+            // NaN-safe: a NaN opacity is not opaque.
+            if o.is_nan() || o <= config.min_opacity {
                 opaque = false;
                 break;
             }

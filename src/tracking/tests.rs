@@ -490,7 +490,7 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
                 res.iterations,
                 res.coverage
             );
-            if !(res.final_cost < res.initial_cost) {
+            if res.final_cost.is_nan() || res.final_cost >= res.initial_cost {
                 failures.push(format!("{} {label}: cost did not drop", scene.name));
             }
             // The issue asks for 0.2 % / 0.2 deg. Achieved (seed 0, this 4-view map): Adam
