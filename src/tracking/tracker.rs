@@ -183,8 +183,8 @@ pub struct TrackOutput {
     pub pnp: Option<PnpPrior>,
     /// Why PnP produced no pose, when it ran and failed.
     pub pnp_failure: Option<String>,
-    /// Points lifted for PnP (0 when PnP did not run).
-    pub lifted_points: usize,
+    /// The points lifted for PnP and why the others were dropped (`None` when PnP did not run).
+    pub lifted: Option<LiftedPoints>,
     /// The front end's result (`None` in motion-only mode), for mapping and the scale mapper.
     pub pointmap: Option<PairPointmap>,
     /// The photometric refinement.
@@ -377,7 +377,8 @@ impl Tracker {
                     format!("{s} is not finite and > 0"),
                 ));
             }
-            (_, s) => s,
+            (PriorMode::Pointmap, s) => s,
+            _ => None,
         };
         let prediction = self.motion.predict(timestamp)?;
         let mut timings = StageTimings::default();
@@ -444,16 +445,17 @@ impl Tracker {
                     }
                 }
                 PriorMode::Pointmap => {
-                    let t = Instant::now();
-                    // `scale` is Some here (checked above).
-                    let s = scale.unwrap_or(1.0);
-                    lifted = Some(lift_from_pointmap(
-                        &pair.correspondences,
-                        &t_wc_prev,
-                        s,
-                        &config.prior,
-                    )?);
-                    timings.pnp_s += t.elapsed().as_secs_f64();
+                    // `scale` is `Some` in this mode (checked above).
+                    if let Some(s) = scale {
+                        let t = Instant::now();
+                        lifted = Some(lift_from_pointmap(
+                            &pair.correspondences,
+                            &t_wc_prev,
+                            s,
+                            &config.prior,
+                        )?);
+                        timings.pnp_s += t.elapsed().as_secs_f64();
+                    }
                 }
                 PriorMode::MotionOnly => {}
             }
@@ -555,7 +557,7 @@ impl Tracker {
             prior_t_cw,
             pnp,
             pnp_failure,
-            lifted_points: lifted.as_ref().map_or(0, |l| l.points_w.len()),
+            lifted,
             pointmap,
             refine: refined,
             gate: decision,

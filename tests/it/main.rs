@@ -6,6 +6,7 @@ mod eval;
 mod pointmap;
 mod prereq;
 mod system;
+mod tracking;
 mod twoview;
 
 #[cfg(feature = "gpu")]
