@@ -50,6 +50,45 @@ pub struct GeometricConfig {
     pub klt: KltConfig,
     /// Pyramid levels for KLT (level 0 is the image).
     pub pyramid_levels: usize,
+    /// The two-view stage (essential matrix, triangulation, confidence), shared with the other
+    /// sparse sources.
+    pub two_view: TwoViewConfig,
+}
+
+impl Default for GeometricConfig {
+    fn default() -> Self {
+        Self {
+            // Denser than the detector's own default: two-view geometry and PnP both gain from
+            // more, evenly spread matches (about 1500 candidates on a 1226x370 KITTI frame).
+            corners: CornerConfig {
+                cell_size: 20,
+                max_per_cell: 3,
+                min_distance: 7.0,
+                ..CornerConfig::default()
+            },
+            klt: KltConfig::default(),
+            pyramid_levels: 4,
+            two_view: TwoViewConfig::default(),
+        }
+    }
+}
+
+impl GeometricConfig {
+    /// Checks every field (errors name it), including the nested configs.
+    pub fn validate(&self) -> Result<()> {
+        self.corners.validate()?;
+        self.klt.validate()?;
+        if self.pyramid_levels == 0 {
+            return Err(Error::invalid("geometric.pyramid_levels", "must be >= 1"));
+        }
+        self.two_view.validate("geometric.two_view")
+    }
+}
+
+/// Settings of the two-view stage ([module docs](self)): from pixel matches to a relative
+/// motion, triangulated points and confidences. Used by [`Geometric`] and by the XFeat source.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwoViewConfig {
     /// Essential-matrix RANSAC and refinement.
     pub essential: EssentialConfig,
     /// Fewest tracked correspondences for which a relative pose is attempted (at least 5).
@@ -70,19 +109,9 @@ pub struct GeometricConfig {
     pub triangulation_refine_iterations: usize,
 }
 
-impl Default for GeometricConfig {
+impl Default for TwoViewConfig {
     fn default() -> Self {
         Self {
-            // Denser than the detector's own default: two-view geometry and PnP both gain from
-            // more, evenly spread matches (about 1500 candidates on a 1226x370 KITTI frame).
-            corners: CornerConfig {
-                cell_size: 20,
-                max_per_cell: 3,
-                min_distance: 7.0,
-                ..CornerConfig::default()
-            },
-            klt: KltConfig::default(),
-            pyramid_levels: 4,
             essential: EssentialConfig::default(),
             min_matches_for_geometry: 15,
             min_median_parallax_deg: 0.25,
@@ -95,17 +124,12 @@ impl Default for GeometricConfig {
     }
 }
 
-impl GeometricConfig {
-    /// Checks every field (errors name it), including the nested configs.
-    pub fn validate(&self) -> Result<()> {
-        self.corners.validate()?;
-        self.klt.validate()?;
-        if self.pyramid_levels == 0 {
-            return Err(Error::invalid("geometric.pyramid_levels", "must be >= 1"));
-        }
+impl TwoViewConfig {
+    /// Checks every field; errors name it as `{prefix}.{field}` (e.g. `geometric.two_view`).
+    pub fn validate(&self, prefix: &str) -> Result<()> {
         if self.min_matches_for_geometry < ESSENTIAL_MIN_POINTS {
             return Err(Error::invalid(
-                "geometric.min_matches_for_geometry",
+                format!("{prefix}.min_matches_for_geometry"),
                 format!(
                     "{} is below the 5-point minimum {ESSENTIAL_MIN_POINTS}",
                     self.min_matches_for_geometry
@@ -113,33 +137,24 @@ impl GeometricConfig {
             ));
         }
         for (name, v) in [
-            (
-                "geometric.min_median_parallax_deg",
-                self.min_median_parallax_deg,
-            ),
-            (
-                "geometric.min_point_parallax_deg",
-                self.min_point_parallax_deg,
-            ),
+            ("min_median_parallax_deg", self.min_median_parallax_deg),
+            ("min_point_parallax_deg", self.min_point_parallax_deg),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::invalid(
-                    name,
+                    format!("{prefix}.{name}"),
                     format!("{v} is not a finite value >= 0"),
                 ));
             }
         }
         for (name, v) in [
-            ("geometric.max_reprojection_px", self.max_reprojection_px),
-            (
-                "geometric.confidence_parallax_deg",
-                self.confidence_parallax_deg,
-            ),
-            ("geometric.confidence_sigma_px", self.confidence_sigma_px),
+            ("max_reprojection_px", self.max_reprojection_px),
+            ("confidence_parallax_deg", self.confidence_parallax_deg),
+            ("confidence_sigma_px", self.confidence_sigma_px),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::invalid(
-                    name,
+                    format!("{prefix}.{name}"),
                     format!("{v} is not a finite value > 0"),
                 ));
             }
@@ -238,6 +253,144 @@ fn to_f64(p: &Vector2<f32>) -> Vector2<f64> {
     Vector2::new(f64::from(p.x), f64::from(p.y))
 }
 
+/// The two-view stage of the [module docs](self) on the matches `px_a[i] <-> px_b[i]` (track
+/// `track_ids[i]`) between frames `a_id` and `b_id` of one camera `k`: relative pose by 5-point
+/// RANSAC, triangulated inlier points in a's camera frame with `|t_ba| = 1`, and confidences.
+///
+/// Returns the pair pointmap and, per match, whether it was kept: epipolar outliers are left out
+/// (their tracks should end); when no geometry can be estimated every match is kept, without a
+/// point and with confidence 1. Shared by [`Geometric`] and the XFeat source.
+pub(crate) fn two_view(
+    a_id: u64,
+    b_id: u64,
+    px_a: &[Vector2<f64>],
+    px_b: &[Vector2<f64>],
+    track_ids: &[u64],
+    k: &Intrinsics,
+    cfg: &TwoViewConfig,
+) -> Result<(PairPointmap, Vec<bool>)> {
+    if px_a.len() != px_b.len() || px_a.len() != track_ids.len() {
+        return Err(Error::size_mismatch(
+            format!("two-view matches ({a_id} -> {b_id})"),
+            format!("{} pixels in a, b and track ids", px_a.len()),
+            format!("{}, {}, {}", px_a.len(), px_b.len(), track_ids.len()),
+        ));
+    }
+    let geometry = if px_a.len() >= cfg.min_matches_for_geometry {
+        match estimate_relative_pose(px_a, px_b, k, &cfg.essential) {
+            Ok(rel) => Some(rel),
+            Err(Error::Degenerate { .. }) => None,
+            Err(e) => return Err(e),
+        }
+    } else {
+        None
+    };
+
+    let mut out = PairPointmap::default();
+    let Some(rel) = geometry else {
+        tracing::debug!(
+            a = a_id,
+            b = b_id,
+            matches = px_a.len(),
+            "pointmap two-view: no relative pose; correspondences without points"
+        );
+        out.correspondences = px_a
+            .iter()
+            .zip(px_b)
+            .zip(track_ids)
+            .map(|((pa, pb), id)| Correspondence {
+                pixel_a: [pa.x, pa.y],
+                pixel_b: [pb.x, pb.y],
+                point_a: None,
+                confidence: 1.0,
+                track_id: Some(*id),
+            })
+            .collect();
+        return Ok((out, vec![true; px_a.len()]));
+    };
+
+    let t_ba: Se3 = rel.t_21;
+    let r_ba = *t_ba.rotation.matrix();
+    let kinv = k.inverse_k();
+    let f = kinv.transpose() * rel.essential * kinv;
+    let parallaxes: Vec<f64> = px_a
+        .iter()
+        .zip(px_b)
+        .map(|(pa, pb)| parallax(&r_ba, &ray(k, pa), &ray(k, pb)))
+        .collect();
+    let mut inlier_parallax: Vec<f64> = parallaxes
+        .iter()
+        .zip(&rel.inliers)
+        .filter(|(_, inl)| **inl)
+        .map(|(p, _)| *p)
+        .collect();
+    let median_parallax_deg = median(&mut inlier_parallax).to_degrees();
+    let well_conditioned = median_parallax_deg >= cfg.min_median_parallax_deg;
+    let sigma2 = cfg.confidence_sigma_px * cfg.confidence_sigma_px;
+    let theta0 = cfg.confidence_parallax_deg.to_radians();
+    let min_point_parallax = cfg.min_point_parallax_deg.to_radians();
+    let poses = [Se3::identity(), t_ba];
+
+    let mut kept = vec![false; px_a.len()];
+    let mut with_points = 0usize;
+    for (i, keep) in kept.iter_mut().enumerate() {
+        if !rel.inliers.get(i).copied().unwrap_or(false) {
+            continue;
+        }
+        *keep = true;
+        let (pa, pb) = (px_a[i], px_b[i]);
+        let d = sampson_distance(&f, &pa, &pb);
+        let mut c = Correspondence {
+            pixel_a: [pa.x, pa.y],
+            pixel_b: [pb.x, pb.y],
+            point_a: None,
+            confidence: (-(d * d) / (2.0 * sigma2)).exp() as f32,
+            track_id: Some(track_ids[i]),
+        };
+        let p = parallaxes[i];
+        if well_conditioned && p >= min_point_parallax {
+            // A failed triangulation (parallel rays) just leaves the point out.
+            if let Ok(tp) = triangulate_pixels(
+                k,
+                &poses,
+                &[pa, pb],
+                TriangulationMethod::Dlt,
+                cfg.triangulation_refine_iterations,
+            ) && tp.in_front
+                && tp.max_reprojection_error_px <= cfg.max_reprojection_px
+                && tp.point_w.iter().all(|v| v.is_finite())
+            {
+                let e = tp.max_reprojection_error_px;
+                let c_par = p * p / (p * p + theta0 * theta0);
+                c.confidence = (c_par * (-(e * e) / (2.0 * sigma2)).exp()) as f32;
+                c.point_a = Some([tp.point_w.x, tp.point_w.y, tp.point_w.z]);
+                with_points += 1;
+            }
+        }
+        out.correspondences.push(c);
+    }
+    if well_conditioned {
+        let t = t_ba.translation;
+        out.relative_motion_ba = Some(RelativeMotion {
+            rotation_ba: t_ba.rotation,
+            translation_dir_ba: [t.x, t.y, t.z],
+            num_inliers: rel.num_inliers,
+            median_parallax_deg,
+        });
+    }
+    tracing::debug!(
+        a = a_id,
+        b = b_id,
+        matches = px_a.len(),
+        inliers = rel.num_inliers,
+        with_points,
+        median_parallax_deg,
+        well_conditioned,
+        "pointmap two-view"
+    );
+    Ok((out, kept))
+}
+
 impl PointmapSource for Geometric {
     fn pair(&mut self, a: &PointmapFrame<'_>, b: &PointmapFrame<'_>) -> Result<PairPointmap> {
         let cfg = self.config;
@@ -275,116 +428,20 @@ impl PointmapSource for Geometric {
         let px_a: Vec<Vector2<f64>> = matches.iter().map(|m| to_f64(&m.from)).collect();
         let px_b: Vec<Vector2<f64>> = matches.iter().map(|m| to_f64(&m.to)).collect();
 
-        let geometry = if matches.len() >= cfg.min_matches_for_geometry {
-            match estimate_relative_pose(&px_a, &px_b, &k, &cfg.essential) {
-                Ok(rel) => Some(rel),
-                Err(Error::Degenerate { .. }) => None,
-                Err(e) => return Err(e),
-            }
-        } else {
-            None
-        };
-
-        let mut out = PairPointmap::default();
-        let Some(rel) = geometry else {
-            tracing::debug!(
-                a = a.id,
-                b = b.id,
-                matches = matches.len(),
-                "pointmap geometric: no relative pose; correspondences without points"
-            );
-            out.correspondences = matches
-                .iter()
-                .map(|m| Correspondence {
-                    pixel_a: [f64::from(m.from.x), f64::from(m.from.y)],
-                    pixel_b: [f64::from(m.to.x), f64::from(m.to.y)],
-                    point_a: None,
-                    confidence: 1.0,
-                    track_id: Some(m.id),
-                })
-                .collect();
-            self.store.commit(b.id, &grey_b, &matches, &cfg.corners)?;
-            return Ok(out);
-        };
-
-        let t_ba: Se3 = rel.t_21;
-        let r_ba = *t_ba.rotation.matrix();
-        let kinv = k.inverse_k();
-        let f = kinv.transpose() * rel.essential * kinv;
-        let parallaxes: Vec<f64> = px_a
+        let ids: Vec<u64> = matches.iter().map(|m| m.id).collect();
+        let (out, kept_flags) = two_view(a.id, b.id, &px_a, &px_b, &ids, &k, &cfg.two_view)?;
+        let kept: Vec<TrackMatch> = matches
             .iter()
-            .zip(&px_b)
-            .map(|(pa, pb)| parallax(&r_ba, &ray(&k, pa), &ray(&k, pb)))
+            .zip(&kept_flags)
+            .filter(|(_, keep)| **keep)
+            .map(|(m, _)| *m)
             .collect();
-        let mut inlier_parallax: Vec<f64> = parallaxes
-            .iter()
-            .zip(&rel.inliers)
-            .filter(|(_, inl)| **inl)
-            .map(|(p, _)| *p)
-            .collect();
-        let median_parallax_deg = median(&mut inlier_parallax).to_degrees();
-        let well_conditioned = median_parallax_deg >= cfg.min_median_parallax_deg;
-        let sigma2 = cfg.confidence_sigma_px * cfg.confidence_sigma_px;
-        let theta0 = cfg.confidence_parallax_deg.to_radians();
-        let min_point_parallax = cfg.min_point_parallax_deg.to_radians();
-        let poses = [Se3::identity(), t_ba];
-
-        let mut kept: Vec<TrackMatch> = Vec::with_capacity(rel.num_inliers);
-        let mut with_points = 0usize;
-        for (i, m) in matches.iter().enumerate() {
-            if !rel.inliers.get(i).copied().unwrap_or(false) {
-                continue;
-            }
-            kept.push(*m);
-            let (pa, pb) = (px_a[i], px_b[i]);
-            let d = sampson_distance(&f, &pa, &pb);
-            let mut c = Correspondence {
-                pixel_a: [pa.x, pa.y],
-                pixel_b: [pb.x, pb.y],
-                point_a: None,
-                confidence: (-(d * d) / (2.0 * sigma2)).exp() as f32,
-                track_id: Some(m.id),
-            };
-            let p = parallaxes[i];
-            if well_conditioned && p >= min_point_parallax {
-                // A failed triangulation (parallel rays) just leaves the point out.
-                if let Ok(tp) = triangulate_pixels(
-                    &k,
-                    &poses,
-                    &[pa, pb],
-                    TriangulationMethod::Dlt,
-                    cfg.triangulation_refine_iterations,
-                ) && tp.in_front
-                    && tp.max_reprojection_error_px <= cfg.max_reprojection_px
-                    && tp.point_w.iter().all(|v| v.is_finite())
-                {
-                    let e = tp.max_reprojection_error_px;
-                    let c_par = p * p / (p * p + theta0 * theta0);
-                    c.confidence = (c_par * (-(e * e) / (2.0 * sigma2)).exp()) as f32;
-                    c.point_a = Some([tp.point_w.x, tp.point_w.y, tp.point_w.z]);
-                    with_points += 1;
-                }
-            }
-            out.correspondences.push(c);
-        }
-        if well_conditioned {
-            let t = t_ba.translation;
-            out.relative_motion_ba = Some(RelativeMotion {
-                rotation_ba: t_ba.rotation,
-                translation_dir_ba: [t.x, t.y, t.z],
-                num_inliers: rel.num_inliers,
-                median_parallax_deg,
-            });
-        }
         tracing::debug!(
             a = a.id,
             b = b.id,
             reused_tracks = reused,
             tracked = matches.len(),
-            inliers = rel.num_inliers,
-            with_points,
-            median_parallax_deg,
-            well_conditioned,
+            kept = kept.len(),
             "pointmap geometric pair"
         );
         self.store.commit(b.id, &grey_b, &kept, &cfg.corners)?;
@@ -485,7 +542,7 @@ mod tests {
         ));
         // Invalid config.
         let mut cfg = GeometricConfig::default();
-        cfg.min_matches_for_geometry = 4;
+        cfg.two_view.min_matches_for_geometry = 4;
         assert!(Geometric::new(cfg).is_err());
     }
 

@@ -17,12 +17,20 @@
 //! is the fast path and the one along which tracks persist.
 //!
 //! Sources: [`geometric::Geometric`] (corners + KLT tracks + 5-point essential matrix, no
-//! weights: the embedded default).
+//! weights: the embedded default); with the feature `onnx`, `xfeat::XFeat` (learned keypoints,
+//! mutual-nearest-neighbour tracks, the same two-view geometry) and `dust3r::Dust3rOnnx`
+//! (DUSt3R/MASt3R pointmaps through ONNX Runtime, dense).
 
+#[cfg(feature = "onnx")]
+pub mod dust3r;
 pub mod geometric;
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub mod tracks;
+#[cfg(feature = "onnx")]
+pub mod xfeat;
 
-pub use geometric::{Geometric, GeometricConfig};
+pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
 
 use crate::error::Result;
 use crate::geometry::{Intrinsics, So3};
