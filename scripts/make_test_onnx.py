@@ -112,14 +112,19 @@ def confidence(g, v1, u, p, extra_log=None, out=None):
     return g.op("Squeeze", [conf, g.const([1], np.int64)], out=out)
 
 
-def pointmaps(g, img1, img2, p, extra1=None, extra2=None, half=False):
+def pointmaps(g, img1, img2, p, extra1=None, extra2=None, half=False, rank3_pts=False):
     """The four DUSt3R outputs of the analytic scene (module docstring)."""
     if half:
         # Average-pool by 2: the outputs come out at half resolution.
         img1 = g.op("AveragePool", [img1], kernel_shape=[2, 2], strides=[2, 2])
         img2 = g.op("AveragePool", [img2], kernel_shape=[2, 2], strides=[2, 2])
     v1, v2 = view(g, img1, p), view(g, img2, p)
-    nhwc(g, (v1["x"], v1["y"], v1["z"]), "pts3d1")
+    if rank3_pts:
+        # [1, H, W, 3] -> [1, H, 3 W]: a pointmap of the wrong rank.
+        full = nhwc(g, (v1["x"], v1["y"], v1["z"]), g.name("pts3d1_full"))
+        g.op("Reshape", [full, g.const([0, 0, -1], np.int64)], out="pts3d1")
+    else:
+        nhwc(g, (v1["x"], v1["y"], v1["z"]), "pts3d1")
     confidence(g, v1, v1["u"], p, extra1, out="conf1")
     # View 2's points: camera 2 -> world -> camera 1.
     xw = g.op("Add", [g.op("Add", [g.op("Mul", [v2["c"], v2["x"]]), g.op("Mul", [v2["s"], v2["z"]])]),
@@ -138,7 +143,7 @@ def image_input(name):
 
 def pointmap_outputs(rank3_pts=False, dims=("H", "W")):
     h, w = dims
-    pts_shape = [1, h, w] if rank3_pts else [1, h, w, 3]
+    pts_shape = [1, h, "w3"] if rank3_pts else [1, h, w, 3]
     return [
         helper.make_tensor_value_info("pts3d1", TensorProto.FLOAT, pts_shape),
         helper.make_tensor_value_info("conf1", TensorProto.FLOAT, [1, h, w]),
@@ -156,7 +161,7 @@ def save(graph, path):
 
 def single(p, path, names=("img1", "img2"), rank3_pts=False, half=False):
     g = Graph()
-    pointmaps(g, names[0], names[1], p, half=half)
+    pointmaps(g, names[0], names[1], p, half=half, rank3_pts=rank3_pts)
     dims = ("h2", "w2") if half else ("H", "W")
     graph = helper.make_graph(g.nodes, "dust3r_analytic", [image_input(n) for n in names],
                               pointmap_outputs(rank3_pts, dims), g.inits)

@@ -2,10 +2,14 @@
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
 mod dataset;
+#[cfg(feature = "onnx")]
+mod dust3r;
 mod eval;
 mod pointmap;
 mod prereq;
 mod twoview;
+#[cfg(feature = "onnx")]
+mod xfeat;
 
 #[cfg(feature = "gpu")]
 mod gpu_sort;

@@ -1,7 +1,10 @@
 //! The geometry on the network's pointmaps: the change of frame between the two runs of a pair
 //! (Umeyama), DUSt3R's focal estimate (Weiszfeld), and reciprocal nearest neighbours in 3D.
 
+use std::collections::HashMap;
+
 use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::geometry::umeyama::align_sim3;
@@ -107,48 +110,58 @@ pub(crate) fn weiszfeld_focal(pts: &[f32], width: usize, pp: [f64; 2]) -> Result
     Ok(f)
 }
 
-/// Points bucketed in a uniform grid of cubes of side `cell`, sorted by cube.
+/// Points bucketed in a uniform grid of cubes of side `cell`: the points sorted by cube, and
+/// each occupied cube's range in that order.
 struct PointGrid {
     cell: f64,
-    keys: Vec<([i64; 3], u32)>,
+    sorted: Vec<u32>,
+    cubes: HashMap<[i64; 3], (u32, u32)>,
 }
 
 impl PointGrid {
-    fn key(&self, p: &Vector3<f64>) -> [i64; 3] {
+    fn key(cell: f64, p: &Vector3<f64>) -> [i64; 3] {
         [
-            (p.x / self.cell).floor() as i64,
-            (p.y / self.cell).floor() as i64,
-            (p.z / self.cell).floor() as i64,
+            (p.x / cell).floor() as i64,
+            (p.y / cell).floor() as i64,
+            (p.z / cell).floor() as i64,
         ]
     }
 
     fn new(points: &[(u32, Vector3<f64>)], cell: f64) -> Self {
-        let mut g = Self {
+        let mut keyed: Vec<([i64; 3], u32)> = points
+            .iter()
+            .map(|(i, p)| (Self::key(cell, p), *i))
+            .collect();
+        keyed.sort_unstable();
+        let mut cubes = HashMap::new();
+        let mut start = 0usize;
+        while start < keyed.len() {
+            let k = keyed[start].0;
+            let end = start + keyed[start..].partition_point(|(kk, _)| *kk == k);
+            cubes.insert(k, (start as u32, end as u32));
+            start = end;
+        }
+        Self {
             cell,
-            keys: Vec::with_capacity(points.len()),
-        };
-        let keys: Vec<([i64; 3], u32)> = points.iter().map(|(i, p)| (g.key(p), *i)).collect();
-        g.keys = keys;
-        g.keys.sort_unstable();
-        g
+            sorted: keyed.into_iter().map(|(_, i)| i).collect(),
+            cubes,
+        }
     }
 
     /// The nearest point to `q` within `cell` (all such points lie in the 27 cubes around it).
     fn nearest(&self, q: &Vector3<f64>, pts: &[f32]) -> Option<(u32, f64)> {
-        let k = self.key(q);
+        let k = Self::key(self.cell, q);
         let mut best: Option<(u32, f64)> = None;
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let c = [k[0] + dx, k[1] + dy, k[2] + dz];
-                    let start = self.keys.partition_point(|(kk, _)| *kk < c);
-                    for (kk, i) in &self.keys[start..] {
-                        if *kk != c {
-                            break;
-                        }
-                        let d = (point(pts, *i as usize) - q).norm_squared();
+                    let Some(&(s, e)) = self.cubes.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
+                        continue;
+                    };
+                    for &i in &self.sorted[s as usize..e as usize] {
+                        let d = (point(pts, i as usize) - q).norm_squared();
                         if d <= self.cell * self.cell && best.is_none_or(|(_, bd)| d < bd) {
-                            best = Some((*i, d));
+                            best = Some((i, d));
                         }
                     }
                 }
@@ -184,7 +197,7 @@ pub(crate) fn reciprocal_matches(
     }
     let (ga, gb) = (PointGrid::new(&ua, radius), PointGrid::new(&ub, radius));
     let stride = stride.max(1);
-    ua.iter()
+    ua.par_iter()
         .filter(|(i, _)| (*i as usize) % stride == 0)
         .filter_map(|(i, p)| {
             let (j, _) = gb.nearest(p, pts_b)?;

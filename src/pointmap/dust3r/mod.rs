@@ -308,6 +308,7 @@ impl PointmapSource for Dust3rOnnx {
                 format!("{}x{}", b.image.width(), b.image.height()),
             ));
         }
+        let t0 = std::time::Instant::now();
         let cfg = self.config.clone();
         let pre = self.preprocessor(size.0, size.1)?;
         let geom = *pre.geometry();
@@ -317,6 +318,7 @@ impl PointmapSource for Dust3rOnnx {
             .network
             .symmetric((a.id, &img_a), (b.id, &img_b), (w, h))?;
 
+        let preprocess_and_network_ms = t0.elapsed().as_secs_f64() * 1e3;
         // The reference run (PairViewer: product of the mean confidences of its two outputs).
         let confidence_ab = mean(&ab.conf1) * mean(&ab.conf2);
         let confidence_ba = mean(&ba.conf1) * mean(&ba.conf2);
@@ -427,6 +429,8 @@ impl PointmapSource for Dust3rOnnx {
             a = a.id,
             b = b.id,
             ?info,
+            preprocess_and_network_ms,
+            total_ms = t0.elapsed().as_secs_f64() * 1e3,
             matches = out.correspondences.len(),
             "pointmap dust3r pair"
         );
