@@ -105,8 +105,19 @@ impl XFeatConfig {
             nms_radius: 2,
             padding_margin_px: 8,
             min_cosine_similarity: 0.82,
-            two_view: TwoViewConfig::default(),
+            two_view: Self::default_two_view(),
         }
+    }
+
+    /// The geometric source's two-view settings with the pixel tolerances doubled: XFeat
+    /// localises keypoints to a network pixel, and the letterbox makes that about two frame
+    /// pixels on a KITTI-like frame (1226 px wide into 640), where KLT tracks are sub-pixel.
+    pub fn default_two_view() -> TwoViewConfig {
+        let mut t = TwoViewConfig::default();
+        t.essential.threshold_px = 2.0;
+        t.max_reprojection_px = 3.0;
+        t.confidence_sigma_px = 2.0;
+        t
     }
 
     /// Checks every field; errors name it.

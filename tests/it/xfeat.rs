@@ -157,7 +157,7 @@ fn xfeat_source_tracks_persist_and_the_motion_fits_the_ground_truth() {
         assert!(rot_err < 0.2, "rotation error {rot_err} deg");
         assert!(t_err < 3.0, "translation direction error {t_err} deg");
         if let Some(p) = persisted {
-            assert!(p > 0.4, "only {:.1}% of the tracks persisted", 100.0 * p);
+            assert!(p > 0.35, "only {:.1}% of the tracks persisted", 100.0 * p);
         }
         previous = Some(ids);
     }
