@@ -181,7 +181,8 @@ impl Dust3rConfig {
 /// What the last pair decided, for logs and tests.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Dust3rPairInfo {
-    /// True when the run `(a, b)` was the reference (its points were already in a's frame).
+    /// True when the run `(a, b)` was the reference (its points were already in a's frame):
+    /// when its confidence product is the larger, or the runs could not be aligned.
     pub reference_is_a: bool,
     /// Products of mean confidences of the runs `(a, b)` and `(b, a)`.
     pub confidence_ab: f64,
@@ -322,28 +323,43 @@ impl PointmapSource for Dust3rOnnx {
         // The reference run (PairViewer: product of the mean confidences of its two outputs).
         let confidence_ab = mean(&ab.conf1) * mean(&ab.conf2);
         let confidence_ba = mean(&ba.conf1) * mean(&ba.conf2);
-        let reference_is_a = confidence_ab >= confidence_ba;
+        // When (b, a) is the reference, its points go to a's frame (module docs). Without enough
+        // confident pixels to align the two runs, (a, b) stands in: a sparser or less
+        // confident result, not an error.
+        let to_a = if confidence_ab >= confidence_ba {
+            None
+        } else {
+            match frame_change(
+                &ba.pts2,
+                &ba.conf2,
+                &ab.pts1,
+                &ab.conf1,
+                cfg.min_confidence,
+                4,
+            ) {
+                Ok(t) => Some(t),
+                Err(Error::Degenerate { reason, .. }) => {
+                    tracing::warn!(a = a.id, b = b.id, %reason, "dust3r: cannot align the runs; run (a, b) is the reference");
+                    None
+                }
+                Err(e) => return Err(e),
+            }
+        };
+        let reference_is_a = to_a.is_none();
         // a's points in a's frame, a's and b's points in the reference frame (for matching),
         // and their confidences.
         let (a_in_a, a_ref, b_ref, conf_a, conf_b): (Vec<f32>, &[f32], &[f32], &[f32], &[f32]) =
-            if reference_is_a {
-                (ab.pts1.clone(), &ab.pts1, &ab.pts2, &ab.conf1, &ab.conf2)
-            } else {
-                let to_a = frame_change(
-                    &ba.pts2,
-                    &ba.conf2,
-                    &ab.pts1,
-                    &ab.conf1,
-                    cfg.min_confidence,
-                    4,
-                )?;
-                let moved = (0..w * h)
-                    .flat_map(|i| {
-                        let p = to_a.apply(&point(&ba.pts2, i));
-                        [p.x as f32, p.y as f32, p.z as f32]
-                    })
-                    .collect();
-                (moved, &ba.pts2, &ba.pts1, &ba.conf2, &ba.conf1)
+            match to_a {
+                None => (ab.pts1.clone(), &ab.pts1, &ab.pts2, &ab.conf1, &ab.conf2),
+                Some(to_a) => {
+                    let moved = (0..w * h)
+                        .flat_map(|i| {
+                            let p = to_a.apply(&point(&ba.pts2, i));
+                            [p.x as f32, p.y as f32, p.z as f32]
+                        })
+                        .collect();
+                    (moved, &ba.pts2, &ba.pts1, &ba.conf2, &ba.conf1)
+                }
             };
 
         // a's rays on the network grid.
