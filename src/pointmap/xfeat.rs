@@ -247,7 +247,7 @@ impl Letterbox {
     }
 
     /// Network pixel to frame pixel.
-    fn to_frame(&self, x: f64, y: f64) -> [f32; 2] {
+    fn to_frame(self, x: f64, y: f64) -> [f32; 2] {
         [
             ((x + 0.5) / self.scale_x - 0.5) as f32,
             ((y + 0.5) / self.scale_y - 0.5) as f32,

@@ -74,6 +74,9 @@ pub(crate) fn frame_change(
 /// `focal_mode = "weiszfeld"`): with the principal point `pp` fixed, the focal minimising
 /// `sum |f (x/z, y/z) - (pixel - pp)|` over the pixels with `z > 0`, by the L2 solution then 10
 /// re-weighted (Weiszfeld) iterations. `pts` is row-major `H x W x 3` of a `width`-wide grid.
+/// `(x/z, y/z)` of a point and its pixel relative to the principal point.
+type Ray = ([f64; 2], [f64; 2]);
+
 pub(crate) fn weiszfeld_focal(pts: &[f32], width: usize, pp: [f64; 2]) -> Result<f64> {
     let n = pts.len() / 3;
     let mut rays = Vec::with_capacity(n);
@@ -84,7 +87,7 @@ pub(crate) fn weiszfeld_focal(pts: &[f32], width: usize, pp: [f64; 2]) -> Result
             rays.push(([p.x / p.z, p.y / p.z], [x, y]));
         }
     }
-    let solve = |weight: &dyn Fn(&([f64; 2], [f64; 2])) -> f64| {
+    let solve = |weight: &dyn Fn(&Ray) -> f64| {
         let (mut num, mut den) = (0.0, 0.0);
         for r in &rays {
             let w = weight(r);
@@ -198,7 +201,7 @@ pub(crate) fn reciprocal_matches(
     let (ga, gb) = (PointGrid::new(&ua, radius), PointGrid::new(&ub, radius));
     let stride = stride.max(1);
     ua.par_iter()
-        .filter(|(i, _)| (*i as usize) % stride == 0)
+        .filter(|(i, _)| (*i as usize).is_multiple_of(stride))
         .filter_map(|(i, p)| {
             let (j, _) = gb.nearest(p, pts_b)?;
             let (back, _) = ga.nearest(&point(pts_b, j as usize), pts_a)?;
@@ -295,6 +298,6 @@ mod tests {
             assert_eq!(perm[j], i);
         }
         let step = median_step(&a, &ca, 50, 3.0).expect("step");
-        assert!(step >= 1.0 && step < 2.0, "{step}");
+        assert!((1.0..2.0).contains(&step), "{step}");
     }
 }

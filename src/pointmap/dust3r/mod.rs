@@ -139,7 +139,7 @@ impl Dust3rConfig {
 
     /// Checks every field; errors name it.
     pub fn validate(&self) -> Result<()> {
-        if self.patch_size < 2 || self.patch_size % 2 != 0 {
+        if self.patch_size < 2 || !self.patch_size.is_multiple_of(2) {
             return Err(Error::invalid(
                 "dust3r.patch_size",
                 format!("{} is not an even size >= 2", self.patch_size),
@@ -348,19 +348,30 @@ impl PointmapSource for Dust3rOnnx {
         let reference_is_a = to_a.is_none();
         // a's points in a's frame, a's and b's points in the reference frame (for matching),
         // and their confidences.
-        let (a_in_a, a_ref, b_ref, conf_a, conf_b): (Vec<f32>, &[f32], &[f32], &[f32], &[f32]) =
-            match to_a {
-                None => (ab.pts1.clone(), &ab.pts1, &ab.pts2, &ab.conf1, &ab.conf2),
-                Some(to_a) => {
-                    let moved = (0..w * h)
-                        .flat_map(|i| {
-                            let p = to_a.apply(&point(&ba.pts2, i));
-                            [p.x as f32, p.y as f32, p.z as f32]
-                        })
-                        .collect();
-                    (moved, &ba.pts2, &ba.pts1, &ba.conf2, &ba.conf1)
-                }
-            };
+        let (a_in_a, a_ref, b_ref, conf_a, conf_b) = match to_a {
+            None => (
+                ab.pts1.clone(),
+                ab.pts1.as_slice(),
+                ab.pts2.as_slice(),
+                ab.conf1.as_slice(),
+                ab.conf2.as_slice(),
+            ),
+            Some(to_a) => {
+                let moved: Vec<f32> = (0..w * h)
+                    .flat_map(|i| {
+                        let p = to_a.apply(&point(&ba.pts2, i));
+                        [p.x as f32, p.y as f32, p.z as f32]
+                    })
+                    .collect();
+                (
+                    moved,
+                    ba.pts2.as_slice(),
+                    ba.pts1.as_slice(),
+                    ba.conf2.as_slice(),
+                    ba.conf1.as_slice(),
+                )
+            }
+        };
 
         // a's rays on the network grid.
         let k_net: Intrinsics = match cfg.intrinsics {

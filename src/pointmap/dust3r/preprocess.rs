@@ -40,14 +40,14 @@ pub(crate) struct Axis {
 
 impl Axis {
     /// Network coordinate to input coordinate.
-    pub fn to_input(&self, x: f64) -> f64 {
+    pub fn to_input(self, x: f64) -> f64 {
         self.offset as f64
             + (x + self.crop_offset as f64 + 0.5) * self.len as f64 / self.resized as f64
             - 0.5
     }
 
     /// Input coordinate to network coordinate (inverse of [`Axis::to_input`]).
-    pub fn to_network(&self, u: f64) -> f64 {
+    pub fn to_network(self, u: f64) -> f64 {
         (u + 0.5 - self.offset as f64) * self.resized as f64 / self.len as f64
             - self.crop_offset as f64
             - 0.5
@@ -130,12 +130,12 @@ impl InputGeometry {
     }
 
     /// Network pixel to input pixel.
-    pub fn to_input(&self, x: f64, y: f64) -> [f64; 2] {
+    pub fn to_input(self, x: f64, y: f64) -> [f64; 2] {
         [self.x.to_input(x), self.y.to_input(y)]
     }
 
     /// Input pixel to network pixel.
-    pub fn to_network(&self, u: f64, v: f64) -> [f64; 2] {
+    pub fn to_network(self, u: f64, v: f64) -> [f64; 2] {
         [self.x.to_network(u), self.y.to_network(v)]
     }
 
