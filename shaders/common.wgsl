@@ -179,3 +179,149 @@ fn workgroup_reduce(t: u32, mine: u32) -> u32 {
     }
     return total;
 }
+
+// ---------------------------------------------------------------------------------------------
+// Rasterizer: what the stages project, emit_keys, tile_ranges, rasterize, rasterize_backward,
+// project_backward and reduce share. The maths is that of src/render/mod.rs and the CPU reference
+// (src/render/cpu/); comments there say why, comments here say where the GPU differs.
+//
+// Buffer layouts (all arrays of vec4 so a Gaussian's data is one or a few 16-byte loads):
+// - params: 4 x vec4 per Gaussian, as uploaded: (mean, opacity logit), (q w x y z),
+//   (log-scale, 0), (rgb, 0);
+// - splats: 3 x vec4 per Gaussian, written by the projection: (u, v, depth z, opacity),
+//   (conic A, B, C, footprint half-extent x), (clamped rgb, footprint half-extent y).
+// Constants are written as WGSL const expressions, which round exactly like Rust's f32 constants.
+
+const TILE_SIDE: u32 = 16u;
+const ALPHA_MAX: f32 = 0.99;
+const ALPHA_MIN: f32 = 1.0 / 255.0;
+const TRANSMITTANCE_MIN: f32 = 1e-4;
+const TOUCHED_TRANSMITTANCE: f32 = 0.5;
+const COV2D_DILATION: f32 = 0.3;
+const MIN_QUATERNION_NORM2: f32 = 1e-24;
+// Per-entry screen-space gradient: d/du, d/dv, d/dA, d/dB, d/dC, d/dopacity, d/drgb, d/dz.
+const SPLAT_GRAD_LEN: u32 = 10u;
+// A large finite stand-in for an unbounded footprint (no infinities in uniforms or shaders).
+const UNBOUNDED: f32 = 3.0e38;
+
+// The camera and per-call constants (one uniform per rasterizer, rewritten every call).
+struct Frame {
+    // Rows of R_cw with t_cw in w.
+    r0: vec4<f32>,
+    r1: vec4<f32>,
+    r2: vec4<f32>,
+    // fx, fy, cx, cy.
+    intr: vec4<f32>,
+    // Tangent clamp range of x/z (lo, hi) and y/z (lo, hi); used when size2.y != 0.
+    lim: vec4<f32>,
+    // Background rgb, near plane.
+    bg: vec4<f32>,
+    // width, height, tiles_x, tiles_y.
+    size: vec4<u32>,
+    // Gaussians, tangent clamp on (0/1), deterministic backward (0/1), intersections.
+    size2: vec4<u32>,
+}
+
+// Neither NaN nor infinite, by the exponent bits: shader compilers may assume comparisons never
+// see a NaN, bit tests they cannot fold away.
+fn finite(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
+
+fn finite3(v: vec3<f32>) -> bool {
+    return finite(v.x) && finite(v.y) && finite(v.z);
+}
+
+// e^x for the splat exponent, the CPU's f32 scheme (src/render/cpu/float.rs: Cody-Waite range
+// reduction and its degree-7 polynomial), so alpha-threshold decisions agree with the CPU far
+// more often than with the driver's exp (NVIDIA's is an ex2.approx of a few ulps). NaN maps to
+// the lower bound as on the CPU.
+fn exp_splat(x_in: f32) -> f32 {
+    var x = select(-87.33655, x_in, x_in > -87.33655);
+    x = select(88.0, x, x < 88.0);
+    // round() is round-half-to-even, what the CPU's 1.5 * 2^23 trick does.
+    let n = round(x * 1.4426950408889634);
+    let r = (x - n * 0.6933594) - n * -2.1219444e-4;
+    let p = ((((1.9875691e-4 * r + 1.3982e-3) * r + 8.333452e-3) * r + 4.1665796e-2) * r
+        + 1.6666665e-1) * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    return y * bitcast<f32>(u32(i32(n) + 127) << 23u);
+}
+
+// Rotation matrix rows of a unit quaternion (w, x, y, z).
+fn quat_rows(q: vec4<f32>) -> array<vec3<f32>, 3> {
+    let w = q.x;
+    let x = q.y;
+    let y = q.z;
+    let z = q.w;
+    return array<vec3<f32>, 3>(
+        vec3<f32>(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)),
+        vec3<f32>(2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)),
+        vec3<f32>(2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)),
+    );
+}
+
+fn cam_from_world(f: Frame, p: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(
+        f.r0.x * p.x + f.r0.y * p.y + f.r0.z * p.z + f.r0.w,
+        f.r1.x * p.x + f.r1.y * p.y + f.r1.z * p.z + f.r1.w,
+        f.r2.x * p.x + f.r2.y * p.y + f.r2.z * p.z + f.r2.w,
+    );
+}
+
+// The chain between a Gaussian's parameters and its 2D covariance (cpu/projection.rs `chain`),
+// shared by the forward and the backward projection so both evaluate the same numbers.
+struct Chain {
+    inv_z: f32,
+    tan: vec2<f32>,
+    j00: f32,
+    j02: f32,
+    j11: f32,
+    j12: f32,
+    // T = J W (2 rows), R (3 rows), M = R S (3 rows), N = T M (2 rows).
+    t0: vec3<f32>,
+    t1: vec3<f32>,
+    r: array<vec3<f32>, 3>,
+    m: array<vec3<f32>, 3>,
+    n0: vec3<f32>,
+    n1: vec3<f32>,
+    // Bit 0: x/z clamped, bit 1: y/z clamped.
+    flags: u32,
+}
+
+fn make_chain(f: Frame, p_c: vec3<f32>, q: vec4<f32>, s: vec3<f32>) -> Chain {
+    var ch: Chain;
+    ch.inv_z = 1.0 / p_c.z;
+    let rx = p_c.x * ch.inv_z;
+    let ry = p_c.y * ch.inv_z;
+    var tx = rx;
+    var ty = ry;
+    ch.flags = 0u;
+    if (f.size2.y != 0u) {
+        if (rx < f.lim.x || rx > f.lim.y) {
+            ch.flags |= 1u;
+        }
+        if (ry < f.lim.z || ry > f.lim.w) {
+            ch.flags |= 2u;
+        }
+        tx = min(max(rx, f.lim.x), f.lim.y);
+        ty = min(max(ry, f.lim.z), f.lim.w);
+    }
+    ch.tan = vec2<f32>(tx, ty);
+    let fx = f.intr.x;
+    let fy = f.intr.y;
+    ch.j00 = fx * ch.inv_z;
+    ch.j02 = -(fx * tx) * ch.inv_z;
+    ch.j11 = fy * ch.inv_z;
+    ch.j12 = -(fy * ty) * ch.inv_z;
+    let w0 = f.r0.xyz;
+    let w1 = f.r1.xyz;
+    let w2 = f.r2.xyz;
+    ch.t0 = ch.j00 * w0 + ch.j02 * w2;
+    ch.t1 = ch.j11 * w1 + ch.j12 * w2;
+    ch.r = quat_rows(q);
+    ch.m = array<vec3<f32>, 3>(ch.r[0] * s, ch.r[1] * s, ch.r[2] * s);
+    ch.n0 = ch.t0.x * ch.m[0] + ch.t0.y * ch.m[1] + ch.t0.z * ch.m[2];
+    ch.n1 = ch.t1.x * ch.m[0] + ch.t1.y * ch.m[1] + ch.t1.z * ch.m[2];
+    return ch;
+}

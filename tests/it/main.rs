@@ -8,4 +8,6 @@ mod prereq;
 mod twoview;
 
 #[cfg(feature = "gpu")]
+mod gpu_raster;
+#[cfg(feature = "gpu")]
 mod gpu_sort;

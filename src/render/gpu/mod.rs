@@ -6,6 +6,9 @@
 //!   wgpu's validation / out-of-memory / internal errors into [`crate::Error::Gpu`] instead of the
 //!   default handler's panic.
 //! - [`buffers`]: storage buffers that grow within the adapter's binding limit, and readback.
+//! - [`raster`]: [`GpuRasterizer`], the [`crate::render::Rasterizer`] on the device, with its
+//!   stages in `shaders/` (projection, key emission, tile ranges, forward and backward
+//!   compositing, projection backward, fixed-order reductions).
 //! - [`prefix_sum`] and [`sort`]: an exclusive scan of `u32` and a stable key-value radix sort, both
 //!   reduce-then-scan with no forward-progress or subgroup-size assumption (see `shaders/`).
 //!
@@ -16,7 +19,9 @@ pub mod backend;
 pub mod buffers;
 pub mod context;
 mod kernel;
+mod pipelines;
 pub mod prefix_sum;
+pub mod raster;
 pub mod sort;
 
 pub use backend::{BackendChoice, BackendSelection, SelectedBackend, select_backend};
@@ -24,4 +29,5 @@ pub use buffers::{GrowableBuffer, Readback, read_buffer};
 pub use context::{GpuCapabilities, GpuContext, SubgroupSizes};
 pub use kernel::workgroup_grid;
 pub use prefix_sum::PrefixSum;
+pub use raster::{GpuRasterOptions, GpuRasterizer, MapResidency};
 pub use sort::RadixSort;

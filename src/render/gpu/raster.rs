@@ -1,0 +1,1149 @@
+//! [`GpuRasterizer`]: the [`Rasterizer`] trait on a wgpu device, matching the CPU reference
+//! ([`crate::render::cpu::CpuRasterizer`]) within `f32` rounding.
+//!
+//! # A forward
+//! 1. `project` (one thread per Gaussian): splat parameters, tile rectangle, tile count;
+//!    [`PrefixSum`] of the counts gives each Gaussian's first key slot; `finalize` writes the
+//!    number of intersections, the one value read back before the outputs (it sizes the keys).
+//! 2. `emit` writes one (depth bits, slot) pair per Gaussian-tile intersection; a stable
+//!    [`RadixSort`] on 32 bits orders them by depth, `tile_keys` swaps each key for its slot's
+//!    tile id and a second stable sort on `ceil(log2(tiles))` bits orders them by tile: the total
+//!    order (tile, depth, index) of the CPU rasterizer, without 64-bit keys.
+//! 3. `tile_ranges` finds each tile's range; `rasterize` composites one tile per workgroup.
+//! 4. Colour, depth, opacity, radii and touch counts are read back.
+//!
+//! # A backward
+//! `rasterize_backward` (one tile per workgroup, reverse order) reduces each entry's
+//! screen-space gradient over the tile's pixels in workgroup memory, then either stores it at
+//! the entry's slot (deterministic: no atomics, bit-for-bit repeatable) or adds it to the
+//! Gaussian's accumulators with a compare-and-swap loop (fast: memory per Gaussian, not per
+//! intersection). `project_backward` chains each Gaussian's sum to its parameters and twist
+//! partials; `reduce` sums the twist and background partials in a fixed order, so a pose-only
+//! request reads back 9 floats. [`GradientRequest::PoseNormalEquations`] is
+//! [`Error::Unsupported`] here (the CPU rasterizer implements it).
+//!
+//! # Residency
+//! The map's parameters live in a GPU buffer between calls. By default ([`MapResidency::Upload`])
+//! every forward uploads the whole map (always correct). With [`MapResidency::Explicit`] the
+//! caller uploads changes itself ([`GpuRasterizer::upload_map`],
+//! [`GpuRasterizer::update_gaussians`]) and a forward renders the resident copy (the map passed
+//! must have its length). Every buffer is kept and grows geometrically within the adapter's
+//! binding limit; bind groups are rebuilt only when a buffer was reallocated.
+
+use std::ops::Range;
+
+use bytemuck::{Pod, Zeroable};
+
+use super::buffers::{GrowableBuffer, Readback};
+use super::kernel::{BindGroupCache, dispatch, storage_binding, uniform_slot_binding};
+use super::pipelines::{FRAME_BYTES, REDUCE_PARAMS_BYTES, RasterPipelines};
+use super::{GpuContext, PrefixSum, RadixSort};
+use crate::error::{Error, Result};
+use crate::gaussians::GaussianMap;
+use crate::render::{
+    Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
+    RenderStats, TILE_SIZE, validate_map,
+};
+
+/// Floats per Gaussian in the parameter buffer (4 x vec4).
+const PARAM_FLOATS: usize = 16;
+/// Floats per Gaussian in the splat buffer (3 x vec4).
+const SPLAT_FLOATS: u64 = 12;
+/// Floats per Gaussian of the parameter gradients (`project_backward.wgsl`).
+const GRAD_FLOATS: usize = 16;
+/// Floats of one entry's screen-space gradient.
+const SPLAT_GRAD_LEN: u64 = 10;
+/// Threads per workgroup of every stage.
+const WG: u32 = super::kernel::WORKGROUP_SIZE;
+/// Rows one `reduce` workgroup sums (two dispatches cover 4096^2 rows).
+const REDUCE_ROWS_PER_GROUP: u32 = 4096;
+/// Offsets into the result buffer: twist (6), background (3).
+const RESULT_POSE: u32 = 0;
+const RESULT_BACKGROUND: u32 = 8;
+const RESULT_FLOATS: usize = 12;
+
+/// How the map's parameters reach the GPU.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum MapResidency {
+    /// Every forward uploads the whole map.
+    #[default]
+    Upload,
+    /// The caller uploads changes ([`GpuRasterizer::upload_map`],
+    /// [`GpuRasterizer::update_gaussians`]); a forward renders the resident copy.
+    Explicit,
+}
+
+/// Options of a [`GpuRasterizer`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GpuRasterOptions {
+    /// Fixed-order reductions and no float atomics: gradients repeat bit for bit on one
+    /// adapter. Costs 40 bytes of GPU memory per Gaussian-tile intersection.
+    pub deterministic: bool,
+    /// How the map reaches the GPU.
+    pub residency: MapResidency,
+}
+
+/// The `Frame` uniform of `common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
+struct Frame {
+    r0: [f32; 4],
+    r1: [f32; 4],
+    r2: [f32; 4],
+    intr: [f32; 4],
+    lim: [f32; 4],
+    bg: [f32; 4],
+    size: [u32; 4],
+    size2: [u32; 4],
+}
+
+/// The `ReduceParams` uniform of `reduce.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
+struct ReduceParams {
+    rows: u32,
+    cols: u32,
+    rows_per_group: u32,
+    out_offset: u32,
+}
+
+/// What a backward needs to know of the latest forward.
+#[derive(Debug, Clone, Copy)]
+struct ForwardState {
+    width: usize,
+    height: usize,
+    n: u32,
+    tiles: u32,
+    intersections: u32,
+}
+
+/// The persistent GPU buffers.
+struct Buffers {
+    params: GrowableBuffer,
+    splats: GrowableBuffer,
+    rects: GrowableBuffer,
+    counts: GrowableBuffer,
+    offsets: GrowableBuffer,
+    radii: GrowableBuffer,
+    touched: GrowableBuffer,
+    stats: GrowableBuffer,
+    keys: GrowableBuffer,
+    values: GrowableBuffer,
+    tile_of_slot: GrowableBuffer,
+    gauss_of_slot: GrowableBuffer,
+    ranges: GrowableBuffer,
+    planes: GrowableBuffer,
+    final_t: GrowableBuffer,
+    n_contrib: GrowableBuffer,
+    upstream: GrowableBuffer,
+    entry_grads: GrowableBuffer,
+    accum: GrowableBuffer,
+    bg_partials: GrowableBuffer,
+    grads: GrowableBuffer,
+    pose_partials: GrowableBuffer,
+    scratch_pose: GrowableBuffer,
+    scratch_bg: GrowableBuffer,
+    result: GrowableBuffer,
+    frame: wgpu::Buffer,
+    reduce_params: wgpu::Buffer,
+}
+
+impl Buffers {
+    fn new(ctx: &GpuContext, reduce_slot: u64) -> Result<Self> {
+        let s = wgpu::BufferUsages::STORAGE;
+        let b = |label: &str| GrowableBuffer::new(ctx, label, s, 0);
+        let uniform = |label: &str, size: u64| {
+            ctx.scoped(&format!("allocating {label}"), || {
+                Ok(ctx.device().create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size,
+                    usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                }))
+            })
+        };
+        Ok(Buffers {
+            params: b("raster params")?,
+            splats: b("raster splats")?,
+            rects: b("raster rects")?,
+            counts: b("raster tile counts")?,
+            offsets: b("raster slot offsets")?,
+            radii: b("raster radii")?,
+            touched: b("raster touched")?,
+            stats: b("raster stats")?,
+            keys: b("raster keys")?,
+            values: b("raster values")?,
+            tile_of_slot: b("raster tile of slot")?,
+            gauss_of_slot: b("raster gaussian of slot")?,
+            ranges: b("raster tile ranges")?,
+            planes: b("raster output planes")?,
+            final_t: b("raster final transmittance")?,
+            n_contrib: b("raster last contributor")?,
+            upstream: b("raster upstream gradients")?,
+            entry_grads: b("raster entry gradients")?,
+            accum: b("raster gaussian accumulators")?,
+            bg_partials: b("raster background partials")?,
+            grads: b("raster parameter gradients")?,
+            pose_partials: b("raster twist partials")?,
+            scratch_pose: b("raster twist reduction")?,
+            scratch_bg: b("raster background reduction")?,
+            result: b("raster reduced results")?,
+            frame: uniform("raster frame", FRAME_BYTES.max(256))?,
+            reduce_params: uniform("raster reduce params", reduce_slot * 4)?,
+        })
+    }
+}
+
+/// Reusable host memory (no allocation in the steady state).
+#[derive(Default)]
+struct HostScratch {
+    params: Vec<f32>,
+    planes: Vec<f32>,
+    upstream: Vec<f32>,
+    grads: Vec<f32>,
+    reduce_bytes: Vec<u8>,
+}
+
+/// The GPU rasterizer. One per thread (like every [`Rasterizer`]); the [`GpuContext`] it runs on
+/// may be shared.
+pub struct GpuRasterizer {
+    ctx: GpuContext,
+    options: GpuRasterOptions,
+    pipes: RasterPipelines,
+    bufs: Buffers,
+    scan: PrefixSum,
+    sort: RadixSort,
+    readback: Readback,
+    reduce_slot: u64,
+    /// Gaussians in the resident parameter buffer (`None`: nothing uploaded yet).
+    resident: Option<usize>,
+    state: Option<ForwardState>,
+    stats: RenderStats,
+    host: HostScratch,
+    cache_project: BindGroupCache,
+    cache_emit: BindGroupCache,
+    cache_ranges: BindGroupCache,
+    cache_raster: BindGroupCache,
+    cache_backward: BindGroupCache,
+    cache_project_backward: BindGroupCache,
+    cache_reduce: BindGroupCache,
+}
+
+impl std::fmt::Debug for GpuRasterizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuRasterizer")
+            .field("adapter", &self.ctx.capabilities().adapter_name)
+            .field("options", &self.options)
+            .field("resident", &self.resident)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Packs Gaussians `range` of `map` (lengths validated) as the parameter buffer's layout.
+fn pack_params(map: &GaussianMap, range: Range<usize>, out: &mut Vec<f32>) {
+    out.clear();
+    out.reserve(range.len() * PARAM_FLOATS);
+    for i in range {
+        let (m, q, s, c) = (
+            map.means[i],
+            map.rotations[i],
+            map.log_scales[i],
+            map.colors[i],
+        );
+        out.extend_from_slice(&[
+            m[0],
+            m[1],
+            m[2],
+            map.opacity_logits[i],
+            q[0],
+            q[1],
+            q[2],
+            q[3],
+            s[0],
+            s[1],
+            s[2],
+            0.0,
+            c[0],
+            c[1],
+            c[2],
+            0.0,
+        ]);
+    }
+}
+
+/// The uniform for `camera` and `options` (both validated), in the CPU's rounding: camera
+/// values are `f64` rounded once to `f32`, as `cpu::projection::CameraF::new` does.
+fn frame_uniform(camera: &Camera, options: &RenderOptions, n: u32, deterministic: bool) -> Frame {
+    let k = &camera.intrinsics;
+    let r = camera.t_cw.rotation.matrix();
+    let t = camera.t_cw.translation;
+    let row = |i: usize| {
+        [
+            r[(i, 0)] as f32,
+            r[(i, 1)] as f32,
+            r[(i, 2)] as f32,
+            t[i] as f32,
+        ]
+    };
+    let (wd, ht) = (f64::from(k.width), f64::from(k.height));
+    let (lim, clamp_on) = match options.fov_clamp_margin {
+        Some(m) => {
+            let mx = f64::from(m) * wd / (2.0 * k.fx);
+            let my = f64::from(m) * ht / (2.0 * k.fy);
+            (
+                [
+                    ((-0.5 - k.cx) / k.fx - mx) as f32,
+                    ((wd - 0.5 - k.cx) / k.fx + mx) as f32,
+                    ((-0.5 - k.cy) / k.fy - my) as f32,
+                    ((ht - 0.5 - k.cy) / k.fy + my) as f32,
+                ],
+                1,
+            )
+        }
+        None => ([0.0; 4], 0),
+    };
+    let tiles_x = k.width.div_ceil(TILE_SIZE);
+    let tiles_y = k.height.div_ceil(TILE_SIZE);
+    let bg = options.background;
+    Frame {
+        r0: row(0),
+        r1: row(1),
+        r2: row(2),
+        intr: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
+        lim,
+        bg: [bg[0], bg[1], bg[2], options.near],
+        size: [k.width, k.height, tiles_x, tiles_y],
+        size2: [n, clamp_on, u32::from(deterministic), 0],
+    }
+}
+
+/// Key bits that distinguish `tiles` tile ids.
+fn tile_bits(tiles: u32) -> u32 {
+    if tiles <= 1 {
+        0
+    } else {
+        32 - (tiles - 1).leading_zeros()
+    }
+}
+
+/// Bytes of `count` elements of `elem` bytes, as `u64`.
+fn bytes(count: u64, elem: u64) -> u64 {
+    count.saturating_mul(elem)
+}
+
+impl GpuRasterizer {
+    /// Compiles the pipelines on `ctx` and allocates minimal buffers (they grow on the first
+    /// frames).
+    pub fn new(ctx: &GpuContext, options: GpuRasterOptions) -> Result<Self> {
+        let reduce_slot = super::kernel::uniform_slot_size(ctx, REDUCE_PARAMS_BYTES);
+        Ok(GpuRasterizer {
+            pipes: RasterPipelines::new(ctx)?,
+            bufs: Buffers::new(ctx, reduce_slot)?,
+            scan: PrefixSum::new(ctx)?,
+            sort: RadixSort::new(ctx)?,
+            readback: Readback::new(ctx)?,
+            reduce_slot,
+            ctx: ctx.clone(),
+            options,
+            resident: None,
+            state: None,
+            stats: RenderStats::default(),
+            host: HostScratch::default(),
+            cache_project: BindGroupCache::default(),
+            cache_emit: BindGroupCache::default(),
+            cache_ranges: BindGroupCache::default(),
+            cache_raster: BindGroupCache::default(),
+            cache_backward: BindGroupCache::default(),
+            cache_project_backward: BindGroupCache::default(),
+            cache_reduce: BindGroupCache::default(),
+        })
+    }
+
+    /// The device this rasterizer runs on.
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// The options it was created with.
+    pub fn options(&self) -> GpuRasterOptions {
+        self.options
+    }
+
+    /// Switches how the map reaches the GPU (see [`MapResidency`]).
+    pub fn set_residency(&mut self, residency: MapResidency) {
+        self.options.residency = residency;
+    }
+
+    /// Switches between the deterministic and the fast backward; takes effect at the next
+    /// forward.
+    pub fn set_deterministic(&mut self, deterministic: bool) {
+        self.options.deterministic = deterministic;
+        self.state = None;
+    }
+
+    /// Uploads the whole map (the resident copy then holds `map.len()` Gaussians).
+    pub fn upload_map(&mut self, map: &GaussianMap) -> Result<()> {
+        let n = validate_map(map)?;
+        pack_params(map, 0..n, &mut self.host.params);
+        self.bufs.params.write(&self.ctx, &self.host.params)?;
+        self.resident = Some(n);
+        self.state = None;
+        Ok(())
+    }
+
+    /// Uploads Gaussians `range` of `map` into the resident copy, which then holds `map.len()`
+    /// Gaussians. Gaussians outside `range` must be unchanged since the last upload, so when the
+    /// map grew, `range` must cover every new Gaussian; a shorter map keeps the resident prefix
+    /// (only valid when the kept Gaussians did not move).
+    pub fn update_gaussians(&mut self, map: &GaussianMap, range: Range<usize>) -> Result<()> {
+        let n = validate_map(map)?;
+        let Some(resident) = self.resident else {
+            return Err(Error::InvalidState(
+                "update_gaussians before any upload_map".into(),
+            ));
+        };
+        if range.start > range.end || range.end > n {
+            return Err(Error::invalid(
+                "gaussian update range",
+                format!("{range:?} is not within the map's {n} Gaussians"),
+            ));
+        }
+        if n > resident && (range.start > resident || range.end < n) {
+            return Err(Error::invalid(
+                "gaussian update range",
+                format!(
+                    "{range:?} does not cover the new Gaussians {resident}..{n} of a grown map"
+                ),
+            ));
+        }
+        let stride = (PARAM_FLOATS * 4) as u64;
+        let keep = bytes(resident.min(n) as u64, stride);
+        self.bufs
+            .params
+            .reserve_preserving(&self.ctx, bytes(n as u64, stride).max(4), keep)?;
+        pack_params(map, range.clone(), &mut self.host.params);
+        if !self.host.params.is_empty() {
+            self.ctx.queue().write_buffer(
+                self.bufs.params.buffer(),
+                bytes(range.start as u64, stride),
+                bytemuck::cast_slice(&self.host.params),
+            );
+        }
+        self.resident = Some(n);
+        self.state = None;
+        Ok(())
+    }
+
+    /// Grows every buffer sized by the Gaussian count or the image.
+    fn reserve_frame(&mut self, n: u64, npix: u64, tiles: u64) -> Result<bool> {
+        let ctx = &self.ctx;
+        let b = &mut self.bufs;
+        let mut grown = false;
+        for (buf, size) in [
+            (&mut b.splats, bytes(n, SPLAT_FLOATS * 4)),
+            (&mut b.rects, bytes(n, 8)),
+            (&mut b.counts, bytes(n, 4)),
+            (&mut b.offsets, bytes(n, 4)),
+            (&mut b.radii, bytes(n, 4)),
+            (&mut b.touched, bytes(n, 4)),
+            (&mut b.stats, 16),
+            (&mut b.ranges, bytes(tiles, 8)),
+            (&mut b.planes, bytes(npix, 20)),
+            (&mut b.final_t, bytes(npix, 4)),
+            (&mut b.n_contrib, bytes(npix, 4)),
+        ] {
+            grown |= buf.reserve(ctx, size)?;
+        }
+        Ok(grown)
+    }
+
+    fn run_forward(
+        &mut self,
+        camera: &Camera,
+        options: &RenderOptions,
+        n: u32,
+        out: &mut RenderOutput,
+    ) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let (width, height) = (camera.width(), camera.height());
+        let npix = (width * height) as u64;
+        let mut frame = frame_uniform(camera, options, n, self.options.deterministic);
+        let tiles = frame.size[2] * frame.size[3];
+        self.reserve_frame(u64::from(n), npix, u64::from(tiles))?;
+        ctx.queue()
+            .write_buffer(&self.bufs.frame, 0, bytemuck::bytes_of(&frame));
+        let gauss_groups = n.div_ceil(WG);
+
+        // 1. Projection, scan, intersection count.
+        ctx.scoped("GPU rasterizer projection", || {
+            let b = &self.bufs;
+            let key = [
+                &b.frame,
+                b.params.buffer(),
+                b.splats.buffer(),
+                b.rects.buffer(),
+                b.counts.buffer(),
+                b.radii.buffer(),
+                b.stats.buffer(),
+                b.offsets.buffer(),
+            ];
+            let group = bind_cached(
+                &ctx,
+                &mut self.cache_project,
+                &self.pipes.project_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let mut encoder = encoder(&ctx, "raster projection");
+            encoder.clear_buffer(b.stats.buffer(), 0, Some(16));
+            {
+                let mut pass = compute_pass(&mut encoder, "raster projection");
+                dispatch(
+                    &ctx,
+                    &mut pass,
+                    &self.pipes.project,
+                    &group,
+                    0,
+                    gauss_groups,
+                )?;
+                self.scan
+                    .encode(&mut pass, b.counts.buffer(), b.offsets.buffer(), n)?;
+                dispatch(&ctx, &mut pass, &self.pipes.finalize, &group, 0, 1)?;
+            }
+            ctx.queue().submit([encoder.finish()]);
+            Ok(())
+        })?;
+        let mut stats = [0u32; 4];
+        self.readback
+            .read_into(&ctx, self.bufs.stats.buffer(), 0, &mut stats)?;
+        let [visible, invalid, total, _] = stats;
+        if u64::from(total) >= u64::from(u32::MAX) {
+            return Err(Error::invalid(
+                "gaussian-tile intersections",
+                format!("{total} exceed 32-bit slot indices"),
+            ));
+        }
+        frame.size2[3] = total;
+        ctx.queue()
+            .write_buffer(&self.bufs.frame, 0, bytemuck::bytes_of(&frame));
+
+        // 2. Keys, the two stable sorts, tile ranges and compositing.
+        {
+            let b = &mut self.bufs;
+            let t = u64::from(total).max(1);
+            for buf in [
+                &mut b.keys,
+                &mut b.values,
+                &mut b.tile_of_slot,
+                &mut b.gauss_of_slot,
+            ] {
+                buf.reserve(&ctx, bytes(t, 4))?;
+            }
+        }
+        let total_groups = total.div_ceil(WG);
+        ctx.scoped("GPU rasterizer key emission", || {
+            let b = &self.bufs;
+            let key = [
+                &b.frame,
+                b.splats.buffer(),
+                b.rects.buffer(),
+                b.counts.buffer(),
+                b.offsets.buffer(),
+                b.keys.buffer(),
+                b.values.buffer(),
+                b.tile_of_slot.buffer(),
+                b.gauss_of_slot.buffer(),
+            ];
+            let group = bind_cached(
+                &ctx,
+                &mut self.cache_emit,
+                &self.pipes.emit_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let mut encoder = encoder(&ctx, "raster keys");
+            {
+                let mut pass = compute_pass(&mut encoder, "raster keys");
+                dispatch(&ctx, &mut pass, &self.pipes.emit, &group, 0, gauss_groups)?;
+            }
+            ctx.queue().submit([encoder.finish()]);
+            self.sort
+                .sort_pairs(b.keys.buffer(), b.values.buffer(), total, 32)?;
+            let mut encoder = encoder_with(&ctx, "raster tile keys");
+            {
+                let mut pass = compute_pass(&mut encoder, "raster tile keys");
+                dispatch(
+                    &ctx,
+                    &mut pass,
+                    &self.pipes.tile_keys,
+                    &group,
+                    0,
+                    total_groups,
+                )?;
+            }
+            ctx.queue().submit([encoder.finish()]);
+            self.sort
+                .sort_pairs(b.keys.buffer(), b.values.buffer(), total, tile_bits(tiles))?;
+            Ok(())
+        })?;
+        ctx.scoped("GPU rasterizer compositing", || {
+            let b = &self.bufs;
+            let key = [&b.frame, b.keys.buffer(), b.ranges.buffer()];
+            let ranges_group = bind_cached(
+                &ctx,
+                &mut self.cache_ranges,
+                &self.pipes.ranges_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let key = [
+                &b.frame,
+                b.ranges.buffer(),
+                b.values.buffer(),
+                b.gauss_of_slot.buffer(),
+                b.splats.buffer(),
+                b.planes.buffer(),
+                b.final_t.buffer(),
+                b.n_contrib.buffer(),
+                b.touched.buffer(),
+            ];
+            let raster_group = bind_cached(
+                &ctx,
+                &mut self.cache_raster,
+                &self.pipes.raster_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let mut encoder = encoder(&ctx, "raster compositing");
+            encoder.clear_buffer(b.ranges.buffer(), 0, Some(bytes(u64::from(tiles), 8)));
+            if n > 0 {
+                encoder.clear_buffer(b.touched.buffer(), 0, Some(bytes(u64::from(n), 4)));
+            }
+            {
+                let mut pass = compute_pass(&mut encoder, "raster compositing");
+                dispatch(
+                    &ctx,
+                    &mut pass,
+                    &self.pipes.ranges,
+                    &ranges_group,
+                    0,
+                    total_groups,
+                )?;
+                dispatch(&ctx, &mut pass, &self.pipes.raster, &raster_group, 0, tiles)?;
+            }
+            ctx.queue().submit([encoder.finish()]);
+            Ok(())
+        })?;
+
+        // 3. Outputs.
+        let npix = npix as usize;
+        self.host.planes.resize(5 * npix, 0.0);
+        self.readback
+            .read_into(&ctx, self.bufs.planes.buffer(), 0, &mut self.host.planes)?;
+        let planes = &self.host.planes;
+        out.color.data_mut().copy_from_slice(&planes[..3 * npix]);
+        out.depth
+            .data_mut()
+            .copy_from_slice(&planes[3 * npix..4 * npix]);
+        out.opacity.data_mut().copy_from_slice(&planes[4 * npix..]);
+        out.radii.resize(n as usize, 0);
+        out.touched.resize(n as usize, 0);
+        self.readback
+            .read_into(&ctx, self.bufs.radii.buffer(), 0, &mut out.radii)?;
+        self.readback
+            .read_into(&ctx, self.bufs.touched.buffer(), 0, &mut out.touched)?;
+        if invalid > 0 {
+            tracing::debug!(
+                culled_invalid = invalid,
+                "GPU rasterizer culled Gaussians with invalid parameters"
+            );
+        }
+        self.stats = RenderStats {
+            gaussians: n as usize,
+            visible: visible as usize,
+            culled_invalid: invalid as usize,
+            intersections: total as usize,
+        };
+        out.stats = self.stats;
+        self.state = Some(ForwardState {
+            width,
+            height,
+            n,
+            tiles,
+            intersections: total,
+        });
+        Ok(())
+    }
+
+    fn run_backward(
+        &mut self,
+        st: ForwardState,
+        upstream: &OutputGradients<'_>,
+        full: bool,
+        out: &mut Gradients,
+    ) -> Result<()> {
+        let ctx = self.ctx.clone();
+        let npix = st.width * st.height;
+        // Upstream planes: r, g, b, depth, opacity (zeros where absent).
+        let up = &mut self.host.upstream;
+        up.clear();
+        up.resize(5 * npix, 0.0);
+        if let Some(c) = upstream.color {
+            up[..3 * npix].copy_from_slice(c.data());
+        }
+        if let Some(d) = upstream.depth {
+            up[3 * npix..4 * npix].copy_from_slice(d.data());
+        }
+        if let Some(o) = upstream.opacity {
+            up[4 * npix..].copy_from_slice(o.data());
+        }
+        let (n, tiles, total) = (
+            u64::from(st.n),
+            u64::from(st.tiles),
+            u64::from(st.intersections),
+        );
+        let deterministic = self.options.deterministic;
+        {
+            let b = &mut self.bufs;
+            b.upstream.write(&ctx, &self.host.upstream)?;
+            let entry_bytes = if deterministic {
+                bytes(total, SPLAT_GRAD_LEN * 4)
+            } else {
+                4
+            };
+            let accum_bytes = if deterministic {
+                4
+            } else {
+                bytes(n, SPLAT_GRAD_LEN * 4)
+            };
+            b.entry_grads.reserve(&ctx, entry_bytes)?;
+            b.accum.reserve(&ctx, accum_bytes)?;
+            b.bg_partials.reserve(&ctx, bytes(tiles, 12))?;
+            b.grads.reserve(&ctx, bytes(n, (GRAD_FLOATS * 4) as u64))?;
+            b.pose_partials.reserve(&ctx, bytes(n, 24))?;
+            let groups = |rows: u64| rows.div_ceil(u64::from(REDUCE_ROWS_PER_GROUP));
+            b.scratch_pose.reserve(&ctx, bytes(groups(n), 24))?;
+            b.scratch_bg.reserve(&ctx, bytes(groups(tiles), 12))?;
+            b.result.reserve(&ctx, (RESULT_FLOATS * 4) as u64)?;
+        }
+        ctx.scoped("GPU rasterizer backward", || {
+            let b = &self.bufs;
+            let key = [
+                &b.frame,
+                b.ranges.buffer(),
+                b.values.buffer(),
+                b.gauss_of_slot.buffer(),
+                b.splats.buffer(),
+                b.final_t.buffer(),
+                b.n_contrib.buffer(),
+                b.upstream.buffer(),
+                b.entry_grads.buffer(),
+                b.accum.buffer(),
+                b.bg_partials.buffer(),
+            ];
+            let back_group = bind_cached(
+                &ctx,
+                &mut self.cache_backward,
+                &self.pipes.backward_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let key = [
+                &b.frame,
+                b.params.buffer(),
+                b.splats.buffer(),
+                b.counts.buffer(),
+                b.offsets.buffer(),
+                b.entry_grads.buffer(),
+                b.accum.buffer(),
+                b.grads.buffer(),
+                b.pose_partials.buffer(),
+            ];
+            let pb_group = bind_cached(
+                &ctx,
+                &mut self.cache_project_backward,
+                &self.pipes.project_backward_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let plan = reduce_plan(st.n, st.tiles)?;
+            let slot = self.reduce_slot as usize;
+            let bytes_out = &mut self.host.reduce_bytes;
+            bytes_out.clear();
+            bytes_out.resize(slot * plan.len(), 0);
+            for (k, step) in plan.iter().enumerate() {
+                bytes_out[k * slot..k * slot + REDUCE_PARAMS_BYTES as usize]
+                    .copy_from_slice(bytemuck::bytes_of(&step.params));
+            }
+            ctx.queue()
+                .write_buffer(&b.reduce_params, 0, &self.host.reduce_bytes);
+            let reduce_buffers = [
+                b.pose_partials.buffer(),
+                b.bg_partials.buffer(),
+                b.scratch_pose.buffer(),
+                b.scratch_bg.buffer(),
+                b.result.buffer(),
+            ];
+            let (reduce_params, reduce_slot) = (&b.reduce_params, self.reduce_slot);
+            let layout = &self.pipes.reduce_stage.layout;
+            let reduce_groups = self.cache_reduce.get(&reduce_buffers, || {
+                let bind = |input: &wgpu::Buffer, output: &wgpu::Buffer| {
+                    ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+                        label: Some("raster reduce"),
+                        layout,
+                        entries: &[
+                            wgpu::BindGroupEntry {
+                                binding: 0,
+                                resource: uniform_slot_binding(reduce_params, reduce_slot),
+                            },
+                            wgpu::BindGroupEntry {
+                                binding: 1,
+                                resource: storage_binding(&ctx, input),
+                            },
+                            wgpu::BindGroupEntry {
+                                binding: 2,
+                                resource: storage_binding(&ctx, output),
+                            },
+                        ],
+                    })
+                };
+                let [pp, bp, sp, sb, res] = reduce_buffers;
+                // Indexed by ReduceIo.
+                vec![
+                    bind(pp, sp),
+                    bind(pp, res),
+                    bind(sp, res),
+                    bind(bp, sb),
+                    bind(bp, res),
+                    bind(sb, res),
+                ]
+            });
+            let mut encoder = encoder(&ctx, "raster backward");
+            if deterministic {
+                if total > 0 {
+                    encoder.clear_buffer(
+                        b.entry_grads.buffer(),
+                        0,
+                        Some(bytes(total, SPLAT_GRAD_LEN * 4)),
+                    );
+                }
+            } else if n > 0 {
+                encoder.clear_buffer(b.accum.buffer(), 0, Some(bytes(n, SPLAT_GRAD_LEN * 4)));
+            }
+            encoder.clear_buffer(b.result.buffer(), 0, Some((RESULT_FLOATS * 4) as u64));
+            {
+                let mut pass = compute_pass(&mut encoder, "raster backward");
+                dispatch(
+                    &ctx,
+                    &mut pass,
+                    &self.pipes.backward,
+                    &back_group,
+                    0,
+                    st.tiles,
+                )?;
+                dispatch(
+                    &ctx,
+                    &mut pass,
+                    &self.pipes.project_backward,
+                    &pb_group,
+                    0,
+                    st.n.div_ceil(WG),
+                )?;
+                for (k, step) in plan.iter().enumerate() {
+                    pass.set_pipeline(&self.pipes.reduce.pipeline);
+                    pass.set_bind_group(
+                        0,
+                        &reduce_groups[step.io as usize],
+                        &[(k as u64 * reduce_slot) as u32],
+                    );
+                    pass.dispatch_workgroups(step.groups, step.params.cols, 1);
+                }
+            }
+            ctx.queue().submit([encoder.finish()]);
+            Ok(())
+        })?;
+        let mut result = [0f32; RESULT_FLOATS];
+        self.readback
+            .read_into(&ctx, self.bufs.result.buffer(), 0, &mut result)?;
+        let p = RESULT_POSE as usize;
+        let bgo = RESULT_BACKGROUND as usize;
+        out.pose = nalgebra::Vector6::from_fn(|i, _| f64::from(result[p + i]));
+        out.background = [
+            f64::from(result[bgo]),
+            f64::from(result[bgo + 1]),
+            f64::from(result[bgo + 2]),
+        ];
+        out.pose_hessian = None;
+        let n = st.n as usize;
+        if full {
+            self.host.grads.resize(n * GRAD_FLOATS, 0.0);
+            self.readback
+                .read_into(&ctx, self.bufs.grads.buffer(), 0, &mut self.host.grads)?;
+            let g = &self.host.grads;
+            let row = |i: usize| &g[i * GRAD_FLOATS..(i + 1) * GRAD_FLOATS];
+            out.means.clear();
+            out.means.extend((0..n).map(|i| {
+                let r = row(i);
+                [r[0], r[1], r[2]]
+            }));
+            out.rotations.clear();
+            out.rotations.extend((0..n).map(|i| {
+                let r = row(i);
+                [r[3], r[4], r[5], r[6]]
+            }));
+            out.log_scales.clear();
+            out.log_scales.extend((0..n).map(|i| {
+                let r = row(i);
+                [r[7], r[8], r[9]]
+            }));
+            out.opacity_logits.clear();
+            out.opacity_logits.extend((0..n).map(|i| row(i)[10]));
+            out.colors.clear();
+            out.colors.extend((0..n).map(|i| {
+                let r = row(i);
+                [r[11], r[12], r[13]]
+            }));
+            out.mean2d_ndc_norm.clear();
+            out.mean2d_ndc_norm.extend((0..n).map(|i| row(i)[14]));
+        } else {
+            out.means.clear();
+            out.rotations.clear();
+            out.log_scales.clear();
+            out.opacity_logits.clear();
+            out.colors.clear();
+            out.mean2d_ndc_norm.clear();
+        }
+        Ok(())
+    }
+}
+
+/// Which (input, output) pair a reduction dispatch binds (index into the cached groups).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ReduceIo {
+    PoseToScratch = 0,
+    PoseToResult = 1,
+    PoseScratchToResult = 2,
+    BackgroundToScratch = 3,
+    BackgroundToResult = 4,
+    BackgroundScratchToResult = 5,
+}
+
+/// One dispatch of `reduce.wgsl`.
+#[derive(Debug, Clone, Copy)]
+struct ReduceStep {
+    io: ReduceIo,
+    groups: u32,
+    params: ReduceParams,
+}
+
+/// The dispatches that sum `n` twist rows and `tiles` background rows into the result buffer:
+/// one per matrix when it fits one workgroup, else two.
+fn reduce_plan(n: u32, tiles: u32) -> Result<Vec<ReduceStep>> {
+    let per = REDUCE_ROWS_PER_GROUP;
+    let mut plan = Vec::with_capacity(4);
+    for (rows, cols, dest, direct, first, second) in [
+        (
+            n,
+            6,
+            RESULT_POSE,
+            ReduceIo::PoseToResult,
+            ReduceIo::PoseToScratch,
+            ReduceIo::PoseScratchToResult,
+        ),
+        (
+            tiles,
+            3,
+            RESULT_BACKGROUND,
+            ReduceIo::BackgroundToResult,
+            ReduceIo::BackgroundToScratch,
+            ReduceIo::BackgroundScratchToResult,
+        ),
+    ] {
+        let groups = rows.div_ceil(per);
+        if groups > per {
+            return Err(Error::BudgetExceeded {
+                what: "rows of the GPU twist / background reduction".into(),
+                requested: u64::from(rows),
+                limit: u64::from(per) * u64::from(per),
+            });
+        }
+        let params = |rows: u32, out_offset: u32| ReduceParams {
+            rows,
+            cols,
+            rows_per_group: per,
+            out_offset,
+        };
+        if groups <= 1 {
+            plan.push(ReduceStep {
+                io: direct,
+                groups: 1,
+                params: params(rows, dest),
+            });
+        } else {
+            plan.push(ReduceStep {
+                io: first,
+                groups,
+                params: params(rows, 0),
+            });
+            plan.push(ReduceStep {
+                io: second,
+                groups: 1,
+                params: params(groups, dest),
+            });
+        }
+    }
+    Ok(plan)
+}
+
+fn encoder(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
+    ctx.device()
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+}
+
+fn encoder_with(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
+    encoder(ctx, label)
+}
+
+fn compute_pass<'e>(encoder: &'e mut wgpu::CommandEncoder, label: &str) -> wgpu::ComputePass<'e> {
+    encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+        label: Some(label),
+        timestamp_writes: None,
+    })
+}
+
+/// The cached bind group of a stage whose binding 0 is the frame uniform (`keys[0]`) and whose
+/// bindings 1.. are the storage buffers `keys[1..]`.
+fn bind_cached(
+    ctx: &GpuContext,
+    cache: &mut BindGroupCache,
+    layout: &wgpu::BindGroupLayout,
+    keys: &[&wgpu::Buffer],
+    uniform_bytes: u64,
+) -> Result<wgpu::BindGroup> {
+    let groups = cache.get(keys, || {
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform_slot_binding(keys[0], uniform_bytes),
+        }];
+        entries.extend(
+            keys[1..]
+                .iter()
+                .zip(1u32..)
+                .map(|(b, binding)| wgpu::BindGroupEntry {
+                    binding,
+                    resource: storage_binding(ctx, b),
+                }),
+        );
+        vec![ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("raster stage"),
+            layout,
+            entries: &entries,
+        })]
+    });
+    groups
+        .first()
+        .cloned()
+        .ok_or_else(|| Error::Gpu("bind group cache returned no group".into()))
+}
+
+impl Rasterizer for GpuRasterizer {
+    fn name(&self) -> &'static str {
+        "wgpu"
+    }
+
+    fn forward(
+        &mut self,
+        map: &GaussianMap,
+        camera: &Camera,
+        options: &RenderOptions,
+        out: &mut RenderOutput,
+    ) -> Result<()> {
+        self.state = None;
+        let n = validate_map(map)?;
+        camera.validate()?;
+        options.validate()?;
+        out.ensure_size(camera.width(), camera.height())?;
+        match self.options.residency {
+            MapResidency::Upload => self.upload_map(map)?,
+            MapResidency::Explicit => {
+                if self.resident != Some(n) {
+                    return Err(Error::InvalidState(format!(
+                        "GPU rasterizer holds {:?} resident Gaussians but the map has {n}: \
+                         upload changes first",
+                        self.resident
+                    )));
+                }
+            }
+        }
+        self.run_forward(camera, options, n as u32, out)
+    }
+
+    fn backward(
+        &mut self,
+        upstream: &OutputGradients<'_>,
+        request: GradientRequest<'_>,
+        out: &mut Gradients,
+    ) -> Result<()> {
+        let Some(st) = self.state else {
+            return Err(Error::InvalidState(
+                "rasterizer backward called without a successful forward".into(),
+            ));
+        };
+        upstream.validate(st.width, st.height)?;
+        let full = match request {
+            GradientRequest::Pose => false,
+            GradientRequest::All => true,
+            GradientRequest::PoseNormalEquations(weights) => {
+                weights.validate(st.width, st.height)?;
+                return Err(Error::Unsupported(
+                    "pose normal equations on the GPU rasterizer (use the CPU rasterizer)".into(),
+                ));
+            }
+        };
+        self.run_backward(st, upstream, full, out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_bits_distinguish_every_tile() {
+        assert_eq!(tile_bits(0), 0);
+        assert_eq!(tile_bits(1), 0);
+        assert_eq!(tile_bits(2), 1);
+        assert_eq!(tile_bits(3), 2);
+        assert_eq!(tile_bits(4), 2);
+        assert_eq!(tile_bits(5), 3);
+        for tiles in [7u32, 960, 1817, 1 << 20] {
+            let bits = tile_bits(tiles);
+            assert!(u64::from(tiles - 1) < (1u64 << bits), "{tiles}");
+            assert!(u64::from(tiles - 1) >= (1u64 << (bits - 1)), "{tiles}");
+        }
+    }
+
+    #[test]
+    fn reduce_plan_uses_two_steps_only_beyond_one_workgroup() {
+        let plan = reduce_plan(100, 960).expect("plan");
+        assert_eq!(plan.len(), 2);
+        assert_eq!(plan[0].io, ReduceIo::PoseToResult);
+        assert_eq!(plan[1].io, ReduceIo::BackgroundToResult);
+        let plan = reduce_plan(300_000, 960).expect("plan");
+        assert_eq!(plan.len(), 3);
+        assert_eq!((plan[0].io, plan[0].groups), (ReduceIo::PoseToScratch, 74));
+        assert_eq!(plan[1].params.rows, 74);
+        assert_eq!(plan[1].params.out_offset, RESULT_POSE);
+        assert_eq!(plan[2].params.out_offset, RESULT_BACKGROUND);
+        assert!(reduce_plan(4096 * 4096 + 1, 1).is_err());
+    }
+
+    #[test]
+    fn frame_uniform_has_the_wgsl_size() {
+        assert_eq!(std::mem::size_of::<Frame>() as u64, FRAME_BYTES);
+        assert_eq!(
+            std::mem::size_of::<ReduceParams>() as u64,
+            REDUCE_PARAMS_BYTES
+        );
+    }
+}
