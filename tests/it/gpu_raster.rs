@@ -90,6 +90,13 @@ const HEIGHT: u32 = 50;
 /// sigmas of 0.7..6 px, some beyond the image edge (tangent clamp), a few behind the near
 /// plane, some with a negative colour channel (rgb clamp) and some nearly opaque.
 fn random_scene(seed: u64, count: usize) -> Scene {
+    scene_with(seed, count, false)
+}
+
+/// Like [`random_scene`]; `dense` keeps every Gaussian in view, larger (2..10 px) and mostly
+/// opaque, so tile lists exceed one 256-entry batch and most pixels stop at the transmittance
+/// threshold.
+fn scene_with(seed: u64, count: usize, dense: bool) -> Scene {
     let mut rng = Rng(seed);
     let f = rng.range(45.0, 60.0);
     let (cx, cy) = (rng.range(32.0, 38.0), rng.range(22.0, 28.0));
@@ -106,7 +113,11 @@ fn random_scene(seed: u64, count: usize) -> Scene {
             rng.uniform() as f32,
         ],
         near: 0.2,
-        fov_clamp_margin: if seed % 3 == 0 { None } else { Some(0.3) },
+        fov_clamp_margin: if seed.is_multiple_of(3) {
+            None
+        } else {
+            Some(0.3)
+        },
     };
     let mut map = GaussianMap::new();
     for k in 0..count {
@@ -115,14 +126,22 @@ fn random_scene(seed: u64, count: usize) -> Scene {
         } else {
             rng.range(1.0, 6.0)
         };
-        let u = rng.range(-25.0, f64::from(WIDTH) + 25.0);
-        let v = rng.range(-15.0, f64::from(HEIGHT) + 15.0);
+        let margin = if dense { 0.0 } else { 20.0 };
+        let u = rng.range(-margin, f64::from(WIDTH) + margin);
+        let v = rng.range(-margin, f64::from(HEIGHT) + margin);
         let p_c = Vector3::new((u - cx) * z / f, (v - cy) * z / f, z);
         let p_w = t_wc.transform_point(&p_c);
-        let sigma = rng.range(0.7, 6.0) * z / f;
+        let sigma_px = if dense {
+            rng.range(2.0, 10.0)
+        } else {
+            rng.range(0.7, 6.0)
+        };
+        let sigma = sigma_px * z / f;
         let log_scale = [0; 3].map(|_| (sigma * rng.range(0.4, 2.0)).ln() as f32);
         let q = [0; 4].map(|_| rng.range(-1.0, 1.0) as f32);
-        let logit = if k % 11 == 3 {
+        let logit = if dense {
+            rng.range(0.0, 6.0)
+        } else if k % 11 == 3 {
             rng.range(4.0, 8.0)
         } else {
             rng.range(-2.0, 3.0)
@@ -345,6 +364,72 @@ fn backward_matches_the_cpu_rasterizer_per_parameter_group() {
         for (name, e) in names.iter().zip(worst) {
             assert!(e < 2e-3, "{name}: norm-relative error {e:.2e}");
         }
+    }
+}
+
+#[test]
+fn dense_scenes_with_long_tile_lists_and_early_stops_match() {
+    let _lock = prereq::gpu_lock();
+    let Some(ctx) = context() else { return };
+    for deterministic in [true, false] {
+        let mut gpu = rasterizer(&ctx, deterministic);
+        let scene = scene_with(71, 2500, true);
+        let (got, want, mut cpu) = render_both(&mut gpu, &scene);
+        assert_eq!(got.stats, want.stats);
+        let tiles = WIDTH.div_ceil(16) * HEIGHT.div_ceil(16);
+        // More than one 256-entry batch per tile on average.
+        assert!(
+            want.stats.intersections > 300 * tiles as usize,
+            "{:?}",
+            want.stats
+        );
+        // Most pixels stopped at the transmittance threshold.
+        let opaque = want.opacity.data().iter().filter(|&&o| o > 0.999).count();
+        assert!(
+            opaque * 2 > want.opacity.data().len(),
+            "{opaque} opaque pixels"
+        );
+        let mut worst = [0.0f64; 3];
+        for (k, (a, b)) in [
+            (&got.color, &want.color),
+            (&got.depth, &want.depth),
+            (&got.opacity, &want.opacity),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (m, f) = plane_diff(a, b);
+            worst[k] = m;
+            assert!(
+                f < 2e-3,
+                "plane {k}: {f:.2e} of the values differ by > 1e-4"
+            );
+        }
+        let touched_off = got
+            .touched
+            .iter()
+            .zip(&want.touched)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert!(touched_off * 1000 <= got.touched.len(), "{touched_off}");
+        let up = Upstream::random(71);
+        let mut g = Gradients::default();
+        gpu.backward(&up.grads(), GradientRequest::All, &mut g)
+            .expect("GPU backward");
+        let mut w = Gradients::default();
+        cpu.backward(&up.grads(), GradientRequest::All, &mut w)
+            .expect("CPU backward");
+        let e = group_errors(&g, &w);
+        println!(
+            "dense scene (deterministic {deterministic}, {} intersections): max |diff| colour \
+             {:.2e} depth {:.2e} opacity {:.2e}; gradient errors {:?}",
+            want.stats.intersections,
+            worst[0],
+            worst[1],
+            worst[2],
+            e.map(|x| format!("{x:.1e}"))
+        );
+        assert!(e.iter().all(|&x| x < 2e-3), "{e:?}");
     }
 }
 
