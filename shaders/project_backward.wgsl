@@ -8,6 +8,7 @@
 // raster added into. Output per Gaussian: 16 floats (dL/dmean 3, dL/dq 4, dL/dlog-scale 3,
 // dL/dopacity-logit 1, dL/drgb 3, the NDC 2D-mean norm 1, padding 1) and its 6 twist partials,
 // which `reduce` sums in a fixed order, so only 6 floats cross the bus for pose-only requests.
+// `twist_rows` evaluates the same chain on unit gradients for the normal equations.
 
 @group(0) @binding(0) var<uniform> frame: Frame;
 @group(0) @binding(1) var<storage, read> params: array<vec4<f32>>;
@@ -19,44 +20,18 @@
 @group(0) @binding(7) var<storage, read_write> grads: array<f32>;
 @group(0) @binding(8) var<storage, read_write> pose_partials: array<f32>;
 
-fn write_zero(i: u32) {
-    for (var k = 0u; k < 16u; k++) {
-        grads[16u * i + k] = 0.0;
-    }
-    for (var k = 0u; k < 6u; k++) {
-        pose_partials[6u * i + k] = 0.0;
-    }
+@group(0) @binding(9) var<storage, read_write> twist_rows_out: array<f32>;
+
+struct Backprop {
+    pose: array<f32, 6>,
+    params: array<f32, 16>,
 }
 
-@compute @workgroup_size(WORKGROUP_SIZE)
-fn main(
-    @builtin(local_invocation_index) t: u32,
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-) {
-    let i = linear_workgroup(wid, nwg) * WORKGROUP_SIZE + t;
-    if (i >= frame.size2.x) {
-        return;
-    }
-    let count = counts[i];
-    if (count == 0u) {
-        write_zero(i);
-        return;
-    }
-    var g = array<f32, 10>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    if (frame.size2.z != 0u) {
-        let first = offsets[i];
-        for (var s = 0u; s < count; s++) {
-            for (var q = 0u; q < SPLAT_GRAD_LEN; q++) {
-                g[q] += entry_grads[SPLAT_GRAD_LEN * (first + s) + q];
-            }
-        }
-    } else {
-        for (var q = 0u; q < SPLAT_GRAD_LEN; q++) {
-            g[q] = accum[SPLAT_GRAD_LEN * i + q];
-        }
-    }
-
+// The chain rule for Gaussian i (visible) from its screen-space gradient g; `with_params`
+// false skips the parameter gradients (the twist rows of the normal equations need only the
+// twist).
+fn backprop(i: u32, g: array<f32, 10>, with_params: bool) -> Backprop {
+    var out: Backprop;
     let p0 = params[4u * i];
     let q_raw = params[4u * i + 1u];
     let ls = params[4u * i + 2u].xyz;
@@ -130,13 +105,17 @@ fn main(
     let a12 = dot(gw1, w2);
     let a20 = dot(gw2, w0);
     let a21 = dot(gw2, w1);
-    let base = 6u * i;
-    pose_partials[base] = gp.x;
-    pose_partials[base + 1u] = gp.y;
-    pose_partials[base + 2u] = gp.z;
-    pose_partials[base + 3u] = p_c.y * gp.z - p_c.z * gp.y + (a21 - a12);
-    pose_partials[base + 4u] = p_c.z * gp.x - p_c.x * gp.z + (a02 - a20);
-    pose_partials[base + 5u] = p_c.x * gp.y - p_c.y * gp.x + (a10 - a01);
+    out.pose = array<f32, 6>(
+        gp.x,
+        gp.y,
+        gp.z,
+        p_c.y * gp.z - p_c.z * gp.y + (a21 - a12),
+        p_c.z * gp.x - p_c.x * gp.z + (a02 - a20),
+        p_c.x * gp.y - p_c.y * gp.x + (a10 - a01),
+    );
+    if (!with_params) {
+        return out;
+    }
 
     // dL/dp_w = W^T dL/dp_c.
     let gmean = w0 * gp.x + w1 * gp.y + w2 * gp.z;
@@ -169,21 +148,88 @@ fn main(
     let gcol = select(vec3<f32>(g[6], g[7], g[8]), vec3<f32>(0.0), rgb < vec3<f32>(0.0));
     let nx = gu * f32(frame.size.x) * 0.5;
     let ny = gv * f32(frame.size.y) * 0.5;
-    let o = 16u * i;
-    grads[o] = gmean.x;
-    grads[o + 1u] = gmean.y;
-    grads[o + 2u] = gmean.z;
-    grads[o + 3u] = grot.x;
-    grads[o + 4u] = grot.y;
-    grads[o + 5u] = grot.z;
-    grads[o + 6u] = grot.w;
-    grads[o + 7u] = gls.x;
-    grads[o + 8u] = gls.y;
-    grads[o + 9u] = gls.z;
-    grads[o + 10u] = gopa;
-    grads[o + 11u] = gcol.x;
-    grads[o + 12u] = gcol.y;
-    grads[o + 13u] = gcol.z;
-    grads[o + 14u] = sqrt(nx * nx + ny * ny);
-    grads[o + 15u] = 0.0;
+    out.params = array<f32, 16>(
+        gmean.x, gmean.y, gmean.z,
+        grot.x, grot.y, grot.z, grot.w,
+        gls.x, gls.y, gls.z,
+        gopa,
+        gcol.x, gcol.y, gcol.z,
+        sqrt(nx * nx + ny * ny),
+        0.0,
+    );
+    return out;
+}
+
+fn write_zero(i: u32) {
+    for (var k = 0u; k < 16u; k++) {
+        grads[16u * i + k] = 0.0;
+    }
+    for (var k = 0u; k < 6u; k++) {
+        pose_partials[6u * i + k] = 0.0;
+    }
+}
+
+@compute @workgroup_size(WORKGROUP_SIZE)
+fn main(
+    @builtin(local_invocation_index) t: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let i = linear_workgroup(wid, nwg) * WORKGROUP_SIZE + t;
+    if (i >= frame.size2.x) {
+        return;
+    }
+    let count = counts[i];
+    if (count == 0u) {
+        write_zero(i);
+        return;
+    }
+    var g = array<f32, 10>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    if (frame.size2.z != 0u) {
+        let first = offsets[i];
+        for (var s = 0u; s < count; s++) {
+            for (var q = 0u; q < SPLAT_GRAD_LEN; q++) {
+                g[q] += entry_grads[SPLAT_GRAD_LEN * (first + s) + q];
+            }
+        }
+    } else {
+        for (var q = 0u; q < SPLAT_GRAD_LEN; q++) {
+            g[q] = accum[SPLAT_GRAD_LEN * i + q];
+        }
+    }
+
+    let r = backprop(i, g, true);
+    for (var k = 0u; k < 6u; k++) {
+        pose_partials[6u * i + k] = r.pose[k];
+    }
+    for (var k = 0u; k < 16u; k++) {
+        grads[16u * i + k] = r.params[k];
+    }
+}
+
+// The twist rows d(u, v, A, B, C, z) / d tau of Gaussian i for the normal equations: the
+// chain rule applied to unit screen-space gradients (cpu/normal_equations.rs `pose_rows`).
+@compute @workgroup_size(WORKGROUP_SIZE)
+fn twist_rows(
+    @builtin(local_invocation_index) t: u32,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let i = linear_workgroup(wid, nwg) * WORKGROUP_SIZE + t;
+    if (i >= frame.size2.x) {
+        return;
+    }
+    let visible = counts[i] != 0u;
+    let picks = array<u32, 6>(0u, 1u, 2u, 3u, 4u, 9u);
+    for (var row = 0u; row < 6u; row++) {
+        var unit = array<f32, 10>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        unit[picks[row]] = 1.0;
+        var pose = array<f32, 6>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        if (visible) {
+            pose = backprop(i, unit, false).pose;
+        }
+        for (var j = 0u; j < 6u; j++) {
+            twist_rows_out[36u * i + 6u * row + j] = pose[j];
+        }
+    }
 }

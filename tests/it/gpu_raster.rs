@@ -464,6 +464,56 @@ fn pose_request_gives_the_full_requests_twist() {
 }
 
 #[test]
+fn pose_normal_equations_match_the_cpu_rasterizer() {
+    let _lock = prereq::gpu_lock();
+    let Some(ctx) = context() else { return };
+    let mut gpu = rasterizer(&ctx, false);
+    let mut worst = [0.0f64; 2];
+    for seed in 1..=3 {
+        let scene = random_scene(80 + seed, 300);
+        let (_, _, mut cpu) = render_both(&mut gpu, &scene);
+        let up = Upstream::random(80 + seed);
+        // Positive weights: squares of the random upstream images, plus a constant.
+        let square = |img: &ImageF32| {
+            let data = img.data().iter().map(|v| v * v + 0.1).collect();
+            ImageF32::from_planar(img.width(), img.height(), img.channels(), data).expect("weights")
+        };
+        let (wc, wd, wo) = (square(&up.color), square(&up.depth), square(&up.opacity));
+        let weights = OutputWeights {
+            color: Some(&wc),
+            depth: Some(&wd),
+            opacity: Some(&wo),
+        };
+        let mut want = Gradients::default();
+        cpu.backward(
+            &up.grads(),
+            GradientRequest::PoseNormalEquations(weights),
+            &mut want,
+        )
+        .expect("CPU normal equations");
+        let mut got = Gradients::default();
+        gpu.backward(
+            &up.grads(),
+            GradientRequest::PoseNormalEquations(weights),
+            &mut got,
+        )
+        .expect("GPU normal equations");
+        let (Some(h_got), Some(h_want)) = (got.pose_hessian, want.pose_hessian) else {
+            panic!("no J^T W J returned");
+        };
+        assert!(h_want.norm() > 0.0);
+        worst[0] = worst[0].max(rel(h_got.iter().copied(), h_want.iter().copied()));
+        worst[1] = worst[1].max(rel(got.pose.iter().copied(), want.pose.iter().copied()));
+        assert!(got.means.is_empty());
+    }
+    println!(
+        "normal equations vs CPU: J^T W J norm-relative {:.2e}, twist {:.2e}",
+        worst[0], worst[1]
+    );
+    assert!(worst[0] < 2e-3 && worst[1] < 2e-3, "{worst:?}");
+}
+
+#[test]
 fn deterministic_backward_repeats_bit_for_bit() {
     let _lock = prereq::gpu_lock();
     let Some(ctx) = context() else { return };
@@ -580,8 +630,9 @@ fn typed_errors_and_empty_maps() {
     ));
     gpu.render(&scene.map, &scene.camera, &scene.options)
         .expect("forward");
+    let small_w = ImageF32::zeros(10, 10, 1).expect("image");
     let weights = OutputWeights {
-        color: Some(&up.color),
+        depth: Some(&small_w),
         ..Default::default()
     };
     assert!(matches!(
@@ -590,7 +641,7 @@ fn typed_errors_and_empty_maps() {
             GradientRequest::PoseNormalEquations(weights),
             &mut g
         ),
-        Err(Error::Unsupported(_))
+        Err(Error::SizeMismatch { .. })
     ));
     let small = ImageF32::zeros(10, 10, 3).expect("image");
     let bad = OutputGradients {

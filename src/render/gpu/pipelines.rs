@@ -17,6 +17,7 @@ const RASTERIZE: &str = include_str!("../../../shaders/rasterize.wgsl");
 const RASTERIZE_BACKWARD: &str = include_str!("../../../shaders/rasterize_backward.wgsl");
 const PROJECT_BACKWARD: &str = include_str!("../../../shaders/project_backward.wgsl");
 const REDUCE: &str = include_str!("../../../shaders/reduce.wgsl");
+const NORMAL_EQUATIONS: &str = include_str!("../../../shaders/normal_equations.wgsl");
 
 /// Bytes of the `Frame` uniform (`common.wgsl`): 8 vec4.
 pub(crate) const FRAME_BYTES: u64 = 128;
@@ -60,6 +61,9 @@ pub(crate) struct RasterPipelines {
     pub backward: Kernel,
     pub project_backward_stage: Stage,
     pub project_backward: Kernel,
+    pub twist_rows: Kernel,
+    pub normal_equations_stage: Stage,
+    pub normal_equations: Kernel,
     pub reduce_stage: Stage,
     pub reduce: Kernel,
 }
@@ -153,6 +157,24 @@ impl RasterPipelines {
                 storage(6, RO, WORD),
                 storage(7, RW, WORD),
                 storage(8, RW, WORD),
+                storage(9, RW, WORD),
+            ],
+        )?;
+        let normal_equations_stage = Stage::new(
+            ctx,
+            "normal_equations",
+            NORMAL_EQUATIONS,
+            &[
+                frame,
+                storage(1, RO, VEC2),
+                storage(2, RO, WORD),
+                storage(3, RO, WORD),
+                storage(4, RO, VEC4),
+                storage(5, RO, WORD),
+                storage(6, RO, WORD),
+                storage(7, RO, WORD),
+                storage(8, RO, WORD),
+                storage(9, RW, WORD),
             ],
         )?;
         let reduce_stage = Stage::new(
@@ -174,6 +196,9 @@ impl RasterPipelines {
             raster: raster_stage.kernel(ctx, "main")?,
             backward: backward_stage.kernel(ctx, "main")?,
             project_backward: project_backward_stage.kernel(ctx, "main")?,
+            twist_rows: project_backward_stage.kernel(ctx, "twist_rows")?,
+            normal_equations: normal_equations_stage.kernel(ctx, "main")?,
+            normal_equations_stage,
             reduce: reduce_stage.kernel(ctx, "main")?,
             project_stage,
             emit_stage,

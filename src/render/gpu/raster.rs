@@ -19,8 +19,10 @@
 //! Gaussian's accumulators with a compare-and-swap loop (fast: memory per Gaussian, not per
 //! intersection). `project_backward` chains each Gaussian's sum to its parameters and twist
 //! partials; `reduce` sums the twist and background partials in a fixed order, so a pose-only
-//! request reads back 9 floats. [`GradientRequest::PoseNormalEquations`] is
-//! [`Error::Unsupported`] here (the CPU rasterizer implements it).
+//! request reads back 9 floats. [`GradientRequest::PoseNormalEquations`] adds `twist_rows`
+//! (per Gaussian, `d(u, v, A, B, C, z)/dtau`) and `normal_equations` (per tile, the forward-mode
+//! twist Jacobian of every pixel and `sum w J J^T`), reduced to the 21 unique entries of
+//! `J^T W J` on the GPU.
 //!
 //! # Residency
 //! The map's parameters live in a GPU buffer between calls. By default ([`MapResidency::Upload`])
@@ -40,9 +42,10 @@ use super::pipelines::{FRAME_BYTES, REDUCE_PARAMS_BYTES, RasterPipelines};
 use super::{GpuContext, PrefixSum, RadixSort};
 use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
+use crate::imgproc::ImageF32;
 use crate::render::{
-    Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
-    RenderStats, TILE_SIZE, validate_map,
+    Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,
+    RenderOutput, RenderStats, TILE_SIZE, validate_map,
 };
 
 /// Floats per Gaussian in the parameter buffer (4 x vec4).
@@ -60,7 +63,9 @@ const REDUCE_ROWS_PER_GROUP: u32 = 4096;
 /// Offsets into the result buffer: twist (6), background (3).
 const RESULT_POSE: u32 = 0;
 const RESULT_BACKGROUND: u32 = 8;
-const RESULT_FLOATS: usize = 12;
+/// Upper triangle of `J^T W J` (21).
+const RESULT_HESSIAN: u32 = 12;
+const RESULT_FLOATS: usize = 36;
 
 /// How the map's parameters reach the GPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -143,6 +148,10 @@ struct Buffers {
     pose_partials: GrowableBuffer,
     scratch_pose: GrowableBuffer,
     scratch_bg: GrowableBuffer,
+    weights: GrowableBuffer,
+    twist_rows: GrowableBuffer,
+    ne_partials: GrowableBuffer,
+    scratch_ne: GrowableBuffer,
     result: GrowableBuffer,
     frame: wgpu::Buffer,
     reduce_params: wgpu::Buffer,
@@ -187,6 +196,10 @@ impl Buffers {
             pose_partials: b("raster twist partials")?,
             scratch_pose: b("raster twist reduction")?,
             scratch_bg: b("raster background reduction")?,
+            weights: b("raster normal-equation weights")?,
+            twist_rows: b("raster twist rows")?,
+            ne_partials: b("raster normal-equation partials")?,
+            scratch_ne: b("raster normal-equation reduction")?,
             result: b("raster reduced results")?,
             frame: uniform("raster frame", FRAME_BYTES.max(256))?,
             reduce_params: uniform("raster reduce params", reduce_slot * 4)?,
@@ -200,6 +213,7 @@ struct HostScratch {
     params: Vec<f32>,
     planes: Vec<f32>,
     upstream: Vec<f32>,
+    weights: Vec<f32>,
     grads: Vec<f32>,
     reduce_bytes: Vec<u8>,
 }
@@ -226,6 +240,7 @@ pub struct GpuRasterizer {
     cache_raster: BindGroupCache,
     cache_backward: BindGroupCache,
     cache_project_backward: BindGroupCache,
+    cache_normal_equations: BindGroupCache,
     cache_reduce: BindGroupCache,
 }
 
@@ -355,6 +370,7 @@ impl GpuRasterizer {
             cache_raster: BindGroupCache::default(),
             cache_backward: BindGroupCache::default(),
             cache_project_backward: BindGroupCache::default(),
+            cache_normal_equations: BindGroupCache::default(),
             cache_reduce: BindGroupCache::default(),
         })
     }
@@ -680,23 +696,23 @@ impl GpuRasterizer {
         st: ForwardState,
         upstream: &OutputGradients<'_>,
         full: bool,
+        weights: Option<&OutputWeights<'_>>,
         out: &mut Gradients,
     ) -> Result<()> {
         let ctx = self.ctx.clone();
         let npix = st.width * st.height;
-        // Upstream planes: r, g, b, depth, opacity (zeros where absent).
-        let up = &mut self.host.upstream;
-        up.clear();
-        up.resize(5 * npix, 0.0);
-        if let Some(c) = upstream.color {
-            up[..3 * npix].copy_from_slice(c.data());
+        if let Some(wts) = weights {
+            fill_planes(
+                &mut self.host.weights,
+                npix,
+                [wts.color, wts.depth, wts.opacity],
+            );
         }
-        if let Some(d) = upstream.depth {
-            up[3 * npix..4 * npix].copy_from_slice(d.data());
-        }
-        if let Some(o) = upstream.opacity {
-            up[4 * npix..].copy_from_slice(o.data());
-        }
+        fill_planes(
+            &mut self.host.upstream,
+            npix,
+            [upstream.color, upstream.depth, upstream.opacity],
+        );
         let (n, tiles, total) = (
             u64::from(st.n),
             u64::from(st.tiles),
@@ -724,6 +740,12 @@ impl GpuRasterizer {
             let groups = |rows: u64| rows.div_ceil(u64::from(REDUCE_ROWS_PER_GROUP));
             b.scratch_pose.reserve(&ctx, bytes(groups(n), 24))?;
             b.scratch_bg.reserve(&ctx, bytes(groups(tiles), 12))?;
+            if weights.is_some() {
+                b.weights.write(&ctx, &self.host.weights)?;
+                b.twist_rows.reserve(&ctx, bytes(n, 36 * 4))?;
+                b.ne_partials.reserve(&ctx, bytes(tiles, 21 * 4))?;
+                b.scratch_ne.reserve(&ctx, bytes(groups(tiles), 21 * 4))?;
+            }
             b.result.reserve(&ctx, (RESULT_FLOATS * 4) as u64)?;
         }
         ctx.scoped("GPU rasterizer backward", || {
@@ -758,6 +780,7 @@ impl GpuRasterizer {
                 b.accum.buffer(),
                 b.grads.buffer(),
                 b.pose_partials.buffer(),
+                b.twist_rows.buffer(),
             ];
             let pb_group = bind_cached(
                 &ctx,
@@ -766,7 +789,26 @@ impl GpuRasterizer {
                 &key,
                 FRAME_BYTES,
             )?;
-            let plan = reduce_plan(st.n, st.tiles)?;
+            let key = [
+                &b.frame,
+                b.ranges.buffer(),
+                b.values.buffer(),
+                b.gauss_of_slot.buffer(),
+                b.splats.buffer(),
+                b.final_t.buffer(),
+                b.n_contrib.buffer(),
+                b.weights.buffer(),
+                b.twist_rows.buffer(),
+                b.ne_partials.buffer(),
+            ];
+            let ne_group = bind_cached(
+                &ctx,
+                &mut self.cache_normal_equations,
+                &self.pipes.normal_equations_stage.layout,
+                &key,
+                FRAME_BYTES,
+            )?;
+            let plan = reduce_plan(st.n, st.tiles, weights.is_some())?;
             let slot = self.reduce_slot as usize;
             let bytes_out = &mut self.host.reduce_bytes;
             bytes_out.clear();
@@ -783,6 +825,8 @@ impl GpuRasterizer {
                 b.scratch_pose.buffer(),
                 b.scratch_bg.buffer(),
                 b.result.buffer(),
+                b.ne_partials.buffer(),
+                b.scratch_ne.buffer(),
             ];
             let (reduce_params, reduce_slot) = (&b.reduce_params, self.reduce_slot);
             let layout = &self.pipes.reduce_stage.layout;
@@ -807,7 +851,7 @@ impl GpuRasterizer {
                         ],
                     })
                 };
-                let [pp, bp, sp, sb, res] = reduce_buffers;
+                let [pp, bp, sp, sb, res, np, sn] = reduce_buffers;
                 // Indexed by ReduceIo.
                 vec![
                     bind(pp, sp),
@@ -816,6 +860,9 @@ impl GpuRasterizer {
                     bind(bp, sb),
                     bind(bp, res),
                     bind(sb, res),
+                    bind(np, sn),
+                    bind(np, res),
+                    bind(sn, res),
                 ]
             });
             let mut encoder = encoder(&ctx, "raster backward");
@@ -849,6 +896,24 @@ impl GpuRasterizer {
                     0,
                     st.n.div_ceil(WG),
                 )?;
+                if weights.is_some() {
+                    dispatch(
+                        &ctx,
+                        &mut pass,
+                        &self.pipes.twist_rows,
+                        &pb_group,
+                        0,
+                        st.n.div_ceil(WG),
+                    )?;
+                    dispatch(
+                        &ctx,
+                        &mut pass,
+                        &self.pipes.normal_equations,
+                        &ne_group,
+                        0,
+                        st.tiles,
+                    )?;
+                }
                 for (k, step) in plan.iter().enumerate() {
                     pass.set_pipeline(&self.pipes.reduce.pipeline);
                     pass.set_bind_group(
@@ -873,7 +938,19 @@ impl GpuRasterizer {
             f64::from(result[bgo + 1]),
             f64::from(result[bgo + 2]),
         ];
-        out.pose_hessian = None;
+        out.pose_hessian = weights.map(|_| {
+            let h = RESULT_HESSIAN as usize;
+            let mut m = nalgebra::Matrix6::zeros();
+            let mut idx = h;
+            for a in 0..6 {
+                for b in a..6 {
+                    m[(a, b)] = f64::from(result[idx]);
+                    m[(b, a)] = f64::from(result[idx]);
+                    idx += 1;
+                }
+            }
+            m
+        });
         let n = st.n as usize;
         if full {
             self.host.grads.resize(n * GRAD_FLOATS, 0.0);
@@ -926,6 +1003,9 @@ enum ReduceIo {
     BackgroundToScratch = 3,
     BackgroundToResult = 4,
     BackgroundScratchToResult = 5,
+    HessianToScratch = 6,
+    HessianToResult = 7,
+    HessianScratchToResult = 8,
 }
 
 /// One dispatch of `reduce.wgsl`.
@@ -936,12 +1016,21 @@ struct ReduceStep {
     params: ReduceParams,
 }
 
-/// The dispatches that sum `n` twist rows and `tiles` background rows into the result buffer:
-/// one per matrix when it fits one workgroup, else two.
-fn reduce_plan(n: u32, tiles: u32) -> Result<Vec<ReduceStep>> {
+/// The dispatches that sum `n` twist rows, `tiles` background rows and, `with_hessian`,
+/// `tiles` rows of `J^T W J` into the result buffer: one per matrix when it fits one
+/// workgroup, else two.
+fn reduce_plan(n: u32, tiles: u32, with_hessian: bool) -> Result<Vec<ReduceStep>> {
     let per = REDUCE_ROWS_PER_GROUP;
-    let mut plan = Vec::with_capacity(4);
-    for (rows, cols, dest, direct, first, second) in [
+    let mut plan = Vec::with_capacity(6);
+    let hessian = (
+        tiles,
+        21,
+        RESULT_HESSIAN,
+        ReduceIo::HessianToResult,
+        ReduceIo::HessianToScratch,
+        ReduceIo::HessianScratchToResult,
+    );
+    let matrices = [
         (
             n,
             6,
@@ -958,7 +1047,10 @@ fn reduce_plan(n: u32, tiles: u32) -> Result<Vec<ReduceStep>> {
             ReduceIo::BackgroundToScratch,
             ReduceIo::BackgroundScratchToResult,
         ),
-    ] {
+    ];
+    for (rows, cols, dest, direct, first, second) in
+        matrices.into_iter().chain(with_hessian.then_some(hessian))
+    {
         let groups = rows.div_ceil(per);
         if groups > per {
             return Err(Error::BudgetExceeded {
@@ -993,6 +1085,22 @@ fn reduce_plan(n: u32, tiles: u32) -> Result<Vec<ReduceStep>> {
         }
     }
     Ok(plan)
+}
+
+/// `dst` as 5 planes (r, g, b, depth, opacity) of `npix` from the present images, zeros
+/// elsewhere (sizes were validated).
+fn fill_planes(dst: &mut Vec<f32>, npix: usize, [color, depth, opacity]: [Option<&ImageF32>; 3]) {
+    dst.clear();
+    dst.resize(5 * npix, 0.0);
+    if let Some(c) = color {
+        dst[..3 * npix].copy_from_slice(c.data());
+    }
+    if let Some(d) = depth {
+        dst[3 * npix..4 * npix].copy_from_slice(d.data());
+    }
+    if let Some(o) = opacity {
+        dst[4 * npix..].copy_from_slice(o.data());
+    }
 }
 
 fn encoder(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
@@ -1095,12 +1203,10 @@ impl Rasterizer for GpuRasterizer {
             GradientRequest::All => true,
             GradientRequest::PoseNormalEquations(weights) => {
                 weights.validate(st.width, st.height)?;
-                return Err(Error::Unsupported(
-                    "pose normal equations on the GPU rasterizer (use the CPU rasterizer)".into(),
-                ));
+                return self.run_backward(st, upstream, false, Some(&weights), out);
             }
         };
-        self.run_backward(st, upstream, full, out)
+        self.run_backward(st, upstream, full, None, out)
     }
 }
 
@@ -1125,17 +1231,19 @@ mod tests {
 
     #[test]
     fn reduce_plan_uses_two_steps_only_beyond_one_workgroup() {
-        let plan = reduce_plan(100, 960).expect("plan");
+        let plan = reduce_plan(100, 960, false).expect("plan");
         assert_eq!(plan.len(), 2);
         assert_eq!(plan[0].io, ReduceIo::PoseToResult);
         assert_eq!(plan[1].io, ReduceIo::BackgroundToResult);
-        let plan = reduce_plan(300_000, 960).expect("plan");
-        assert_eq!(plan.len(), 3);
+        let plan = reduce_plan(300_000, 960, true).expect("plan");
+        assert_eq!(plan.len(), 4);
+        assert_eq!(plan[3].io, ReduceIo::HessianToResult);
+        assert_eq!(plan[3].params.out_offset, RESULT_HESSIAN);
         assert_eq!((plan[0].io, plan[0].groups), (ReduceIo::PoseToScratch, 74));
         assert_eq!(plan[1].params.rows, 74);
         assert_eq!(plan[1].params.out_offset, RESULT_POSE);
         assert_eq!(plan[2].params.out_offset, RESULT_BACKGROUND);
-        assert!(reduce_plan(4096 * 4096 + 1, 1).is_err());
+        assert!(reduce_plan(4096 * 4096 + 1, 1, false).is_err());
     }
 
     #[test]
