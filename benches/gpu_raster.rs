@@ -185,6 +185,7 @@ fn run() -> opengs_slam::Result<()> {
         GpuRasterOptions {
             deterministic: false,
             residency: MapResidency::Explicit,
+            ..Default::default()
         },
     )?;
     let mut det = GpuRasterizer::new(
@@ -192,6 +193,7 @@ fn run() -> opengs_slam::Result<()> {
         GpuRasterOptions {
             deterministic: true,
             residency: MapResidency::Explicit,
+            ..Default::default()
         },
     )?;
     for &(w, h) in &[(640u32, 384u32), (1226, 370)] {

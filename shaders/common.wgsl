@@ -1,6 +1,7 @@
 // common.wgsl: constants and workgroup-wide scan/reduce helpers shared by the prefix-sum and
-// radix-sort stages. The host prepends this file to each stage's source (WGSL has no #include),
-// and a unit test checks that its Rust mirrors of these constants agree.
+// radix-sort stages, then (second part) the rasterizer's constants, uniform and projection
+// maths. The host prepends this file to each stage's source (WGSL has no #include), and unit
+// tests check that its Rust mirrors of these constants agree.
 //
 // Layout choices:
 // - 256 threads x 16 elements = a block of 4096 elements per workgroup. Per-workgroup overhead
@@ -220,6 +221,9 @@ struct Frame {
     size: vec4<u32>,
     // Gaussians, tangent clamp on (0/1), deterministic backward (0/1), intersections.
     size2: vec4<u32>,
+    // Backward only: write per-Gaussian parameter gradients (0/1; a pose-only request skips
+    // them), then unused.
+    mode: vec4<u32>,
 }
 
 // Neither NaN nor infinite, by the exponent bits: shader compilers may assume comparisons never

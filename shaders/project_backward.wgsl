@@ -198,12 +198,15 @@ fn main(
         }
     }
 
-    let r = backprop(i, g, true);
+    let with_params = frame.mode.x != 0u;
+    let r = backprop(i, g, with_params);
     for (var k = 0u; k < 6u; k++) {
         pose_partials[6u * i + k] = r.pose[k];
     }
-    for (var k = 0u; k < 16u; k++) {
-        grads[16u * i + k] = r.params[k];
+    if (with_params) {
+        for (var k = 0u; k < 16u; k++) {
+            grads[16u * i + k] = r.params[k];
+        }
     }
 }
 

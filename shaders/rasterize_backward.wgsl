@@ -11,9 +11,10 @@
 // - deterministic mode: the 10 sums are stored at the entry's slot. A slot belongs to exactly
 //   one (tile, Gaussian) pair, hence to this workgroup alone: no atomics at all, and
 //   project_backward sums a Gaussian's slots in slot order, so results repeat bit for bit;
-// - fast mode: the sums are added to the Gaussian's 10 accumulators with a compare-and-swap
-//   loop (WGSL has no portable f32 atomics): memory per Gaussian instead of per intersection,
-//   at the price of an order that depends on scheduling.
+// - fast mode: the sums are added to the Gaussian's 10 accumulators, with atomicAdd on
+//   atomic<f32> where the adapter offers it and a compare-and-swap loop otherwise (core WGSL has
+//   no f32 atomics): memory per Gaussian instead of per intersection, at the price of an order
+//   that depends on scheduling.
 // An entry whose footprint box misses the tile's pixel centres contributes nothing anywhere in
 // the tile: each batch is compacted to the entries that pass (a workgroup scan, so the loop
 // bound is uniform and barriers stay in uniform control flow), which saves two barriers per
@@ -30,7 +31,9 @@
 // dL/dcolor r, g, b, dL/ddepth, dL/dopacity planes.
 @group(0) @binding(7) var<storage, read> upstream: array<f32>;
 @group(0) @binding(8) var<storage, read_write> entry_grads: array<f32>;
-@group(0) @binding(9) var<storage, read_write> accum: array<atomic<u32>>;
+// Fast mode's per-Gaussian accumulators (f32 bits). Where the adapter has f32 atomics the host
+// swaps this declaration and `atomic_add_f32` for their atomic<f32> forms (markers below).
+@group(0) @binding(9) var<storage, read_write> accum: array<atomic<u32>>; // ACCUM_DECL
 @group(0) @binding(10) var<storage, read_write> bg_partials: array<f32>;
 
 var<workgroup> wg_a: array<vec4<f32>, WORKGROUP_SIZE>;
@@ -109,6 +112,7 @@ fn compact(t: u32, keep: u32) -> u32 {
     return workgroupUniformLoad(&wg_kept);
 }
 
+// BEGIN_CAS_ADD
 fn atomic_add_f32(i: u32, v: f32) {
     var old = atomicLoad(&accum[i]);
     loop {
@@ -119,6 +123,7 @@ fn atomic_add_f32(i: u32, v: f32) {
         old = r.old_value;
     }
 }
+// END_CAS_ADD
 
 @compute @workgroup_size(WORKGROUP_SIZE)
 fn main(

@@ -46,14 +46,39 @@ fn context() -> Option<GpuContext> {
 }
 
 fn rasterizer(ctx: &GpuContext, deterministic: bool) -> GpuRasterizer {
-    GpuRasterizer::new(
+    with_options(
         ctx,
         GpuRasterOptions {
             deterministic,
-            residency: MapResidency::Upload,
+            ..Default::default()
         },
     )
-    .expect("GPU rasterizer")
+}
+
+fn with_options(ctx: &GpuContext, options: GpuRasterOptions) -> GpuRasterizer {
+    GpuRasterizer::new(ctx, options).expect("GPU rasterizer")
+}
+
+/// The backward variants: deterministic, fast with the adapter's atomics, fast with CAS.
+fn variants() -> [(&'static str, GpuRasterOptions); 3] {
+    let base = GpuRasterOptions::default();
+    [
+        (
+            "deterministic",
+            GpuRasterOptions {
+                deterministic: true,
+                ..base
+            },
+        ),
+        ("fast", base),
+        (
+            "fast, CAS atomics",
+            GpuRasterOptions {
+                force_cas_atomics: true,
+                ..base
+            },
+        ),
+    ]
 }
 
 /// SplitMix64.
@@ -346,8 +371,8 @@ fn backward_matches_the_cpu_rasterizer_per_parameter_group() {
         "pose",
         "background",
     ];
-    for deterministic in [true, false] {
-        let mut gpu = rasterizer(&ctx, deterministic);
+    for (variant, options) in variants() {
+        let mut gpu = with_options(&ctx, options);
         let mut worst = [0.0f64; 8];
         for seed in 1..=4 {
             let scene = random_scene(seed + 10, 300);
@@ -357,7 +382,10 @@ fn backward_matches_the_cpu_rasterizer_per_parameter_group() {
                 *w = w.max(e);
             }
         }
-        println!("backward parity (deterministic {deterministic}): norm-relative errors");
+        println!(
+            "backward parity ({variant}, native f32 atomics {}): norm-relative errors",
+            gpu.native_float_atomics()
+        );
         for (name, e) in names.iter().zip(worst) {
             println!("  {name:>16}: {e:.2e}");
         }
@@ -371,8 +399,8 @@ fn backward_matches_the_cpu_rasterizer_per_parameter_group() {
 fn dense_scenes_with_long_tile_lists_and_early_stops_match() {
     let _lock = prereq::gpu_lock();
     let Some(ctx) = context() else { return };
-    for deterministic in [true, false] {
-        let mut gpu = rasterizer(&ctx, deterministic);
+    for (variant, options) in variants() {
+        let mut gpu = with_options(&ctx, options);
         let scene = scene_with(71, 2500, true);
         let (got, want, mut cpu) = render_both(&mut gpu, &scene);
         assert_eq!(got.stats, want.stats);
@@ -421,7 +449,7 @@ fn dense_scenes_with_long_tile_lists_and_early_stops_match() {
             .expect("CPU backward");
         let e = group_errors(&g, &w);
         println!(
-            "dense scene (deterministic {deterministic}, {} intersections): max |diff| colour \
+            "dense scene ({variant}, {} intersections): max |diff| colour \
              {:.2e} depth {:.2e} opacity {:.2e}; gradient errors {:?}",
             want.stats.intersections,
             worst[0],

@@ -8,7 +8,7 @@ use std::num::NonZeroU64;
 
 use super::GpuContext;
 use super::kernel::{Kernel, Stage, uniform_slot_entry};
-use crate::Result;
+use crate::{Error, Result};
 
 const PROJECT: &str = include_str!("../../../shaders/project.wgsl");
 const EMIT_KEYS: &str = include_str!("../../../shaders/emit_keys.wgsl");
@@ -19,8 +19,8 @@ const PROJECT_BACKWARD: &str = include_str!("../../../shaders/project_backward.w
 const REDUCE: &str = include_str!("../../../shaders/reduce.wgsl");
 const NORMAL_EQUATIONS: &str = include_str!("../../../shaders/normal_equations.wgsl");
 
-/// Bytes of the `Frame` uniform (`common.wgsl`): 8 vec4.
-pub(crate) const FRAME_BYTES: u64 = 128;
+/// Bytes of the `Frame` uniform (`common.wgsl`): 9 vec4.
+pub(crate) const FRAME_BYTES: u64 = 144;
 /// Bytes of the `ReduceParams` uniform (`reduce.wgsl`).
 pub(crate) const REDUCE_PARAMS_BYTES: u64 = 16;
 
@@ -44,6 +44,33 @@ const RW: bool = false;
 const WORD: u64 = 4;
 const VEC2: u64 = 8;
 const VEC4: u64 = 16;
+
+/// The backward raster source with native `atomic<f32>` accumulation instead of the CAS loop.
+pub(crate) fn backward_source(native_float_atomics: bool) -> Result<String> {
+    if !native_float_atomics {
+        return Ok(RASTERIZE_BACKWARD.to_string());
+    }
+    let decl_old = "var<storage, read_write> accum: array<atomic<u32>>; // ACCUM_DECL";
+    let decl_new = "var<storage, read_write> accum: array<atomic<f32>>;";
+    let (begin, end) = ("// BEGIN_CAS_ADD", "// END_CAS_ADD");
+    let (Some(a), Some(b)) = (RASTERIZE_BACKWARD.find(begin), RASTERIZE_BACKWARD.find(end)) else {
+        return Err(Error::Gpu(
+            "rasterize_backward.wgsl lacks its CAS markers".into(),
+        ));
+    };
+    if !RASTERIZE_BACKWARD.contains(decl_old) || b < a {
+        return Err(Error::Gpu(
+            "rasterize_backward.wgsl lacks its accumulator declaration".into(),
+        ));
+    }
+    let native = "fn atomic_add_f32(i: u32, v: f32) {\n    atomicAdd(&accum[i], v);\n}\n";
+    let source = format!(
+        "{}{native}{}",
+        &RASTERIZE_BACKWARD[..a],
+        &RASTERIZE_BACKWARD[b + end.len()..]
+    );
+    Ok(source.replacen(decl_old, decl_new, 1))
+}
 
 /// Every stage and entry point of the rasterizer.
 pub(crate) struct RasterPipelines {
@@ -69,8 +96,10 @@ pub(crate) struct RasterPipelines {
 }
 
 impl RasterPipelines {
-    /// Compiles every stage on `ctx`.
-    pub fn new(ctx: &GpuContext) -> Result<Self> {
+    /// Compiles every stage on `ctx`; `native_float_atomics` selects `atomic<f32>` for the fast
+    /// backward (the adapter must have `SHADER_FLOAT32_ATOMIC`).
+    pub fn new(ctx: &GpuContext, native_float_atomics: bool) -> Result<Self> {
+        let backward_wgsl = backward_source(native_float_atomics)?;
         let frame = uniform_slot_entry(0, FRAME_BYTES);
         let project_stage = Stage::new(
             ctx,
@@ -128,7 +157,7 @@ impl RasterPipelines {
         let backward_stage = Stage::new(
             ctx,
             "rasterize_backward",
-            RASTERIZE_BACKWARD,
+            &backward_wgsl,
             &[
                 frame,
                 storage(1, RO, VEC2),
@@ -208,5 +237,24 @@ impl RasterPipelines {
             project_backward_stage,
             reduce_stage,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_native_atomic_variant_replaces_exactly_the_cas_loop() {
+        let cas = backward_source(false).expect("CAS source");
+        assert!(cas.contains("atomicCompareExchangeWeak"));
+        let native = backward_source(true).expect("native source");
+        assert!(!native.contains("atomicCompareExchangeWeak"));
+        assert!(!native.contains("BEGIN_CAS_ADD"));
+        assert!(native.contains("array<atomic<f32>>"));
+        assert!(native.contains("atomicAdd(&accum[i], v);"));
+        assert_eq!(native.matches("fn atomic_add_f32").count(), 1);
+        // Everything else is untouched.
+        assert!(native.contains("fn reduce_quantities") && native.contains("fn compact"));
     }
 }

@@ -67,6 +67,11 @@ const RESULT_BACKGROUND: u32 = 8;
 const RESULT_HESSIAN: u32 = 12;
 const RESULT_FLOATS: usize = 36;
 
+/// Workgroup memory the backward and normal-equation stages declare (~27.4 KiB: a 256-entry
+/// batch of splats, the 10 x 256 reduction scratch, the compaction scan), rounded up to what
+/// adapters report (every desktop and Apple GPU offers at least 32 KiB).
+const REQUIRED_WORKGROUP_BYTES: u32 = 32 * 1024;
+
 /// How the map's parameters reach the GPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum MapResidency {
@@ -86,6 +91,9 @@ pub struct GpuRasterOptions {
     pub deterministic: bool,
     /// How the map reaches the GPU.
     pub residency: MapResidency,
+    /// The fast backward adds with `atomic<f32>` where the adapter has it (else, or when this
+    /// is set, with a compare-and-swap loop on the bits).
+    pub force_cas_atomics: bool,
 }
 
 /// The `Frame` uniform of `common.wgsl`.
@@ -100,6 +108,7 @@ struct Frame {
     bg: [f32; 4],
     size: [u32; 4],
     size2: [u32; 4],
+    mode: [u32; 4],
 }
 
 /// The `ReduceParams` uniform of `reduce.wgsl`.
@@ -115,6 +124,8 @@ struct ReduceParams {
 /// What a backward needs to know of the latest forward.
 #[derive(Debug, Clone, Copy)]
 struct ForwardState {
+    /// The forward's uniform (the backward rewrites only its `mode`).
+    frame: Frame,
     width: usize,
     height: usize,
     n: u32,
@@ -329,6 +340,7 @@ fn frame_uniform(camera: &Camera, options: &RenderOptions, n: u32, deterministic
         bg: [bg[0], bg[1], bg[2], options.near],
         size: [k.width, k.height, tiles_x, tiles_y],
         size2: [n, clamp_on, u32::from(deterministic), 0],
+        mode: [0; 4],
     }
 }
 
@@ -350,9 +362,16 @@ impl GpuRasterizer {
     /// Compiles the pipelines on `ctx` and allocates minimal buffers (they grow on the first
     /// frames).
     pub fn new(ctx: &GpuContext, options: GpuRasterOptions) -> Result<Self> {
+        let caps = ctx.capabilities();
+        if caps.max_workgroup_storage_bytes < REQUIRED_WORKGROUP_BYTES {
+            return Err(Error::Unsupported(format!(
+                "GPU rasterizer on '{}': {} bytes of workgroup memory, the backward needs {}",
+                caps.adapter_name, caps.max_workgroup_storage_bytes, REQUIRED_WORKGROUP_BYTES
+            )));
+        }
         let reduce_slot = super::kernel::uniform_slot_size(ctx, REDUCE_PARAMS_BYTES);
         Ok(GpuRasterizer {
-            pipes: RasterPipelines::new(ctx)?,
+            pipes: RasterPipelines::new(ctx, caps.float32_atomics && !options.force_cas_atomics)?,
             bufs: Buffers::new(ctx, reduce_slot)?,
             scan: PrefixSum::new(ctx)?,
             sort: RadixSort::new(ctx)?,
@@ -378,6 +397,11 @@ impl GpuRasterizer {
     /// The device this rasterizer runs on.
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    /// Whether the fast backward uses native `atomic<f32>` adds.
+    pub fn native_float_atomics(&self) -> bool {
+        self.ctx.capabilities().float32_atomics && !self.options.force_cas_atomics
     }
 
     /// The options it was created with.
@@ -451,10 +475,9 @@ impl GpuRasterizer {
     }
 
     /// Grows every buffer sized by the Gaussian count or the image.
-    fn reserve_frame(&mut self, n: u64, npix: u64, tiles: u64) -> Result<bool> {
+    fn reserve_frame(&mut self, n: u64, npix: u64, tiles: u64) -> Result<()> {
         let ctx = &self.ctx;
         let b = &mut self.bufs;
-        let mut grown = false;
         for (buf, size) in [
             (&mut b.splats, bytes(n, SPLAT_FLOATS * 4)),
             (&mut b.rects, bytes(n, 8)),
@@ -468,9 +491,9 @@ impl GpuRasterizer {
             (&mut b.final_t, bytes(npix, 4)),
             (&mut b.n_contrib, bytes(npix, 4)),
         ] {
-            grown |= buf.reserve(ctx, size)?;
+            buf.reserve(ctx, size)?;
         }
-        Ok(grown)
+        Ok(())
     }
 
     fn run_forward(
@@ -510,7 +533,7 @@ impl GpuRasterizer {
                 &key,
                 FRAME_BYTES,
             )?;
-            let mut encoder = encoder(&ctx, "raster projection");
+            let mut encoder = new_encoder(&ctx, "raster projection");
             encoder.clear_buffer(b.stats.buffer(), 0, Some(16));
             {
                 let mut pass = compute_pass(&mut encoder, "raster projection");
@@ -577,7 +600,7 @@ impl GpuRasterizer {
                 &key,
                 FRAME_BYTES,
             )?;
-            let mut encoder = encoder(&ctx, "raster keys");
+            let mut encoder = new_encoder(&ctx, "raster keys");
             {
                 let mut pass = compute_pass(&mut encoder, "raster keys");
                 dispatch(&ctx, &mut pass, &self.pipes.emit, &group, 0, gauss_groups)?;
@@ -585,7 +608,7 @@ impl GpuRasterizer {
             ctx.queue().submit([encoder.finish()]);
             self.sort
                 .sort_pairs(b.keys.buffer(), b.values.buffer(), total, 32)?;
-            let mut encoder = encoder_with(&ctx, "raster tile keys");
+            let mut encoder = new_encoder(&ctx, "raster tile keys");
             {
                 let mut pass = compute_pass(&mut encoder, "raster tile keys");
                 dispatch(
@@ -630,7 +653,7 @@ impl GpuRasterizer {
                 &key,
                 FRAME_BYTES,
             )?;
-            let mut encoder = encoder(&ctx, "raster compositing");
+            let mut encoder = new_encoder(&ctx, "raster compositing");
             encoder.clear_buffer(b.ranges.buffer(), 0, Some(bytes(u64::from(tiles), 8)));
             if n > 0 {
                 encoder.clear_buffer(b.touched.buffer(), 0, Some(bytes(u64::from(n), 4)));
@@ -682,6 +705,7 @@ impl GpuRasterizer {
         };
         out.stats = self.stats;
         self.state = Some(ForwardState {
+            frame,
             width,
             height,
             n,
@@ -718,7 +742,11 @@ impl GpuRasterizer {
             u64::from(st.tiles),
             u64::from(st.intersections),
         );
-        let deterministic = self.options.deterministic;
+        let deterministic = st.frame.size2[2] != 0;
+        let mut frame = st.frame;
+        frame.mode[0] = u32::from(full);
+        ctx.queue()
+            .write_buffer(&self.bufs.frame, 0, bytemuck::bytes_of(&frame));
         {
             let b = &mut self.bufs;
             b.upstream.write(&ctx, &self.host.upstream)?;
@@ -865,7 +893,7 @@ impl GpuRasterizer {
                     bind(sn, res),
                 ]
             });
-            let mut encoder = encoder(&ctx, "raster backward");
+            let mut encoder = new_encoder(&ctx, "raster backward");
             if deterministic {
                 if total > 0 {
                     encoder.clear_buffer(
@@ -1103,13 +1131,9 @@ fn fill_planes(dst: &mut Vec<f32>, npix: usize, [color, depth, opacity]: [Option
     }
 }
 
-fn encoder(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
+fn new_encoder(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
     ctx.device()
         .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
-}
-
-fn encoder_with(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
-    encoder(ctx, label)
 }
 
 fn compute_pass<'e>(encoder: &'e mut wgpu::CommandEncoder, label: &str) -> wgpu::ComputePass<'e> {
@@ -1244,6 +1268,65 @@ mod tests {
         assert_eq!(plan[1].params.out_offset, RESULT_POSE);
         assert_eq!(plan[2].params.out_offset, RESULT_BACKGROUND);
         assert!(reduce_plan(4096 * 4096 + 1, 1, false).is_err());
+    }
+
+    /// The value of `const NAME: f32 = EXPR;` in `common.wgsl`, for a plain number or `1.0 / x`.
+    fn wgsl_const(name: &str) -> Option<f32> {
+        let source = include_str!("../../../shaders/common.wgsl");
+        let line = source
+            .lines()
+            .find(|l| l.starts_with(&format!("const {name}: f32 =")))?;
+        let rhs = line.split('=').nth(1)?.trim().trim_end_matches(';');
+        match rhs.split_once('/') {
+            Some((a, b)) => Some(a.trim().parse::<f32>().ok()? / b.trim().parse::<f32>().ok()?),
+            None => rhs.parse().ok(),
+        }
+    }
+
+    #[test]
+    fn wgsl_rule_constants_are_the_rust_ones() {
+        use crate::render::{
+            ALPHA_MAX, ALPHA_MIN, COV2D_DILATION, MIN_QUATERNION_NORM2, TOUCHED_TRANSMITTANCE,
+            TRANSMITTANCE_MIN,
+        };
+        for (name, want) in [
+            ("ALPHA_MAX", ALPHA_MAX),
+            ("ALPHA_MIN", ALPHA_MIN),
+            ("TRANSMITTANCE_MIN", TRANSMITTANCE_MIN),
+            ("TOUCHED_TRANSMITTANCE", TOUCHED_TRANSMITTANCE),
+            ("COV2D_DILATION", COV2D_DILATION),
+            ("MIN_QUATERNION_NORM2", MIN_QUATERNION_NORM2),
+        ] {
+            let got = wgsl_const(name);
+            assert_eq!(
+                got.map(f32::to_bits),
+                Some(want.to_bits()),
+                "{name}: {got:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn frame_uniform_rounds_the_camera_like_the_cpu() {
+        use crate::geometry::{Intrinsics, Se3};
+        let k = Intrinsics::new(500.0, 480.0, 320.5, 190.25, 640, 384).expect("intrinsics");
+        let tau = nalgebra::Vector6::new(0.1, -0.2, 0.3, 0.05, -0.02, 0.01);
+        let cam = Camera::new(Se3::exp(&tau), k);
+        let opts = RenderOptions::default();
+        let f = frame_uniform(&cam, &opts, 7, true);
+        let r = cam.t_cw.rotation.matrix();
+        assert_eq!(f.r1[2], r[(1, 2)] as f32);
+        assert_eq!(f.r2[3], cam.t_cw.translation.z as f32);
+        let mx = 0.3f64 * 640.0 / (2.0 * 500.0);
+        assert_eq!(f.lim[1], ((640.0 - 0.5 - 320.5) / 500.0 + mx) as f32);
+        assert_eq!(f.size, [640, 384, 40, 24]);
+        assert_eq!(f.size2, [7, 1, 1, 0]);
+        assert_eq!(f.bg[3], opts.near);
+        let no_clamp = RenderOptions {
+            fov_clamp_margin: None,
+            ..opts
+        };
+        assert_eq!(frame_uniform(&cam, &no_clamp, 7, false).size2, [7, 0, 0, 0]);
     }
 
     #[test]
