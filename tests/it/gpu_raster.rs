@@ -684,12 +684,8 @@ fn typed_errors_and_empty_maps() {
         .expect("empty forward");
     let bg = scene.options.background;
     let npix = out.depth.data().len();
-    for c in 0..3 {
-        assert!(
-            out.color.data()[c * npix..(c + 1) * npix]
-                .iter()
-                .all(|&v| v == bg[c])
-        );
+    for (plane, &b) in out.color.data().chunks(npix).zip(&bg) {
+        assert!(plane.iter().all(|&v| v == b));
     }
     assert!(out.opacity.data().iter().all(|&v| v == 0.0));
     gpu.backward(&up.grads(), GradientRequest::All, &mut g)
