@@ -645,6 +645,33 @@ fn explicit_residency_renders_the_uploaded_changes() {
 }
 
 #[test]
+fn steady_state_reallocates_nothing() {
+    let _lock = prereq::gpu_lock();
+    let Some(ctx) = context() else { return };
+    let mut gpu = rasterizer(&ctx, true);
+    let scene = random_scene(91, 300);
+    let up = Upstream::random(91);
+    let mut out = RenderOutput::new(WIDTH as usize, HEIGHT as usize).expect("output");
+    let mut g = Gradients::default();
+    let mut frame = |gpu: &mut GpuRasterizer| {
+        gpu.forward(&scene.map, &scene.camera, &scene.options, &mut out)
+            .expect("forward");
+        gpu.backward(&up.grads(), GradientRequest::All, &mut g)
+            .expect("backward");
+        gpu.backward(&up.grads(), GradientRequest::Pose, &mut g)
+            .expect("pose backward");
+    };
+    frame(&mut gpu);
+    let (grown, bytes) = (gpu.buffer_reallocations(), gpu.gpu_bytes());
+    for _ in 0..3 {
+        frame(&mut gpu);
+    }
+    assert_eq!(gpu.buffer_reallocations(), grown);
+    assert_eq!(gpu.gpu_bytes(), bytes);
+    println!("steady state: {grown} reallocations during warm-up, {bytes} bytes held");
+}
+
+#[test]
 fn typed_errors_and_empty_maps() {
     let _lock = prereq::gpu_lock();
     let Some(ctx) = context() else { return };

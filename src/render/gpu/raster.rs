@@ -169,6 +169,41 @@ struct Buffers {
 }
 
 impl Buffers {
+    /// Every growable buffer.
+    fn all(&self) -> [&GrowableBuffer; 29] {
+        [
+            &self.params,
+            &self.splats,
+            &self.rects,
+            &self.counts,
+            &self.offsets,
+            &self.radii,
+            &self.touched,
+            &self.stats,
+            &self.keys,
+            &self.values,
+            &self.tile_of_slot,
+            &self.gauss_of_slot,
+            &self.ranges,
+            &self.planes,
+            &self.final_t,
+            &self.n_contrib,
+            &self.upstream,
+            &self.entry_grads,
+            &self.accum,
+            &self.bg_partials,
+            &self.grads,
+            &self.pose_partials,
+            &self.scratch_pose,
+            &self.scratch_bg,
+            &self.weights,
+            &self.twist_rows,
+            &self.ne_partials,
+            &self.scratch_ne,
+            &self.result,
+        ]
+    }
+
     fn new(ctx: &GpuContext, reduce_slot: u64) -> Result<Self> {
         let s = wgpu::BufferUsages::STORAGE;
         let b = |label: &str| GrowableBuffer::new(ctx, label, s, 0);
@@ -397,6 +432,17 @@ impl GpuRasterizer {
     /// The device this rasterizer runs on.
     pub fn context(&self) -> &GpuContext {
         &self.ctx
+    }
+
+    /// How many times the rasterizer's own GPU buffers were reallocated so far (they only grow:
+    /// in the steady state this stays constant).
+    pub fn buffer_reallocations(&self) -> u64 {
+        self.bufs.all().iter().map(|b| b.generation()).sum()
+    }
+
+    /// Bytes of GPU memory the rasterizer's own buffers hold.
+    pub fn gpu_bytes(&self) -> u64 {
+        self.bufs.all().iter().map(|b| b.capacity()).sum()
     }
 
     /// Whether the fast backward uses native `atomic<f32>` adds.
