@@ -19,7 +19,9 @@ dir=.gpu_bench
 
 case "${1:-}" in
 prepare)
-  grep -qx "/$dir/" .git/info/exclude 2>/dev/null || echo "/$dir/" >>"$(git rev-parse --git-path info/exclude)"
+  exclude=$(git rev-parse --git-path info/exclude)
+  mkdir -p "$(dirname "$exclude")"
+  grep -qx "/$dir/" "$exclude" 2>/dev/null || echo "/$dir/" >>"$exclude"
   mkdir -p "$dir/gl" /tmp/amd64/partial
   exe=$(cargo bench --no-run --no-default-features --features gpu --bench gpu_raster 2>&1 |
     sed -n 's/.*Executable .*(\(.*\)).*/\1/p' | tail -n 1)
@@ -34,7 +36,9 @@ prepare)
   ;;
 run)
   [ -x "$dir/gpu_raster" ] || { echo "gpu_bench: run 'prepare' first and carry $dir" >&2; exit 1; }
+  shopt -s nullglob
   for f in "$dir"/gl/*.deb; do dpkg -x "$f" /; done
+  shopt -u nullglob
   ldconfig
   nv_icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
   if [ -f "$nv_icd" ] && [ -z "${VK_DRIVER_FILES:-}" ]; then
