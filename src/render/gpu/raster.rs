@@ -72,6 +72,10 @@ const RESULT_FLOATS: usize = 36;
 /// adapters report (every desktop and Apple GPU offers at least 32 KiB).
 const REQUIRED_WORKGROUP_BYTES: u32 = 32 * 1024;
 
+/// Storage buffers the backward stage binds (WebGPU guarantees 8; Vulkan, Metal and DX12
+/// adapters offer far more, and `GpuContext::new` requests the adapter's limits).
+const REQUIRED_STORAGE_BINDINGS: u32 = 10;
+
 /// How the map's parameters reach the GPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum MapResidency {
@@ -402,6 +406,14 @@ impl GpuRasterizer {
             return Err(Error::Unsupported(format!(
                 "GPU rasterizer on '{}': {} bytes of workgroup memory, the backward needs {}",
                 caps.adapter_name, caps.max_workgroup_storage_bytes, REQUIRED_WORKGROUP_BYTES
+            )));
+        }
+        let storage_bindings = ctx.device().limits().max_storage_buffers_per_shader_stage;
+        if storage_bindings < REQUIRED_STORAGE_BINDINGS {
+            return Err(Error::Unsupported(format!(
+                "GPU rasterizer on '{}': {storage_bindings} storage buffers per shader stage, the \
+                 backward binds {REQUIRED_STORAGE_BINDINGS}",
+                caps.adapter_name
             )));
         }
         let reduce_slot = super::kernel::uniform_slot_size(ctx, REDUCE_PARAMS_BYTES);
