@@ -14,4 +14,6 @@ mod twoview;
 mod xfeat;
 
 #[cfg(feature = "gpu")]
+mod gpu_raster;
+#[cfg(feature = "gpu")]
 mod gpu_sort;
