@@ -31,6 +31,7 @@ use crate::imgproc::ImageF32;
 use crate::render::{Camera, Rasterizer, RenderOutput};
 
 use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
+use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{FramePoints, InsertionConfig, InsertionContext, MapView, insert_points};
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
 use super::lr::{AdaptiveLr, AdaptiveLrConfig};
@@ -54,6 +55,9 @@ pub struct MapperConfig {
     pub budget: MapBudget,
     /// Iterations fitting the initial map.
     pub init_iterations: usize,
+    /// Dense candidates interpolated from the sparse points of each keyframe; `None`: sparse
+    /// points only.
+    pub depth_fill: Option<DepthFillConfig>,
 }
 
 impl MapperConfig {
@@ -62,14 +66,18 @@ impl MapperConfig {
         Self {
             ba: BaConfig::reference(scale),
             insertion: InsertionConfig::default(),
+            // A 5 % relative depth sigma at confidence 0.5: one keyframe step of a forward-moving
+            // camera at 320x192 gives ~4 % (the 1 % default suits wide baselines only).
             triangulation: TriangulationConfig {
                 min_depth: scale.near_plane() as f64,
+                target_relative_sigma: 0.05,
                 ..TriangulationConfig::default()
             },
             store: KeyframeStoreConfig::default(),
             adaptive_lr: Some(AdaptiveLrConfig::default()),
             budget: MapBudget::default(),
             init_iterations: 1050,
+            depth_fill: Some(DepthFillConfig::default()),
         }
     }
 
@@ -81,6 +89,9 @@ impl MapperConfig {
         self.store.validate()?;
         if let Some(lr) = &self.adaptive_lr {
             lr.validate()?;
+        }
+        if let Some(f) = &self.depth_fill {
+            f.validate()?;
         }
         if self.init_iterations == 0 {
             return Err(Error::invalid("mapper.init_iterations", "must be > 0"));
@@ -143,8 +154,6 @@ pub struct Mapper {
     raster: Box<dyn Rasterizer>,
     /// Every observation of the stored keyframes (pruned with them).
     observations: Vec<TrackObservation>,
-    /// Tracks already turned into Gaussians.
-    inserted_tracks: BTreeSet<u64>,
     initial_ba_done: bool,
     fixed_keyframe: Option<KeyframeId>,
     render: Option<RenderOutput>,
@@ -181,7 +190,6 @@ impl Mapper {
             lr,
             raster,
             observations: Vec::new(),
-            inserted_tracks: BTreeSet::new(),
             initial_ba_done: false,
             fixed_keyframe: None,
             render: None,
@@ -272,7 +280,15 @@ impl Mapper {
         let frame0 = kf0.frame_id();
         let cam0 = Camera::new(*kf0.t_cw(), *kf0.intrinsics());
         let empty = RenderOutput::new(cam0.width(), cam0.height())?;
-        let inserted = self.insert(frame0, &cam0, &empty, points_c0, colors, confidences, id0)?;
+        let (mut pts, mut cols, mut conf) =
+            (points_c0.to_vec(), colors.to_vec(), confidences.to_vec());
+        if let Some(fc) = &self.config.depth_fill {
+            let filled = fill_depth(kf0.image(), kf0.intrinsics(), points_c0, fc)?;
+            pts.extend(filled.points_c);
+            cols.extend(filled.colors);
+            conf.extend(filled.confidences);
+        }
+        let inserted = self.insert(frame0, &cam0, &empty, &pts, &cols, &conf, id0)?;
         self.store.set_initialised();
         let (iterations, loss) = self.optimise(self.config.init_iterations, true)?;
         self.refresh_window_visibility()?;
@@ -421,7 +437,7 @@ impl Mapper {
         let obs: Vec<TrackObservation> = self
             .observations
             .iter()
-            .filter(|o| window.contains(&o.frame_id) && !self.inserted_tracks.contains(&o.track_id))
+            .filter(|o| window.contains(&o.frame_id))
             .copied()
             .collect();
         let poses = self.pose_table();
@@ -448,7 +464,14 @@ impl Mapper {
             pts.push([pc.x as f32, pc.y as f32, pc.z as f32]);
             cols.push(color);
             conf.push(p.confidence);
-            self.inserted_tracks.insert(p.track_id);
+        }
+        // Tracks already in the map are offered again: the insertion policy skips what the map
+        // explains, and they anchor the dense fill.
+        if let Some(fc) = &self.config.depth_fill {
+            let filled = fill_depth(&image, &k, &pts, fc)?;
+            pts.extend(filled.points_c);
+            cols.extend(filled.colors);
+            conf.extend(filled.confidences);
         }
         let (inserted, coarsened) = self.insert(frame_id, cam, render, &pts, &cols, &conf, id)?;
         Ok((points.len(), inserted, coarsened))

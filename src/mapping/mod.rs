@@ -47,6 +47,7 @@
 pub mod ba;
 pub mod background;
 pub mod densify;
+pub mod depth_fill;
 pub mod initializer;
 pub mod insertion;
 pub mod iso;

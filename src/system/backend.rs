@@ -55,15 +55,26 @@ fn gpu_rasterizer(
     reason: String,
     kind: BackendKind,
 ) -> Result<(Box<dyn Rasterizer>, String)> {
-    let _ = adapter;
-    let why = "the wgpu rasterizer kernels are not in this build yet (issue 8)";
-    if kind == BackendKind::Gpu {
-        return Err(Error::Unsupported(format!("backend \"gpu\": {why}")));
+    use crate::render::gpu::{GpuContext, GpuRasterOptions, GpuRasterizer, MapResidency};
+    let built = GpuContext::new(&adapter).and_then(|ctx| {
+        GpuRasterizer::new(
+            &ctx,
+            GpuRasterOptions {
+                deterministic: false,
+                residency: MapResidency::Upload,
+                force_cas_atomics: false,
+            },
+        )
+    });
+    match built {
+        Ok(r) => Ok((Box::new(r), reason)),
+        // `gpu` was asked for explicitly: say why it cannot be had. `auto` falls back.
+        Err(e) if kind == BackendKind::Gpu => Err(e),
+        Err(e) => Ok((
+            Box::new(CpuRasterizer::new()),
+            format!("{reason}; but the wgpu rasterizer failed ({e}): CPU rasterizer"),
+        )),
     }
-    Ok((
-        Box::new(CpuRasterizer::new()),
-        format!("{reason}; but {why}: CPU rasterizer"),
-    ))
 }
 
 /// The pointmap source a config names.
@@ -71,7 +82,7 @@ pub(crate) fn make_source(frontend: &FrontendKind, seed: u64) -> Result<Box<dyn 
     match frontend {
         FrontendKind::Geometric => {
             let mut c = GeometricConfig::default();
-            c.essential.seed = seed;
+            c.two_view.essential.seed = seed;
             Ok(Box::new(Geometric::new(c)?))
         }
         FrontendKind::Xfeat { model } => onnx_source("xfeat", model),
@@ -79,8 +90,49 @@ pub(crate) fn make_source(frontend: &FrontendKind, seed: u64) -> Result<Box<dyn 
     }
 }
 
+#[cfg(not(feature = "onnx"))]
 fn onnx_source(kind: &str, path: &str) -> Result<Box<dyn PointmapSource>> {
     Err(Error::Unsupported(format!(
-        "front end {kind}:{path}: the ONNX front ends are not wired into the system yet"
+        "front end {kind}:{path}: this build has no `onnx` feature"
     )))
+}
+
+/// `xfeat:PATH` is the model file; `dust3r:DIR` holds `encoder.onnx` + `decoder.onnx` (the split
+/// export) or one `*.onnx` graph, or names the single graph itself.
+#[cfg(feature = "onnx")]
+fn onnx_source(kind: &str, path: &str) -> Result<Box<dyn PointmapSource>> {
+    use std::path::Path;
+
+    use crate::pointmap::dust3r::{Dust3rConfig, Dust3rModel, Dust3rOnnx};
+    use crate::pointmap::xfeat::{XFeat, XFeatConfig};
+    let p = Path::new(path);
+    match kind {
+        "xfeat" => Ok(Box::new(XFeat::new(XFeatConfig::new(p))?)),
+        _ => {
+            let model = if p.is_file() {
+                Dust3rModel::Single(p.to_path_buf())
+            } else if p.join("encoder.onnx").is_file() && p.join("decoder.onnx").is_file() {
+                Dust3rModel::Split {
+                    encoder: p.join("encoder.onnx"),
+                    decoder: p.join("decoder.onnx"),
+                }
+            } else {
+                let graphs: Vec<_> = std::fs::read_dir(p)
+                    .map_err(|e| Error::io(p, e))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|q| q.extension().is_some_and(|x| x == "onnx"))
+                    .collect();
+                match graphs.as_slice() {
+                    [one] => Dust3rModel::Single(one.clone()),
+                    _ => {
+                        return Err(Error::invalid(
+                            format!("front end dust3r:{path}"),
+                            "expected encoder.onnx + decoder.onnx or exactly one .onnx graph",
+                        ));
+                    }
+                }
+            };
+            Ok(Box::new(Dust3rOnnx::new(Dust3rConfig::new(model))?))
+        }
+    }
 }

@@ -426,6 +426,7 @@ impl Pipeline {
             ));
         } else {
             let mut tracker = Tracker::new(self.tracker_config(&scale)?)?;
+            tracker.set_background(self.background)?;
             tracker.seed(
                 &first.input.tracking,
                 first.input.frame_id,
@@ -674,6 +675,7 @@ impl Pipeline {
                     }
                     self.refresh_keyframes(&d.keyframe_poses_full);
                     if let Some(t) = self.tracker.as_mut() {
+                        t.set_background(d.background)?;
                         t.invalidate_render();
                     }
                 }

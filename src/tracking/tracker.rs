@@ -302,6 +302,20 @@ impl Tracker {
         Ok(())
     }
 
+    /// Sets the background colour the map is rendered over (the mapper learns it): tracking
+    /// must compare the frame with the same render the mapper optimised.
+    pub fn set_background(&mut self, background: [f32; 3]) -> Result<()> {
+        if !background.iter().all(|v| v.is_finite()) {
+            return Err(Error::invalid(
+                "tracker background",
+                format!("{background:?} is not finite"),
+            ));
+        }
+        self.config.photometric.render.background = background;
+        self.final_render_pose = None;
+        Ok(())
+    }
+
     /// Forgets the tracker's last render (call after the map changed, when
     /// [`TrackerConfig::reuse_last_render`] is on).
     pub fn invalidate_render(&mut self) {
