@@ -842,3 +842,6 @@ fn sign(x: f32) -> f32 {
         0.0
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,412 @@
+//! The bundle adjustment on the synthetic street: a map from ground-truth depth, a window whose
+//! newest poses are perturbed, and the background on a street whose sky the map leaves empty.
+
+use std::time::Instant;
+
+use nalgebra::Vector3;
+
+use super::*;
+use crate::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+use crate::gaussians::{Gaussian, MapBudget};
+use crate::geometry::So3;
+use crate::render::cpu::CpuRasterizer;
+
+const WIDTH: u32 = 160;
+const HEIGHT: u32 = 96;
+/// Back-projection grid stride, pixels.
+const STRIDE: usize = 3;
+
+struct Scene {
+    street: SyntheticStreet,
+    images: Vec<ImageF32>,
+    skies: Vec<ImageF32>,
+    /// Median depth of frame 0, metres: the unit of the map.
+    median: f64,
+}
+
+fn scene(frames: usize) -> Scene {
+    let street = SyntheticStreet::new(SyntheticConfig {
+        width: WIDTH,
+        height: HEIGHT,
+        frames,
+        ..SyntheticConfig::default()
+    })
+    .expect("street");
+    let mut images = Vec::new();
+    let mut skies = Vec::new();
+    let mut median = 0.0;
+    for i in 0..frames {
+        let f = street.render(i).expect("render");
+        if i == 0 {
+            let mut d: Vec<f32> = f
+                .depth_m
+                .iter()
+                .copied()
+                .filter(|d| d.is_finite())
+                .collect();
+            d.sort_by(f32::total_cmp);
+            median = f64::from(d[d.len() / 2]);
+        }
+        images.push(ImageF32::from_rgb8(&f.rgb));
+        let sky: Vec<f32> = f
+            .sky_mask()
+            .iter()
+            .map(|&s| if s { 1.0 } else { 0.0 })
+            .collect();
+        skies.push(
+            ImageF32::from_planar(WIDTH as usize, HEIGHT as usize, 1, sky).expect("sky mask"),
+        );
+    }
+    Scene {
+        street,
+        images,
+        skies,
+        median,
+    }
+}
+
+impl Scene {
+    fn t_cw(&self, i: usize) -> Se3 {
+        let t = self.street.t_cw(i).expect("pose");
+        Se3::new(t.rotation, t.translation / self.median)
+    }
+
+    /// Gaussians on a grid of frame `i`'s ground-truth depth, coloured by its image.
+    fn add_gaussians(&self, map: &mut GaussianMap, i: usize) {
+        let f = self.street.render(i).expect("render");
+        let k = self.street.intrinsics();
+        let t_wc = self.street.t_wc(i).expect("pose");
+        let img = &self.images[i];
+        let (w, h) = (WIDTH as usize, HEIGHT as usize);
+        let mut gs = Vec::new();
+        for y in (1..h).step_by(STRIDE) {
+            for x in (1..w).step_by(STRIDE) {
+                let d = f64::from(f.depth_m[y * w + x]);
+                if !d.is_finite() {
+                    continue;
+                }
+                let p_c = Vector3::new(
+                    (x as f64 - k.cx) / k.fx * d,
+                    (y as f64 - k.cy) / k.fy * d,
+                    d,
+                );
+                let p = t_wc.transform_point(&p_c) / self.median;
+                let sigma = 0.6 * STRIDE as f64 * d / k.fx / self.median;
+                gs.push(Gaussian {
+                    mean: [p.x as f32, p.y as f32, p.z as f32],
+                    rotation_wxyz: [1.0, 0.0, 0.0, 0.0],
+                    log_scale: [sigma.ln() as f32; 3],
+                    opacity_logit: 3.0,
+                    color: [img.get(x, y, 0), img.get(x, y, 1), img.get(x, y, 2)],
+                });
+            }
+        }
+        map.extend_from_slice(&gs, i as u32).expect("gaussians");
+    }
+
+    fn view(&self, i: usize, sky: bool) -> BaView<'_> {
+        BaView {
+            keyframe_id: i as u32,
+            image: &self.images[i],
+            mask: None,
+            sky: sky.then(|| &self.skies[i]),
+            intrinsics: self.street.intrinsics(),
+        }
+    }
+}
+
+fn centre(t: &Se3) -> Vector3<f64> {
+    -(t.rotation.inverse().act(&t.translation))
+}
+
+/// Translation (map units) and rotation (degrees) error of `t` against `truth`, both expressed
+/// relative to the fixed keyframe (the gauge): `T T_0^-1` against `T_true T_0,true^-1`.
+fn error(t: &Se3, truth: &Se3, fixed: &Se3, fixed_truth: &Se3) -> (f64, f64) {
+    let rel = *t * fixed.inverse();
+    let rel_true = *truth * fixed_truth.inverse();
+    let dt = (centre(&rel) - centre(&rel_true)).norm();
+    let dr = (rel.rotation * rel_true.rotation.inverse())
+        .angle()
+        .to_degrees();
+    (dt, dr)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn ba_recovers_perturbed_window_poses_and_leaves_the_others_alone() {
+    let sc = scene(9);
+    let window_frames = [8usize, 6, 4, 2, 0];
+    let older_frames = [1usize, 3];
+    let mut map = GaussianMap::new();
+    for i in [0, 4, 8] {
+        sc.add_gaussians(&mut map, i);
+    }
+    let truth: Vec<Se3> = window_frames.iter().map(|&i| sc.t_cw(i)).collect();
+    let window: Vec<BaView> = window_frames.iter().map(|&i| sc.view(i, false)).collect();
+    let older: Vec<BaView> = older_frames.iter().map(|&i| sc.view(i, false)).collect();
+    let older_states: Vec<ViewState> = older_frames
+        .iter()
+        .map(|&i| ViewState::new(sc.t_cw(i)))
+        .collect();
+    let scale = SceneScale::monocular();
+    let gate = BudgetGate::new(MapBudget::UNLIMITED);
+    let mut ratios_t = Vec::new();
+    let mut ratios_r = Vec::new();
+    for seed in 0..3u64 {
+        let mut rng = Pcg32::new(100 + seed);
+        let mut states: Vec<ViewState> = truth.iter().map(|t| ViewState::new(*t)).collect();
+        // The three newest: 3 % of the median depth and 1 degree, random directions.
+        for s in states.iter_mut().take(3) {
+            let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+            let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+            let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
+            let c = centre(&s.t_cw) + dir * 0.03;
+            s.t_cw = Se3::new(r, -(r.act(&c)));
+        }
+        let before = states.clone();
+        let fixed = states[4].t_cw;
+        let err = |st: &[ViewState]| -> (f64, f64) {
+            let e: Vec<(f64, f64)> = (0..3)
+                .map(|k| error(&st[k].t_cw, &truth[k], &st[4].t_cw, &truth[4]))
+                .collect();
+            (
+                e.iter().map(|x| x.0).sum::<f64>() / 3.0,
+                e.iter().map(|x| x.1).sum::<f64>() / 3.0,
+            )
+        };
+        let (t0, r0) = err(&states);
+        let config = BaConfig {
+            seed,
+            ..BaConfig::reference(&scale)
+        };
+        let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+        let mut m = map.clone();
+        let mut raster = CpuRasterizer::new();
+        let run = BaRun::per_keyframe(&config, Some(0));
+        let started = Instant::now();
+        let report = ba
+            .run(
+                &mut raster,
+                &mut m,
+                &gate,
+                &window,
+                &mut states,
+                &older,
+                &older_states,
+                &run,
+            )
+            .expect("ba");
+        let secs = started.elapsed().as_secs_f64();
+        let (t1, r1) = err(&states);
+        eprintln!(
+            "seed {seed}: free-pose error {:.4} -> {:.4} (median-depth units), {r0:.3} -> {r1:.3} \
+             deg; loss {:.5} -> {:.5}; {} iterations x {} views, {:.1} ms/iteration (render {:.1}, \
+             loss {:.1}, backward {:.1}, step {:.1}, densify {:.1}); map {} -> {} ({:?})",
+            t0,
+            t1,
+            report.initial_loss,
+            report.final_loss,
+            report.iterations,
+            report.views_per_iteration,
+            1e3 * secs / report.iterations as f64,
+            1e3 * report.times.render / report.iterations as f64,
+            1e3 * report.times.loss / report.iterations as f64,
+            1e3 * report.times.backward / report.iterations as f64,
+            1e3 * report.times.step / report.iterations as f64,
+            1e3 * report.times.densify / report.iterations as f64,
+            map.len(),
+            report.map_size,
+            report.densify,
+        );
+        assert_eq!(report.free_poses, 3);
+        assert!(report.final_loss < report.initial_loss);
+        // Outside the pose window nothing moved: the fixed keyframe (pose and exposure) and the
+        // two older window poses.
+        assert_eq!(states[4], before[4]);
+        assert_eq!(states[4].t_cw, fixed);
+        for k in 3..5 {
+            assert_eq!(states[k].t_cw, before[k].t_cw, "window entry {k}");
+        }
+        ratios_t.push(t1 / t0);
+        ratios_r.push(r1 / r0);
+    }
+    let (mt, mr) = (median(ratios_t.clone()), median(ratios_r.clone()));
+    eprintln!("median error ratios: translation {mt:.3}, rotation {mr:.3}");
+    assert!(mt <= 0.5, "translation error ratios {ratios_t:?}");
+    assert!(mr <= 0.5, "rotation error ratios {ratios_r:?}");
+}
+
+#[test]
+fn the_background_converges_to_the_sky() {
+    let sc = scene(3);
+    let mut map = GaussianMap::new();
+    sc.add_gaussians(&mut map, 0);
+    let frames = [2usize, 0];
+    let window: Vec<BaView> = frames.iter().map(|&i| sc.view(i, true)).collect();
+    let mut states: Vec<ViewState> = frames.iter().map(|&i| ViewState::new(sc.t_cw(i))).collect();
+    let scale = SceneScale::monocular();
+    let config = BaConfig::reference(&scale);
+    let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+    assert_eq!(ba.background().color(), [0.0; 3]);
+    // The L1 optimum of a constant background is the per-channel median of the sky pixels.
+    let mut target = [0.0f32; 3];
+    for (c, t) in target.iter_mut().enumerate() {
+        let mut v: Vec<f64> = frames
+            .iter()
+            .flat_map(|&i| {
+                let img = &sc.images[i];
+                let sky = &sc.skies[i];
+                img.plane(c)
+                    .iter()
+                    .zip(sky.data())
+                    .filter(|(_, s)| **s > 0.5)
+                    .map(|(v, _)| f64::from(*v))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert!(v.len() > 500, "the street must show sky");
+        *t = median(std::mem::take(&mut v)) as f32;
+    }
+    let run = BaRun {
+        iterations: 150,
+        pose_window: 0,
+        fixed_keyframe: Some(0),
+        covisibility_prune: CovisibilityPrune::Off,
+    };
+    let gate = BudgetGate::new(MapBudget::UNLIMITED);
+    let mut raster = CpuRasterizer::new();
+    let report = ba
+        .run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &window,
+            &mut states,
+            &[],
+            &[],
+            &run,
+        )
+        .expect("ba");
+    let c = ba.background().color();
+    eprintln!(
+        "background {c:?} vs median sky colour {target:?}; loss {:.5} -> {:.5}",
+        report.initial_loss, report.final_loss
+    );
+    for k in 0..3 {
+        assert!(
+            (c[k] - target[k]).abs() < 0.03,
+            "channel {k}: {c:?} vs {target:?}"
+        );
+    }
+    // A render now shows sky where the map is empty.
+    let out = raster
+        .render(
+            &map,
+            &Camera::new(states[0].t_cw, sc.street.intrinsics()),
+            &RenderOptions {
+                background: c,
+                ..config.render
+            },
+        )
+        .expect("render");
+    let sky = &sc.skies[2];
+    let img = &sc.images[2];
+    let (mut err_bg, mut err_black, mut n) = (0.0f64, 0.0f64, 0usize);
+    for p in 0..sky.data().len() {
+        if sky.data()[p] > 0.5 {
+            for ch in 0..3 {
+                err_bg += f64::from((out.color.plane(ch)[p] - img.plane(ch)[p]).abs());
+                err_black += f64::from(img.plane(ch)[p]);
+            }
+            n += 1;
+        }
+    }
+    eprintln!(
+        "sky L1: {:.4} with the background, {:.4} on black",
+        err_bg / (3 * n) as f64,
+        err_black / (3 * n) as f64
+    );
+    assert!(err_bg < 0.25 * err_black);
+}
+
+#[test]
+fn invalid_inputs_are_errors_and_change_nothing() {
+    let img = ImageF32::filled(16, 8, 3, 0.5).expect("image");
+    let small = ImageF32::zeros(8, 8, 1).expect("mask");
+    let k = Intrinsics::new(10.0, 10.0, 7.5, 3.5, 16, 8).expect("intrinsics");
+    let view = BaView {
+        keyframe_id: 0,
+        image: &img,
+        mask: None,
+        sky: None,
+        intrinsics: k,
+    };
+    let scale = SceneScale::monocular();
+    let config = BaConfig::reference(&scale);
+    let mut ba = LocalBundleAdjuster::new(config, 0).expect("adjuster");
+    let mut map = GaussianMap::new();
+    let gate = BudgetGate::new(MapBudget::UNLIMITED);
+    let mut raster = CpuRasterizer::new();
+    let run = BaRun::per_keyframe(&config, Some(0));
+    let mut states = vec![ViewState::new(Se3::identity())];
+    assert!(
+        ba.run(&mut raster, &mut map, &gate, &[], &mut [], &[], &[], &run)
+            .is_err()
+    );
+    assert!(
+        ba.run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &[view],
+            &mut [],
+            &[],
+            &[],
+            &run
+        )
+        .is_err()
+    );
+    let bad = BaView {
+        mask: Some(&small),
+        ..view
+    };
+    assert!(
+        ba.run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &[bad],
+            &mut states,
+            &[],
+            &[],
+            &run
+        )
+        .is_err()
+    );
+    assert_eq!(ba.iteration_count(), 0);
+    // An empty map runs (nothing to render) and moves no pose.
+    let r = ba
+        .run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &[view],
+            &mut states,
+            &[],
+            &[],
+            &BaRun {
+                iterations: 3,
+                ..run
+            },
+        )
+        .expect("empty map");
+    assert_eq!(r.iterations, 3);
+    assert_eq!(states[0].t_cw, Se3::identity());
+    let mut bad = config;
+    bad.pose_lr_factor = f64::NAN;
+    assert!(LocalBundleAdjuster::new(bad, 0).is_err());
+}
