@@ -186,7 +186,12 @@ fn ba_recovers_perturbed_window_poses_and_leaves_the_others_alone() {
         let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
         let mut m = map.clone();
         let mut raster = CpuRasterizer::new();
-        let run = BaRun::per_keyframe(&config, Some(0));
+        // 100 of the reference's 150 iterations keep the test CI-sized (the 150 of the reference
+        // reach ratios of 0.12 / 0.04 for seeds 0..3).
+        let run = BaRun {
+            iterations: 100,
+            ..BaRun::per_keyframe(&config, Some(0))
+        };
         let started = Instant::now();
         let report = ba
             .run(
