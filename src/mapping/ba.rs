@@ -19,8 +19,9 @@
 //! - The sky term (ours; [`super::background`]) only where a view carries a sky mask.
 //!
 //! # What moves
-//! - Every Gaussian seen in the iteration (visible-only Adam, the default; dense Adam for
-//!   reference parity), the means' rate from the log-linear schedule at the persistent
+//! - Every Gaussian seen in the iteration (visible-only Adam, the default: a Gaussian no view
+//!   of the iteration sees does not step, so it also ignores its isotropic gradient; dense Adam
+//!   for reference parity), the means' rate from the log-linear schedule at the persistent
 //!   iteration counter (which the adaptive learning rate may move back,
 //!   [`LocalBundleAdjuster::set_iteration_count`]).
 //! - The poses of the first `pose_window` window entries (newest first: 3 per keyframe, 7 in the

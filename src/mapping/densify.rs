@@ -312,7 +312,7 @@ pub fn densify_and_prune(
     let mut candidates: Vec<(f32, usize, Kind)> = (0..n)
         .filter_map(|i| {
             let g = stats.mean_grad(i);
-            if !(g >= config.grad_threshold) {
+            if g.is_nan() || g < config.grad_threshold {
                 return None;
             }
             let kind = if max_scale(&map.log_scales[i]) <= ext.split_scale_boundary {

@@ -415,3 +415,52 @@ fn invalid_inputs_are_errors_and_change_nothing() {
     bad.pose_lr_factor = f64::NAN;
     assert!(LocalBundleAdjuster::new(bad, 0).is_err());
 }
+
+#[test]
+fn densification_inside_the_ba_never_exceeds_the_budget() {
+    let sc = scene(3);
+    let mut map = GaussianMap::new();
+    sc.add_gaussians(&mut map, 0);
+    let frames = [2usize, 0];
+    let window: Vec<BaView> = frames.iter().map(|&i| sc.view(i, false)).collect();
+    let mut states: Vec<ViewState> = frames.iter().map(|&i| ViewState::new(sc.t_cw(i))).collect();
+    let config = BaConfig::reference(&SceneScale::monocular());
+    let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+    // Room for 20 more Gaussians, counting the optimiser's bytes.
+    let bytes = (map.len() as u64 + 20)
+        * (GaussianMap::BYTES_PER_GAUSSIAN + GaussianAdam::BYTES_PER_GAUSSIAN);
+    let gate = BudgetGate::new(MapBudget::new(usize::MAX, bytes))
+        .with_extra_bytes(GaussianAdam::BYTES_PER_GAUSSIAN);
+    let run = BaRun {
+        iterations: 50,
+        pose_window: 0,
+        fixed_keyframe: Some(0),
+        covisibility_prune: CovisibilityPrune::Off,
+    };
+    let before = map.len();
+    let mut raster = CpuRasterizer::new();
+    let r = ba
+        .run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &window,
+            &mut states,
+            &[],
+            &[],
+            &run,
+        )
+        .expect("ba");
+    eprintln!(
+        "budget {}: map {before} -> {}, {:?}",
+        gate.max_gaussians(),
+        map.len(),
+        r.densify
+    );
+    // Iteration 50 densified: some candidates fitted, the rest were refused.
+    assert!(r.densify.cloned + r.densify.split > 0);
+    assert!(r.densify.refused > 0);
+    assert!(map.len() <= gate.max_gaussians());
+    assert!(gate.bytes_used(&map) <= bytes);
+    assert_eq!(ba.optimiser().len(), map.len());
+}
