@@ -500,8 +500,9 @@ impl LocalBundleAdjuster {
     /// # Errors
     /// [`Error::InvalidInput`] / [`Error::SizeMismatch`] for an empty window, states that do not
     /// match the views, or views whose images, masks and intrinsics disagree; rasterizer and
-    /// optimiser errors. Inputs are checked before anything changes; an error from inside an
-    /// iteration leaves the map and states as the previous iteration left them.
+    /// optimiser errors. Inputs are checked before anything changes; an error inside an
+    /// iteration stops the call with the map and states as far as that iteration got (every
+    /// step checks its gradients before writing, so they stay finite).
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -552,6 +553,7 @@ impl LocalBundleAdjuster {
 
         let n_random = self.config.random_older_views.min(older.len());
         let mut random = vec![0usize; n_random];
+        let mut pose_grads = vec![[0.0f64; 8]; window.len()];
         let mut times = StageTimes::default();
         let mut report = BaReport {
             iterations: 0,
@@ -571,7 +573,7 @@ impl LocalBundleAdjuster {
             self.rng.sample_distinct(older.len(), &mut random);
             let n = map.len();
             self.scratch.reset_sums(n);
-            let mut pose_grads = vec![[0.0f64; 8]; window.len()];
+            pose_grads.fill([0.0; 8]);
             let mut bg_grad = [0.0f64; 3];
             let mut loss = 0.0f64;
             let options = RenderOptions {
