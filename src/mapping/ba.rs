@@ -19,8 +19,9 @@
 //! - The sky term (ours; [`super::background`]) only where a view carries a sky mask.
 //!
 //! # What moves
-//! - Every Gaussian seen in the iteration (visible-only Adam, the default; dense Adam for
-//!   reference parity), the means' rate from the log-linear schedule at the persistent
+//! - Every Gaussian seen in the iteration (visible-only Adam, the default: a Gaussian no view
+//!   of the iteration sees does not step, so it also ignores its isotropic gradient; dense Adam
+//!   for reference parity), the means' rate from the log-linear schedule at the persistent
 //!   iteration counter (which the adaptive learning rate may move back,
 //!   [`LocalBundleAdjuster::set_iteration_count`]).
 //! - The poses of the first `pose_window` window entries (newest first: 3 per keyframe, 7 in the
@@ -499,8 +500,9 @@ impl LocalBundleAdjuster {
     /// # Errors
     /// [`Error::InvalidInput`] / [`Error::SizeMismatch`] for an empty window, states that do not
     /// match the views, or views whose images, masks and intrinsics disagree; rasterizer and
-    /// optimiser errors. Inputs are checked before anything changes; an error from inside an
-    /// iteration leaves the map and states as the previous iteration left them.
+    /// optimiser errors. Inputs are checked before anything changes; an error inside an
+    /// iteration stops the call with the map and states as far as that iteration got (every
+    /// step checks its gradients before writing, so they stay finite).
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -551,6 +553,7 @@ impl LocalBundleAdjuster {
 
         let n_random = self.config.random_older_views.min(older.len());
         let mut random = vec![0usize; n_random];
+        let mut pose_grads = vec![[0.0f64; 8]; window.len()];
         let mut times = StageTimes::default();
         let mut report = BaReport {
             iterations: 0,
@@ -570,7 +573,7 @@ impl LocalBundleAdjuster {
             self.rng.sample_distinct(older.len(), &mut random);
             let n = map.len();
             self.scratch.reset_sums(n);
-            let mut pose_grads = vec![[0.0f64; 8]; window.len()];
+            pose_grads.fill([0.0; 8]);
             let mut bg_grad = [0.0f64; 3];
             let mut loss = 0.0f64;
             let options = RenderOptions {
@@ -842,3 +845,6 @@ fn sign(x: f32) -> f32 {
         0.0
     }
 }
+
+#[cfg(test)]
+mod tests;
