@@ -24,6 +24,7 @@
 pub mod dataset;
 pub mod error;
 pub mod eval;
+pub mod ffi;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;

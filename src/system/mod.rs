@@ -10,6 +10,7 @@
 
 pub mod config;
 mod pipeline;
+mod session;
 pub mod slam;
 pub mod types;
 

@@ -3,6 +3,7 @@
 
 mod dataset;
 mod eval;
+mod ffi;
 mod pointmap;
 mod prereq;
 mod twoview;

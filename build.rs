@@ -1,0 +1,39 @@
+//! Build script: the shared library's soname, and the C header generated from `src/ffi/`
+//! into `OUT_DIR/opengs_slam.h` (tests/it/ffi.rs compares it with the committed
+//! `include/opengs_slam.h`, so a stale header fails the tests).
+
+use std::path::PathBuf;
+
+fn main() {
+    println!("cargo:rerun-if-changed=build.rs");
+    println!("cargo:rerun-if-changed=cbindgen.toml");
+    println!("cargo:rerun-if-changed=src/ffi");
+
+    // The ABI major version is the soname's suffix (OGS_ABI_VERSION in src/ffi/mod.rs).
+    if std::env::var("CARGO_CFG_TARGET_OS").as_deref() == Ok("linux") {
+        println!("cargo:rustc-cdylib-link-arg=-Wl,-soname,libopengs_slam.so.0");
+    }
+
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_default());
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap_or_default()).join("opengs_slam.h");
+    // A header problem must not break the Rust build: on failure the generated file says so,
+    // and the header test fails with that text.
+    let generated = cbindgen::Config::from_file(root.join("cbindgen.toml"))
+        .map_err(|e| e.to_string())
+        .and_then(|config| {
+            cbindgen::Builder::new()
+                .with_config(config)
+                .with_src(root.join("src/ffi/mod.rs"))
+                .generate()
+                .map_err(|e| e.to_string())
+        });
+    match generated {
+        Ok(bindings) => {
+            bindings.write_to_file(&out);
+        }
+        Err(e) => {
+            println!("cargo:warning=cbindgen could not generate the C header: {e}");
+            let _ = std::fs::write(&out, format!("#error \"cbindgen failed: {e}\"\n"));
+        }
+    }
+}

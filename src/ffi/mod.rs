@@ -1,0 +1,144 @@
+//! The stable C ABI (`include/opengs_slam.h`, generated from this module by cbindgen).
+//!
+//! Every entry point checks its pointers and buffer sizes, runs its body under
+//! [`status::guard`] (panics are caught: nothing unwinds into C) and returns an [`OgsStatus`];
+//! the message of a failure is in the thread-local [`status::ogs_last_error`].
+//!
+//! Threading contract (repeated per function in the header): an [`OgsSlam`] may be used from any
+//! thread, but from one at a time: calls on one instance must not overlap (the library does not
+//! lock). Different instances are independent. The log callback is process-global.
+//!
+//! A panic inside a call on an instance poisons it: later calls on it return
+//! `OGS_STATUS_INVALID_STATE`, and only `ogs_destroy` is useful.
+
+// The declaration order is the header's order (cbindgen reads the modules in this order).
+pub mod status;
+
+pub mod log;
+
+pub mod config;
+
+pub mod lifecycle;
+
+pub mod frames;
+
+pub mod poses;
+
+pub mod render;
+
+pub mod report;
+
+use std::ffi::{CStr, c_char};
+use std::panic::{self, AssertUnwindSafe};
+use std::path::PathBuf;
+
+use crate::error::Error;
+use crate::system::Slam;
+
+pub use config::{OgsBackend, OgsConfig, OgsIntrinsics, OgsPreset};
+pub use frames::{OgsImage, OgsPixelFormat};
+pub use log::{OgsLogCallback, OgsLogLevel};
+pub use poses::{OgsFrameResult, OgsFrameState, OgsQuaternion};
+pub use render::OgsRenderBuffers;
+pub use report::OgsSlamStatus;
+pub use status::OgsStatus;
+
+use status::{FfiError, FfiResult};
+
+/// The version of this C ABI (the shared library's soname is `libopengs_slam.so.<ABI>`).
+pub const OGS_ABI_VERSION: u32 = 0;
+
+/// An opaque SLAM instance (`ogs_create`, `ogs_load_session`; freed by `ogs_destroy`).
+pub struct OgsSlam {
+    slam: Slam,
+    /// Set when a call panicked: the instance's invariants may be broken.
+    poisoned: bool,
+}
+
+impl OgsSlam {
+    fn boxed(slam: Slam) -> *mut OgsSlam {
+        Box::into_raw(Box::new(OgsSlam {
+            slam,
+            poisoned: false,
+        }))
+    }
+}
+
+/// Runs `body` on the instance behind `handle` (NULL and poisoned instances refused); a panic
+/// inside poisons the instance before the guard reports it.
+///
+/// # Safety
+/// `handle` must be NULL or a live pointer from `ogs_create`/`ogs_load_session` that no other
+/// thread uses during the call.
+pub(crate) unsafe fn with_slam<T>(
+    handle: *mut OgsSlam,
+    body: impl FnOnce(&mut Slam) -> FfiResult<T>,
+) -> FfiResult<T> {
+    // SAFETY: per this function's contract, `handle` is NULL or valid and unaliased.
+    let h = unsafe { handle.as_mut() }.ok_or(FfiError::Null("slam"))?;
+    if h.poisoned {
+        return Err(Error::InvalidState(
+            "the instance was poisoned by an earlier internal panic; destroy it".into(),
+        )
+        .into());
+    }
+    match panic::catch_unwind(AssertUnwindSafe(|| body(&mut h.slam))) {
+        Ok(r) => r,
+        Err(payload) => {
+            h.poisoned = true;
+            panic::resume_unwind(payload)
+        }
+    }
+}
+
+/// A caller's NUL-terminated path (bytes taken as they are on Unix, UTF-8 elsewhere).
+///
+/// # Safety
+/// `p` must be non-null and point to a NUL-terminated string.
+pub(crate) unsafe fn path_from_c(p: *const c_char) -> PathBuf {
+    // SAFETY: per this function's contract.
+    let bytes = unsafe { CStr::from_ptr(p) }.to_bytes();
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        PathBuf::from(std::ffi::OsStr::from_bytes(bytes))
+    }
+    #[cfg(not(unix))]
+    {
+        PathBuf::from(String::from_utf8_lossy(bytes).into_owned())
+    }
+}
+
+/// [`path_from_c`] for an argument that may be NULL (refused, naming it) or empty.
+///
+/// # Safety
+/// `p` must be NULL or point to a NUL-terminated string.
+pub(crate) unsafe fn path_arg(p: *const c_char, what: &'static str) -> FfiResult<PathBuf> {
+    if p.is_null() {
+        return Err(FfiError::Null(what));
+    }
+    // SAFETY: non-null, NUL-terminated per this function's contract.
+    let path = unsafe { path_from_c(p) };
+    if path.as_os_str().is_empty() {
+        return Err(Error::invalid(what, "is empty").into());
+    }
+    Ok(path)
+}
+
+/// Writes `value` through `out` when it is not NULL.
+///
+/// # Safety
+/// `out` must be NULL or valid for a write of `T`.
+pub(crate) unsafe fn write_opt<T>(out: *mut T, value: T) {
+    if !out.is_null() {
+        // SAFETY: non-null and valid per this function's contract.
+        unsafe { out.write(value) };
+    }
+}
+
+/// Static checks of the handle's thread contract: `Slam` must be `Send` for "any thread, one at
+/// a time" to hold.
+const _: () = {
+    const fn assert_send<T: Send>() {}
+    assert_send::<Slam>();
+};

@@ -1,0 +1,105 @@
+//! `ogs_poll_status`: the instance's counters, latencies and the mapper's state, in a versioned
+//! struct the caller owns.
+
+use super::config::check_struct_size;
+use super::status::{FfiError, OgsStatus, guard};
+use super::{OgsSlam, with_slam};
+
+/// Bytes of `OgsSlamStatus.mapper_error` (NUL included).
+pub const OGS_MAPPER_ERROR_LEN: usize = 256;
+
+/// What `ogs_poll_status` reports. Set `struct_size = sizeof(OgsSlamStatus)` before the call.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct OgsSlamStatus {
+    /// `sizeof(OgsSlamStatus)` as the caller compiled it.
+    pub struct_size: u32,
+    /// 1 once the map has been initialised.
+    pub initialized: u32,
+    /// Frames pushed and accepted.
+    pub frames: u64,
+    /// Frames refused (bad input); the state is unchanged after each.
+    pub rejected_frames: u64,
+    /// Keyframes made.
+    pub keyframes: u32,
+    /// Keyframes the mapper has finished.
+    pub keyframes_mapped: u32,
+    /// Gaussians in the latest map snapshot.
+    pub gaussians: u64,
+    /// Bytes of the latest map snapshot, optimiser state included.
+    pub map_bytes: u64,
+    /// 1 while the mapper works on a keyframe (asynchronous mode).
+    pub mapper_busy: u32,
+    /// 1 when map units are metres.
+    pub metric: u32,
+    /// Latest frame preparation time (conversion, undistortion, pyramid), ms.
+    pub prepare_ms: f64,
+    /// Latest front-end (pointmap) time, ms.
+    pub frontend_ms: f64,
+    /// Latest pose-prior time, ms.
+    pub prior_ms: f64,
+    /// Latest photometric refinement time, ms.
+    pub refine_ms: f64,
+    /// Latest keyframe's mapping time, ms.
+    pub mapping_ms: f64,
+    /// The last error the mapping thread reported ("" if none; it keeps running), NUL-terminated,
+    /// truncated to fit.
+    pub mapper_error: [u8; OGS_MAPPER_ERROR_LEN],
+}
+
+/// Fills `*out` with the instance's status. Cheap; never waits for the mapper.
+///
+/// Threading: one call per instance at a time (not concurrently with `ogs_push_frame` on the
+/// same instance).
+///
+/// # Safety
+/// `slam` NULL or live; `out` NULL or writable for `out->struct_size` bytes.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamStatus) -> OgsStatus {
+    guard("ogs_poll_status", || {
+        if out.is_null() {
+            return Err(FfiError::Null("out"));
+        }
+        let known = std::mem::size_of::<OgsSlamStatus>();
+        // SAFETY: non-null; struct_size is the first field of every version.
+        let size = unsafe { std::ptr::addr_of!((*out).struct_size).read_unaligned() };
+        let size = check_struct_size("OgsSlamStatus", size, known)?;
+        // SAFETY: per the contract.
+        let s = unsafe { with_slam(slam, |s| Ok(s.status())) }?;
+        let mut mapper_error = [0u8; OGS_MAPPER_ERROR_LEN];
+        if let Some(e) = &s.mapper_error {
+            // Truncate on a character boundary so the C string stays valid UTF-8.
+            let mut n = e.len().min(OGS_MAPPER_ERROR_LEN - 1);
+            while !e.is_char_boundary(n) {
+                n -= 1;
+            }
+            mapper_error[..n].copy_from_slice(&e.as_bytes()[..n]);
+        }
+        let t = s.timings;
+        let value = OgsSlamStatus {
+            struct_size: size as u32,
+            initialized: u32::from(s.initialized),
+            frames: s.frames,
+            rejected_frames: s.rejected_frames,
+            keyframes: s.keyframes,
+            keyframes_mapped: s.keyframes_mapped,
+            gaussians: s.gaussians as u64,
+            map_bytes: s.map_bytes,
+            mapper_busy: u32::from(s.mapper_busy),
+            metric: u32::from(s.metric),
+            prepare_ms: t.prepare_ms,
+            frontend_ms: t.frontend_ms,
+            prior_ms: t.prior_ms,
+            refine_ms: t.refine_ms,
+            mapping_ms: t.mapping_ms,
+            mapper_error,
+        };
+        // SAFETY: the caller promises `size >= known` writable bytes at `out`; the bytes a
+        // newer header knows and this library does not are zeroed.
+        unsafe {
+            out.write_unaligned(value);
+            std::ptr::write_bytes(out.cast::<u8>().add(known), 0, size - known);
+        }
+        Ok(())
+    })
+}
