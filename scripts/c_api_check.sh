@@ -9,7 +9,9 @@
 #     runs the C example on them with the `ci` preset; leaks fail the run (suppressions, for
 #     third-party process globals only, are listed in examples/c/lsan.supp).
 #
-#   scripts/c_api_check.sh            # OGS_C_FRAMES=N frames (default 4), OGS_KEEP=1 keeps the scratch dir
+#   scripts/c_api_check.sh
+# OGS_C_FRAMES=N frames (default 4); OGS_KEEP=1 keeps the scratch dir; OGS_OPENGS_BIN=PATH uses an
+# already built `opengs` binary for the frames instead of `cargo run --features cli`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$PWD
@@ -44,8 +46,10 @@ readelf -d "$scratch/build/run_sequence" | grep -q 'NEEDED.*libopengs_slam.so.0'
   { echo "FAIL: the example does not link against the soname" >&2; exit 1; }
 
 echo "== synthetic sequence ($frames frames, KITTI layout, PPM)"
-cargo run -q --no-default-features --features cli --bin opengs -- synth --ppm --layout kitti \
-  --out "$scratch/synth" --frames "$frames" --width 160 --height 96 --depth none --supersampling 1
+if [ -n "${OGS_OPENGS_BIN:-}" ]; then synth=("$OGS_OPENGS_BIN")
+else synth=(cargo run -q --no-default-features --features cli --bin opengs --); fi
+"${synth[@]}" synth --ppm --layout kitti --out "$scratch/synth" --frames "$frames" \
+  --width 160 --height 96 --depth none --supersampling 3
 
 echo "== run under AddressSanitizer/LeakSanitizer"
 export LD_LIBRARY_PATH="$scratch/prefix/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"

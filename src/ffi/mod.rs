@@ -142,3 +142,45 @@ const _: () = {
     const fn assert_send<T: Send>() {}
     assert_send::<Slam>();
 };
+
+#[cfg(test)]
+mod tests {
+    use super::status::{OgsStatus, guard, last_error_text};
+    use super::*;
+    use crate::system::SlamConfig;
+    use crate::system::config::CameraSection;
+
+    #[test]
+    fn a_panic_inside_an_instance_poisons_it() {
+        let camera = CameraSection {
+            width: 32,
+            height: 24,
+            fx: 30.0,
+            fy: 30.0,
+            cx: 15.5,
+            cy: 11.5,
+            distortion: None,
+            t_vehicle_camera: None,
+        };
+        let slam = Slam::new(SlamConfig::preset("ci", camera).unwrap()).unwrap();
+        let handle = OgsSlam::boxed(slam);
+        // SAFETY (whole test): `handle` is live and used by this thread only until destroyed.
+        let s = guard("ogs_test", || unsafe {
+            with_slam(handle, |_| -> FfiResult { panic!("inside the instance") })
+        });
+        assert_eq!(s, OgsStatus::Panic);
+        assert!(last_error_text().contains("inside the instance"));
+        let s = guard("ogs_test", || unsafe { with_slam(handle, |_| Ok(())) });
+        assert_eq!(s, OgsStatus::InvalidState);
+        assert!(
+            last_error_text().contains("poisoned"),
+            "{}",
+            last_error_text()
+        );
+        let s = guard("ogs_test", || unsafe {
+            with_slam(std::ptr::null_mut(), |_| Ok(()))
+        });
+        assert_eq!(s, OgsStatus::NullPointer);
+        unsafe { lifecycle::ogs_destroy(handle) };
+    }
+}

@@ -49,6 +49,18 @@ fn check_len<T>(ptr: *mut T, len: usize, needed: usize, what: &'static str) -> F
     Ok(true)
 }
 
+/// The first `pixels` values of a rendered plane (an error, not a panic, if the renderer
+/// returned less).
+fn plane<'a>(data: &'a [f32], pixels: usize, what: &str) -> FfiResult<&'a [f32]> {
+    data.get(..pixels).ok_or_else(|| {
+        Error::InvalidState(format!(
+            "render returned {} {what} values for {pixels} pixels",
+            data.len()
+        ))
+        .into()
+    })
+}
+
 /// Renders the latest map snapshot from `t_wc` (16 doubles, row-major 4x4 world-from-camera)
 /// through `camera` (which sets the render's size) into `buffers`. Sizes are checked before
 /// anything is rendered: a short buffer fails with `OGS_STATUS_BUFFER_TOO_SMALL` and a message
@@ -105,10 +117,11 @@ pub unsafe extern "C" fn ogs_render_view(
         }
         // SAFETY: per the contract.
         let view = unsafe { with_slam(slam, |s| Ok(s.render(&pose, &intrinsics)?)) }?;
+        let color = view.color.data();
         let (r, g, bl) = (
-            view.color.plane(0),
-            view.color.plane(1),
-            view.color.plane(2),
+            plane(color, pixels, "color")?,
+            plane(color.get(pixels..).unwrap_or_default(), pixels, "color")?,
+            plane(color.get(2 * pixels..).unwrap_or_default(), pixels, "color")?,
         );
         if want_rgb8 {
             // SAFETY: non-null and writable for color_rgb8_len >= 3 * pixels bytes (checked).
@@ -131,12 +144,12 @@ pub unsafe extern "C" fn ogs_render_view(
         if want_depth {
             // SAFETY: non-null and writable for >= pixels floats (checked).
             let out = unsafe { std::slice::from_raw_parts_mut(b.depth, pixels) };
-            out.copy_from_slice(&view.depth.data()[..pixels]);
+            out.copy_from_slice(plane(view.depth.data(), pixels, "depth")?);
         }
         if want_opacity {
             // SAFETY: non-null and writable for >= pixels floats (checked).
             let out = unsafe { std::slice::from_raw_parts_mut(b.opacity, pixels) };
-            out.copy_from_slice(&view.opacity.data()[..pixels]);
+            out.copy_from_slice(plane(view.opacity.data(), pixels, "opacity")?);
         }
         Ok(())
     })

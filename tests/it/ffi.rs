@@ -130,7 +130,7 @@ fn the_committed_header_matches_a_fresh_generation() {
         "ogs_set_initial_pose",
         "ogs_poll_status",
     ] {
-        assert!(generated.contains(&format!(" {name}(")), "{name} missing");
+        assert!(generated.contains(&format!("{name}(")), "{name} missing");
     }
     assert!(generated.contains("double qw;") && generated.contains("double qz;"));
 }
@@ -162,17 +162,26 @@ fn versioned_config_checks_struct_size() {
         extra: [7; 4],
     };
     n.base.struct_size = std::mem::size_of::<Newer>() as u32;
-    let p = (&mut n as *mut Newer).cast::<OgsConfig>();
-    assert_eq!(unsafe { ogs_config_default(p) }, OgsStatus::Ok);
+    let as_config = |n: &mut Newer| ptr::from_mut(n).cast::<OgsConfig>();
+    assert_eq!(
+        unsafe { ogs_config_default(as_config(&mut n)) },
+        OgsStatus::Ok
+    );
     assert_eq!(n.extra, [0; 4], "the unknown tail is zeroed");
     n.base = config();
     n.base.struct_size = std::mem::size_of::<Newer>() as u32;
     let mut slam = ptr::null_mut();
-    assert_eq!(unsafe { ogs_create(p, &mut slam) }, OgsStatus::Ok);
+    assert_eq!(
+        unsafe { ogs_create(as_config(&mut n), &mut slam) },
+        OgsStatus::Ok
+    );
     unsafe { ogs_destroy(slam) };
     n.extra[2] = 1;
     let mut slam = 1usize as *mut OgsSlam;
-    assert_eq!(unsafe { ogs_create(p, &mut slam) }, OgsStatus::InvalidInput);
+    assert_eq!(
+        unsafe { ogs_create(as_config(&mut n), &mut slam) },
+        OgsStatus::InvalidInput
+    );
     assert!(slam.is_null(), "out is NULL after a failure");
     assert!(last_error().contains("newer header"), "{}", last_error());
 }
