@@ -125,7 +125,7 @@ impl OgsConfig {
     }
 
     /// The Rust configuration this describes (validated).
-    pub(crate) fn to_slam_config(&self) -> Result<SlamConfig> {
+    pub(crate) fn to_slam_config(self) -> Result<SlamConfig> {
         let preset = match self.preset {
             0 => "reference",
             1 => "paper",

@@ -177,7 +177,7 @@ fn versioned_config_checks_struct_size() {
     );
     unsafe { ogs_destroy(slam) };
     n.extra[2] = 1;
-    let mut slam = 1usize as *mut OgsSlam;
+    let mut slam = ptr::dangling_mut::<OgsSlam>();
     assert_eq!(
         unsafe { ogs_create(as_config(&mut n), &mut slam) },
         OgsStatus::InvalidInput
@@ -547,7 +547,7 @@ fn status_maps_and_sessions() {
         "{}",
         last_error()
     );
-    let mut out = 1usize as *mut OgsSlam;
+    let mut out = ptr::dangling_mut::<OgsSlam>();
     let missing = CString::new(dir.path().join("none").to_str().unwrap()).unwrap();
     let s = unsafe { ogs_load_session(missing.as_ptr(), &config(), &mut out) };
     assert_eq!(s, OgsStatus::Io, "{}", last_error());
