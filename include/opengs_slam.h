@@ -430,8 +430,9 @@ OgsStatus ogs_config_default(struct OgsConfig *config);
 // instance's threads log through it from their start.
 //
 // # Safety
-// `config` must be NULL or a valid `OgsConfig` of `config->struct_size` bytes;
-// `out` must be NULL or valid for writing one pointer.
+// `config` must be NULL or a valid `OgsConfig` of `config->struct_size` bytes whose
+// `config_toml_path` is NULL or NUL-terminated; `out` must be NULL or valid for writing one
+// pointer.
 OgsStatus ogs_create(const struct OgsConfig *config, struct OgsSlam **out);
 
 // Destroys an instance: waits for its mapping thread, frees everything. NULL is a no-op.

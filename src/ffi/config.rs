@@ -125,7 +125,10 @@ impl OgsConfig {
     }
 
     /// The Rust configuration this describes (validated).
-    pub(crate) fn to_slam_config(self) -> Result<SlamConfig> {
+    ///
+    /// # Safety
+    /// `config_toml_path` must be NULL or point to a NUL-terminated string.
+    pub(crate) unsafe fn to_slam_config(self) -> Result<SlamConfig> {
         let preset = match self.preset {
             0 => "reference",
             1 => "paper",
@@ -218,8 +221,7 @@ impl OgsConfig {
             c.budget.max_bytes = self.max_map_bytes;
         }
         if !self.config_toml_path.is_null() {
-            // SAFETY: the field is documented as NULL or a NUL-terminated path, and the caller
-            // keeps it alive for the duration of the call.
+            // SAFETY: non-null, and NUL-terminated per this function's contract.
             let path = unsafe { super::path_from_c(self.config_toml_path) };
             c = overlay_toml(&c, &path)?;
         }
@@ -343,6 +345,11 @@ pub unsafe extern "C" fn ogs_config_default(config: *mut OgsConfig) -> OgsStatus
 mod tests {
     use super::*;
 
+    fn convert(c: OgsConfig) -> Result<SlamConfig> {
+        // SAFETY: the tests' paths are NULL or CStrings alive during the call.
+        unsafe { c.to_slam_config() }
+    }
+
     fn filled() -> OgsConfig {
         let mut c = OgsConfig::defaults();
         c.struct_size = std::mem::size_of::<OgsConfig>() as u32;
@@ -354,7 +361,7 @@ mod tests {
     #[test]
     fn defaults_are_the_reference_preset_and_overrides_apply() {
         let c = filled();
-        let s = c.to_slam_config().unwrap();
+        let s = convert(c).unwrap();
         assert_eq!(
             s,
             SlamConfig::preset("reference", CameraSection::default()).unwrap()
@@ -366,7 +373,7 @@ mod tests {
         c.seed = 7;
         c.max_gaussians = 1000;
         c.distortion[0] = -0.1;
-        let s = c.to_slam_config().unwrap();
+        let s = convert(c).unwrap();
         assert!(s.runtime.deterministic && !s.runtime.async_mapping);
         assert_eq!(s.runtime.backend, BackendKind::Cpu);
         assert_eq!((s.runtime.threads, s.runtime.seed), (2, 7));
@@ -397,7 +404,7 @@ mod tests {
         ] {
             let mut c = filled();
             edit(&mut c);
-            let err = c.to_slam_config().unwrap_err().to_string();
+            let err = convert(c).unwrap_err().to_string();
             assert!(err.contains(field), "{field}: {err}");
         }
     }
@@ -412,7 +419,7 @@ mod tests {
         c.preset = OgsPreset::Ci as u32;
         c.seed = 3;
         c.config_toml_path = cpath.as_ptr();
-        let s = c.to_slam_config().unwrap();
+        let s = convert(c).unwrap();
         assert_eq!(s.mapping.window_size, 6);
         assert_eq!(s.runtime.seed, 9);
         assert_eq!(
@@ -420,13 +427,13 @@ mod tests {
             "the ci preset's, kept"
         );
         std::fs::write(&path, "[mapping]\nwindow_size = 1\n").unwrap();
-        let err = c.to_slam_config().unwrap_err().to_string();
+        let err = convert(c).unwrap_err().to_string();
         assert!(
             err.contains("c.toml") && err.contains("mapping.window_size"),
             "{err}"
         );
         std::fs::write(&path, "[mapping\n").unwrap();
-        let err = c.to_slam_config().unwrap_err().to_string();
+        let err = convert(c).unwrap_err().to_string();
         assert!(err.contains("c.toml"), "{err}");
     }
 }

@@ -18,8 +18,9 @@ use super::{OgsSlam, path_arg, with_slam};
 /// instance's threads log through it from their start.
 ///
 /// # Safety
-/// `config` must be NULL or a valid `OgsConfig` of `config->struct_size` bytes;
-/// `out` must be NULL or valid for writing one pointer.
+/// `config` must be NULL or a valid `OgsConfig` of `config->struct_size` bytes whose
+/// `config_toml_path` is NULL or NUL-terminated; `out` must be NULL or valid for writing one
+/// pointer.
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn ogs_create(config: *const OgsConfig, out: *mut *mut OgsSlam) -> OgsStatus {
     guard("ogs_create", || {
@@ -30,7 +31,8 @@ pub unsafe extern "C" fn ogs_create(config: *const OgsConfig, out: *mut *mut Ogs
         unsafe { out.write(std::ptr::null_mut()) };
         // SAFETY: per the contract, `config` is NULL or a readable OgsConfig.
         let c = unsafe { read_config(config) }?;
-        let slam = Slam::new(c.to_slam_config()?)?;
+        // SAFETY: the caller's config_toml_path is NULL or NUL-terminated (ogs_create's contract).
+        let slam = Slam::new(unsafe { c.to_slam_config() }?)?;
         // SAFETY: as above.
         unsafe { out.write(OgsSlam::boxed(slam)) };
         Ok(())
@@ -128,7 +130,8 @@ pub unsafe extern "C" fn ogs_load_session(
         let dir = unsafe { path_arg(dir, "dir") }?;
         // SAFETY: per the contract.
         let c = unsafe { read_config(config) }?;
-        let slam = Slam::load_session(&dir, c.to_slam_config()?)?;
+        // SAFETY: the caller's config_toml_path is NULL or NUL-terminated (the contract).
+        let slam = Slam::load_session(&dir, unsafe { c.to_slam_config() }?)?;
         // SAFETY: as above.
         unsafe { out.write(OgsSlam::boxed(slam)) };
         Ok(())
