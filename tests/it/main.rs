@@ -5,6 +5,7 @@ mod dataset;
 #[cfg(feature = "onnx")]
 mod dust3r;
 mod eval;
+mod ffi;
 mod pointmap;
 mod prereq;
 mod system;
