@@ -27,6 +27,8 @@ pub mod eval;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
+#[cfg(feature = "ipc")]
+pub mod ipc;
 pub mod optim;
 pub mod pointmap;
 pub mod render;

@@ -7,5 +7,7 @@ mod pointmap;
 mod prereq;
 mod twoview;
 
+#[cfg(all(feature = "ipc", feature = "cli"))]
+mod daemon;
 #[cfg(feature = "gpu")]
 mod gpu_sort;
