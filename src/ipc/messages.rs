@@ -490,6 +490,33 @@ mod tests {
         );
     }
 
+    /// The committed C header carries the same type names (its structs are checked by the C test).
+    #[test]
+    fn c_header_declares_the_type_names() {
+        let header = include_str!("../../include/opengs_ipc.h");
+        for (macro_name, value) in [
+            ("FRAME_HEADER_TYPE_NAME", FRAME_HEADER_TYPE_NAME),
+            ("POSE_MESSAGE_TYPE_NAME", POSE_MESSAGE_TYPE_NAME),
+            ("CONTROL_REQUEST_TYPE_NAME", CONTROL_REQUEST_TYPE_NAME),
+            ("CONTROL_RESPONSE_TYPE_NAME", CONTROL_RESPONSE_TYPE_NAME),
+        ] {
+            let line = format!("#define {macro_name} \"{value}\"");
+            assert!(
+                header.contains(&line),
+                "{line} missing from include/opengs_ipc.h"
+            );
+        }
+        for name in [
+            "FrameHeader",
+            "PoseMessage",
+            "ControlRequest",
+            "ControlResponse",
+            "DaemonStats",
+        ] {
+            assert!(header.contains(&format!("}} {name};")), "{name} missing");
+        }
+    }
+
     #[test]
     fn header_validation_accepts_both_buffer_layouts_and_rejects_the_rest() {
         let h = FrameHeader::packed(0, 0, 4, 3, PixelFormat::Rgb8, 0);

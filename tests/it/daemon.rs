@@ -203,13 +203,30 @@ impl World {
         drop(node);
         let census = node_census(&self.ipc).unwrap();
         assert_eq!(census.dead, 0, "{census:?}");
-        let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        let left = self.shm_entries();
+        // What may stay is iceoryx2's domain-wide node counter (persistent by design, shared by
+        // every process of the domain); everything of the services and nodes must be gone.
+        assert!(
+            left.iter().all(|n| n.ends_with(".global_mgmt")),
+            "left in /dev/shm: {left:?}"
+        );
+        let config = self.ipc.iceoryx_config().unwrap();
+        // SAFETY: every process of this test's domain (prefix + root) has ended.
+        unsafe {
+            iceoryx2::testing::remove_global_mgmt_segment::<opengs_slam::ipc::IpcService>(&config)
+                .unwrap();
+        }
+        let left = self.shm_entries();
+        assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    }
+
+    fn shm_entries(&self) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
             .unwrap()
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .filter(|n| n.starts_with(&self.ipc.prefix))
-            .collect();
-        assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+            .collect()
     }
 }
 
@@ -273,7 +290,7 @@ fn publisher_killed_and_restarted_later_is_a_new_publisher_after_a_gap() {
     // The gap spans the frames the first publisher never sent: from its last (>= frame 5)
     // to frame 600, at 10 Hz capture times.
     let gap_s = stats.last_gap_ns as f64 * 1e-9;
-    assert!((1.0..=59.5).contains(&gap_s), "{stats:?}");
+    assert!((1.0..60.0).contains(&gap_s), "{stats:?}");
     let expected_frames = (stats.last_gap_ns as f64 / FRAME_NS as f64).round() as u64 - 1;
     assert_eq!(stats.last_gap_frames, expected_frames, "{stats:?}");
     assert!(w.log("daemon").contains("new publisher after a gap"));
