@@ -115,6 +115,14 @@ fn bench_iceoryx(width: u32, height: u32, frames: usize, root: &std::path::Path)
     let elapsed = start.map(|s| s.elapsed()).unwrap_or_default();
     assert!(child.wait().unwrap().success());
     std::hint::black_box(sink);
+    drop((subscriber, frame_events, ack, node));
+    // iceoryx2 keeps a domain-wide node counter segment; this domain is private to the bench.
+    // SAFETY: both processes of this domain are done with it.
+    unsafe {
+        let _ = iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(
+            &ipc.iceoryx_config().unwrap(),
+        );
+    }
     // The first frame includes the connection setup.
     figures(latencies.split_off(1), elapsed)
 }
