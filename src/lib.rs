@@ -30,6 +30,8 @@ pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
 pub mod mapping;
+#[cfg(feature = "ipc")]
+pub mod ipc;
 pub mod optim;
 pub mod pointmap;
 pub mod render;

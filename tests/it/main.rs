@@ -14,6 +14,8 @@ mod twoview;
 #[cfg(feature = "onnx")]
 mod xfeat;
 
+#[cfg(all(feature = "ipc", feature = "cli"))]
+mod daemon;
 #[cfg(feature = "gpu")]
 mod gpu_raster;
 #[cfg(feature = "gpu")]
