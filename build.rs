@@ -1,6 +1,7 @@
 //! Build script: the shared library's soname, and the C header generated from `src/ffi/`
 //! into `OUT_DIR/opengs_slam.h` (tests/it/ffi.rs compares it with the committed
-//! `include/opengs_slam.h`, so a stale header fails the tests).
+//! `include/opengs_slam.h`, so a stale header fails the tests); with feature `ipc`, the daemon's
+//! wire-type header `include/opengs_ipc.h` (scripts/ipc_check.sh fails on a stale one).
 
 use std::path::PathBuf;
 
@@ -34,12 +35,8 @@ fn main() {
         Err(e) => {
             println!("cargo:warning=cbindgen could not generate the C header: {e}");
             let _ = std::fs::write(&out, format!("#error \"cbindgen failed: {e}\"\n"));
-//! Build script: generated C headers.
-//!
-//! `generate_ipc_header` writes include/opengs_ipc.h (the daemon's iceoryx2 wire types) when the
-//! `ipc` feature is on. It is one function so that it can sit beside the C API's header step.
-
-fn main() {
+        }
+    }
     if std::env::var_os("CARGO_FEATURE_IPC").is_some() {
         generate_ipc_header();
     }

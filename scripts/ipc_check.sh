@@ -4,7 +4,10 @@
 # static_asserts on sizes and offsets) with the C and the C++ compiler.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --quiet --no-default-features --features ipc --lib
+# OGS_HEADERS_BUILT=1: a build with feature ipc has just run (scripts/test's), which regenerated it.
+if [ "${OGS_HEADERS_BUILT:-0}" != 1 ]; then
+    cargo build --quiet --no-default-features --features ipc --lib
+fi
 git diff --exit-code -- include/opengs_ipc.h || {
     echo "include/opengs_ipc.h was stale: commit the regenerated header" >&2
     exit 1

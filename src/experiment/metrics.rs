@@ -141,8 +141,14 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             ate_kf = summarise_ate(&gt_k, &est_k, "keyframes");
         }
         let cv = constant_velocity(&gt_wc, &timestamps);
-        let cv_traj = Trajectory::from_t_wc(timestamps.clone(), cv)?;
-        ate_cv = summarise_ate(&gt, &cv_traj, "constant velocity");
+        let cv_traj = Trajectory::from_t_wc(timestamps.clone(), cv.clone())?;
+        ate_cv = summarise_ate(&gt, &cv_traj, "constant velocity").or_else(|| {
+            // A start without rotation makes the baseline an exact straight line, for which
+            // Umeyama's rotation about the line is undetermined; the error is not.
+            let g: Vec<_> = gt_wc.iter().map(|t| t.translation).collect();
+            let e: Vec<_> = cv.iter().map(|t| t.translation).collect();
+            collinear_sim3_ate(&g, &e)
+        });
         let rpe_opts = RpeOptions {
             association: Default::default(),
             delta: RpeDelta::Frames(1),
@@ -235,6 +241,56 @@ fn summarise_ate(gt: &Trajectory, est: &Trajectory, what: &str) -> Option<AteSum
     }
 }
 
+/// Sim(3) ATE of an estimate whose centres lie on one line, `e_i = m + t_i d`: every similarity
+/// maps it to `a + t_i b` for some `a`, `b`, and every `a`, `b` is reachable, so the optimum is
+/// the linear least-squares fit of the ground truth by `a + t_i b` (exact, no SVD; the rotation
+/// about the line, which Umeyama cannot fix, does not change the error). `None` when the estimate
+/// is not collinear (within 1e-9 relative) or has no extent.
+pub fn collinear_sim3_ate(
+    gt: &[nalgebra::Vector3<f64>],
+    est: &[nalgebra::Vector3<f64>],
+) -> Option<AteSummary> {
+    let n = gt.len();
+    if n < 3 || est.len() != n {
+        return None;
+    }
+    let mean_e = est.iter().sum::<nalgebra::Vector3<f64>>() / n as f64;
+    let far = est.iter().map(|p| p - mean_e).max_by(|a, b| a.norm().total_cmp(&b.norm()))?;
+    let extent = far.norm();
+    if extent <= 1e-12 {
+        return None;
+    }
+    let d = far / extent;
+    let t: Vec<f64> = est.iter().map(|p| (p - mean_e).dot(&d)).collect();
+    let off_line = est
+        .iter()
+        .zip(&t)
+        .map(|(p, &ti)| (p - mean_e - d * ti).norm())
+        .fold(0.0, f64::max);
+    if off_line > 1e-9 * extent {
+        return None;
+    }
+    let t_mean = t.iter().sum::<f64>() / n as f64;
+    let g_mean = gt.iter().sum::<nalgebra::Vector3<f64>>() / n as f64;
+    let stt: f64 = t.iter().map(|ti| (ti - t_mean).powi(2)).sum();
+    let b = gt
+        .iter()
+        .zip(&t)
+        .map(|(g, ti)| (g - g_mean) * (ti - t_mean))
+        .sum::<nalgebra::Vector3<f64>>()
+        / stt;
+    let a = g_mean - b * t_mean;
+    let errors: Vec<f64> = gt.iter().zip(&t).map(|(g, ti)| (g - a - b * *ti).norm()).collect();
+    let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    Some(AteSummary {
+        rmse,
+        mean: errors.iter().sum::<f64>() / n as f64,
+        max: errors.iter().copied().fold(0.0, f64::max),
+        matched: n,
+        scale: b.norm(),
+    })
+}
+
 /// The SE(3) constant-velocity baseline: the body twist of the first two ground-truth poses,
 /// per second, extrapolated over every timestamp (`T_wc(t) = T_wc0 Exp(xi (t - t0))`).
 pub fn constant_velocity(gt_t_wc: &[Se3], timestamps: &[Timestamp]) -> Vec<Se3> {
@@ -290,6 +346,37 @@ mod tests {
             assert!((a.translation - b.translation).norm() < 1e-6);
             assert!((a.inverse() * *b).log().norm() < 1e-6);
         }
+    }
+
+    #[test]
+    fn collinear_ate_matches_umeyama_where_both_are_defined() {
+        use nalgebra::Vector3;
+        // A curved ground truth against a straight estimate: compare with Umeyama on the same
+        // estimate bent by a negligible amount (which makes Umeyama's rotation determined).
+        let gt: Vec<Vector3<f64>> = (0..20)
+            .map(|i| {
+                let s = i as f64;
+                Vector3::new(0.02 * s * s, 0.1 * (s * 0.3).sin(), s)
+            })
+            .collect();
+        let est: Vec<Vector3<f64>> = (0..20).map(|i| Vector3::new(1.0, 2.0, 0.5 * i as f64)).collect();
+        let line = collinear_sim3_ate(&gt, &est).unwrap();
+        let bent: Vec<Vector3<f64>> = est
+            .iter()
+            .enumerate()
+            .map(|(i, p)| p + Vector3::new(1e-7 * (i as f64).powi(2), 0.0, 0.0))
+            .collect();
+        let r = crate::geometry::umeyama::align_sim3(&bent, &gt).unwrap();
+        let rmse = (bent
+            .iter()
+            .zip(&gt)
+            .map(|(e, g)| (r.transform_point(e) - g).norm_squared())
+            .sum::<f64>()
+            / 20.0)
+            .sqrt();
+        assert!((line.rmse - rmse).abs() < 1e-4, "{} vs {rmse}", line.rmse);
+        let curved: Vec<Vector3<f64>> = gt.clone();
+        assert!(collinear_sim3_ate(&gt, &curved).is_none());
     }
 
     #[test]
