@@ -29,9 +29,9 @@ pub mod ffi;
 pub mod gaussians;
 pub mod geometry;
 pub mod imgproc;
-pub mod mapping;
 #[cfg(feature = "ipc")]
 pub mod ipc;
+pub mod mapping;
 pub mod optim;
 pub mod pointmap;
 pub mod render;

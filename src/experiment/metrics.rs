@@ -255,7 +255,10 @@ pub fn collinear_sim3_ate(
         return None;
     }
     let mean_e = est.iter().sum::<nalgebra::Vector3<f64>>() / n as f64;
-    let far = est.iter().map(|p| p - mean_e).max_by(|a, b| a.norm().total_cmp(&b.norm()))?;
+    let far = est
+        .iter()
+        .map(|p| p - mean_e)
+        .max_by(|a, b| a.norm().total_cmp(&b.norm()))?;
     let extent = far.norm();
     if extent <= 1e-12 {
         return None;
@@ -280,7 +283,11 @@ pub fn collinear_sim3_ate(
         .sum::<nalgebra::Vector3<f64>>()
         / stt;
     let a = g_mean - b * t_mean;
-    let errors: Vec<f64> = gt.iter().zip(&t).map(|(g, ti)| (g - a - b * *ti).norm()).collect();
+    let errors: Vec<f64> = gt
+        .iter()
+        .zip(&t)
+        .map(|(g, ti)| (g - a - b * *ti).norm())
+        .collect();
     let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
     Some(AteSummary {
         rmse,
@@ -359,7 +366,9 @@ mod tests {
                 Vector3::new(0.02 * s * s, 0.1 * (s * 0.3).sin(), s)
             })
             .collect();
-        let est: Vec<Vector3<f64>> = (0..20).map(|i| Vector3::new(1.0, 2.0, 0.5 * i as f64)).collect();
+        let est: Vec<Vector3<f64>> = (0..20)
+            .map(|i| Vector3::new(1.0, 2.0, 0.5 * i as f64))
+            .collect();
         let line = collinear_sim3_ate(&gt, &est).unwrap();
         let bent: Vec<Vector3<f64>> = est
             .iter()
