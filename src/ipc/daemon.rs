@@ -462,11 +462,9 @@ fn output_path(request: &ControlRequest) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Saves `slam`'s session to `dir`. `Slam::save_session` is not part of this build yet, so this
-/// says so instead of writing a partial session that could not be resumed.
-pub fn save_session(_slam: &mut Slam, dir: &Path) -> Result<()> {
-    Err(Error::Unsupported(format!(
-        "save session to {}: not supported in this build (Slam has no save_session yet)",
-        dir.display()
-    )))
+/// Saves `slam`'s session to `dir` ([`Slam::save_session`]: map, trajectory, config; the
+/// mapping-resolution keyframes needed to resume are not part of a session yet).
+pub fn save_session(slam: &mut Slam, dir: &Path) -> Result<()> {
+    slam.finish()?;
+    slam.save_session(dir)
 }

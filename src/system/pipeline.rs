@@ -296,7 +296,11 @@ impl Pipeline {
         let m = &self.config.mapping;
         let mut c = MapperConfig::reference(scale);
         c.ba.window_size = m.window_size;
+        // External poses are the truth the caller has: the BA must not move them.
         c.ba.pose_window = if fixed_poses { 0 } else { m.pose_window };
+        if fixed_poses {
+            c.ba.initial_pose_window = 0;
+        }
         c.ba.iterations_per_keyframe = m.iterations_per_keyframe;
         c.ba.initial_iterations = m.initial_ba_iterations;
         c.ba.random_older_views = m.random_older_keyframes;

@@ -12,7 +12,6 @@ use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use opengs_slam::Error;
 use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
 use opengs_slam::imgproc::PixelFormat;
 use opengs_slam::ipc::client::{ControlClient, PoseListener};
@@ -543,12 +542,9 @@ fn malformed_headers_are_rejected_counted_and_survived() {
         ControlCommand::SaveSession,
         &w.dir.path().display().to_string(),
     );
-    assert_eq!(r.status, Error::Unsupported(String::new()).status_code());
-    assert!(
-        r.message().contains("not supported in this build"),
-        "{}",
-        r.message()
-    );
+    assert_eq!(r.status, 0, "{}", r.message());
+    assert!(w.dir.path().join("map.ply").is_file());
+    assert!(w.dir.path().join("trajectory.txt").is_file());
     let r = w.control(
         ControlCommand::ExportMap,
         &no_such_dir(w.dir.path()).display().to_string(),
