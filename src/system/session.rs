@@ -176,12 +176,12 @@ mod tests {
 
     fn small_config() -> SlamConfig {
         let camera = CameraSection {
-            width: 32,
-            height: 24,
-            fx: 30.0,
-            fy: 30.0,
-            cx: 15.5,
-            cy: 11.5,
+            width: 64,
+            height: 48,
+            fx: 60.0,
+            fy: 60.0,
+            cx: 31.5,
+            cy: 23.5,
             distortion: None,
             t_vehicle_camera: None,
         };
@@ -192,8 +192,8 @@ mod tests {
     fn saved_sessions_read_back_and_truncation_is_named() {
         let dir = tempfile::tempdir().unwrap();
         let mut slam = Slam::new(small_config()).unwrap();
-        let px: Vec<u8> = (0..32 * 24).map(|i| (i * 7 % 200 + 20) as u8).collect();
-        let img = ImageView::packed(32, 24, PixelFormat::Gray8, &px);
+        let px: Vec<u8> = (0..64 * 48).map(|i| (i * 7 % 200 + 20) as u8).collect();
+        let img = ImageView::packed(64, 48, PixelFormat::Gray8, &px);
         slam.push_frame(&img, Timestamp::from_nanos(1), None)
             .unwrap();
         slam.push_frame(&img, Timestamp::from_nanos(2), None)
@@ -220,8 +220,8 @@ mod tests {
         let mut slam = Slam::new(small_config()).unwrap();
         let err = slam.set_initial_pose(&Se3::identity()).unwrap_err();
         assert!(matches!(err, Error::Unsupported(_)), "{err}");
-        let px: Vec<u8> = (0..32 * 24).map(|i| (i * 5 % 200 + 20) as u8).collect();
-        let img = ImageView::packed(32, 24, PixelFormat::Gray8, &px);
+        let px: Vec<u8> = (0..64 * 48).map(|i| (i * 5 % 200 + 20) as u8).collect();
+        let img = ImageView::packed(64, 48, PixelFormat::Gray8, &px);
         slam.push_frame(&img, Timestamp::from_nanos(1), None)
             .unwrap();
         let err = slam.set_initial_pose(&Se3::identity()).unwrap_err();
