@@ -137,6 +137,27 @@ impl ImageF32 {
         self.data[i] = v;
     }
 
+    /// The first three channels bilinearly interpolated at `(u, v)` (pixel centres at integer
+    /// coordinates); `None` outside `[0, w-1] x [0, h-1]` or with fewer than 3 channels.
+    pub fn bilinear_rgb(&self, u: f64, v: f64) -> Option<[f32; 3]> {
+        let (w, h) = (self.width, self.height);
+        if self.channels < 3
+            || !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64)
+        {
+            return None;
+        }
+        let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+        let mut out = [0.0f32; 3];
+        for (c, o) in out.iter_mut().enumerate() {
+            let p = |x, y| self.get(x, y, c);
+            *o = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x1, y0))
+                + fy * ((1.0 - fx) * p(x0, y1) + fx * p(x1, y1));
+        }
+        Some(out)
+    }
+
     /// A single-channel grey copy: a grey image is copied as is; an RGB image becomes its
     /// Rec. 601 luma `Y = 0.299 R + 0.587 G + 0.114 B` (the weights of the usual 8-bit
     /// RGB-to-grey conversion, so a grey-from-RGB frame matches a camera's own grey output).
@@ -165,6 +186,32 @@ impl ImageF32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bilinear_rgb_interpolates_and_refuses_outside() {
+        // R = x, G = y, B = x + y: bilinear interpolation of a linear function is exact.
+        let (w, h) = (4, 3);
+        let mut data = Vec::new();
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    data.push(match c {
+                        0 => x as f32,
+                        1 => y as f32,
+                        _ => (x + y) as f32,
+                    });
+                }
+            }
+        }
+        let img = ImageF32::from_planar(w, h, 3, data).unwrap();
+        assert_eq!(img.bilinear_rgb(1.25, 0.5), Some([1.25, 0.5, 1.75]));
+        assert_eq!(img.bilinear_rgb(3.0, 2.0), Some([3.0, 2.0, 5.0]));
+        assert_eq!(img.bilinear_rgb(3.01, 1.0), None);
+        assert_eq!(img.bilinear_rgb(-0.01, 1.0), None);
+        assert_eq!(img.bilinear_rgb(f64::NAN, 1.0), None);
+        let grey = ImageF32::zeros(2, 2, 1).unwrap();
+        assert_eq!(grey.bilinear_rgb(0.5, 0.5), None);
+    }
 
     #[test]
     fn to_grey_is_rec601_luma_and_copies_grey() {

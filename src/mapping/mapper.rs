@@ -460,7 +460,7 @@ impl Mapper {
             }
             let u = k.fx * pc.x / pc.z + k.cx;
             let v = k.fy * pc.y / pc.z + k.cy;
-            let color = sample_rgb(&image, u, v).unwrap_or([0.5; 3]);
+            let color = image.bilinear_rgb(u, v).unwrap_or([0.5; 3]);
             pts.push([pc.x as f32, pc.y as f32, pc.z as f32]);
             cols.push(color);
             conf.push(p.confidence);
@@ -656,22 +656,4 @@ fn view_state(k: &Keyframe) -> ViewState {
 /// 14 parameter floats) and the densification statistics.
 pub fn extra_bytes_per_gaussian() -> u64 {
     3 * 14 * 4 + 8
-}
-
-/// Bilinear RGB at `(u, v)` (pixel centres at integers), `None` outside.
-fn sample_rgb(img: &ImageF32, u: f64, v: f64) -> Option<[f32; 3]> {
-    let (w, h) = (img.width(), img.height());
-    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
-        return None;
-    }
-    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
-    let mut out = [0.0f32; 3];
-    for (c, o) in out.iter_mut().enumerate() {
-        let p = |x, y| img.get(x, y, c);
-        *o = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x1, y0))
-            + fy * ((1.0 - fx) * p(x0, y1) + fx * p(x1, y1));
-    }
-    Some(out)
 }

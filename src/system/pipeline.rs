@@ -367,7 +367,12 @@ impl Pipeline {
             .iter()
             .map(|p| {
                 let q = self.to_mapping_px(*p);
-                sample_rgb(first.input.mapping.color(), q[0], q[1]).unwrap_or([0.5; 3])
+                first
+                    .input
+                    .mapping
+                    .color()
+                    .bilinear_rgb(q[0], q[1])
+                    .unwrap_or([0.5; 3])
             })
             .collect();
         let mapper_config = self.mapper_config(&scale, external)?;
@@ -770,22 +775,4 @@ fn state_of(s: TrackingState) -> FrameState {
         TrackingState::Weak => FrameState::Weak,
         TrackingState::Lost => FrameState::Lost,
     }
-}
-
-/// Bilinear RGB at `(u, v)`, `None` outside.
-fn sample_rgb(img: &ImageF32, u: f64, v: f64) -> Option<[f32; 3]> {
-    let (w, h) = (img.width(), img.height());
-    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
-        return None;
-    }
-    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
-    let mut out = [0.0f32; 3];
-    for (c, o) in out.iter_mut().enumerate() {
-        let p = |x, y| img.get(x, y, c);
-        *o = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x1, y0))
-            + fy * ((1.0 - fx) * p(x0, y1) + fx * p(x1, y1));
-    }
-    Some(out)
 }
