@@ -1,0 +1,67 @@
+#!/usr/bin/env python3
+"""Turns the metrics.json files that scripts/measure wrote into one markdown table (stdout).
+
+Standard library only. A run whose metrics.json is missing (it failed) is listed as failed, never
+left out, so the table cannot look better than the runs were.
+"""
+import json
+import os
+import sys
+
+
+def fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def main(out_dir):
+    names = sorted(
+        d for d in os.listdir(out_dir) if os.path.isdir(os.path.join(out_dir, d))
+    )
+    rows = [
+        "| run | frames | ok / weak / lost | ATE all [m or units] | CV baseline ATE | "
+        "ATE / CV | RPE t | PSNR | PSNR no sky | SSIM | LPIPS | scored | Gaussians | frames/s | peak RSS MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        path = os.path.join(out_dir, name, "metrics.json")
+        if not os.path.exists(path):
+            rows.append(f"| {name} | FAILED (no metrics.json; see {name}.log) |" + " |" * 13)
+            continue
+        with open(path) as f:
+            m = json.load(f)
+        s = m.get("states", {})
+        ate = (m.get("ate_all") or {}).get("rmse")
+        cv = (m.get("ate_constant_velocity") or {}).get("rmse")
+        ratio = ate / cv if ate is not None and cv else None
+        rss = m.get("peak_rss_bytes")
+        states = f"{s.get('ok', 0)} / {s.get('weak', 0)} / {s.get('lost', 0)}"
+        if s.get("external"):
+            states = f"external {s['external']}"
+        rows.append(
+            "| "
+            + " | ".join(
+                [
+                    name,
+                    str(m.get("frames")),
+                    states,
+                    fmt(ate, ".3f"),
+                    fmt(cv, ".3f"),
+                    fmt(ratio, ".2f"),
+                    fmt(m.get("rpe_translation_rmse"), ".3f"),
+                    fmt(m.get("psnr_db"), ".1f"),
+                    fmt(m.get("psnr_no_sky_db"), ".1f"),
+                    fmt(m.get("ssim"), ".3f"),
+                    fmt(m.get("lpips"), ".3f"),
+                    str(m.get("frames_scored")),
+                    str(m.get("gaussians")),
+                    fmt(m.get("frames_per_second"), ".2f"),
+                    fmt(rss / 2**20 if rss else None, ".0f"),
+                ]
+            )
+            + " |"
+        )
+    print("\n".join(rows))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "measure-out")
