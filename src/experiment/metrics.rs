@@ -1,10 +1,19 @@
 //! The figures of a run, all from the same run: trajectory errors (with the in-run
 //! constant-velocity baseline beside them), image quality on non-keyframes, speed and memory.
+//!
+//! # Image quality and the sky
+//! Every non-keyframe that left initialisation (every `eval_stride`-th) is rendered from the
+//! final map at its final pose and compared with the observed frame at the mapping resolution.
+//! PSNR is reported over the full frame and, where the sequence has a sky mask, without the sky
+//! (`psnr_no_sky_db`). SSIM and LPIPS are full-frame only: both see a neighbourhood of each pixel,
+//! so masking pixels out would still let the sky into the windows or features around them, and
+//! filling the sky with one colour in both images would add a region of zero distance that
+//! lowers the mean. The papers' evaluation code scores LPIPS on the full frame too.
 
 use serde::Serialize;
 
 use crate::Timestamp;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::eval::{AlignMode, AteOptions, RpeDelta, RpeOptions, RpeScale, Trajectory, ate, rpe};
 use crate::geometry::Se3;
 use crate::system::FrameState;
@@ -84,8 +93,11 @@ pub struct RunMetrics {
     pub psnr_no_sky_db: Option<f64>,
     /// Mean SSIM.
     pub ssim: Option<f64>,
-    /// Mean LPIPS (when a model was configured).
+    /// Mean LPIPS over the full frames (sky included; module docs); `None` (JSON `null`) when
+    /// no model was configured.
     pub lpips: Option<f64>,
+    /// Non-keyframes scored for LPIPS (the PSNR/SSIM frames when a model was configured, else 0).
+    pub lpips_frames_scored: usize,
     /// Mapping iterations per keyframe (configured).
     pub mapping_iterations_per_keyframe: usize,
     /// Wall time, seconds.
@@ -104,6 +116,9 @@ pub struct RunMetrics {
 
 /// Computes the run's metrics. Trajectory metrics need ground truth on at least 3 frames whose
 /// centres are not collinear; where they are undefined they are `None` (and logged).
+///
+/// `lpips` is the run's mean LPIPS, [`RunOutcome::mean_lpips`] (recorded as given); an error when
+/// it is given but no frame of the run was scored for LPIPS.
 pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetrics> {
     let mut states = StateCounts::default();
     for f in &run.frames {
@@ -132,23 +147,39 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
     if with_gt.len() >= 3 {
         let gt = Trajectory::from_t_wc(timestamps.clone(), gt_wc.clone())?;
         let est = Trajectory::from_t_wc(timestamps.clone(), est_wc.clone())?;
-        ate_all = summarise_ate(&gt, &est, "all frames");
+        ate_all = summarise_ate(&gt, &est)
+            .inspect_err(|e| warn_ate(e, "all frames"))
+            .ok();
         if kf.len() >= 3 {
             let pick = |v: &[Se3]| kf.iter().map(|&i| v[i]).collect::<Vec<_>>();
             let ts: Vec<Timestamp> = kf.iter().map(|&i| timestamps[i]).collect();
             let gt_k = Trajectory::from_t_wc(ts.clone(), pick(&gt_wc))?;
             let est_k = Trajectory::from_t_wc(ts, pick(&est_wc))?;
-            ate_kf = summarise_ate(&gt_k, &est_k, "keyframes");
+            ate_kf = summarise_ate(&gt_k, &est_k)
+                .inspect_err(|e| warn_ate(e, "keyframes"))
+                .ok();
         }
         let cv = constant_velocity(&gt_wc, &timestamps);
         let cv_traj = Trajectory::from_t_wc(timestamps.clone(), cv.clone())?;
-        ate_cv = summarise_ate(&gt, &cv_traj, "constant velocity").or_else(|| {
-            // A start without rotation makes the baseline an exact straight line, for which
-            // Umeyama's rotation about the line is undetermined; the error is not.
-            let g: Vec<_> = gt_wc.iter().map(|t| t.translation).collect();
-            let e: Vec<_> = cv.iter().map(|t| t.translation).collect();
-            collinear_sim3_ate(&g, &e)
-        });
+        ate_cv = match summarise_ate(&gt, &cv_traj) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                // A start without rotation makes the baseline an exact straight line, for which
+                // Umeyama's rotation about the line is undetermined; the error is not.
+                let g: Vec<_> = gt_wc.iter().map(|t| t.translation).collect();
+                let c: Vec<_> = cv.iter().map(|t| t.translation).collect();
+                let fit = collinear_sim3_ate(&g, &c);
+                match &fit {
+                    Some(_) => tracing::debug!(
+                        reason = %e,
+                        "constant-velocity baseline is a straight line: ATE by the collinear \
+                         Sim(3) fit"
+                    ),
+                    None => warn_ate(&e, "constant velocity"),
+                }
+                fit
+            }
+        };
         let rpe_opts = RpeOptions {
             association: Default::default(),
             delta: RpeDelta::Frames(1),
@@ -171,6 +202,18 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         }
     }
     let n_scored = run.image_scores.len();
+    let lpips_frames_scored = run
+        .image_scores
+        .iter()
+        .filter(|s| s.lpips.is_some())
+        .count();
+    if lpips.is_some() && lpips_frames_scored == 0 {
+        return Err(Error::invalid(
+            "compute_metrics lpips",
+            "a mean LPIPS was given but no frame of the run was scored for LPIPS \
+             (RunOptions::lpips)",
+        ));
+    }
     let mean = |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let psnr = mean(
         run.image_scores
@@ -207,6 +250,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         psnr_no_sky_db: psnr_ns,
         ssim,
         lpips,
+        lpips_frames_scored,
         mapping_iterations_per_keyframe: run.config.mapping.iterations_per_keyframe,
         seconds: run.seconds,
         frames_per_second: if run.seconds > 0.0 {
@@ -221,24 +265,23 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
     })
 }
 
-fn summarise_ate(gt: &Trajectory, est: &Trajectory, what: &str) -> Option<AteSummary> {
+fn summarise_ate(gt: &Trajectory, est: &Trajectory) -> Result<AteSummary> {
     let opts = AteOptions {
         align: AlignMode::Sim3,
         ..Default::default()
     };
-    match ate(gt, est, &opts) {
-        Ok(r) => Some(AteSummary {
-            rmse: r.rmse(),
-            mean: r.stats.mean,
-            max: r.stats.max,
-            matched: r.matched(),
-            scale: r.scale(),
-        }),
-        Err(e) => {
-            tracing::warn!(error = %e, "ATE undefined for {what}");
-            None
-        }
-    }
+    let r = ate(gt, est, &opts)?;
+    Ok(AteSummary {
+        rmse: r.rmse(),
+        mean: r.stats.mean,
+        max: r.stats.max,
+        matched: r.matched(),
+        scale: r.scale(),
+    })
+}
+
+fn warn_ate(e: &Error, what: &str) {
+    tracing::warn!(error = %e, "ATE undefined for {what}");
 }
 
 /// Sim(3) ATE of an estimate whose centres lie on one line, `e_i = m + t_i d`: every similarity

@@ -9,5 +9,6 @@ pub use metrics::{
     AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
 };
 pub use run::{
-    EvalRender, FrameRecord, ImageScore, Progress, RunOptions, RunOutcome, run_sequence,
+    EvalRender, FrameRecord, ImageScore, PerceptualDistance, Progress, RunOptions, RunOutcome,
+    run_sequence,
 };

@@ -1,7 +1,9 @@
 //! Running a recorded sequence through [`Slam`]: every frame pushed in order (or its ground-truth
 //! pose for mapping-only runs), per-frame timings and map sizes recorded, and after the last
-//! frame the evaluation renders of non-keyframes taken from the final map.
+//! frame the evaluation renders of non-keyframes taken from the final map, scored by PSNR, SSIM
+//! and, when configured, a perceptual distance (LPIPS).
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::dataset::Sequence;
@@ -11,8 +13,35 @@ use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{ImageF32, ImageView, PixelFormat};
 use crate::system::{FrameResult, KeyframeInfo, Slam, SlamConfig, SlamStatus};
 
+/// A perceptual image distance scored beside PSNR and SSIM on every evaluation frame: LPIPS
+/// ([`crate::eval::lpips::Lpips`], feature `onnx`, implements it). Lower = more similar.
+pub trait PerceptualDistance: Send + Sync {
+    /// A short name for logs and errors.
+    fn name(&self) -> &str;
+    /// The smallest image side it accepts; [`run_sequence`] checks the mapping resolution
+    /// against it before the run, so that a long run cannot fail at its evaluation.
+    fn min_side(&self) -> usize;
+    /// The distance of a rendering from the observed frame (RGB in [0, 1], same size).
+    fn distance(&self, rendered: &ImageF32, observed: &ImageF32) -> Result<f64>;
+}
+
+#[cfg(feature = "onnx")]
+impl PerceptualDistance for crate::eval::lpips::Lpips {
+    fn name(&self) -> &str {
+        "LPIPS"
+    }
+
+    fn min_side(&self) -> usize {
+        Self::MIN_SIDE
+    }
+
+    fn distance(&self, rendered: &ImageF32, observed: &ImageF32) -> Result<f64> {
+        crate::eval::lpips::Lpips::distance(self, rendered, observed)
+    }
+}
+
 /// What [`run_sequence`] does besides tracking.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Clone)]
 pub struct RunOptions {
     /// Feed the ground-truth poses as external poses (mapping only: the upper reference for
     /// rendering quality). Errors when the sequence has no ground truth.
@@ -21,6 +50,9 @@ pub struct RunOptions {
     pub eval_stride: usize,
     /// Keep at most this many evaluation renders in memory for pictures (the metrics use all).
     pub keep_renders: usize,
+    /// LPIPS, scored on the full frame of every evaluation frame (LPIPS has no mask, so the sky
+    /// counts; the sky-masked figure is PSNR's). `None`: not scored.
+    pub lpips: Option<Arc<dyn PerceptualDistance>>,
 }
 
 impl Default for RunOptions {
@@ -29,7 +61,33 @@ impl Default for RunOptions {
             poses_from_ground_truth: false,
             eval_stride: 1,
             keep_renders: 6,
+            lpips: None,
         }
+    }
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("poses_from_ground_truth", &self.poses_from_ground_truth)
+            .field("eval_stride", &self.eval_stride)
+            .field("keep_renders", &self.keep_renders)
+            .field("lpips", &self.lpips.as_ref().map(|m| m.name().to_string()))
+            .finish()
+    }
+}
+
+impl PartialEq for RunOptions {
+    /// Equal options; perceptual distances are equal when they are the same object.
+    fn eq(&self, other: &Self) -> bool {
+        self.poses_from_ground_truth == other.poses_from_ground_truth
+            && self.eval_stride == other.eval_stride
+            && self.keep_renders == other.keep_renders
+            && match (&self.lpips, &other.lpips) {
+                (None, None) => true,
+                (Some(a), Some(b)) => Arc::ptr_eq(a, b),
+                _ => false,
+            }
     }
 }
 
@@ -72,7 +130,7 @@ pub struct RunOutcome {
     pub keyframes: Vec<KeyframeInfo>,
     /// The final status.
     pub status: SlamStatus,
-    /// Scores per evaluated frame: (index, PSNR full frame, PSNR without sky, SSIM).
+    /// Scores per evaluated frame.
     pub image_scores: Vec<ImageScore>,
     /// A few evaluation renders for pictures.
     pub renders: Vec<EvalRender>,
@@ -95,6 +153,21 @@ pub struct ImageScore {
     pub psnr_no_sky_db: Option<f64>,
     /// SSIM over the whole frame.
     pub ssim: f64,
+    /// LPIPS over the whole frame, when [`RunOptions::lpips`] was given.
+    pub lpips: Option<f64>,
+}
+
+impl RunOutcome {
+    /// The mean LPIPS over the frames scored for it and their count; `None` when no frame was
+    /// (no model configured, or no frame to evaluate).
+    pub fn mean_lpips(&self) -> Option<(f64, usize)> {
+        let (sum, n) = self
+            .image_scores
+            .iter()
+            .filter_map(|s| s.lpips)
+            .fold((0.0, 0usize), |(sum, n), v| (sum + v, n + 1));
+        (n > 0).then(|| (sum / n as f64, n))
+    }
 }
 
 /// Progress report after each frame.
@@ -133,6 +206,21 @@ pub fn run_sequence(
     }
     let start = Instant::now();
     let mut slam = Slam::new(config.clone())?;
+    if let Some(metric) = &options.lpips {
+        let k = slam.mapping_intrinsics();
+        if (k.width.min(k.height) as usize) < metric.min_side() {
+            return Err(Error::invalid(
+                format!("run {} evaluation", metric.name()),
+                format!(
+                    "the mapping resolution {}x{} is below the {} px {} needs on each side",
+                    k.width,
+                    k.height,
+                    metric.min_side(),
+                    metric.name()
+                ),
+            ));
+        }
+    }
     let total = sequence.len();
     let mut frames = Vec::with_capacity(total);
     for index in 0..total {
@@ -233,11 +321,17 @@ fn score_images(
             )?),
             _ => None,
         };
+        // Full frame: LPIPS has no mask (crate::eval::lpips, "Masks").
+        let lpips = match &options.lpips {
+            Some(metric) => Some(metric.distance(&rendered, &observed)?),
+            None => None,
+        };
         scores.push(ImageScore {
             index: rec.index,
             psnr_db,
             psnr_no_sky_db,
             ssim,
+            lpips,
         });
         if renders.len() < options.keep_renders {
             renders.push(EvalRender {

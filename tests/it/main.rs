@@ -6,6 +6,8 @@ mod dataset;
 mod dust3r;
 mod eval;
 mod ffi;
+#[cfg(feature = "onnx")]
+mod lpips;
 mod pointmap;
 mod prereq;
 mod system;

@@ -1,6 +1,6 @@
 //! `opengs demo`: the embedded default end to end — the synthetic street, the geometric front end,
 //! the automatic backend (a real GPU if present, else the CPU rasterizer) — and its ATE and PSNR.
-//! Needs no GPU, no model file and no network.
+//! Needs no GPU, no model file and no network (`--lpips PATH` adds LPIPS with a model file).
 
 use std::path::PathBuf;
 
@@ -23,6 +23,10 @@ pub struct DemoArgs {
     /// Preset (ci is sized for a few minutes on 2 cores).
     #[arg(long, default_value = "ci")]
     preset: String,
+    /// An LPIPS ONNX model (e.g. ../shared/models/lpips_alex.onnx) to score the evaluation
+    /// frames with; needs the cargo feature `onnx` and ONNX Runtime (ORT_DYLIB_PATH).
+    #[arg(long, value_name = "PATH")]
+    lpips: Option<PathBuf>,
 }
 
 /// Runs the subcommand.
@@ -42,11 +46,13 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         synthetic_frames: args.frames,
         synthetic_size: args.size,
         eval_stride: 1,
+        lpips: args.lpips,
     };
     let source = run_cmd::open_source(&run_args)?;
     let config = run_cmd::build_config(&run_args, source.sequence())?;
-    let outcome = run_cmd::execute(&source, &config, false, 1)?;
-    let metrics = compute_metrics(&outcome, None)?;
+    let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;
+    let outcome = run_cmd::execute(&source, &config, false, 1, lpips)?;
+    let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     run_cmd::print_summary(&metrics, &args.out);
     Ok(())

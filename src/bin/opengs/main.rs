@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod demo_cmd;
 mod eval_cmd;
+mod plot_plane;
 mod render_cmd;
 mod report;
 mod run_cmd;

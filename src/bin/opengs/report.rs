@@ -1,6 +1,7 @@
 //! The results directory of a run: trajectories (TUM and KITTI, all frames and keyframes), the
 //! map, evaluation renders beside the input, `metrics.json`, and `report.md` with PNG plots
-//! (trajectory against ground truth from above, ATE over time, map size over time).
+//! (trajectory against ground truth from above, in the plane [`PlotPlane`] picks; ATE over time;
+//! map size over time).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -11,6 +12,8 @@ use opengs_slam::eval::{AlignMode, AteOptions, Trajectory, ate, write_kitti, wri
 use opengs_slam::experiment::{RunMetrics, RunOutcome};
 use opengs_slam::imgproc::ImageF32;
 use plotters::prelude::*;
+
+use crate::plot_plane::PlotPlane;
 
 type Res = Result<(), Box<dyn std::error::Error>>;
 
@@ -75,6 +78,8 @@ fn write_trajectories(out: &Path, run: &RunOutcome) -> Res {
 
 struct Aligned {
     gt: Vec<Vector3<f64>>,
+    /// World direction of each ground-truth camera's image y axis (down in the image).
+    gt_down: Vec<Vector3<f64>>,
     est: Vec<Vector3<f64>>,
     errors: Vec<(f64, f64)>,
 }
@@ -106,6 +111,11 @@ fn aligned_positions(run: &RunOutcome) -> Option<Aligned> {
         .iter()
         .map(|p| gt.t_wc()[p.gt].translation)
         .collect();
+    let gt_down: Vec<_> = r
+        .pairs
+        .iter()
+        .map(|p| gt.t_wc()[p.gt].rotation.act(&Vector3::y()))
+        .collect();
     let est_p: Vec<_> = r
         .pairs
         .iter()
@@ -119,6 +129,7 @@ fn aligned_positions(run: &RunOutcome) -> Option<Aligned> {
         .collect();
     Some(Aligned {
         gt: gt_p,
+        gt_down,
         est: est_p,
         errors,
     })
@@ -146,10 +157,12 @@ fn register_font() -> bool {
 }
 
 fn plot_top_view(path: &Path, a: &Aligned, fonts: bool) -> Res {
+    let plane = PlotPlane::fit(&a.gt, &a.gt_down).ok_or("no ground-truth positions to plot")?;
     let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
     root.fill(&WHITE)?;
-    // World frame of the first camera: x right, z forward; the ground plane is (x, z).
-    let all: Vec<(f64, f64)> = a.gt.iter().chain(&a.est).map(|p| (p.x, p.z)).collect();
+    let gt: Vec<(f64, f64)> = a.gt.iter().map(|p| plane.project(p)).collect();
+    let est: Vec<(f64, f64)> = a.est.iter().map(|p| plane.project(p)).collect();
+    let all: Vec<(f64, f64)> = gt.iter().chain(&est).copied().collect();
     let (mut x0, mut x1, mut z0, mut z1) = bounds(&all);
     let span = (x1 - x0).max(z1 - z0).max(1e-6) * 0.55;
     let (cx, cz) = ((x0 + x1) / 2.0, (z0 + z1) / 2.0);
@@ -158,16 +171,20 @@ fn plot_top_view(path: &Path, a: &Aligned, fonts: bool) -> Res {
     builder.margin(20);
     if fonts {
         builder
-            .caption("trajectory from above (x, z)", ("sans-serif", 24))
+            .caption(plane.caption(), ("sans-serif", 22))
             .x_label_area_size(40)
             .y_label_area_size(60);
     }
     let mut chart = builder.build_cartesian_2d(x0..x1, z0..z1)?;
     if fonts {
-        chart.configure_mesh().x_desc("x").y_desc("z").draw()?;
+        chart
+            .configure_mesh()
+            .x_desc(plane.axis_label(0))
+            .y_desc(plane.axis_label(1))
+            .draw()?;
     }
-    let gt_line = LineSeries::new(a.gt.iter().map(|p| (p.x, p.z)), BLACK.stroke_width(2));
-    let est_line = LineSeries::new(a.est.iter().map(|p| (p.x, p.z)), RED.stroke_width(2));
+    let gt_line = LineSeries::new(gt, BLACK.stroke_width(2));
+    let est_line = LineSeries::new(est, RED.stroke_width(2));
     if fonts {
         chart
             .draw_series(gt_line)?
@@ -287,7 +304,16 @@ fn report_md(
         ("PSNR, dB", f(m.psnr_db)),
         ("PSNR without sky, dB", f(m.psnr_no_sky_db)),
         ("SSIM", f(m.ssim)),
-        ("LPIPS", f(m.lpips)),
+        (
+            "LPIPS (full frame)",
+            m.lpips
+                .map(|l| format!("{l:.4}"))
+                .unwrap_or_else(|| "not computed (no --lpips model)".into()),
+        ),
+        (
+            "non-keyframes scored for LPIPS",
+            m.lpips_frames_scored.to_string(),
+        ),
         (
             "mapping iterations per keyframe",
             m.mapping_iterations_per_keyframe.to_string(),

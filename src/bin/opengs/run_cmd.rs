@@ -2,11 +2,12 @@
 //! and a results directory: trajectories, map, renders, metrics.json, report.md with plots.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
 use opengs_slam::dataset::{DatasetFormat, FrameList, Sequence, open_sequence};
 use opengs_slam::experiment::{
-    Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
+    PerceptualDistance, Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
 };
 use opengs_slam::system::{BackendKind, CameraSection, FrontendKind, SlamConfig};
 
@@ -56,6 +57,10 @@ pub struct RunArgs {
     /// Score every n-th non-keyframe.
     #[arg(long, default_value_t = 1)]
     pub eval_stride: usize,
+    /// An LPIPS ONNX model (e.g. ../shared/models/lpips_alex.onnx) to score the evaluation
+    /// frames with; needs the cargo feature `onnx` and ONNX Runtime (ORT_DYLIB_PATH).
+    #[arg(long, value_name = "PATH")]
+    pub lpips: Option<PathBuf>,
 }
 
 /// The sequence a run reads, with the sky masks it knows.
@@ -203,8 +208,9 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
         Some("gt") => true,
         Some(other) => return Err(format!("--poses {other:?}: only `gt` is known").into()),
     };
-    let outcome = execute(&source, &config, gt_poses, args.eval_stride)?;
-    let metrics = compute_metrics(&outcome, None)?;
+    let lpips = load_lpips(args.lpips.as_deref())?;
+    let outcome = execute(&source, &config, gt_poses, args.eval_stride, lpips)?;
+    let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     print_summary(&metrics, &args.out);
     if metrics.frames_scored < 10 {
@@ -219,12 +225,39 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
     Ok(())
 }
 
+/// The LPIPS model of `--lpips`, loaded (and its ports checked) before the run so that a bad
+/// model fails at once.
+pub fn load_lpips(
+    path: Option<&Path>,
+) -> Result<Option<Arc<dyn PerceptualDistance>>, Box<dyn std::error::Error>> {
+    let Some(path) = path else { return Ok(None) };
+    #[cfg(feature = "onnx")]
+    {
+        let model = opengs_slam::eval::lpips::Lpips::load(
+            path,
+            &opengs_slam::pointmap::onnx::OnnxConfig::default(),
+        )
+        .map_err(|e| format!("--lpips {}: {e}", path.display()))?;
+        Ok(Some(Arc::new(model)))
+    }
+    #[cfg(not(feature = "onnx"))]
+    {
+        Err(format!(
+            "--lpips {}: this build lacks the cargo feature `onnx` (LPIPS runs through ONNX \
+             Runtime); rebuild with `--features onnx`",
+            path.display()
+        )
+        .into())
+    }
+}
+
 /// Runs `source` with a progress bar.
 pub fn execute(
     source: &Source,
     config: &SlamConfig,
     gt_poses: bool,
     eval_stride: usize,
+    lpips: Option<Arc<dyn PerceptualDistance>>,
 ) -> Result<RunOutcome, Box<dyn std::error::Error>> {
     let seq = source.sequence();
     let bar = indicatif::ProgressBar::new(seq.len() as u64);
@@ -246,6 +279,7 @@ pub fn execute(
     let options = RunOptions {
         poses_from_ground_truth: gt_poses,
         eval_stride,
+        lpips,
         ..RunOptions::default()
     };
     let sky = |i: usize| -> opengs_slam::Result<Option<Vec<bool>>> {
@@ -288,6 +322,13 @@ pub fn print_summary(m: &RunMetrics, out: &Path) {
         f(m.ssim, ""),
         m.frames_scored
     );
+    match m.lpips {
+        Some(l) => println!(
+            "LPIPS {l:.4} on {} non-keyframes (full frame)",
+            m.lpips_frames_scored
+        ),
+        None => println!("LPIPS not computed (no --lpips model)"),
+    }
     println!(
         "{:.2} frames/s, {} Gaussians, peak RSS {} MiB; results in {}",
         m.frames_per_second,
