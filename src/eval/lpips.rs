@@ -18,7 +18,7 @@
 //! LPIPS has no pixel mask (its features see a neighbourhood of each pixel, so a masked-out
 //! region would still leak into the features around it). Callers score the full frame; the sky-
 //! masked evaluation of [`crate::experiment`] reports masked PSNR only and full-frame LPIPS, as
-//! the papers' evaluation code does.
+//! the reference implementation's evaluation does.
 
 use std::path::Path;
 use std::sync::Mutex;

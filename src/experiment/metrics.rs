@@ -8,7 +8,8 @@
 //! (`psnr_no_sky_db`). SSIM and LPIPS are full-frame only: both see a neighbourhood of each pixel,
 //! so masking pixels out would still let the sky into the windows or features around them, and
 //! filling the sky with one colour in both images would add a region of zero distance that
-//! lowers the mean. The papers' evaluation code scores LPIPS on the full frame too.
+//! lowers the mean. The reference implementation's evaluation scores SSIM and LPIPS (AlexNet) on
+//! the full image too (`../shared/research/reference-implementations.md`, section 1.14).
 
 use serde::Serialize;
 

@@ -48,9 +48,9 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         eval_stride: 1,
         lpips: args.lpips,
     };
+    let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;
     let source = run_cmd::open_source(&run_args)?;
     let config = run_cmd::build_config(&run_args, source.sequence())?;
-    let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;
     let outcome = run_cmd::execute(&source, &config, false, 1, lpips)?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;

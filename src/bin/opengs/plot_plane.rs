@@ -94,7 +94,8 @@ impl PlotPlane {
 
     /// The label of plot axis `i` (0 or 1): the world direction it shows.
     pub fn axis_label(&self, i: usize) -> String {
-        let a = self.axes[i.min(1)];
+        // Adding 0.0 turns -0.0 into 0.0, so that no "-0.00" is printed.
+        let a = self.axes[i.min(1)].map(|v| v + 0.0);
         format!(
             "axis {}: world ({:.2}, {:.2}, {:.2})",
             i.min(1) + 1,
@@ -147,6 +148,11 @@ mod tests {
         let down = vec![-Vector3::z(); positions.len()];
         let plane = PlotPlane::fit(&positions, &down).unwrap();
         assert_eq!(plane.basis, PlaneBasis::CameraUp);
+        assert!(
+            !plane.axis_label(1).contains("-0.00"),
+            "{}",
+            plane.axis_label(1)
+        );
         for a in plane.axes {
             assert!(a.z.abs() < 1e-12, "{a:?}");
             assert!((a.norm() - 1.0).abs() < 1e-12);

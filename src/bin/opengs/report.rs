@@ -196,6 +196,7 @@ fn plot_top_view(path: &Path, a: &Aligned, fonts: bool) -> Res {
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw()?;

@@ -68,14 +68,14 @@ pub enum Source {
     /// A recorded dataset.
     Recorded(Box<dyn Sequence>),
     /// The synthetic street (ground-truth sky masks).
-    Synthetic(SyntheticStreet),
+    Synthetic(Box<SyntheticStreet>),
 }
 
 impl Source {
     pub fn sequence(&self) -> &dyn Sequence {
         match self {
             Source::Recorded(s) => s.as_ref(),
-            Source::Synthetic(s) => s,
+            Source::Synthetic(s) => s.as_ref(),
         }
     }
 }
@@ -83,12 +83,12 @@ impl Source {
 pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>> {
     let source = if args.dataset == "synthetic" {
         let (w, h) = parse_size(&args.synthetic_size)?;
-        Source::Synthetic(SyntheticStreet::new(SyntheticConfig {
+        Source::Synthetic(Box::new(SyntheticStreet::new(SyntheticConfig {
             width: w,
             height: h,
             frames: args.synthetic_frames,
             ..SyntheticConfig::default()
-        })?)
+        })?))
     } else {
         let format = args
             .format
@@ -201,6 +201,7 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 
 /// Runs the subcommand.
 pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
+    let lpips = load_lpips(args.lpips.as_deref())?;
     let source = open_source(&args)?;
     let config = build_config(&args, source.sequence())?;
     let gt_poses = match args.poses.as_deref() {
@@ -208,7 +209,6 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
         Some("gt") => true,
         Some(other) => return Err(format!("--poses {other:?}: only `gt` is known").into()),
     };
-    let lpips = load_lpips(args.lpips.as_deref())?;
     let outcome = execute(&source, &config, gt_poses, args.eval_stride, lpips)?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
