@@ -3,7 +3,7 @@
 //! reported by iceoryx2's `Node::wait`) or a shutdown command.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::port::listener::Listener;
@@ -73,6 +73,36 @@ pub enum StopReason {
 
 type FrameSample = Sample<IpcService, [u8], FrameHeader>;
 
+/// The wall clock in nanoseconds since the UNIX epoch (`CLOCK_REALTIME`): the clock a camera
+/// driver on the same machine stamps [`FrameHeader::capture_timestamp_ns`] with, so that
+/// differences to it are latencies across processes. 0 if the clock is before 1970.
+pub fn unix_time_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
+}
+
+/// When one frame passed the daemon's stages, for latency measurements
+/// ([`Daemon::set_frame_observer`]; `benches/ipc_transport.rs` uses it). With a driver that
+/// stamps capture times on [`unix_time_ns`]'s clock, `received_unix_ns - capture_timestamp_ns`
+/// is the transport latency (including the wait in the one-deep buffer while SLAM was busy).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameTiming {
+    /// The frame's [`FrameHeader::sequence`].
+    pub sequence: u64,
+    /// The frame's [`FrameHeader::capture_timestamp_ns`].
+    pub capture_timestamp_ns: i64,
+    /// [`unix_time_ns`] when the daemon took the sample from its subscriber.
+    pub received_unix_ns: i64,
+    /// Duration of `Slam::push_frame` on it, nanoseconds (monotonic clock).
+    pub slam_ns: i64,
+    /// Whether its pose was published (false: SLAM refused the frame, or sending failed).
+    pub pose_published: bool,
+}
+
+/// Called with the [`FrameTiming`] of every frame handed to SLAM.
+type FrameObserver = Box<dyn FnMut(&FrameTiming)>;
+
 /// A running daemon: a [`Slam`] instance behind the camera's services.
 pub struct Daemon {
     slam: Slam,
@@ -83,10 +113,15 @@ pub struct Daemon {
     poses: Publisher<IpcService, PoseMessage, ()>,
     pose_notifier: Notifier<IpcService>,
     control: Server<IpcService, ControlRequest, (), ControlResponse, ()>,
-    latest: LatestFrame<FrameSample>,
+    /// The newest valid frame and when it was received ([`unix_time_ns`]).
+    latest: LatestFrame<(FrameSample, i64)>,
     sequences: SequenceTracker,
+    /// Valid frames received but released for a newer one before SLAM took them (the hand-off
+    /// slot's own count misses these: it is emptied before each receive).
+    released_unprocessed: u64,
     stats: DaemonStats,
     last_result: Option<FrameResult>,
+    frame_observer: Option<FrameObserver>,
 }
 
 impl std::fmt::Debug for Daemon {
@@ -151,8 +186,10 @@ impl Daemon {
             control,
             latest: LatestFrame::new(),
             sequences: SequenceTracker::new(),
+            released_unprocessed: 0,
             stats: DaemonStats::default(),
             last_result: None,
+            frame_observer: None,
         };
         daemon.notify_pose_listeners(EVENT_DAEMON_READY);
         Ok(daemon)
@@ -161,6 +198,13 @@ impl Daemon {
     /// The SLAM instance.
     pub fn slam(&self) -> &Slam {
         &self.slam
+    }
+
+    /// Calls `observer` with the timing of every frame handed to SLAM, right after its pose was
+    /// published or the frame refused (so its cost is not in that frame's latency, but it delays
+    /// the loop: keep it short and allocation-free, e.g. push into a pre-sized buffer).
+    pub fn set_frame_observer(&mut self, observer: impl FnMut(&FrameTiming) + 'static) {
+        self.frame_observer = Some(Box::new(observer));
     }
 
     /// Runs until SIGINT/SIGTERM or a shutdown command; then finishes mapping and makes the
@@ -223,7 +267,8 @@ impl Daemon {
         self.stats.keyframes = u64::from(s.keyframes);
         self.stats.map_gaussians = s.gaussians as u64;
         self.stats.map_bytes = s.map_bytes;
-        self.stats.frames_dropped = self.sequences.dropped() + self.latest.superseded();
+        self.stats.frames_dropped =
+            self.sequences.dropped() + self.latest.superseded() + self.released_unprocessed;
         self.stats.publishers_seen = self.sequences.publishers();
         self.stats.last_gap_ns = self.sequences.last_gap_ns();
         self.stats.last_gap_frames = self.sequences.last_gap_frames();
@@ -241,7 +286,9 @@ impl Daemon {
                 return Ok(());
             }
             // Only one sample may be borrowed: release the older frame before taking a newer.
-            self.latest.clear();
+            if self.latest.take().is_some() {
+                self.released_unprocessed += 1;
+            }
             let Some(sample) = self
                 .frames
                 .receive()
@@ -249,6 +296,7 @@ impl Daemon {
             else {
                 return Ok(());
             };
+            let received_unix_ns = unix_time_ns();
             self.stats.frames_received += 1;
             let header = *sample.user_header();
             match self
@@ -273,7 +321,7 @@ impl Daemon {
             }
             match header.validate(sample.payload().len()) {
                 Ok(_) => {
-                    self.latest.offer(sample);
+                    self.latest.offer((sample, received_unix_ns));
                 }
                 Err(reason) => {
                     self.count_rejection(reason);
@@ -305,10 +353,11 @@ impl Daemon {
 
     /// Tracks the held frame directly from shared memory and publishes its pose.
     fn process_latest(&mut self) {
-        let Some(sample) = self.latest.take() else {
+        let Some((sample, received_unix_ns)) = self.latest.take() else {
             return;
         };
         let header = *sample.user_header();
+        let slam_start = Instant::now();
         let result = header.view(sample.payload()).and_then(|view| {
             self.slam.push_frame(
                 &view,
@@ -316,8 +365,10 @@ impl Daemon {
                 None,
             )
         });
+        let slam_ns = i64::try_from(slam_start.elapsed().as_nanos()).unwrap_or(i64::MAX);
         // The sample goes back to the camera as soon as SLAM has read it.
         drop(sample);
+        let mut pose_published = false;
         match result {
             Ok(r) => {
                 self.stats.frames_processed += 1;
@@ -325,7 +376,10 @@ impl Daemon {
                 let gaussians = self.slam.status().gaussians;
                 let msg = PoseMessage::from_result(header.sequence, &r, gaussians);
                 match self.poses.send_copy(msg) {
-                    Ok(_) => self.stats.poses_published += 1,
+                    Ok(_) => {
+                        self.stats.poses_published += 1;
+                        pose_published = true;
+                    }
                     Err(e) => tracing::warn!(error = ?e, "pose not published"),
                 }
                 self.notify_pose_listeners(EVENT_POSE_PUBLISHED);
@@ -335,6 +389,23 @@ impl Daemon {
                 tracing::warn!(sequence = header.sequence, error = %e, "frame refused by SLAM");
                 self.notify_pose_listeners(EVENT_FRAME_REJECTED);
             }
+        }
+        let timing = FrameTiming {
+            sequence: header.sequence,
+            capture_timestamp_ns: header.capture_timestamp_ns,
+            received_unix_ns,
+            slam_ns,
+            pose_published,
+        };
+        // `since_capture_us` is a latency only when the camera stamps on the wall clock.
+        tracing::trace!(
+            sequence = timing.sequence,
+            since_capture_us = received_unix_ns.saturating_sub(header.capture_timestamp_ns) / 1000,
+            slam_us = slam_ns / 1000,
+            "frame timing"
+        );
+        if let Some(observer) = &mut self.frame_observer {
+            observer(&timing);
         }
     }
 
