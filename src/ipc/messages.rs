@@ -358,8 +358,9 @@ pub struct DaemonStats {
     pub frames_received: u64,
     /// Frames handed to SLAM and answered with a pose.
     pub frames_processed: u64,
-    /// Frames a publisher sent that never reached the daemon (sequence gaps: overwritten in the
-    /// one-deep buffer while SLAM was busy, or lost while no daemon ran).
+    /// Frames a publisher sent that SLAM never processed: sequence gaps (overwritten in the
+    /// one-deep subscriber buffer while SLAM was busy, or lost while no daemon ran) and valid
+    /// frames received but replaced by a newer one in the daemon's latest-frame hand-off.
     pub frames_dropped: u64,
     /// Frames refused for a malformed header (sum of the three counters below).
     pub frames_rejected_header: u64,
