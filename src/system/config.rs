@@ -150,10 +150,8 @@ pub struct TrackingSection {
     pub solver: SolverKind,
     /// Iteration cap per pyramid level (reference Adam: 100).
     pub max_iterations: usize,
-    /// Gate: largest accepted correction of a PnP prior as a fraction of its step length.
+    /// Gate: largest accepted correction as a fraction of the prior's step length.
     pub gate_step_fraction: f64,
-    /// Gate: the same for a predicted prior (motion model, interpolation, weak PnP).
-    pub gate_predicted_step_fraction: f64,
     /// Gate: largest accepted rotation correction, degrees.
     pub gate_max_rotation_deg: f64,
 }
@@ -167,7 +165,6 @@ impl Default for TrackingSection {
             solver: SolverKind::Adam,
             max_iterations: 100,
             gate_step_fraction: 0.3,
-            gate_predicted_step_fraction: 1.0,
             gate_max_rotation_deg: 2.0,
         }
     }
@@ -445,12 +442,6 @@ impl SlamConfig {
             return Err(bad(
                 "tracking.max_iterations",
                 format!("{} is not in 1..=10000", t.max_iterations),
-            ));
-        }
-        if !(t.gate_predicted_step_fraction.is_finite() && t.gate_predicted_step_fraction > 0.0) {
-            return Err(Error::invalid(
-                "tracking.gate_predicted_step_fraction",
-                format!("{} is not > 0", t.gate_predicted_step_fraction),
             ));
         }
         if !(t.gate_step_fraction.is_finite() && t.gate_step_fraction > 0.0) {

@@ -287,7 +287,6 @@ impl Pipeline {
         c.photometric.adam.max_iterations = t.max_iterations;
         c.photometric.lm.max_iterations = t.max_iterations;
         c.gate.max_step_fraction = t.gate_step_fraction;
-        c.gate.predicted_step_fraction = t.gate_predicted_step_fraction;
         c.gate.max_rotation_deg = t.gate_max_rotation_deg;
         c.validate()?;
         Ok(c)
@@ -443,18 +442,9 @@ impl Pipeline {
                 first.input.timestamp,
                 ref_pose,
             )?;
-            // The frames between the reference and k* start from the interpolation between
-            // their two known poses (by time): the motion model, seeded with one pose, would
-            // predict no motion at all.
-            let t_ref = first.input.timestamp.as_secs_f64();
-            let span = last.input.timestamp.as_secs_f64() - t_ref;
-            let relative = (k_pose * ref_pose.inverse()).log();
             for b in &buffer[1..] {
                 let is_k = b.input.frame_id == last.input.frame_id;
-                let alpha = (b.input.timestamp.as_secs_f64() - t_ref) / span;
-                let hint = (span > 0.0 && alpha.is_finite())
-                    .then(|| Se3::exp(&(relative * alpha)) * ref_pose);
-                let out = tracker.track_with_hint(
+                let out = tracker.track(
                     &b.input.tracking,
                     b.input.frame_id,
                     b.input.timestamp,
@@ -462,7 +452,6 @@ impl Pipeline {
                     self.raster.as_mut(),
                     self.source.as_mut(),
                     None,
-                    hint,
                 );
                 let (t_cw, state) = match out {
                     Ok(o) => (o.t_cw, state_of(o.state)),

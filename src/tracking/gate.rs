@@ -2,19 +2,10 @@
 //! model) only when it explains the frame better *and* stays close to that prior.
 //!
 //! The trust region is centred on the prior, never on the previous pose (issue 5): the refined
-//! camera centre may move at most a fraction of the prior's step length (the distance between the
-//! previous camera centre and the prior's), but never less than a floor (so that a stationary
-//! camera can still be refined), and rotate at most [`GateConfig::max_rotation_deg`] away from
-//! the prior.
-//!
-//! How far the refinement may go depends on what the prior is ([`PriorKind`]): a PnP pose
-//! *measured* from this frame's correspondences is trusted to [`GateConfig::max_step_fraction`]
-//! (0.3) of the step; a pose *predicted* by the motion model (or interpolated) knows nothing of
-//! this frame, and its error grows with the acceleration, so the refinement may correct up to
-//! [`GateConfig::predicted_step_fraction`] (1.0) of the step; with no motion estimate at all
-//! (the previous pose as the prior) the floor is [`GateConfig::unknown_min_translation`]. On the
-//! synthetic street the single 0.3 fraction rejected most refinements of motion-model priors that
-//! moved 30-60 % of a step (measured, session 3), keeping the worse prediction.
+//! camera centre may move at most [`GateConfig::max_step_fraction`] of the prior's step length
+//! (the distance between the previous camera centre and the prior's), but never less than
+//! [`GateConfig::min_translation`] (so that a stationary camera can still be refined), and
+//! rotate at most [`GateConfig::max_rotation_deg`] away from the prior.
 
 use crate::geometry::Se3;
 
@@ -31,28 +22,11 @@ pub enum TrackingState {
     Lost,
 }
 
-/// What the prior of a gated frame is (it sets the trust region: module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PriorKind {
-    /// Measured from this frame: a PnP pose of good quality.
-    Measured,
-    /// Predicted without this frame: the motion model, an interpolation, a weak PnP pose.
-    Predicted,
-    /// No motion estimate: the previous pose.
-    Unknown,
-}
-
 /// Thresholds of [`gate`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateConfig {
-    /// Largest centre deviation from a [`PriorKind::Measured`] prior as a fraction of the
-    /// prior's step length (0.3).
+    /// Largest centre deviation from the prior as a fraction of the prior's step length (0.3).
     pub max_step_fraction: f64,
-    /// The same for a [`PriorKind::Predicted`] prior (1.0).
-    pub predicted_step_fraction: f64,
-    /// Floor of the allowed centre deviation from a [`PriorKind::Unknown`] prior, scene units
-    /// (0.05: the keyframe policy's translation threshold, a typical step).
-    pub unknown_min_translation: f64,
     /// Floor of the allowed centre deviation, scene units (0.01: 1 % of a normalised map's
     /// median depth).
     pub min_translation: f64,
@@ -66,8 +40,6 @@ impl Default for GateConfig {
     fn default() -> Self {
         Self {
             max_step_fraction: 0.3,
-            predicted_step_fraction: 1.0,
-            unknown_min_translation: 0.05,
             min_translation: 0.01,
             max_rotation_deg: 2.0,
             min_coverage: 0.1,
@@ -113,21 +85,15 @@ pub(crate) fn centre(t_cw: &Se3) -> nalgebra::Vector3<f64> {
 }
 
 /// Accepts `refined` over `prior_t_cw` or keeps the prior (module docs). `previous_t_cw` is the
-/// last tracked pose: with the prior it defines the step length the trust region scales with;
-/// `kind` says what the prior is.
+/// last tracked pose: with the prior it defines the step length the trust region scales with.
 pub fn gate(
     prior_t_cw: &Se3,
     previous_t_cw: &Se3,
     refined: &RefineResult,
     config: &GateConfig,
-    kind: PriorKind,
 ) -> GateDecision {
     let step = (centre(prior_t_cw) - centre(previous_t_cw)).norm();
-    let translation_limit = match kind {
-        PriorKind::Measured => (config.max_step_fraction * step).max(config.min_translation),
-        PriorKind::Predicted => (config.predicted_step_fraction * step).max(config.min_translation),
-        PriorKind::Unknown => config.unknown_min_translation.max(config.min_translation),
-    };
+    let translation_limit = (config.max_step_fraction * step).max(config.min_translation);
     let translation_deviation = (centre(&refined.t_cw) - centre(prior_t_cw)).norm();
     let rotation_deviation_deg = (refined.t_cw.rotation * prior_t_cw.rotation.inverse())
         .angle()
@@ -203,26 +169,14 @@ mod tests {
         let prior = pose_at(Vector3::new(1.0, 0.0, 0.0), r);
         let cfg = GateConfig::default();
         let inside = pose_at(Vector3::new(1.0, 0.29, 0.0), r);
-        let d = gate(
-            &prior,
-            &previous,
-            &result(inside, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &previous, &result(inside, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.state, TrackingState::Ok);
         assert_eq!(d.t_cw, inside);
         assert!((d.translation_deviation - 0.29).abs() < 1e-12);
         assert!((d.translation_limit - 0.3).abs() < 1e-12);
 
         let outside = pose_at(Vector3::new(1.0, 0.0, 0.31), r);
-        let d = gate(
-            &prior,
-            &previous,
-            &result(outside, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &previous, &result(outside, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.state, TrackingState::Weak);
         assert_eq!(d.reason, GateReason::TranslationOutsideTrustRegion);
         assert_eq!(d.t_cw, prior);
@@ -230,24 +184,12 @@ mod tests {
         // 2.1 degrees about y from the prior, same centre.
         let r_far = So3::exp(&Vector3::new(0.0, 2.1f64.to_radians(), 0.0)) * r;
         let rotated = pose_at(Vector3::new(1.0, 0.0, 0.0), r_far);
-        let d = gate(
-            &prior,
-            &previous,
-            &result(rotated, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &previous, &result(rotated, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.reason, GateReason::RotationOutsideTrustRegion);
         assert!((d.rotation_deviation_deg - 2.1).abs() < 1e-9);
         let r_near = So3::exp(&Vector3::new(0.0, 1.9f64.to_radians(), 0.0)) * r;
         let rotated = pose_at(Vector3::new(1.0, 0.0, 0.0), r_near);
-        let d = gate(
-            &prior,
-            &previous,
-            &result(rotated, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &previous, &result(rotated, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.state, TrackingState::Ok);
     }
 
@@ -258,13 +200,7 @@ mod tests {
         let prior = pose_at(Vector3::new(0.0, 0.0, 1.0), r);
         // Back at the previous pose: 1.0 from the prior, far outside 0.3.
         let back = result(previous, 1.0, 0.1, 1.0);
-        let d = gate(
-            &prior,
-            &previous,
-            &back,
-            &GateConfig::default(),
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &previous, &back, &GateConfig::default());
         assert_eq!(d.reason, GateReason::TranslationOutsideTrustRegion);
     }
 
@@ -274,48 +210,11 @@ mod tests {
         let previous = pose_at(Vector3::zeros(), r);
         let cfg = GateConfig::default();
         let near = pose_at(Vector3::new(0.009, 0.0, 0.0), r);
-        let d = gate(
-            &previous,
-            &previous,
-            &result(near, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
+        let d = gate(&previous, &previous, &result(near, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.state, TrackingState::Ok);
         assert!((d.translation_limit - cfg.min_translation).abs() < 1e-15);
         let far = pose_at(Vector3::new(0.011, 0.0, 0.0), r);
-        let d = gate(
-            &previous,
-            &previous,
-            &result(far, 1.0, 0.5, 1.0),
-            &cfg,
-            PriorKind::Measured,
-        );
-        assert_eq!(d.state, TrackingState::Weak);
-    }
-
-    #[test]
-    fn predicted_and_unknown_priors_get_their_own_regions() {
-        let r = So3::identity();
-        let previous = pose_at(Vector3::zeros(), r);
-        // A predicted step of 1.0 along z; the refinement moves 0.6 of it (a speed change).
-        let prior = pose_at(Vector3::new(0.0, 0.0, 1.0), r);
-        let cfg = GateConfig::default();
-        let moved = result(pose_at(Vector3::new(0.0, 0.0, 1.6), r), 1.0, 0.5, 1.0);
-        let measured = gate(&prior, &previous, &moved, &cfg, PriorKind::Measured);
-        assert_eq!(measured.reason, GateReason::TranslationOutsideTrustRegion);
-        let predicted = gate(&prior, &previous, &moved, &cfg, PriorKind::Predicted);
-        assert_eq!(predicted.state, TrackingState::Ok);
-        assert!((predicted.translation_limit - 1.0).abs() < 1e-12);
-        let too_far = result(pose_at(Vector3::new(0.0, 0.0, 2.01), r), 1.0, 0.5, 1.0);
-        let d = gate(&prior, &previous, &too_far, &cfg, PriorKind::Predicted);
-        assert_eq!(d.reason, GateReason::TranslationOutsideTrustRegion);
-        // No motion estimate: the prior is the previous pose, the floor is the typical step.
-        let step = result(pose_at(Vector3::new(0.0, 0.0, 0.049), r), 1.0, 0.5, 1.0);
-        let d = gate(&previous, &previous, &step, &cfg, PriorKind::Unknown);
-        assert_eq!(d.state, TrackingState::Ok);
-        assert!((d.translation_limit - cfg.unknown_min_translation).abs() < 1e-15);
-        let d = gate(&previous, &previous, &step, &cfg, PriorKind::Measured);
+        let d = gate(&previous, &previous, &result(far, 1.0, 0.5, 1.0), &cfg);
         assert_eq!(d.state, TrackingState::Weak);
     }
 
@@ -326,18 +225,18 @@ mod tests {
         let prior = pose_at(Vector3::new(0.0, 0.0, 1.0), r);
         let cfg = GateConfig::default();
         let same = result(prior, 1.0, 1.0, 1.0);
-        let d = gate(&prior, &previous, &same, &cfg, PriorKind::Measured);
+        let d = gate(&prior, &previous, &same, &cfg);
         assert_eq!(
             (d.state, d.reason),
             (TrackingState::Weak, GateReason::NoImprovement)
         );
         let nan = result(prior, 1.0, f64::NAN, 1.0);
         assert_eq!(
-            gate(&prior, &previous, &nan, &cfg, PriorKind::Measured).state,
+            gate(&prior, &previous, &nan, &cfg).state,
             TrackingState::Weak
         );
         let empty = result(prior, 1.0, 0.5, 0.05);
-        let d = gate(&prior, &previous, &empty, &cfg, PriorKind::Measured);
+        let d = gate(&prior, &previous, &empty, &cfg);
         assert_eq!(
             (d.state, d.reason),
             (TrackingState::Lost, GateReason::LowCoverage)

@@ -606,13 +606,7 @@ fn an_empty_map_returns_the_prior_and_the_gate_calls_it_lost() {
         let res = refine(&map, &prior, &frame, &mut CpuRasterizer::new(), &cfg).expect("refine");
         assert_eq!(res.coverage, 0.0);
         assert_eq!(res.final_cost, 0.0);
-        let d = gate(
-            &prior,
-            &prior,
-            &res,
-            &GateConfig::default(),
-            PriorKind::Measured,
-        );
+        let d = gate(&prior, &prior, &res, &GateConfig::default());
         assert_eq!(d.state, TrackingState::Lost);
         assert_eq!(d.t_cw, prior);
     }

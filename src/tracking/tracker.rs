@@ -36,7 +36,7 @@ use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOutput};
 use crate::time::Timestamp;
 
-use super::gate::{GateConfig, GateDecision, PriorKind, TrackingState, gate};
+use super::gate::{GateConfig, GateDecision, TrackingState, gate};
 use super::motion::{MotionKind, MotionModel};
 use super::photometric::{PhotometricConfig, RefineResult, refine};
 use super::prior::{
@@ -142,23 +142,6 @@ pub enum PriorSource {
     ConstantVelocity,
     /// The previous pose (no velocity yet, or PnP failed with the fallback off).
     ConstantPosition,
-    /// The caller's prediction ([`Tracker::track_with_hint`]), e.g. an interpolation between two
-    /// known poses during initialisation.
-    Hint,
-}
-
-impl PriorSource {
-    /// What the gate may assume about a prior from this source.
-    pub fn kind(self, pnp_quality: Option<PriorQuality>) -> PriorKind {
-        match self {
-            PriorSource::MapPnp | PriorSource::PointmapPnp => match pnp_quality {
-                Some(PriorQuality::Good) => PriorKind::Measured,
-                _ => PriorKind::Predicted,
-            },
-            PriorSource::ConstantVelocity | PriorSource::Hint => PriorKind::Predicted,
-            PriorSource::ConstantPosition => PriorKind::Unknown,
-        }
-    }
 }
 
 /// Wall time of each stage of one frame, seconds.
@@ -367,37 +350,6 @@ impl Tracker {
         source: &mut dyn PointmapSource,
         pointmap_scale: Option<f64>,
     ) -> Result<TrackOutput> {
-        self.track_with_hint(
-            frame,
-            frame_id,
-            timestamp,
-            map,
-            raster,
-            source,
-            pointmap_scale,
-            None,
-        )
-    }
-
-    /// [`Tracker::track`] with the caller's prediction `hint` of the frame's pose, which takes
-    /// the motion model's place where PnP gives no good pose (initialisation interpolates the
-    /// frames between two known poses this way; the motion model would extrapolate from the one
-    /// pose it has).
-    #[allow(clippy::too_many_arguments)]
-    pub fn track_with_hint(
-        &mut self,
-        frame: &PreparedFrame,
-        frame_id: u64,
-        timestamp: Timestamp,
-        map: &GaussianMap,
-        raster: &mut dyn Rasterizer,
-        source: &mut dyn PointmapSource,
-        pointmap_scale: Option<f64>,
-        hint: Option<Se3>,
-    ) -> Result<TrackOutput> {
-        if let Some(h) = &hint {
-            check_pose(h, "pose hint")?;
-        }
         let started = Instant::now();
         let config = self.config;
         let prev = self.previous.as_ref().ok_or_else(|| {
@@ -537,32 +489,26 @@ impl Tracker {
             timings.pnp_s += t.elapsed().as_secs_f64();
         }
         let velocity = prediction.filter(|p| p.kind == MotionKind::ConstantVelocity);
-        // The caller's hint outranks the motion model (it may know the frame's neighbours).
-        let predicted = match hint {
-            Some(h) => Some((PriorSource::Hint, h)),
-            None => velocity.map(|v| (PriorSource::ConstantVelocity, v.t_cw)),
-        };
         let pnp_source = if config.prior_mode == PriorMode::Pointmap {
             PriorSource::PointmapPnp
         } else {
             PriorSource::MapPnp
         };
         let (prior_source, prior_t_cw) = match (&pnp, config.prior_mode) {
-            (_, PriorMode::MotionOnly) => match predicted {
-                Some(p) => p,
+            (_, PriorMode::MotionOnly) => match velocity {
+                Some(v) => (PriorSource::ConstantVelocity, v.t_cw),
                 None => (PriorSource::ConstantPosition, prev.t_cw),
             },
             (Some(p), _) if p.quality == PriorQuality::Good => (pnp_source, p.t_cw),
-            (Some(p), _) => match predicted {
-                Some(v) if config.motion_fallback => v,
+            (Some(p), _) => match velocity {
+                Some(v) if config.motion_fallback => (PriorSource::ConstantVelocity, v.t_cw),
                 _ => (pnp_source, p.t_cw),
             },
-            (None, _) => match predicted {
-                Some(v) if config.motion_fallback => v,
+            (None, _) => match velocity {
+                Some(v) if config.motion_fallback => (PriorSource::ConstantVelocity, v.t_cw),
                 _ => (PriorSource::ConstantPosition, prev.t_cw),
             },
         };
-        let prior_kind = prior_source.kind(pnp.as_ref().map(|p| p.quality));
 
         // 3. Refinement and gate.
         let t = Instant::now();
@@ -573,7 +519,7 @@ impl Tracker {
             .iter()
             .map(|l| (l.level, l.seconds))
             .collect();
-        let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate, prior_kind);
+        let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
 
         // 4. Final render. The cached render is invalid from here until the state update.
         self.final_render_pose = None;
