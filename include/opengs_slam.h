@@ -460,7 +460,10 @@ OgsStatus ogs_finish(struct OgsSlam *slam);
 // `slam` must be NULL or a live instance; `path` NULL or a NUL-terminated string.
 OgsStatus ogs_export_map(struct OgsSlam *slam, const char *path);
 
-// Writes the session (map, poses, configuration) into the folder `dir`, created if needed.
+// Writes the session (map, keyframes at the mapping resolution, poses, exposures, scene scale,
+// trajectory, configuration) into the folder `dir`, created if needed; an existing session
+// there is replaced only once the new one is complete. Waits for pending mapping first.
+// `OGS_STATUS_INVALID_STATE` before the map exists (nothing to resume yet).
 //
 // Threading: one call per instance at a time.
 //
@@ -468,9 +471,12 @@ OgsStatus ogs_export_map(struct OgsSlam *slam, const char *path);
 // `slam` must be NULL or a live instance; `dir` NULL or a NUL-terminated string.
 OgsStatus ogs_save_session(struct OgsSlam *slam, const char *dir);
 
-// Creates an instance from the session in `dir` with `*config` (whose camera must match the
-// session's) and stores it in `*out` (NULL on failure). A missing or truncated session fails
-// with a message naming the file.
+// Creates an instance from the session in `dir` with `*config` and stores it in `*out` (NULL
+// on failure). The instance continues where the session was saved: frame ids go on after the
+// last saved one, timestamps must be later than its. The camera and the frame scales of
+// `*config` must match the session's; other settings may differ (e.g. localisation-only mode,
+// `[mapping] localisation_only = true` in the TOML file). A missing, truncated or corrupt
+// session fails with a message naming the file.
 //
 // Threading: any thread (as `ogs_create`).
 //
@@ -537,8 +543,10 @@ OgsStatus ogs_get_trajectory(struct OgsSlam *slam,
                              size_t capacity,
                              size_t *count);
 
-// Localisation-only mode: places the first frame at `t_wc` (16 doubles, row-major 4x4) in a
-// loaded map. Only before the first frame (`OGS_STATUS_INVALID_STATE` afterwards).
+// Places the tracker at `t_wc` (16 doubles, row-major 4x4) in a loaded map, typically in
+// localisation-only mode: the first frame after `ogs_load_session` starts from this pose
+// instead of the last saved one. `OGS_STATUS_INVALID_STATE` on an instance without a loaded
+// map or once a frame was pushed after loading.
 //
 // Threading: one call per instance at a time.
 //

@@ -90,7 +90,10 @@ pub unsafe extern "C" fn ogs_export_map(slam: *mut OgsSlam, path: *const c_char)
     })
 }
 
-/// Writes the session (map, poses, configuration) into the folder `dir`, created if needed.
+/// Writes the session (map, keyframes at the mapping resolution, poses, exposures, scene scale,
+/// trajectory, configuration) into the folder `dir`, created if needed; an existing session
+/// there is replaced only once the new one is complete. Waits for pending mapping first.
+/// `OGS_STATUS_INVALID_STATE` before the map exists (nothing to resume yet).
 ///
 /// Threading: one call per instance at a time.
 ///
@@ -106,9 +109,12 @@ pub unsafe extern "C" fn ogs_save_session(slam: *mut OgsSlam, dir: *const c_char
     })
 }
 
-/// Creates an instance from the session in `dir` with `*config` (whose camera must match the
-/// session's) and stores it in `*out` (NULL on failure). A missing or truncated session fails
-/// with a message naming the file.
+/// Creates an instance from the session in `dir` with `*config` and stores it in `*out` (NULL
+/// on failure). The instance continues where the session was saved: frame ids go on after the
+/// last saved one, timestamps must be later than its. The camera and the frame scales of
+/// `*config` must match the session's; other settings may differ (e.g. localisation-only mode,
+/// `[mapping] localisation_only = true` in the TOML file). A missing, truncated or corrupt
+/// session fails with a message naming the file.
 ///
 /// Threading: any thread (as `ogs_create`).
 ///

@@ -198,8 +198,10 @@ pub unsafe extern "C" fn ogs_get_trajectory(
     })
 }
 
-/// Localisation-only mode: places the first frame at `t_wc` (16 doubles, row-major 4x4) in a
-/// loaded map. Only before the first frame (`OGS_STATUS_INVALID_STATE` afterwards).
+/// Places the tracker at `t_wc` (16 doubles, row-major 4x4) in a loaded map, typically in
+/// localisation-only mode: the first frame after `ogs_load_session` starts from this pose
+/// instead of the last saved one. `OGS_STATUS_INVALID_STATE` on an instance without a loaded
+/// map or once a frame was pushed after loading.
 ///
 /// Threading: one call per instance at a time.
 ///

@@ -361,6 +361,89 @@ impl KeyframeStore {
         })
     }
 
+    /// A store holding `keyframes` again (a saved session): `window` lists the window members
+    /// newest first, every other keyframe is outside the window; `next_id` is the id the next
+    /// keyframe gets. The window members' visibility sets start empty (they are renders of the
+    /// map: the caller refreshes them with [`KeyframeStore::set_visibility`]), and the random
+    /// generator starts from the config's seed again.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for repeated ids, a window member that is not among `keyframes`,
+    /// a window longer than its size, more keyframes outside the window than the cap, or a
+    /// `next_id` not above every id.
+    pub fn restore(
+        config: KeyframeStoreConfig,
+        keyframes: Vec<Keyframe>,
+        window: Vec<KeyframeId>,
+        initialised: bool,
+        next_id: Option<KeyframeId>,
+    ) -> Result<Self> {
+        let mut store = Self::new(config)?;
+        for k in keyframes {
+            let id = k.id();
+            if next_id.is_some_and(|n| id >= n) {
+                return Err(Error::invalid(
+                    "restored keyframes",
+                    format!("keyframe {id} is not below the next id {next_id:?}"),
+                ));
+            }
+            let entry = Entry {
+                keyframe: k,
+                visibility: None,
+            };
+            if store.entries.insert(id, entry).is_some() {
+                return Err(Error::invalid(
+                    "restored keyframes",
+                    format!("keyframe {id} appears twice"),
+                ));
+            }
+        }
+        if window.len() > config.window.size {
+            return Err(Error::invalid(
+                "restored keyframe window",
+                format!(
+                    "{} members, the window holds {}",
+                    window.len(),
+                    config.window.size
+                ),
+            ));
+        }
+        for id in &window {
+            let e = store.entries.get_mut(id).ok_or_else(|| {
+                Error::invalid(
+                    "restored keyframe window",
+                    format!("member {id} is not a stored keyframe"),
+                )
+            })?;
+            if e.visibility.replace(Visibility::default()).is_some() {
+                return Err(Error::invalid(
+                    "restored keyframe window",
+                    format!("member {id} appears twice"),
+                ));
+            }
+        }
+        store.outside = store
+            .entries
+            .iter()
+            .filter(|(_, e)| e.visibility.is_none())
+            .map(|(id, _)| *id)
+            .collect();
+        if store.outside.len() > config.max_outside_window {
+            return Err(Error::invalid(
+                "restored keyframes",
+                format!(
+                    "{} outside the window, the store keeps at most {}",
+                    store.outside.len(),
+                    config.max_outside_window
+                ),
+            ));
+        }
+        store.window = window;
+        store.initialised = initialised;
+        store.next_id = next_id;
+        Ok(store)
+    }
+
     /// The configuration.
     pub fn config(&self) -> &KeyframeStoreConfig {
         &self.config
@@ -825,6 +908,60 @@ mod tests {
             assert!(s.window_ids().iter().all(|k| s.visibility(*k).is_some()));
         }
         assert_eq!(s.window_keyframes().count(), s.window_ids().len());
+    }
+
+    #[test]
+    fn a_restored_store_matches_the_one_it_was_read_from() {
+        let config = KeyframeStoreConfig {
+            max_outside_window: 3,
+            ..Default::default()
+        };
+        let mut s = KeyframeStore::new(config).unwrap();
+        s.set_initialised();
+        for id in 0..9u32 {
+            s.insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+                .unwrap();
+        }
+        let keyframes: Vec<Keyframe> = s.iter().cloned().collect();
+        let window = s.window_ids().to_vec();
+        let r =
+            KeyframeStore::restore(config, keyframes.clone(), window.clone(), true, s.next_id())
+                .unwrap();
+        assert_eq!(r.window_ids(), s.window_ids());
+        assert_eq!(r.outside_ids(), s.outside_ids());
+        assert_eq!(
+            (r.len(), r.next_id(), r.is_initialised()),
+            (s.len(), s.next_id(), true)
+        );
+        assert!(window.iter().all(|id| r.visibility(*id).is_some()));
+        assert!(r.outside_ids().iter().all(|id| r.visibility(*id).is_none()));
+        // Both continue alike.
+        let (mut a, mut b) = (s.clone(), r);
+        for id in 9..12u32 {
+            for st in [&mut a, &mut b] {
+                for w in st.window_ids().to_vec() {
+                    st.set_visibility(w, vis(20 * w..20 * w + 100)).unwrap();
+                }
+                st.insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+                    .unwrap();
+            }
+            assert_eq!(a.window_ids(), b.window_ids());
+            assert_eq!(a.outside_ids(), b.outside_ids());
+        }
+
+        let restore = |k: Vec<Keyframe>, w: Vec<u32>, next: Option<u32>| {
+            KeyframeStore::restore(config, k, w, true, next)
+        };
+        let mut twice = keyframes.clone();
+        twice.push(kf(3, 0.0));
+        assert!(restore(twice, window.clone(), s.next_id()).is_err());
+        assert!(restore(keyframes.clone(), vec![window[0], window[0]], s.next_id()).is_err());
+        assert!(restore(keyframes.clone(), vec![40], s.next_id()).is_err());
+        assert!(restore(keyframes.clone(), window.clone(), Some(3)).is_err());
+        // Every keyframe outside the window: beyond the cap of 3.
+        assert!(restore(keyframes.clone(), Vec::new(), s.next_id()).is_err());
+        let long: Vec<u32> = (0..9).collect();
+        assert!(restore(keyframes, long, s.next_id()).is_err());
     }
 
     #[test]

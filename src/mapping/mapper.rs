@@ -142,6 +142,44 @@ pub struct MapperReport {
     pub seconds: f64,
 }
 
+/// The mapper's counters and flags that a saved session carries (with the map, the keyframes
+/// and the track observations: [`MapperState`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapperCounters {
+    /// The id the next keyframe gets.
+    pub next_keyframe_id: Option<KeyframeId>,
+    /// Whether the store switched to the post-initialisation eviction cut-off.
+    pub store_initialised: bool,
+    /// Whether the initial BA (window first full) has run.
+    pub initial_ba_done: bool,
+    /// The keyframe whose pose and exposure the BA never moves (the gauge).
+    pub fixed_keyframe: Option<KeyframeId>,
+    /// The BA's iteration counter (position-lr and densification schedules).
+    pub ba_iterations: u64,
+    /// The learned background colour.
+    pub background: [f32; 3],
+}
+
+/// Everything [`Mapper::restore`] needs to continue a saved mapper.
+///
+/// Not part of it (so a restored mapper is close to, not bit-identical with, the one saved):
+/// the Gaussians' Adam moments and densification statistics (they restart from zero, as for
+/// newly inserted Gaussians), the background's Adam moments, and the random generators of the
+/// BA and of the keyframe store (re-seeded from the config).
+#[derive(Debug, Clone)]
+pub struct MapperState {
+    /// The map, bookkeeping (`created_by_keyframe`, `observation_count`) included.
+    pub map: GaussianMap,
+    /// Every stored keyframe, any order.
+    pub keyframes: Vec<Keyframe>,
+    /// The window members, newest first.
+    pub window: Vec<KeyframeId>,
+    /// The stored keyframes' track observations, in the mapper's order.
+    pub observations: Vec<TrackObservation>,
+    /// Counters and flags.
+    pub counters: MapperCounters,
+}
+
 /// The mapper (module docs).
 pub struct Mapper {
     config: MapperConfig,
@@ -194,6 +232,104 @@ impl Mapper {
             fixed_keyframe: None,
             render: None,
         })
+    }
+
+    /// A mapper continuing from `state` (a saved session) with `config` and `scale`: the map, the
+    /// keyframe store (window order, poses, exposures, images, masks, observations), the counters
+    /// and the background are restored, and the window's visibility sets are rebuilt by
+    /// rendering the map at each member's pose, as after every mapping step. See
+    /// [`MapperState`] for what is not restored.
+    ///
+    /// # Errors
+    /// The config's validation errors; [`Error::InvalidInput`] for an invalid map, keyframe
+    /// store or counters (a keyframe whose image does not have the size its intrinsics say, a
+    /// track observation of a frame that is no stored keyframe, an iteration counter beyond
+    /// [`MAX_RESTORED_ITERATIONS`]); rasterizer errors.
+    pub fn restore(
+        config: MapperConfig,
+        scale: SceneScale,
+        raster: Box<dyn Rasterizer>,
+        state: MapperState,
+    ) -> Result<Self> {
+        let mut mapper = Self::new(config, scale, raster)?;
+        let MapperState {
+            map,
+            keyframes,
+            window,
+            observations,
+            counters,
+        } = state;
+        map.validate()?;
+        if counters.ba_iterations > MAX_RESTORED_ITERATIONS {
+            return Err(Error::invalid(
+                "restored mapper iteration counter",
+                format!(
+                    "{} exceeds {MAX_RESTORED_ITERATIONS}",
+                    counters.ba_iterations
+                ),
+            ));
+        }
+        let frames: BTreeSet<u64> = keyframes.iter().map(|k| k.frame_id()).collect();
+        if let Some(o) = observations.iter().find(|o| !frames.contains(&o.frame_id)) {
+            return Err(Error::invalid(
+                "restored track observations",
+                format!(
+                    "track {} is observed in frame {}, which is no stored keyframe",
+                    o.track_id, o.frame_id
+                ),
+            ));
+        }
+        mapper.store = KeyframeStore::restore(
+            mapper.config.store,
+            keyframes,
+            window,
+            counters.store_initialised,
+            counters.next_keyframe_id,
+        )?;
+        mapper.map = map;
+        mapper.observations = observations;
+        mapper.initial_ba_done = counters.initial_ba_done;
+        mapper.fixed_keyframe = counters.fixed_keyframe;
+        mapper.ba.set_iteration_count(counters.ba_iterations);
+        if let Some(lr) = mapper.lr.as_mut() {
+            // After every mapping step the position-lr counter equals the BA's iteration counter
+            // (`add_keyframe` sets the latter from the former, then both count the iterations),
+            // and `AdaptiveLr` is only advanced by steps.
+            for _ in 0..counters.ba_iterations {
+                lr.step();
+            }
+        }
+        mapper.ba.background_mut().set_color(counters.background)?;
+        mapper.refresh_window_visibility()?;
+        tracing::info!(
+            gaussians = mapper.map.len(),
+            keyframes = mapper.store.len(),
+            window = mapper.store.window_ids().len(),
+            "mapper restored"
+        );
+        Ok(mapper)
+    }
+
+    /// The counters and flags a session saves ([`MapperCounters`]).
+    pub fn counters(&self) -> MapperCounters {
+        MapperCounters {
+            next_keyframe_id: self.store.next_id(),
+            store_initialised: self.store.is_initialised(),
+            initial_ba_done: self.initial_ba_done,
+            fixed_keyframe: self.fixed_keyframe,
+            ba_iterations: self.ba.iteration_count(),
+            background: self.background(),
+        }
+    }
+
+    /// The keyframe store.
+    pub fn store(&self) -> &KeyframeStore {
+        &self.store
+    }
+
+    /// The stored keyframes' track observations, in the order triangulation reads them.
+    pub fn track_observations(&self) -> &[TrackObservation] {
+        &self.observations
     }
 
     /// The map.
@@ -651,6 +787,11 @@ fn view_state(k: &Keyframe) -> ViewState {
     s.exposure = [a, b];
     s
 }
+
+/// Largest BA iteration counter [`Mapper::restore`] accepts (10^9: more than 6 million
+/// keyframes at the reference's 150 iterations each); restoring replays the adaptive learning
+/// rate's counter step by step, so a corrupt value must not stall a load.
+pub const MAX_RESTORED_ITERATIONS: u64 = 1_000_000_000;
 
 /// Bytes a Gaussian costs besides its parameters: Adam's two moments and the gradient (3 x the
 /// 14 parameter floats) and the densification statistics.

@@ -194,6 +194,11 @@ pub struct MappingSection {
     pub max_stored_keyframes: usize,
     /// A learnable background colour (sky model).
     pub learn_background: bool,
+    /// Localisation-only mode: frames are tracked against a loaded map
+    /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
+    /// mapper, so nothing is inserted, densified, pruned or bundle-adjusted. An instance in this
+    /// mode has no way to build a map, so it refuses frames until a session is loaded.
+    pub localisation_only: bool,
 }
 
 impl Default for MappingSection {
@@ -209,6 +214,7 @@ impl Default for MappingSection {
             adaptive_lr: true,
             max_stored_keyframes: 256,
             learn_background: true,
+            localisation_only: false,
         }
     }
 }
@@ -614,6 +620,16 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("runtime.async_mapping"), "{err}");
+        let c = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = true\n").unwrap();
+        assert!(c.mapping.localisation_only);
+        assert!(!SlamConfig::default().mapping.localisation_only);
+        let back = SlamConfig::from_toml_str(&c.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back, c);
+        assert_ne!(c.hash(), SlamConfig::default().hash());
+        let err = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("localisation_only"), "{err}");
         let err = SlamConfig::from_toml_str(
             "[camera]\nwidth = 0\nheight = 1\nfx = 1.0\nfy = 1.0\ncx = 0.0\ncy = 0.0\n",
         )

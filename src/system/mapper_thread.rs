@@ -6,6 +6,10 @@
 //! up by the next [`MapperHandle::poll`]: the tracker never waits for mapping and never holds a
 //! lock on the map. At most one keyframe is in flight (the keyframe policy refuses new ones
 //! while the mapper is busy), so the channel never grows.
+//!
+//! [`MapperHandle::with_mapper`] runs a read-only function on the mapper where it lives (inline,
+//! or in its thread after the keyframes sent before it): a session is written from the
+//! mapper's own keyframes, without copying their images across threads.
 
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, Sender, channel};
@@ -40,10 +44,19 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
     }
 }
 
+/// A read-only function run on the mapper (it sends its own result back).
+type MapperJob = Box<dyn FnOnce(&Mapper) + Send>;
+
+/// What the mapper thread is asked to do, in order.
+enum Job {
+    Keyframe(NewKeyframe),
+    Run(MapperJob),
+}
+
 enum Mode {
     Inline(Box<Mapper>),
     Async {
-        jobs: Option<Sender<NewKeyframe>>,
+        jobs: Option<Sender<Job>>,
         results: Receiver<Result<MapperDone>>,
         thread: Option<JoinHandle<()>>,
         in_flight: usize,
@@ -93,6 +106,22 @@ impl MapperHandle {
         })
     }
 
+    /// A handle for a mapper restored from a session (already initialised): with
+    /// `asynchronous` it moves to its own thread at once.
+    pub fn restored(mapper: Mapper, asynchronous: bool) -> Result<Self> {
+        let window_len = mapper.window_len();
+        let mut handle = Self {
+            mode: Mode::Inline(Box::new(mapper)),
+            go_async: asynchronous,
+            ready: Vec::new(),
+            window_len,
+        };
+        if asynchronous {
+            handle.start_thread()?;
+        }
+        Ok(handle)
+    }
+
     pub fn initialise(
         &mut self,
         first: NewKeyframe,
@@ -122,12 +151,23 @@ impl MapperHandle {
         let Mode::Inline(mut mapper) = std::mem::replace(&mut self.mode, Mode::Switching) else {
             return Err(Error::InvalidState("mapper: already asynchronous".into()));
         };
-        let (job_tx, job_rx) = channel::<NewKeyframe>();
+        let (job_tx, job_rx) = channel::<Job>();
         let (res_tx, res_rx) = channel::<Result<MapperDone>>();
         let thread = std::thread::Builder::new()
             .name("opengs-mapper".into())
             .spawn(move || {
-                while let Ok(kf) = job_rx.recv() {
+                while let Ok(job) = job_rx.recv() {
+                    let kf = match job {
+                        Job::Keyframe(kf) => kf,
+                        Job::Run(f) => {
+                            // A panic drops the function's reply channel: its caller sees an
+                            // error, and the mapper, only read, is as it was.
+                            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                                f(&mapper)
+                            }));
+                            continue;
+                        }
+                    };
                     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                         mapper.add_keyframe(kf).map(|rep| done_of(&mapper, rep))
                     }))
@@ -164,10 +204,35 @@ impl MapperHandle {
                 jobs, in_flight, ..
             } => {
                 jobs.as_ref()
-                    .and_then(|j| j.send(kf).ok())
+                    .and_then(|j| j.send(Job::Keyframe(kf)).ok())
                     .ok_or_else(|| Error::InvalidState("the mapper thread has stopped".into()))?;
                 *in_flight += 1;
                 Ok(())
+            }
+            Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),
+        }
+    }
+
+    /// Runs `f` on the mapper (inline, or in the mapper thread after the keyframes submitted
+    /// before) and returns its result.
+    pub fn with_mapper<R: Send + 'static>(
+        &mut self,
+        f: impl FnOnce(&Mapper) -> R + Send + 'static,
+    ) -> Result<R> {
+        match &mut self.mode {
+            Mode::Inline(mapper) => Ok(f(mapper)),
+            Mode::Async { jobs, .. } => {
+                let (tx, rx) = channel::<R>();
+                let job: MapperJob = Box::new(move |m: &Mapper| {
+                    let _ = tx.send(f(m));
+                });
+                let stopped = || Error::InvalidState("the mapper thread has stopped".into());
+                jobs.as_ref()
+                    .and_then(|j| j.send(Job::Run(job)).ok())
+                    .ok_or_else(stopped)?;
+                rx.recv().map_err(|_| {
+                    Error::InvalidState("the mapper thread failed while reading the map".into())
+                })
             }
             Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),
         }

@@ -14,6 +14,10 @@
 //! External poses (`push_frame_with_pose`) replace tracking: the same initialisation with the
 //! known relative pose (metric units), then keyframes by the same policy, mapped with their
 //! poses fixed.
+//!
+//! A saved session ([`super::session`]) enters the *Tracking* state directly
+//! ([`Pipeline::restore`]). In localisation-only mode (`mapping.localisation_only`) frames are
+//! tracked and never become keyframes, so the map stays as loaded.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -24,7 +28,7 @@ use crate::gaussians::{GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
 use crate::mapping::initializer::{InitializerConfig, TwoViewInitializer, TwoViewStart};
-use crate::mapping::mapper::{MapperConfig, NewKeyframe};
+use crate::mapping::mapper::{Mapper, MapperConfig, MapperState, NewKeyframe};
 use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOptions, RenderOutput};
 use crate::tracking::keyframe_policy::{
@@ -89,13 +93,44 @@ pub(crate) struct Pipeline {
     buffer: Vec<Buffered>,
     last_keyframe: Option<LastKeyframe>,
     /// The previous frame when poses are external (pairs for track observations).
-    previous_external: Option<(u64, ImageF32, Se3)>,
+    previous_external: Option<SavedFrame>,
     frames_since_keyframe: u64,
     keyframes: Vec<KeyframeInfo>,
     timings: StageTimings,
     mapper_error: Option<String>,
     keyframes_mapped: u32,
     render_out: Option<RenderOutput>,
+    /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
+    /// 0 again, and they must not meet the saved keyframes' tracks.
+    track_id_base: u64,
+}
+
+/// The last frame as a session saves it: what the tracker continues from.
+#[derive(Debug, Clone)]
+pub(crate) struct SavedFrame {
+    pub frame_id: u64,
+    pub timestamp: Timestamp,
+    pub t_cw: Se3,
+    /// At the tracking resolution (pyramid level 0).
+    pub image: ImageF32,
+}
+
+/// What a session saves of the pipeline besides the mapper ([`super::session`]).
+#[derive(Debug, Clone)]
+pub(crate) struct PipelineState {
+    pub scale: SceneScale,
+    pub metric: bool,
+    /// The map was made from external poses.
+    pub external: bool,
+    pub frames_since_keyframe: u64,
+    pub keyframes_mapped: u32,
+    /// No track id of the saved keyframes is at or above it.
+    pub track_id_base: u64,
+    /// The newest keyframe's pose (the keyframe policy's reference).
+    pub last_keyframe_t_cw: Se3,
+    pub last_frame: SavedFrame,
+    /// The frame before the last one (the motion model's history), if any.
+    pub before_last: Option<(Timestamp, Se3)>,
 }
 
 impl Pipeline {
@@ -143,6 +178,7 @@ impl Pipeline {
             mapper_error: None,
             keyframes_mapped: 0,
             render_out: None,
+            track_id_base: 0,
         })
     }
 
@@ -152,8 +188,25 @@ impl Pipeline {
         external_t_cw: Option<Se3>,
     ) -> Result<Vec<PoseUpdate>> {
         // One instance runs in one mode: mixing tracked and external frames would mix units.
+        // Localisation-only mode tracks in the map's units, whichever mode made the map.
         let external = external_t_cw.is_some();
-        if let Some(mode) = self.external_mode
+        let localising = self.config.mapping.localisation_only;
+        if localising {
+            if external {
+                return Err(Error::InvalidState(
+                    "localisation-only mode tracks frames: a frame with an external pose has \
+                     nothing to add to a map that stays fixed"
+                        .into(),
+                ));
+            }
+            if self.scale.is_none() {
+                return Err(Error::InvalidState(
+                    "localisation-only mode needs a map: load a session (Slam::load_session) \
+                     first"
+                        .into(),
+                ));
+            }
+        } else if let Some(mode) = self.external_mode
             && mode != external
         {
             return Err(Error::InvalidState(format!(
@@ -170,7 +223,9 @@ impl Pipeline {
         } else {
             self.track_step(input)?
         };
-        self.external_mode = Some(external);
+        if !localising {
+            self.external_mode = Some(external);
+        }
         updates.append(&mut new);
         Ok(updates)
     }
@@ -190,11 +245,16 @@ impl Pipeline {
         [(p[0] + 0.5) * sx - 0.5, (p[1] + 0.5) * sy - 0.5]
     }
 
-    fn observations_b(pair: &PairPointmap) -> Vec<(u64, [f64; 2])> {
+    fn observations_b(&self, pair: &PairPointmap) -> Vec<(u64, [f64; 2])> {
         pair.correspondences
             .iter()
-            .filter_map(|c| c.track_id.map(|t| (t, c.pixel_b)))
+            .filter_map(|c| self.track_id(c.track_id).map(|t| (t, c.pixel_b)))
             .collect()
+    }
+
+    /// A front-end track id as the mapper sees it ([`Pipeline::track_id_base`]).
+    fn track_id(&self, source_id: Option<u64>) -> Option<u64> {
+        source_id.and_then(|t| t.checked_add(self.track_id_base))
     }
 
     fn initialise_step(
@@ -245,13 +305,14 @@ impl Pipeline {
             self.buffer[0].observations = pair
                 .correspondences
                 .iter()
-                .filter_map(|c| c.track_id.map(|t| (t, c.pixel_a)))
+                .filter_map(|c| self.track_id(c.track_id).map(|t| (t, c.pixel_a)))
                 .collect();
         }
+        let observations = self.observations_b(&pair);
         self.buffer.push(Buffered {
             input,
             external_t_cw,
-            observations: Self::observations_b(&pair),
+            observations,
         });
         if let Some(start) = start {
             return self.start_map(start);
@@ -428,11 +489,12 @@ impl Pipeline {
                     is_keyframe: b.input.frame_id == last.input.frame_id,
                 });
             }
-            self.previous_external = Some((
-                last.input.frame_id,
-                last.input.tracking.color().clone(),
-                k_pose,
-            ));
+            self.previous_external = Some(SavedFrame {
+                frame_id: last.input.frame_id,
+                timestamp: last.input.timestamp,
+                t_cw: k_pose,
+                image: last.input.tracking.color().clone(),
+            });
         } else {
             let mut tracker = Tracker::new(self.tracker_config(&scale)?)?;
             tracker.set_background(self.background)?;
@@ -529,7 +591,7 @@ impl Pipeline {
         let observations = out
             .pointmap
             .as_ref()
-            .map(Self::observations_b)
+            .map(|p| self.observations_b(p))
             .unwrap_or_default();
         let buffered = Buffered {
             input,
@@ -537,6 +599,7 @@ impl Pipeline {
             observations,
         };
         let is_kf = state != FrameState::Lost
+            && !self.config.mapping.localisation_only
             && self.wants_keyframe(&out.t_cw, &out.touched, out.median_depth);
         if !is_kf {
             return Ok(vec![PoseUpdate {
@@ -570,19 +633,24 @@ impl Pipeline {
     fn external_step(&mut self, input: FrameInput, t_cw: Se3) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
         let observations = match &self.previous_external {
-            Some((pid, img, _)) => {
+            Some(prev) => {
                 let a = PointmapFrame {
-                    id: *pid,
-                    image: img,
+                    id: prev.frame_id,
+                    image: &prev.image,
                     intrinsics: self.k_track,
                 };
                 let b = self.pm_frame(id, &input.tracking);
                 let pair = self.source.pair(&a, &b)?;
-                Self::observations_b(&pair)
+                self.observations_b(&pair)
             }
             None => Vec::new(),
         };
-        self.previous_external = Some((id, input.tracking.color().clone(), t_cw));
+        self.previous_external = Some(SavedFrame {
+            frame_id: id,
+            timestamp: input.timestamp,
+            t_cw,
+            image: input.tracking.color().clone(),
+        });
         self.frames_since_keyframe += 1;
         let touched = self.touched_at(&t_cw)?;
         let median = self
@@ -710,6 +778,146 @@ impl Pipeline {
                 },
             )
             .collect();
+    }
+
+    /// What a session saves of the pipeline; `InvalidState` before the map exists. The saved
+    /// track-id base is the current one: the session raises it above the saved observations.
+    /// `before_last` is left to the caller (it comes from the trajectory).
+    pub fn session_state(&self) -> Result<PipelineState> {
+        let (Some(scale), Some(last_keyframe)) = (self.scale, self.last_keyframe.as_ref()) else {
+            return Err(Error::InvalidState(
+                "there is no map yet (the instance is still initialising): nothing to resume"
+                    .into(),
+            ));
+        };
+        // The newer of the tracker's last frame and the last external one (both exist when a
+        // map made from external poses was tracked against in localisation-only mode).
+        let tracked = self
+            .tracker
+            .as_ref()
+            .and_then(|t| t.previous_frame())
+            .map(|t| SavedFrame {
+                frame_id: t.id,
+                timestamp: t.timestamp,
+                t_cw: t.t_cw,
+                image: t.image.clone(),
+            });
+        let last_frame = match (tracked, &self.previous_external) {
+            (Some(t), Some(e)) if e.frame_id > t.frame_id => e.clone(),
+            (Some(t), _) => t,
+            (None, Some(e)) => e.clone(),
+            (None, None) => {
+                return Err(Error::InvalidState(
+                    "no tracked or external frame to resume from".into(),
+                ));
+            }
+        };
+        Ok(PipelineState {
+            scale,
+            metric: self.metric,
+            external: self.external_mode == Some(true),
+            frames_since_keyframe: self.frames_since_keyframe,
+            keyframes_mapped: self.keyframes_mapped,
+            track_id_base: self.track_id_base,
+            last_keyframe_t_cw: last_keyframe.t_cw,
+            last_frame,
+            before_last: None,
+        })
+    }
+
+    /// Runs `f` on the mapper where it lives (after the keyframes already handed to it);
+    /// `InvalidState` before the map exists.
+    pub fn with_mapper<R: Send + 'static>(
+        &mut self,
+        f: impl FnOnce(&Mapper) -> R + Send + 'static,
+    ) -> Result<R> {
+        self.mapper
+            .as_mut()
+            .ok_or_else(|| Error::InvalidState("there is no mapper before the map exists".into()))?
+            .with_mapper(f)
+    }
+
+    /// Puts a fresh pipeline into the *Tracking* state of a saved session: the mapper from
+    /// `mapper` (its keyframes must be at this pipeline's mapping resolution), the tracker at the
+    /// saved last frame (at the tracking resolution) with its motion history, the keyframe
+    /// policy's reference and counters. On error the pipeline is unusable (the caller drops it).
+    pub fn restore(&mut self, state: PipelineState, mapper: MapperState) -> Result<()> {
+        if self.scale.is_some() || !self.buffer.is_empty() {
+            return Err(Error::InvalidState(
+                "restoring a session into a pipeline that has seen frames".into(),
+            ));
+        }
+        if let Some(k) = mapper
+            .keyframes
+            .iter()
+            .find(|k| *k.intrinsics() != self.k_map)
+        {
+            return Err(Error::invalid(
+                format!("session keyframe {}", k.id()),
+                format!(
+                    "intrinsics {:?} are not this configuration's mapping intrinsics {:?}",
+                    k.intrinsics(),
+                    self.k_map
+                ),
+            ));
+        }
+        let scale = state.scale;
+        let mapper_config = self.mapper_config(&scale, state.external)?;
+        let (raster, _) = make_rasterizer(self.config.runtime.backend)?;
+        let mapper = Mapper::restore(mapper_config, scale, raster, mapper)?;
+        let snapshot = mapper.snapshot();
+        let background = mapper.background();
+        let keyframes = mapper.keyframes();
+        let handle = MapperHandle::restored(mapper, self.config.runtime.async_mapping)?;
+        let mut tracker = Tracker::new(self.tracker_config(&scale)?)?;
+        tracker.set_background(background)?;
+        let last = state.last_frame;
+        tracker.restore_previous(
+            last.image.clone(),
+            self.k_track,
+            last.frame_id,
+            last.timestamp,
+            last.t_cw,
+            state.before_last,
+        )?;
+        self.snapshot = snapshot;
+        self.background = background;
+        self.scale = Some(scale);
+        self.metric = state.metric;
+        self.external_mode = Some(state.external);
+        self.frames_since_keyframe = state.frames_since_keyframe;
+        self.keyframes_mapped = state.keyframes_mapped;
+        self.track_id_base = state.track_id_base;
+        self.previous_external = state.external.then_some(last);
+        self.tracker = Some(tracker);
+        self.mapper = Some(handle);
+        self.refresh_keyframes(&keyframes);
+        self.last_keyframe = Some(LastKeyframe {
+            t_cw: state.last_keyframe_t_cw,
+            touched: self.touched_at(&state.last_keyframe_t_cw)?,
+        });
+        Ok(())
+    }
+
+    /// Places the tracker at `t_cw` for the next frame ([`Tracker::place`]).
+    pub fn set_initial_pose(&mut self, t_cw: Se3) -> Result<()> {
+        if self.external_mode == Some(true) && !self.config.mapping.localisation_only {
+            return Err(Error::InvalidState(
+                "this map was made from external poses, which new frames must carry too; \
+                 an initial pose is for tracking (set mapping.localisation_only)"
+                    .into(),
+            ));
+        }
+        self.tracker
+            .as_mut()
+            .ok_or_else(|| {
+                Error::InvalidState(
+                    "set_initial_pose needs a map to localise in: load a session first \
+                     (this instance has no map)"
+                        .into(),
+                )
+            })?
+            .place(t_cw)
     }
 
     pub fn metric(&self) -> bool {

@@ -29,8 +29,13 @@ pub struct Slam {
     track_preparer: FramePreparer,
     map_preparer: FramePreparer,
     pool: Option<rayon::ThreadPool>,
-    trajectory: Vec<FrameResult>,
-    pipeline: Pipeline,
+    /// Every frame's result; a loaded session's frames first ([`super::session`]).
+    pub(super) trajectory: Vec<FrameResult>,
+    pub(super) pipeline: Pipeline,
+    /// The number of frames a loaded session brought (`None` for a new instance).
+    pub(super) resumed_frames: Option<usize>,
+    /// The id of the frame that followed the last [`Slam::set_initial_pose`].
+    pub(super) placed_frame: Option<u64>,
     rejected_frames: u64,
     prepare_ms: f64,
 }
@@ -95,6 +100,8 @@ impl Slam {
             pool,
             trajectory: Vec::new(),
             pipeline,
+            resumed_frames: None,
+            placed_frame: None,
             rejected_frames: 0,
             prepare_ms: 0.0,
         })
@@ -352,6 +359,15 @@ impl Slam {
             depth,
             opacity: out.opacity,
         })
+    }
+
+    /// Runs `f` in the configured thread pool (the CPU rasterizer's workers), if there is one.
+    pub(super) fn in_pool<R: Send>(&mut self, f: impl FnOnce(&mut Pipeline) -> R + Send) -> R {
+        let pipeline = &mut self.pipeline;
+        match &self.pool {
+            Some(pool) => pool.install(|| f(pipeline)),
+            None => f(pipeline),
+        }
     }
 
     /// Writes the latest map snapshot as a 3DGS PLY.

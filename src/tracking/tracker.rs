@@ -23,7 +23,10 @@
 //! motion model and its last render; the map, the rasterizer and the source are injected per
 //! call. Any error leaves that state as it was (the injected rasterizer and source may have
 //! updated their own caches). The first frame is seeded with a known pose ([`Tracker::seed`]);
-//! [`Tracker::set_previous_pose`] takes in mapping's correction of `k-1`'s pose.
+//! [`Tracker::set_previous_pose`] takes in mapping's correction of `k-1`'s pose. A saved session
+//! reads frame `k-1` with [`Tracker::previous_frame`] and puts it back with
+//! [`Tracker::restore_previous`]; [`Tracker::place`] moves the tracker to a pose where it has
+//! no image (localisation from a caller's initial pose).
 
 use std::time::Instant;
 
@@ -210,12 +213,30 @@ struct Previous {
     intrinsics: Intrinsics,
 }
 
+/// Frame `k-1` as [`Tracker::previous_frame`] shows it.
+#[derive(Debug, Clone, Copy)]
+pub struct PreviousFrame<'a> {
+    /// Its id.
+    pub id: u64,
+    /// Its time.
+    pub timestamp: Timestamp,
+    /// Its camera-from-world pose.
+    pub t_cw: Se3,
+    /// Its image at the tracking resolution (pyramid level 0).
+    pub image: &'a ImageF32,
+    /// That image's intrinsics.
+    pub intrinsics: Intrinsics,
+}
+
 /// The tracker (module docs).
 #[derive(Debug, Clone)]
 pub struct Tracker {
     config: TrackerConfig,
     previous: Option<Previous>,
     motion: MotionModel,
+    /// Set by [`Tracker::place`]: `previous`'s image was not taken at its pose, so the next frame
+    /// is not paired with it (no front end, no PnP; the placed pose is the prior).
+    placed: bool,
     /// Scratch for the prior's render of `k-1`.
     prior_render: Option<RenderOutput>,
     /// The last final render, and the pose it was rendered at while it is still valid.
@@ -242,6 +263,7 @@ impl Tracker {
             config,
             previous: None,
             motion: MotionModel::new(),
+            placed: false,
             prior_render: None,
             final_render: None,
             final_render_pose: None,
@@ -257,6 +279,86 @@ impl Tracker {
     /// The pose of the last seeded or tracked frame.
     pub fn previous_pose(&self) -> Option<Se3> {
         self.previous.as_ref().map(|p| p.t_cw)
+    }
+
+    /// Frame `k-1`: what [`Tracker::restore_previous`] needs to continue after it.
+    pub fn previous_frame(&self) -> Option<PreviousFrame<'_>> {
+        self.previous.as_ref().map(|p| PreviousFrame {
+            id: p.id,
+            timestamp: p.timestamp,
+            t_cw: p.t_cw,
+            image: &p.image,
+            intrinsics: p.intrinsics,
+        })
+    }
+
+    /// Continues after a saved frame `k-1` (`image` at the tracking resolution with
+    /// `intrinsics`): as [`Tracker::seed`], and the motion model also gets the frame before it,
+    /// `before` (time and pose), so that constant velocity carries on.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for a non-finite pose, `before` not earlier than `timestamp`, or
+    /// invalid intrinsics; [`Error::SizeMismatch`] when the image does not have their size.
+    pub fn restore_previous(
+        &mut self,
+        image: ImageF32,
+        intrinsics: Intrinsics,
+        frame_id: u64,
+        timestamp: Timestamp,
+        t_cw: Se3,
+        before: Option<(Timestamp, Se3)>,
+    ) -> Result<()> {
+        check_pose(&t_cw, "restored previous pose")?;
+        intrinsics.validate()?;
+        if (image.width(), image.height())
+            != (intrinsics.width as usize, intrinsics.height as usize)
+        {
+            return Err(Error::size_mismatch(
+                "restored previous frame",
+                format!("{}x{}", intrinsics.width, intrinsics.height),
+                format!("{}x{}", image.width(), image.height()),
+            ));
+        }
+        let mut motion = MotionModel::new();
+        if let Some((t, pose)) = before {
+            check_pose(&pose, "restored pose before the previous frame")?;
+            motion.observe(t, pose)?;
+        }
+        motion.observe(timestamp, t_cw)?;
+        self.motion = motion;
+        self.previous = Some(Previous {
+            id: frame_id,
+            timestamp,
+            t_cw,
+            image,
+            intrinsics,
+        });
+        self.placed = false;
+        self.final_render_pose = None;
+        Ok(())
+    }
+
+    /// Moves the tracker to `t_cw` without an image taken there: the next frame starts from
+    /// `t_cw` (constant position; it is not paired with frame `k-1`'s image, which was taken
+    /// elsewhere) and is refined and gated as any frame, after which tracking goes on as usual.
+    /// The gate's trust region around a placed pose is its floor,
+    /// [`GateConfig::min_translation`] and [`GateConfig::max_rotation_deg`]. The motion model
+    /// forgets its history: the velocity before the move says nothing about the motion after
+    /// it, so the frame after the placed one takes the PnP prior even when PnP rates it weak.
+    ///
+    /// # Errors
+    /// [`Error::InvalidState`] when nothing was seeded; [`Error::InvalidInput`] for a non-finite
+    /// pose.
+    pub fn place(&mut self, t_cw: Se3) -> Result<()> {
+        check_pose(&t_cw, "placed pose")?;
+        let prev = self.previous.as_mut().ok_or_else(|| {
+            Error::InvalidState("tracker: no previous frame to move (seed first)".to_owned())
+        })?;
+        self.motion.reset();
+        prev.t_cw = t_cw;
+        self.placed = true;
+        self.final_render_pose = None;
+        Ok(())
     }
 
     /// The final render of the last tracked frame while it matches that frame's pose (not after
@@ -285,6 +387,7 @@ impl Tracker {
             image: frame.color().clone(),
             intrinsics: *frame.intrinsics(),
         });
+        self.placed = false;
         self.final_render_pose = None;
         Ok(())
     }
@@ -326,6 +429,7 @@ impl Tracker {
     pub fn reset(&mut self) {
         self.previous = None;
         self.motion.reset();
+        self.placed = false;
         self.final_render_pose = None;
     }
 
@@ -351,7 +455,10 @@ impl Tracker {
         pointmap_scale: Option<f64>,
     ) -> Result<TrackOutput> {
         let started = Instant::now();
-        let config = self.config;
+        let mut config = self.config;
+        if self.placed {
+            config.prior_mode = PriorMode::MotionOnly;
+        }
         let prev = self.previous.as_ref().ok_or_else(|| {
             Error::InvalidState("tracker: no previous frame (seed the first frame)".to_owned())
         })?;
@@ -553,6 +660,7 @@ impl Tracker {
             intrinsics: k_b,
         });
         self.final_render_pose = Some(decision.t_cw);
+        self.placed = false;
         timings.total_s = started.elapsed().as_secs_f64();
         tracing::debug!(
             frame_id,

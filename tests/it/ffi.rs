@@ -539,30 +539,141 @@ fn status_maps_and_sessions() {
     );
     assert!(dir.path().join("map.ply").is_file());
 
+    // One frame makes no map: there is nothing to resume yet.
     let session = dir.path().join("session");
     let session_c = CString::new(session.to_str().unwrap()).unwrap();
     assert_eq!(
         unsafe { ogs_save_session(slam.0, session_c.as_ptr()) },
-        OgsStatus::Ok,
-        "{}",
-        last_error()
+        OgsStatus::InvalidState
     );
+    assert!(last_error().contains("no map"), "{}", last_error());
+    assert!(!session.exists());
     let mut out = ptr::dangling_mut::<OgsSlam>();
     let missing = CString::new(dir.path().join("none").to_str().unwrap()).unwrap();
     let s = unsafe { ogs_load_session(missing.as_ptr(), &config(), &mut out) };
     assert_eq!(s, OgsStatus::Io, "{}", last_error());
+    assert!(last_error().contains("session.toml"), "{}", last_error());
     assert!(out.is_null());
-    // A truncated map is a parse error naming the file.
-    let ply = session.join("map.ply");
-    let bytes = std::fs::read(&ply).unwrap();
-    std::fs::write(&ply, &bytes[..bytes.len() / 2]).unwrap();
-    let s = unsafe { ogs_load_session(session_c.as_ptr(), &config(), &mut out) };
-    assert_eq!(s, OgsStatus::Parse, "{}", last_error());
-    assert!(last_error().contains("map.ply"), "{}", last_error());
     assert_eq!(
         unsafe { ogs_load_session(ptr::null(), &config(), &mut out) },
         OgsStatus::NullPointer
     );
+}
+
+/// The synthetic street's session of `system_session` through the C functions: load, push,
+/// save, load again in localisation-only mode with an initial pose, push; broken input.
+#[test]
+fn sessions_save_load_and_continue_through_the_c_api() {
+    use crate::system_session::{MORE, SAVED, fixture};
+    use opengs_slam::dataset::Sequence;
+    let f = fixture();
+    let k = f.seq.calibration().intrinsics;
+    let mut c = config();
+    c.camera.width = k.width;
+    c.camera.height = k.height;
+    c.camera.fx = k.fx;
+    c.camera.fy = k.fy;
+    c.camera.cx = k.cx;
+    c.camera.cy = k.cy;
+    let c_str = |p: &std::path::Path| CString::new(p.to_str().unwrap()).unwrap();
+    let load = |dir: &CString, cfg: &OgsConfig| {
+        let mut out = ptr::dangling_mut::<OgsSlam>();
+        // SAFETY: valid strings, config and out pointer.
+        let s = unsafe { ogs_load_session(dir.as_ptr(), cfg, &mut out) };
+        (s, out)
+    };
+    let push_frame = |slam: *mut OgsSlam, i: usize| {
+        let frame = f.seq.frame(i).unwrap();
+        let px = frame.image.as_raw();
+        let img = OgsImage {
+            data: px.as_ptr(),
+            data_len: px.len(),
+            width: k.width,
+            height: k.height,
+            stride_bytes: k.width as usize * 3,
+            format: OgsPixelFormat::Rgb8 as u32,
+        };
+        let mut r: OgsFrameResult = unsafe { std::mem::zeroed() };
+        // SAFETY: live instance, the image outlives the call, writable result.
+        let s = unsafe { ogs_push_frame(slam, &img, frame.timestamp.nanos(), ptr::null(), &mut r) };
+        (s, r)
+    };
+
+    let (s, slam) = load(&c_str(&f.session()), &c);
+    assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+    let slam = Instance(slam);
+    for i in SAVED..SAVED + 2 {
+        let (s, r) = push_frame(slam.0, i);
+        assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+        assert_eq!(r.frame_id, i as u64);
+        assert_ne!(r.state, 3, "frame {i} lost");
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let second = c_str(&tmp.path().join("second"));
+    assert_eq!(
+        unsafe { ogs_save_session(slam.0, second.as_ptr()) },
+        OgsStatus::Ok,
+        "{}",
+        last_error()
+    );
+    let mut last: OgsFrameResult = unsafe { std::mem::zeroed() };
+    assert_eq!(
+        unsafe { ogs_get_pose(slam.0, OGS_LATEST_FRAME, &mut last) },
+        OgsStatus::Ok
+    );
+    drop(slam);
+
+    // Localisation only, through the configuration file, from the last pose.
+    let toml = tmp.path().join("localise.toml");
+    std::fs::write(&toml, "[mapping]\nlocalisation_only = true\n").unwrap();
+    let toml_c = c_str(&toml);
+    let mut lc = c;
+    lc.config_toml_path = toml_c.as_ptr();
+    let (s, slam) = load(&second, &lc);
+    assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+    let slam = Instance(slam);
+    assert_eq!(slam.status().frames, SAVED as u64 + 2);
+    assert_eq!(
+        unsafe { ogs_set_initial_pose(slam.0, last.t_wc.as_ptr()) },
+        OgsStatus::Ok,
+        "{}",
+        last_error()
+    );
+    let keyframes = slam.status().keyframes;
+    for i in SAVED + 2..SAVED + MORE {
+        let (s, r) = push_frame(slam.0, i);
+        assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+        assert_eq!(r.is_keyframe, 0);
+        assert_ne!(r.state, 3, "frame {i} lost");
+    }
+    assert_eq!(slam.status().keyframes, keyframes);
+    assert_eq!(
+        unsafe { ogs_set_initial_pose(slam.0, last.t_wc.as_ptr()) },
+        OgsStatus::InvalidState
+    );
+
+    // Another camera, and a truncated map.
+    let mut wrong = c;
+    wrong.camera.fx += 2.0;
+    let (s, out) = load(&second, &wrong);
+    assert_eq!(s, OgsStatus::InvalidInput, "{}", last_error());
+    assert!(out.is_null());
+    assert!(last_error().contains("camera"), "{}", last_error());
+    let ply = tmp.path().join("second").join("map.ply");
+    let bytes = std::fs::read(&ply).unwrap();
+    std::fs::write(&ply, &bytes[..bytes.len() - 10]).unwrap();
+    let (s, out) = load(&second, &c);
+    assert_eq!(s, OgsStatus::Parse, "{}", last_error());
+    assert!(out.is_null());
+    assert!(last_error().contains("map.ply"), "{}", last_error());
+
+    // No map, no initial pose.
+    let fresh = Instance::new();
+    assert_eq!(
+        unsafe { ogs_set_initial_pose(fresh.0, IDENTITY.as_ptr()) },
+        OgsStatus::InvalidState
+    );
+    assert!(last_error().contains("load a session"), "{}", last_error());
 }
 
 static LOG: Mutex<Vec<(u32, String, String)>> = Mutex::new(Vec::new());

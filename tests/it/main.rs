@@ -9,6 +9,7 @@ mod ffi;
 mod pointmap;
 mod prereq;
 mod system;
+mod system_session;
 mod tracking;
 mod twoview;
 #[cfg(feature = "onnx")]
