@@ -49,7 +49,7 @@ type MapperJob = Box<dyn FnOnce(&Mapper) + Send>;
 
 /// What the mapper thread is asked to do, in order.
 enum Job {
-    Keyframe(NewKeyframe),
+    Keyframe(Box<NewKeyframe>),
     Run(MapperJob),
 }
 
@@ -158,7 +158,7 @@ impl MapperHandle {
             .spawn(move || {
                 while let Ok(job) = job_rx.recv() {
                     let kf = match job {
-                        Job::Keyframe(kf) => kf,
+                        Job::Keyframe(kf) => *kf,
                         Job::Run(f) => {
                             // A panic drops the function's reply channel: its caller sees an
                             // error, and the mapper, only read, is as it was.
@@ -204,7 +204,7 @@ impl MapperHandle {
                 jobs, in_flight, ..
             } => {
                 jobs.as_ref()
-                    .and_then(|j| j.send(Job::Keyframe(kf)).ok())
+                    .and_then(|j| j.send(Job::Keyframe(Box::new(kf))).ok())
                     .ok_or_else(|| Error::InvalidState("the mapper thread has stopped".into()))?;
                 *in_flight += 1;
                 Ok(())

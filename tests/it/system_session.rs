@@ -558,3 +558,24 @@ fn broken_sessions_are_refused_naming_the_file() {
     assert_eq!(names, [std::ffi::OsString::from("copy")]);
     assert!(load(&d).is_ok());
 }
+
+#[test]
+fn asynchronous_mapping_saves_from_the_mapper_thread() {
+    let f = fixture();
+    let mut config = f.config.clone();
+    config.runtime.deterministic = false;
+    config.runtime.async_mapping = true;
+    let mut slam = Slam::load_session(&f.session(), config.clone()).unwrap();
+    for i in SAVED..SAVED + 2 {
+        assert_ne!(push(&mut slam, &f.seq, i).unwrap().state, FrameState::Lost);
+    }
+    // The save waits for the mapper thread and writes its keyframes there.
+    let dir = tempfile::tempdir().unwrap();
+    slam.save_session(&dir.path().join("s")).unwrap();
+    let keyframes = slam.keyframes();
+    let map = map_bytes(&slam);
+    let again = Slam::load_session(&dir.path().join("s"), config).unwrap();
+    assert_eq!(again.keyframes().len(), keyframes.len());
+    assert_eq!(map_bytes(&again), map);
+    assert_eq!(again.trajectory().len(), SAVED + 2);
+}

@@ -167,7 +167,11 @@ pub fn decode_image(
             ),
         ));
     }
-    let data = r.f32s(width * height * channels, "image samples")?;
+    let samples = width
+        .checked_mul(height)
+        .and_then(|n| n.checked_mul(channels))
+        .ok_or_else(|| Error::parse(path, 0, "image size overflows"))?;
+    let data = r.f32s(samples, "image samples")?;
     r.finish()?;
     if data.iter().any(|v| !v.is_finite()) {
         return Err(Error::parse(path, 0, "image samples are not all finite"));

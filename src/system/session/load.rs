@@ -38,7 +38,18 @@ impl Folder<'_> {
 
     /// The bytes of `name`, after checking them against the manifest's size and checksum.
     fn read(&self, name: &str) -> Result<Vec<u8>> {
+        let bytes = self.read_unchecked(name)?;
+        self.check(name, &bytes)?;
+        Ok(bytes)
+    }
+
+    fn read_unchecked(&self, name: &str) -> Result<Vec<u8>> {
         let path = self.path(name);
+        std::fs::read(&path).map_err(|e| Error::io(&path, e))
+    }
+
+    /// Compares `bytes` (of `name`) with the manifest's size and checksum.
+    fn check(&self, name: &str, bytes: &[u8]) -> Result<()> {
         let record = self.files.iter().find(|f| f.name == name).ok_or_else(|| {
             Error::parse(
                 self.dir.join(MANIFEST_FILE),
@@ -46,10 +57,9 @@ impl Folder<'_> {
                 format!("no entry for {name}"),
             )
         })?;
-        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
         if bytes.len() as u64 != record.bytes {
             return Err(Error::parse(
-                &path,
+                self.path(name),
                 0,
                 format!(
                     "{} bytes, the manifest lists {} (truncated or rewritten after the save)",
@@ -58,21 +68,21 @@ impl Folder<'_> {
                 ),
             ));
         }
-        if format!("{:016x}", fnv1a64(&bytes)) != record.fnv1a64 {
+        if format!("{:016x}", fnv1a64(bytes)) != record.fnv1a64 {
             return Err(Error::parse(
-                &path,
+                self.path(name),
                 0,
                 "checksum differs from the manifest's (the file is corrupt)",
             ));
         }
-        Ok(bytes)
+        Ok(())
     }
 
     /// A text file: parsed first, so that malformed content is reported with its line, then
     /// checked against the manifest.
     fn read_text<T>(&self, name: &str, parse: impl FnOnce(&str, &Path) -> Result<T>) -> Result<T> {
         let path = self.path(name);
-        let raw = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        let raw = self.read_unchecked(name)?;
         let text = std::str::from_utf8(&raw).map_err(|e| {
             let line = raw[..e.valid_up_to()]
                 .iter()
@@ -82,7 +92,7 @@ impl Folder<'_> {
             Error::parse(&path, line, "not UTF-8 text")
         })?;
         let value = parse(text, &path)?;
-        self.read(name)?;
+        self.check(name, &raw)?;
         Ok(value)
     }
 }
