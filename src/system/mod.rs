@@ -12,7 +12,7 @@ mod backend;
 pub mod config;
 mod mapper_thread;
 mod pipeline;
-mod session;
+pub mod session;
 pub mod slam;
 pub mod types;
 
