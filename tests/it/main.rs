@@ -11,6 +11,7 @@ mod lpips;
 mod pointmap;
 mod prereq;
 mod system;
+mod system_session;
 mod tracking;
 mod twoview;
 #[cfg(feature = "onnx")]
