@@ -116,8 +116,9 @@ typedef struct {
   uint64_t frames_received;
   // Frames handed to SLAM and answered with a pose.
   uint64_t frames_processed;
-  // Frames a publisher sent that never reached the daemon (sequence gaps: overwritten in the
-  // one-deep buffer while SLAM was busy, or lost while no daemon ran).
+  // Frames a publisher sent that SLAM never processed: sequence gaps (overwritten in the
+  // one-deep subscriber buffer while SLAM was busy, or lost while no daemon ran) and valid
+  // frames received but replaced by a newer one in the daemon's latest-frame hand-off.
   uint64_t frames_dropped;
   // Frames refused for a malformed header (sum of the three counters below).
   uint64_t frames_rejected_header;

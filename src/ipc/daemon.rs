@@ -533,8 +533,8 @@ fn output_path(request: &ControlRequest) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Saves `slam`'s session to `dir` ([`Slam::save_session`]: map, trajectory, config; the
-/// mapping-resolution keyframes needed to resume are not part of a session yet).
+/// Saves `slam`'s session to `dir` ([`Slam::save_session`]: everything `Slam::load_session`
+/// needs to resume, written atomically).
 pub fn save_session(slam: &mut Slam, dir: &Path) -> Result<()> {
     slam.finish()?;
     slam.save_session(dir)
