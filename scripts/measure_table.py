@@ -18,7 +18,7 @@ def main(out_dir):
         d for d in os.listdir(out_dir) if os.path.isdir(os.path.join(out_dir, d))
     )
     rows = [
-        "| run | frames | ok / weak / lost | ATE all [m or units] | CV baseline ATE | "
+        "| run | frames | ok / weak / lost / init | ATE all [m or units] | CV baseline ATE | "
         "ATE / CV | RPE t | PSNR | PSNR no sky | SSIM | LPIPS | scored | Gaussians | frames/s | peak RSS MiB |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -34,7 +34,10 @@ def main(out_dir):
         cv = (m.get("ate_constant_velocity") or {}).get("rmse")
         ratio = ate / cv if ate is not None and cv else None
         rss = m.get("peak_rss_bytes")
-        states = f"{s.get('ok', 0)} / {s.get('weak', 0)} / {s.get('lost', 0)}"
+        states = (
+            f"{s.get('ok', 0)} / {s.get('weak', 0)} / {s.get('lost', 0)} / "
+            f"{s.get('initializing', 0)}"
+        )
         if s.get("external"):
             states = f"external {s['external']}"
         rows.append(
