@@ -538,13 +538,14 @@ fn malformed_headers_are_rejected_counted_and_survived() {
     let r = w.control(ControlCommand::RenderView, &view.display().to_string());
     assert_eq!(r.status, 0, "{}", r.message());
     assert_eq!(image::image_dimensions(&view).unwrap(), (W, H));
-    let r = w.control(
-        ControlCommand::SaveSession,
-        &w.dir.path().display().to_string(),
-    );
-    assert_eq!(r.status, 0, "{}", r.message());
-    assert!(w.dir.path().join("map.ply").is_file());
-    assert!(w.dir.path().join("trajectory.txt").is_file());
+    // Two frames of 64x48 never initialise, and a session without a map could not be resumed:
+    // the control channel must carry that refusal back (sessions themselves are tested in
+    // system_session.rs and ffi.rs), and leave nothing behind.
+    let session = w.dir.path().join("session");
+    let r = w.control(ControlCommand::SaveSession, &session.display().to_string());
+    assert_ne!(r.status, 0);
+    assert!(r.message().contains("no map yet"), "{}", r.message());
+    assert!(!session.exists());
     let r = w.control(
         ControlCommand::ExportMap,
         &no_such_dir(w.dir.path()).display().to_string(),
