@@ -74,6 +74,33 @@ impl Default for GeometricConfig {
 }
 
 impl GeometricConfig {
+    /// Pixels of the image the defaults were tuned on (KITTI's 1226x370).
+    const TUNED_PIXELS: f64 = 1226.0 * 370.0;
+
+    /// The defaults adapted to frames of `width x height`: the defaults' spacings are pixels of a
+    /// 1226x370 frame, and kept as they are a 307x93 frame (a quarter of KITTI) gets only ~50
+    /// tracks per pair, of which a tenth survive five frames, too few to start a map on the
+    /// stride replays. Below that size the corner grid, the spacing and the KLT window shrink
+    /// with the linear scale `s = sqrt(pixels / 1226x370)` (never below 8 px cells, 3 px
+    /// spacing, radius 4), so the candidate count stays of the same order, and the pyramid stops
+    /// where its top level would be under 12 px high. Measured on the KITTI 06 stride replay seed
+    /// 4 at 307x93: 229 matches per pair instead of 47, and 55 instead of 12 of the first pair's
+    /// tracks alive two frames later. At 1226x370 and above this is [`Default::default`].
+    pub fn for_image_size(width: u32, height: u32) -> Self {
+        let mut c = Self::default();
+        let s = ((width as f64 * height as f64) / Self::TUNED_PIXELS).sqrt();
+        if s < 1.0 {
+            c.corners.cell_size = ((c.corners.cell_size as f64 * s).round() as usize).max(8);
+            c.corners.min_distance = (c.corners.min_distance * s as f32).max(3.0);
+            c.klt.window_radius = ((c.klt.window_radius as f64 * s).round() as usize).max(4);
+            c.corners.border = c.corners.border.min(c.klt.window_radius + 1);
+        }
+        while c.pyramid_levels > 1 && (height >> (c.pyramid_levels - 1)) < 12 {
+            c.pyramid_levels -= 1;
+        }
+        c
+    }
+
     /// Checks every field (errors name it), including the nested configs.
     pub fn validate(&self) -> Result<()> {
         self.corners.validate()?;
@@ -456,6 +483,30 @@ impl PointmapSource for Geometric {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_config_for_an_image_size_scales_below_the_tuned_size_only() {
+        let d = GeometricConfig::default();
+        assert_eq!(GeometricConfig::for_image_size(1226, 370), d);
+        assert_eq!(GeometricConfig::for_image_size(2452, 740), d);
+        // A quarter of KITTI: cells 20 * 0.25 = 5 -> the 8 px floor, spacing 7 * 0.25 -> 3 px,
+        // and a pyramid whose top level (93 >> 2 = 23 px) is at least 12 px high.
+        let q = GeometricConfig::for_image_size(307, 93);
+        assert_eq!(q.corners.cell_size, 8);
+        assert_eq!(q.corners.min_distance, 3.0);
+        assert_eq!(q.pyramid_levels, 3);
+        assert_eq!(q.klt.window_radius, 4);
+        assert_eq!(q.corners.border, 5);
+        assert!(q.validate().is_ok());
+        assert!(min_side(&q) <= 93, "{}", min_side(&q));
+        // Half of KITTI: cells 10, spacing 3.5, all four levels (185 >> 3 = 23).
+        let h = GeometricConfig::for_image_size(613, 185);
+        assert_eq!(h.corners.cell_size, 10);
+        assert_eq!(h.corners.min_distance, 3.5);
+        assert_eq!(h.pyramid_levels, 4);
+        // A tiny frame keeps one level.
+        assert_eq!(GeometricConfig::for_image_size(40, 20).pyramid_levels, 1);
+    }
 
     /// A smooth random texture (sum of sinusoids): well-conditioned corners everywhere.
     fn texture(w: usize, h: usize, shift_x: usize) -> ImageF32 {

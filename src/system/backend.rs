@@ -1,6 +1,7 @@
 //! Building the stages a config names: the rasterizer backend and the pointmap front end.
 
 use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
 use crate::pointmap::{Geometric, GeometricConfig, PointmapSource};
 use crate::render::Rasterizer;
 use crate::render::cpu::CpuRasterizer;
@@ -77,11 +78,15 @@ fn gpu_rasterizer(
     }
 }
 
-/// The pointmap source a config names.
-pub(crate) fn make_source(frontend: &FrontendKind, seed: u64) -> Result<Box<dyn PointmapSource>> {
+/// The pointmap source a config names, for frames of the tracking intrinsics' size.
+pub(crate) fn make_source(
+    frontend: &FrontendKind,
+    seed: u64,
+    tracking: &Intrinsics,
+) -> Result<Box<dyn PointmapSource>> {
     match frontend {
         FrontendKind::Geometric => {
-            let mut c = GeometricConfig::default();
+            let mut c = GeometricConfig::for_image_size(tracking.width, tracking.height);
             c.two_view.essential.seed = seed;
             Ok(Box::new(Geometric::new(c)?))
         }
