@@ -1,6 +1,6 @@
 //! The GPU rasterizer against the CPU reference on the available wgpu adapter (lavapipe in CI):
 //! forward outputs, touch counts and statistics, gradients per parameter group (twist and
-//! background included), determinism, residency and the typed errors.
+//! background included), determinism, residency, GPU stage timing and the typed errors.
 //!
 //! Scenes are small (70x50 pixels, a few hundred Gaussians) so the whole file runs in seconds on
 //! lavapipe. Every test holds `prereq::gpu_lock()`; the adapter comes from [`context`], which
@@ -12,6 +12,8 @@
 //! threshold decision (alpha >= 1/255, the transmittance stop, a touch, a depth tie) flips by an
 //! ulp; such flips are rare and bounded, and the tests state both bounds.
 
+use std::time::{Duration, Instant};
+
 use nalgebra::{Vector3, Vector6};
 
 use opengs_slam::Error;
@@ -20,8 +22,8 @@ use opengs_slam::geometry::{Intrinsics, Se3};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::render::cpu::CpuRasterizer;
 use opengs_slam::render::gpu::{
-    BackendChoice, BackendSelection, GpuContext, GpuRasterOptions, GpuRasterizer, MapResidency,
-    SelectedBackend, select_backend,
+    BackendChoice, BackendSelection, GpuCall, GpuContext, GpuRasterOptions, GpuRasterizer,
+    GpuStageTimings, MapResidency, SelectedBackend, select_backend, timing::stage,
 };
 use opengs_slam::render::{
     Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,
@@ -722,4 +724,179 @@ fn typed_errors_and_empty_maps() {
     // dL/dbackground = sum of dL/dC where nothing covers the image.
     let want: f64 = up.color.data()[..npix].iter().map(|&v| f64::from(v)).sum();
     assert!((g.background[0] - want).abs() < 1e-3 * want.abs().max(1.0));
+}
+
+/// One forward, a full backward and a normal-equation backward; with profiling on, each call's
+/// GPU timings with the wall time measured around it.
+struct ProfiledFrame {
+    out: RenderOutput,
+    all: Gradients,
+    normal: Gradients,
+    timings: Vec<(GpuStageTimings, Duration)>,
+}
+
+fn profiled_frame(gpu: &mut GpuRasterizer, scene: &Scene, up: &Upstream) -> ProfiledFrame {
+    let (w, h) = (WIDTH as usize, HEIGHT as usize);
+    let ones = |c: usize| ImageF32::from_planar(w, h, c, vec![1.0; w * h * c]).expect("weights");
+    let (wc, wo) = (ones(3), ones(1));
+    let weights = OutputWeights {
+        color: Some(&wc),
+        depth: None,
+        opacity: Some(&wo),
+    };
+    let mut out = RenderOutput::new(WIDTH as usize, HEIGHT as usize).expect("output");
+    let (mut all, mut normal) = (Gradients::default(), Gradients::default());
+    let mut timings = Vec::new();
+    let mut timed = |gpu: &mut GpuRasterizer, call: &mut dyn FnMut(&mut GpuRasterizer)| {
+        let start = Instant::now();
+        call(gpu);
+        let wall = start.elapsed();
+        if let Some(t) = gpu.last_gpu_timings() {
+            timings.push((t.clone(), wall));
+        }
+    };
+    timed(gpu, &mut |gpu| {
+        gpu.forward(&scene.map, &scene.camera, &scene.options, &mut out)
+            .expect("forward")
+    });
+    timed(gpu, &mut |gpu| {
+        gpu.backward(&up.grads(), GradientRequest::All, &mut all)
+            .expect("backward")
+    });
+    timed(gpu, &mut |gpu| {
+        gpu.backward(
+            &up.grads(),
+            GradientRequest::PoseNormalEquations(weights),
+            &mut normal,
+        )
+        .expect("normal-equation backward")
+    });
+    ProfiledFrame {
+        out,
+        all,
+        normal,
+        timings,
+    }
+}
+
+#[test]
+fn gpu_profiling_times_every_stage_and_changes_no_output() {
+    let _lock = prereq::gpu_lock();
+    let Some(ctx) = context() else { return };
+    let adapter = ctx.capabilities().adapter_name.clone();
+    // Deterministic, so the profiled and unprofiled gradients can be compared bit for bit.
+    let mut gpu = rasterizer(&ctx, true);
+    let scene = random_scene(41, 300);
+    let up = Upstream::random(41);
+    let plain = profiled_frame(&mut gpu, &scene, &up);
+    assert!(plain.timings.is_empty(), "timings without profiling");
+    assert!(!gpu.gpu_profiling());
+    if !ctx.capabilities().timestamp_queries {
+        assert!(matches!(
+            gpu.set_gpu_profiling(true),
+            Err(Error::Unsupported(_))
+        ));
+        assert!(!gpu.gpu_profiling());
+        println!("GPU timestamps: not supported by {adapter}");
+        return;
+    }
+    gpu.set_gpu_profiling(true).expect("profiling on");
+    assert!(gpu.gpu_profiling());
+    let reallocations = gpu.buffer_reallocations();
+    let mut profiled = profiled_frame(&mut gpu, &scene, &up);
+    // A second profiled frame reuses the query set and changes nothing either.
+    let again = profiled_frame(&mut gpu, &scene, &up);
+    assert_eq!(gpu.buffer_reallocations(), reallocations);
+
+    let bits = |img: &ImageF32| img.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for frame in [&profiled, &again] {
+        assert_eq!(frame.out, plain.out, "profiling changed the forward");
+        for (a, b) in [
+            (&frame.out.color, &plain.out.color),
+            (&frame.out.depth, &plain.out.depth),
+            (&frame.out.opacity, &plain.out.opacity),
+        ] {
+            assert!(bits(a) == bits(b), "profiling changed an output plane's bits");
+        }
+        assert_eq!(frame.all, plain.all, "profiling changed the gradients");
+        assert_eq!(
+            frame.normal, plain.normal,
+            "profiling changed the normal equations"
+        );
+        assert_eq!(frame.timings.len(), 3, "a call kept no timings");
+    }
+    let expected: [(GpuCall, &[&str]); 3] = [
+        (
+            GpuCall::Forward,
+            &[
+                stage::PROJECT,
+                stage::PREFIX_SUM,
+                stage::KEYS,
+                stage::SORT,
+                stage::RANGES,
+                stage::RASTERIZE,
+            ],
+        ),
+        (
+            GpuCall::Backward,
+            &[
+                stage::BACKWARD,
+                stage::PROJECTION_BACKWARD,
+                stage::REDUCTIONS,
+            ],
+        ),
+        (
+            GpuCall::Backward,
+            &[
+                stage::BACKWARD,
+                stage::PROJECTION_BACKWARD,
+                stage::NORMAL_EQUATIONS,
+                stage::REDUCTIONS,
+            ],
+        ),
+    ];
+    for ((timings, wall), (call, stages)) in profiled.timings.iter().zip(expected) {
+        let names: Vec<&str> = timings.stages.iter().map(|s| s.name).collect();
+        assert_eq!(timings.call, call);
+        assert_eq!(names, stages, "{call:?} stages");
+        assert!(timings.ns_per_tick > 0.0);
+        for s in &timings.stages {
+            let ms = s.ms.unwrap_or_else(|| panic!("{call:?} {} unmeasured", s.name));
+            assert!(ms.is_finite() && ms >= 0.0, "{call:?} {}: {ms} ms", s.name);
+        }
+        // Two sorts; emission and tile keys are separate submissions.
+        if call == GpuCall::Forward {
+            assert_eq!(timings.stages[2].passes, 2);
+            assert_eq!(timings.stages[3].passes, 2);
+        }
+        let wall_ms = wall.as_secs_f64() * 1e3;
+        assert!(timings.complete());
+        assert!(timings.total_ms > 0.0, "{call:?}: total {}", timings.total_ms);
+        // The passes run inside the call; the slack covers two clocks' rounding.
+        assert!(
+            timings.total_ms <= wall_ms * 1.01 + 0.1,
+            "{call:?}: GPU {} ms > wall {wall_ms} ms",
+            timings.total_ms
+        );
+        let sum: f64 = timings.stages.iter().filter_map(|s| s.ms).sum();
+        assert!((sum - timings.total_ms).abs() <= 1e-12 * sum.max(1.0));
+        println!(
+            "{adapter} {call:?}: GPU {:.3} ms of {wall_ms:.3} ms wall; {}",
+            timings.total_ms,
+            timings
+                .stages
+                .iter()
+                .map(|s| format!("{} {:.3}", s.name, s.ms.unwrap_or(f64::NAN)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    profiled.timings.clear();
+
+    gpu.set_gpu_profiling(false).expect("profiling off");
+    assert!(gpu.last_gpu_timings().is_none());
+    let off = profiled_frame(&mut gpu, &scene, &up);
+    assert!(off.timings.is_empty());
+    assert_eq!(off.out, plain.out);
+    assert_eq!(off.all, plain.all);
 }

@@ -11,6 +11,8 @@
 //!   compositing, projection backward, fixed-order reductions).
 //! - [`prefix_sum`] and [`sort`]: an exclusive scan of `u32` and a stable key-value radix sort, both
 //!   reduce-then-scan with no forward-progress or subgroup-size assumption (see `shaders/`).
+//! - [`timing`]: opt-in device-side stage times from timestamp queries
+//!   ([`GpuRasterizer::set_gpu_profiling`]).
 //!
 //! Everything here takes a [`GpuContext`]; one context (device + queue) is shared by every GPU
 //! object of a process, while the objects themselves (sorters, scans, buffers) belong to one thread.
@@ -23,6 +25,7 @@ mod pipelines;
 pub mod prefix_sum;
 pub mod raster;
 pub mod sort;
+pub mod timing;
 
 pub use backend::{BackendChoice, BackendSelection, SelectedBackend, select_backend};
 pub use buffers::{GrowableBuffer, Readback, read_buffer};
@@ -31,3 +34,4 @@ pub use kernel::workgroup_grid;
 pub use prefix_sum::PrefixSum;
 pub use raster::{GpuRasterOptions, GpuRasterizer, MapResidency};
 pub use sort::RadixSort;
+pub use timing::{GpuCall, GpuStageTime, GpuStageTimings};

@@ -39,6 +39,7 @@ use bytemuck::{Pod, Zeroable};
 use super::buffers::{GrowableBuffer, Readback};
 use super::kernel::{BindGroupCache, dispatch, storage_binding, uniform_slot_binding};
 use super::pipelines::{FRAME_BYTES, REDUCE_PARAMS_BYTES, RasterPipelines};
+use super::timing::{GpuCall, GpuStageTimings, GpuTimer, StagePasses, stage};
 use super::{GpuContext, PrefixSum, RadixSort};
 use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
@@ -75,6 +76,13 @@ const REQUIRED_WORKGROUP_BYTES: u32 = 32 * 1024;
 /// Storage buffers the backward stage binds (WebGPU guarantees 8; Vulkan, Metal and DX12
 /// adapters offer far more, and `GpuContext::new` requests the adapter's limits).
 const REQUIRED_STORAGE_BINDINGS: u32 = 10;
+
+/// Compute passes of a profiled forward (project, prefix sum, keys, sort, keys, sort, ranges,
+/// rasterize); a backward runs at most 4. The query set starts with this room.
+const TIMED_PASSES: u32 = 8;
+/// Compute passes of a profiled backward (backward, projection backward, normal equations,
+/// reductions).
+const BACKWARD_PASSES: u32 = 4;
 
 /// How the map's parameters reach the GPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -292,6 +300,8 @@ pub struct GpuRasterizer {
     cache_project_backward: BindGroupCache,
     cache_normal_equations: BindGroupCache,
     cache_reduce: BindGroupCache,
+    /// Timestamp queries, once profiling was first switched on.
+    timer: Option<GpuTimer>,
 }
 
 impl std::fmt::Debug for GpuRasterizer {
@@ -438,6 +448,7 @@ impl GpuRasterizer {
             cache_project_backward: BindGroupCache::default(),
             cache_normal_equations: BindGroupCache::default(),
             cache_reduce: BindGroupCache::default(),
+            timer: None,
         })
     }
 
@@ -470,6 +481,55 @@ impl GpuRasterizer {
     /// Switches how the map reaches the GPU (see [`MapResidency`]).
     pub fn set_residency(&mut self, residency: MapResidency) {
         self.options.residency = residency;
+    }
+
+    /// Switches GPU-side stage timing on or off. When on, every compute pass of a forward and a
+    /// backward writes timestamps (work that shares one pass when off gets one pass per stage)
+    /// and the call reads them back once at its end: [`GpuRasterizer::last_gpu_timings`].
+    /// Outputs are unchanged. The query set is created at the first switch-on and kept.
+    ///
+    /// `Error::Unsupported` when the device has no timestamp queries.
+    pub fn set_gpu_profiling(&mut self, on: bool) -> Result<()> {
+        match &mut self.timer {
+            Some(timer) => timer.set_enabled(on),
+            None if on => {
+                let mut timer = GpuTimer::new(&self.ctx, TIMED_PASSES)?;
+                timer.set_enabled(true);
+                self.timer = Some(timer);
+            }
+            None => {}
+        }
+        Ok(())
+    }
+
+    /// Whether GPU stage timing is on.
+    pub fn gpu_profiling(&self) -> bool {
+        self.timer.as_ref().is_some_and(GpuTimer::enabled)
+    }
+
+    /// Device-side stage times of the last forward or backward, when profiling was on for the
+    /// whole call and it succeeded (`None` otherwise).
+    pub fn last_gpu_timings(&self) -> Option<&GpuStageTimings> {
+        self.timer
+            .as_ref()
+            .filter(|t| t.enabled())
+            .and_then(GpuTimer::last)
+    }
+
+    /// With profiling on: forgets the last timings and makes room for a call of `passes` passes.
+    fn begin_timing(&mut self, passes: u32) -> Result<()> {
+        match self.timer.as_mut().filter(|t| t.enabled()) {
+            Some(timer) => timer.begin_call(&self.ctx, passes),
+            None => Ok(()),
+        }
+    }
+
+    /// With profiling on: reads the call's timestamps back as the last timings.
+    fn finish_timing(&mut self, call: GpuCall) -> Result<()> {
+        match self.timer.as_mut().filter(|t| t.enabled()) {
+            Some(timer) => timer.finish_call(&self.ctx, &mut self.readback, call),
+            None => Ok(()),
+        }
     }
 
     /// Switches between the deterministic and the fast backward; takes effect at the next
@@ -562,6 +622,7 @@ impl GpuRasterizer {
         out: &mut RenderOutput,
     ) -> Result<()> {
         let ctx = self.ctx.clone();
+        self.begin_timing(TIMED_PASSES)?;
         let (width, height) = (camera.width(), camera.height());
         let npix = (width * height) as u64;
         let mut frame = frame_uniform(camera, options, n, self.options.deterministic);
@@ -594,18 +655,30 @@ impl GpuRasterizer {
             let mut encoder = new_encoder(&ctx, "raster projection");
             encoder.clear_buffer(b.stats.buffer(), 0, Some(16));
             {
-                let mut pass = compute_pass(&mut encoder, "raster projection");
+                let mut passes = StagePasses::new("raster projection", self.timer.as_mut());
                 dispatch(
                     &ctx,
-                    &mut pass,
+                    passes.stage(&mut encoder, stage::PROJECT),
                     &self.pipes.project,
                     &group,
                     0,
                     gauss_groups,
                 )?;
-                self.scan
-                    .encode(&mut pass, b.counts.buffer(), b.offsets.buffer(), n)?;
-                dispatch(&ctx, &mut pass, &self.pipes.finalize, &group, 0, 1)?;
+                self.scan.encode(
+                    passes.stage(&mut encoder, stage::PREFIX_SUM),
+                    b.counts.buffer(),
+                    b.offsets.buffer(),
+                    n,
+                )?;
+                dispatch(
+                    &ctx,
+                    passes.stage(&mut encoder, stage::PREFIX_SUM),
+                    &self.pipes.finalize,
+                    &group,
+                    0,
+                    1,
+                )?;
+                passes.end();
             }
             ctx.queue().submit([encoder.finish()]);
             Ok(())
@@ -660,27 +733,46 @@ impl GpuRasterizer {
             )?;
             let mut encoder = new_encoder(&ctx, "raster keys");
             {
-                let mut pass = compute_pass(&mut encoder, "raster keys");
-                dispatch(&ctx, &mut pass, &self.pipes.emit, &group, 0, gauss_groups)?;
-            }
-            ctx.queue().submit([encoder.finish()]);
-            self.sort
-                .sort_pairs(b.keys.buffer(), b.values.buffer(), total, 32)?;
-            let mut encoder = new_encoder(&ctx, "raster tile keys");
-            {
-                let mut pass = compute_pass(&mut encoder, "raster tile keys");
+                let mut passes = StagePasses::new("raster keys", self.timer.as_mut());
                 dispatch(
                     &ctx,
-                    &mut pass,
+                    passes.stage(&mut encoder, stage::KEYS),
+                    &self.pipes.emit,
+                    &group,
+                    0,
+                    gauss_groups,
+                )?;
+                passes.end();
+            }
+            ctx.queue().submit([encoder.finish()]);
+            self.sort.sort_pairs_timed(
+                b.keys.buffer(),
+                b.values.buffer(),
+                total,
+                32,
+                self.timer.as_mut(),
+            )?;
+            let mut encoder = new_encoder(&ctx, "raster tile keys");
+            {
+                let mut passes = StagePasses::new("raster tile keys", self.timer.as_mut());
+                dispatch(
+                    &ctx,
+                    passes.stage(&mut encoder, stage::KEYS),
                     &self.pipes.tile_keys,
                     &group,
                     0,
                     total_groups,
                 )?;
+                passes.end();
             }
             ctx.queue().submit([encoder.finish()]);
-            self.sort
-                .sort_pairs(b.keys.buffer(), b.values.buffer(), total, tile_bits(tiles))?;
+            self.sort.sort_pairs_timed(
+                b.keys.buffer(),
+                b.values.buffer(),
+                total,
+                tile_bits(tiles),
+                self.timer.as_mut(),
+            )?;
             Ok(())
         })?;
         ctx.scoped("GPU rasterizer compositing", || {
@@ -717,20 +809,30 @@ impl GpuRasterizer {
                 encoder.clear_buffer(b.touched.buffer(), 0, Some(bytes(u64::from(n), 4)));
             }
             {
-                let mut pass = compute_pass(&mut encoder, "raster compositing");
+                let mut passes = StagePasses::new("raster compositing", self.timer.as_mut());
                 dispatch(
                     &ctx,
-                    &mut pass,
+                    passes.stage(&mut encoder, stage::RANGES),
                     &self.pipes.ranges,
                     &ranges_group,
                     0,
                     total_groups,
                 )?;
-                dispatch(&ctx, &mut pass, &self.pipes.raster, &raster_group, 0, tiles)?;
+                dispatch(
+                    &ctx,
+                    passes.stage(&mut encoder, stage::RASTERIZE),
+                    &self.pipes.raster,
+                    &raster_group,
+                    0,
+                    tiles,
+                )?;
+                passes.end();
             }
             ctx.queue().submit([encoder.finish()]);
             Ok(())
         })?;
+
+        self.finish_timing(GpuCall::Forward)?;
 
         // 3. Outputs.
         let npix = npix as usize;
@@ -782,6 +884,7 @@ impl GpuRasterizer {
         out: &mut Gradients,
     ) -> Result<()> {
         let ctx = self.ctx.clone();
+        self.begin_timing(BACKWARD_PASSES)?;
         let npix = st.width * st.height;
         if let Some(wts) = weights {
             fill_planes(
@@ -965,10 +1068,10 @@ impl GpuRasterizer {
             }
             encoder.clear_buffer(b.result.buffer(), 0, Some((RESULT_FLOATS * 4) as u64));
             {
-                let mut pass = compute_pass(&mut encoder, "raster backward");
+                let mut passes = StagePasses::new("raster backward", self.timer.as_mut());
                 dispatch(
                     &ctx,
-                    &mut pass,
+                    passes.stage(&mut encoder, stage::BACKWARD),
                     &self.pipes.backward,
                     &back_group,
                     0,
@@ -976,7 +1079,7 @@ impl GpuRasterizer {
                 )?;
                 dispatch(
                     &ctx,
-                    &mut pass,
+                    passes.stage(&mut encoder, stage::PROJECTION_BACKWARD),
                     &self.pipes.project_backward,
                     &pb_group,
                     0,
@@ -985,7 +1088,7 @@ impl GpuRasterizer {
                 if weights.is_some() {
                     dispatch(
                         &ctx,
-                        &mut pass,
+                        passes.stage(&mut encoder, stage::NORMAL_EQUATIONS),
                         &self.pipes.twist_rows,
                         &pb_group,
                         0,
@@ -993,13 +1096,14 @@ impl GpuRasterizer {
                     )?;
                     dispatch(
                         &ctx,
-                        &mut pass,
+                        passes.stage(&mut encoder, stage::NORMAL_EQUATIONS),
                         &self.pipes.normal_equations,
                         &ne_group,
                         0,
                         st.tiles,
                     )?;
                 }
+                let pass = passes.stage(&mut encoder, stage::REDUCTIONS);
                 for (k, step) in plan.iter().enumerate() {
                     pass.set_pipeline(&self.pipes.reduce.pipeline);
                     pass.set_bind_group(
@@ -1009,10 +1113,12 @@ impl GpuRasterizer {
                     );
                     pass.dispatch_workgroups(step.groups, step.params.cols, 1);
                 }
+                passes.end();
             }
             ctx.queue().submit([encoder.finish()]);
             Ok(())
         })?;
+        self.finish_timing(GpuCall::Backward)?;
         let mut result = [0f32; RESULT_FLOATS];
         self.readback
             .read_into(&ctx, self.bufs.result.buffer(), 0, &mut result)?;
@@ -1192,13 +1298,6 @@ fn fill_planes(dst: &mut Vec<f32>, npix: usize, [color, depth, opacity]: [Option
 fn new_encoder(ctx: &GpuContext, label: &str) -> wgpu::CommandEncoder {
     ctx.device()
         .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
-}
-
-fn compute_pass<'e>(encoder: &'e mut wgpu::CommandEncoder, label: &str) -> wgpu::ComputePass<'e> {
-    encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-        label: Some(label),
-        timestamp_writes: None,
-    })
 }
 
 /// The cached bind group of a stage whose binding 0 is the frame uniform (`keys[0]`) and whose

@@ -23,6 +23,7 @@ use super::kernel::{
     BindGroupCache, Kernel, Stage, block_size, check_u32_buffer, dispatch, storage_binding,
     storage_entry, uniform_slot_binding, uniform_slot_entry, uniform_slot_size,
 };
+use super::timing::{GpuTimer, StagePasses, stage};
 use super::{GpuContext, PrefixSum};
 use crate::{Error, Result};
 
@@ -158,6 +159,19 @@ impl RadixSort {
         n: u32,
         bits: u32,
     ) -> Result<()> {
+        self.sort_pairs_timed(keys, values, n, bits, None)
+    }
+
+    /// [`RadixSort::sort_pairs`] whose compute pass (if any runs) writes its timestamps as
+    /// stage [`stage::SORT`] of `timer`, when that is enabled.
+    pub(crate) fn sort_pairs_timed(
+        &mut self,
+        keys: &wgpu::Buffer,
+        values: &wgpu::Buffer,
+        n: u32,
+        bits: u32,
+        timer: Option<&mut GpuTimer>,
+    ) -> Result<()> {
         if bits > MAX_KEY_BITS {
             return Err(Error::invalid(
                 "radix sort bits",
@@ -178,7 +192,7 @@ impl RadixSort {
         }
         let ctx = self.ctx.clone();
         ctx.scoped("radix sort", || {
-            self.record_and_submit(keys, values, n, bits)
+            self.record_and_submit(keys, values, n, bits, timer)
         })
     }
 
@@ -188,6 +202,7 @@ impl RadixSort {
         values: &wgpu::Buffer,
         n: u32,
         bits: u32,
+        timer: Option<&mut GpuTimer>,
     ) -> Result<()> {
         let ctx = &self.ctx;
         let num_blocks = n.div_ceil(self.block);
@@ -262,26 +277,23 @@ impl RadixSort {
                 label: Some("radix_sort"),
             });
         {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("radix_sort"),
-                timestamp_writes: None,
-            });
+            let mut passes_of = StagePasses::new("radix_sort", timer);
+            let pass = passes_of.stage(&mut encoder, stage::SORT);
             for p in 0..passes {
                 let offset = (p as u64 * slot_size) as u32;
                 let parity = p % 2;
                 dispatch(
                     ctx,
-                    &mut pass,
+                    pass,
                     &self.histogram,
                     &groups[parity],
                     offset,
                     num_blocks,
                 )?;
-                self.scan
-                    .encode(&mut pass, histograms, offsets, histogram_len)?;
+                self.scan.encode(pass, histograms, offsets, histogram_len)?;
                 dispatch(
                     ctx,
-                    &mut pass,
+                    pass,
                     &self.scatter,
                     &groups[2 + parity],
                     offset,
