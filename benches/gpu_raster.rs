@@ -13,6 +13,12 @@
 //! map resident on the GPU (`MapResidency::Explicit`, uploaded once), the fast (atomic)
 //! backward and the deterministic one. Scenes: as `benches/rasterizer.rs` (Gaussians over the
 //! frustum at depths 2-40, screen sigmas log-uniform in 0.7-8 px).
+//!
+//! Where the adapter has timestamp queries, the fast rasterizer then runs the same forward +
+//! full backward with GPU profiling on (`GpuRasterizer::set_gpu_profiling`), and the table adds
+//! the median device time inside its compute passes ("ts fwd", "ts +full"); the wall-clock
+//! columns are measured with profiling off. The per-stage breakdown of the last (largest) case
+//! follows the table.
 
 use std::time::Instant;
 
@@ -22,8 +28,8 @@ use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::render::cpu::CpuRasterizer;
 use opengs_slam::render::gpu::{
-    BackendChoice, GpuContext, GpuRasterOptions, GpuRasterizer, MapResidency, SelectedBackend,
-    select_backend,
+    BackendChoice, GpuContext, GpuRasterOptions, GpuRasterizer, GpuStageTimings, MapResidency,
+    SelectedBackend, select_backend,
 };
 use opengs_slam::render::{
     Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
@@ -120,6 +126,40 @@ fn time_all(
     Ok(result)
 }
 
+/// With GPU profiling on: median device milliseconds of a forward and of a forward + full
+/// backward, and the timings of the last forward and backward.
+fn time_gpu_stages(
+    r: &mut GpuRasterizer,
+    map: &GaussianMap,
+    cam: &Camera,
+    up: &OutputGradients<'_>,
+    reps: usize,
+) -> opengs_slam::Result<([f64; 2], [GpuStageTimings; 2])> {
+    let opts = RenderOptions::default();
+    let mut out = RenderOutput::new(cam.width(), cam.height())?;
+    let mut g = Gradients::default();
+    r.set_gpu_profiling(true)?;
+    let (mut fwd, mut full, mut last) = (Vec::new(), Vec::new(), None);
+    for _ in 0..reps {
+        r.forward(map, cam, &opts, &mut out)?;
+        let f = r.last_gpu_timings().cloned();
+        r.backward(up, GradientRequest::All, &mut g)?;
+        let b = r.last_gpu_timings().cloned();
+        let (Some(f), Some(b)) = (f, b) else {
+            r.set_gpu_profiling(false)?;
+            return Err(opengs_slam::Error::Gpu(
+                "a profiled call kept no GPU timings".into(),
+            ));
+        };
+        fwd.push(f.total_ms);
+        full.push(f.total_ms + b.total_ms);
+        last = Some([f, b]);
+    }
+    r.set_gpu_profiling(false)?;
+    let last = last.ok_or_else(|| opengs_slam::Error::Gpu("no profiled run".into()))?;
+    Ok(([median(fwd), median(full)], last))
+}
+
 fn env_flag(name: &str) -> bool {
     std::env::var(name).is_ok_and(|v| v == "1")
 }
@@ -167,8 +207,11 @@ fn run() -> opengs_slam::Result<()> {
         "CPU rasterizer: {} rayon threads. Median of {reps} runs, wall ms incl. read-back",
         rayon::current_num_threads()
     );
+    if !caps.timestamp_queries {
+        println!("GPU timestamps: not supported by {}", caps.adapter_name);
+    }
     println!(
-        "{:>7} {:>9} {:>9} | {:>8} {:>8} {:>8} {:>9} | {:>8} {:>8} {:>8}",
+        "{:>7} {:>9} {:>9} | {:>8} {:>8} {:>8} {:>9} | {:>8} {:>8} | {:>8} {:>8} {:>8}",
         "N",
         "image",
         "isects",
@@ -176,6 +219,8 @@ fn run() -> opengs_slam::Result<()> {
         "+pose",
         "+full",
         "+full det",
+        "ts fwd",
+        "ts +full",
         "cpu fwd",
         "+pose",
         "+full"
@@ -196,6 +241,7 @@ fn run() -> opengs_slam::Result<()> {
             ..Default::default()
         },
     )?;
+    let mut breakdown = None;
     for &(w, h) in &[(640u32, 384u32), (1226, 370)] {
         for &n in &[10_000usize, 100_000, 300_000] {
             if only.is_some_and(|o| o != n) {
@@ -220,6 +266,13 @@ fn run() -> opengs_slam::Result<()> {
             det.upload_map(&map)?;
             let gpu = time_all(&mut fast, &map, &cam, &up, reps)?;
             let gpu_det = time_all(&mut det, &map, &cam, &up, reps)?;
+            let stamps = if caps.timestamp_queries {
+                let (totals, last) = time_gpu_stages(&mut fast, &map, &cam, &up, reps)?;
+                breakdown = Some((n, w, h, last));
+                totals
+            } else {
+                [f64::NAN; 2]
+            };
             let cpu = if skip_cpu {
                 [f64::NAN; 3]
             } else {
@@ -231,7 +284,7 @@ fn run() -> opengs_slam::Result<()> {
                 out.stats.intersections
             };
             println!(
-                "{:>7} {:>9} {:>9} | {:>8.2} {:>8.2} {:>8.2} {:>9.2} | {:>8.1} {:>8.1} {:>8.1}",
+                "{:>7} {:>9} {:>9} | {:>8.2} {:>8.2} {:>8.2} {:>9.2} | {:>8.2} {:>8.2} | {:>8.1} {:>8.1} {:>8.1}",
                 n,
                 format!("{w}x{h}"),
                 isects,
@@ -239,9 +292,30 @@ fn run() -> opengs_slam::Result<()> {
                 gpu[1],
                 gpu[2],
                 gpu_det[2],
+                stamps[0],
+                stamps[1],
                 cpu[0],
                 cpu[1],
                 cpu[2]
+            );
+        }
+    }
+    if let Some((n, w, h, timings)) = breakdown {
+        println!("GPU timestamps per stage, N {n} at {w}x{h} (fast backward), device ms:");
+        for t in &timings {
+            let stages: Vec<String> = t
+                .stages
+                .iter()
+                .map(|s| match s.ms {
+                    Some(ms) => format!("{} {ms:.3}", s.name),
+                    None => format!("{} n/a", s.name),
+                })
+                .collect();
+            println!(
+                "  {:?}: total {:.3} = {}",
+                t.call,
+                t.total_ms,
+                stages.join(", ")
             );
         }
     }

@@ -816,7 +816,10 @@ fn gpu_profiling_times_every_stage_and_changes_no_output() {
             (&frame.out.depth, &plain.out.depth),
             (&frame.out.opacity, &plain.out.opacity),
         ] {
-            assert!(bits(a) == bits(b), "profiling changed an output plane's bits");
+            assert!(
+                bits(a) == bits(b),
+                "profiling changed an output plane's bits"
+            );
         }
         assert_eq!(frame.all, plain.all, "profiling changed the gradients");
         assert_eq!(
@@ -861,7 +864,8 @@ fn gpu_profiling_times_every_stage_and_changes_no_output() {
         assert_eq!(names, stages, "{call:?} stages");
         assert!(timings.ns_per_tick > 0.0);
         for s in &timings.stages {
-            let ms = s.ms.unwrap_or_else(|| panic!("{call:?} {} unmeasured", s.name));
+            let ms =
+                s.ms.unwrap_or_else(|| panic!("{call:?} {} unmeasured", s.name));
             assert!(ms.is_finite() && ms >= 0.0, "{call:?} {}: {ms} ms", s.name);
         }
         // Two sorts; emission and tile keys are separate submissions.
@@ -871,7 +875,11 @@ fn gpu_profiling_times_every_stage_and_changes_no_output() {
         }
         let wall_ms = wall.as_secs_f64() * 1e3;
         assert!(timings.complete());
-        assert!(timings.total_ms > 0.0, "{call:?}: total {}", timings.total_ms);
+        assert!(
+            timings.total_ms > 0.0,
+            "{call:?}: total {}",
+            timings.total_ms
+        );
         // The passes run inside the call; the slack covers two clocks' rounding.
         assert!(
             timings.total_ms <= wall_ms * 1.01 + 0.1,

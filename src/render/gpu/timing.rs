@@ -200,7 +200,10 @@ impl GpuTimer {
 
     /// The timestamp writes of the next compute pass, which belongs to stage `name`; `None`
     /// (an untimed pass) when the query set is full.
-    pub(crate) fn writes(&mut self, name: &'static str) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
+    pub(crate) fn writes(
+        &mut self,
+        name: &'static str,
+    ) -> Option<wgpu::ComputePassTimestampWrites<'_>> {
         let pass = self.passes.len() as u32;
         if pass >= self.capacity {
             self.overflow += 1;
