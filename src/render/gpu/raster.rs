@@ -31,6 +31,12 @@
 //! [`GpuRasterizer::update_gaussians`]) and a forward renders the resident copy (the map passed
 //! must have its length). Every buffer is kept and grows geometrically within the adapter's
 //! binding limit; bind groups are rebuilt only when a buffer was reallocated.
+//!
+//! # Profiling
+//! [`GpuRasterizer::set_gpu_profiling`] (devices with timestamp queries) gives every stage its
+//! own timed compute pass and reads the timestamps back at the end of each forward and
+//! backward ([`GpuRasterizer::last_gpu_timings`], see [`super::timing`]). Off, the passes are
+//! exactly the untimed ones above.
 
 use std::ops::Range;
 
