@@ -7,7 +7,9 @@
 //!    two-view initialiser looks for a frame `k*` with enough parallax to the reference. Their
 //!    poses are provisional ([`FrameState::Initializing`]).
 //! 2. At `k*`: the mapper fits the initial map on the reference and `k*`; the buffered frames
-//!    between them are tracked against it, so every frame gets a pose.
+//!    between them are localised by PnP on the two-view triangulation (matched by track id), or,
+//!    where too few of its tracks reach them, tracked against the new map, so every frame gets a
+//!    pose.
 //! 3. *Tracking*: each frame is tracked; the keyframe policy decides; keyframes go to the mapper,
 //!    whose refined keyframe poses flow back into the trajectory and the tracker.
 //!
