@@ -262,9 +262,13 @@ typedef struct OgsConfig {
     uint64_t max_gaussians;
     // Most bytes the map may take; 0 the preset's.
     uint64_t max_map_bytes;
-    // NULL, or a TOML file (UTF-8 path) whose keys override everything above (same layout as
+    // NULL, or a TOML file (UTF-8 path) whose keys override every other field (same layout as
     // `opengs run --config`).
     const char *config_toml_path;
+    // 1: localisation-only mode (`[mapping] localisation_only`): frames are tracked against a
+    // map loaded with `ogs_load_session` and never change it (no insertion, no bundle
+    // adjustment); 0: the preset's (off in every preset) or the TOML file's.
+    uint32_t localisation_only;
 } OgsConfig;
 
 // A borrowed 8-bit image: `height` rows of `width` pixels, `stride_bytes` apart, in a buffer of

@@ -91,9 +91,13 @@ pub struct OgsConfig {
     pub max_gaussians: u64,
     /// Most bytes the map may take; 0 the preset's.
     pub max_map_bytes: u64,
-    /// NULL, or a TOML file (UTF-8 path) whose keys override everything above (same layout as
+    /// NULL, or a TOML file (UTF-8 path) whose keys override every other field (same layout as
     /// `opengs run --config`).
     pub config_toml_path: *const c_char,
+    /// 1: localisation-only mode (`[mapping] localisation_only`): frames are tracked against a
+    /// map loaded with `ogs_load_session` and never change it (no insertion, no bundle
+    /// adjustment); 0: the preset's (off in every preset) or the TOML file's.
+    pub localisation_only: u32,
 }
 
 impl OgsConfig {
@@ -121,6 +125,7 @@ impl OgsConfig {
             max_gaussians: 0,
             max_map_bytes: 0,
             config_toml_path: std::ptr::null(),
+            localisation_only: 0,
         }
     }
 
@@ -219,6 +224,16 @@ impl OgsConfig {
         }
         if self.max_map_bytes != 0 {
             c.budget.max_bytes = self.max_map_bytes;
+        }
+        match self.localisation_only {
+            0 => {}
+            1 => c.mapping.localisation_only = true,
+            l => {
+                return Err(Error::invalid(
+                    "OgsConfig.localisation_only",
+                    format!("{l} is not 0 or 1"),
+                ));
+            }
         }
         if !self.config_toml_path.is_null() {
             // SAFETY: non-null, and NUL-terminated per this function's contract.
@@ -380,6 +395,10 @@ mod tests {
         assert_eq!(s.budget.max_gaussians, 1000);
         assert_eq!(s.camera.distortion, Some([-0.1, 0.0, 0.0, 0.0, 0.0]));
         assert_eq!(s.frame.pyramid_levels, 3, "the cpu preset's");
+        assert!(!s.mapping.localisation_only);
+        let mut c = filled();
+        c.localisation_only = 1;
+        assert!(convert(c).unwrap().mapping.localisation_only);
     }
 
     #[test]
@@ -393,6 +412,7 @@ mod tests {
             (|c| c.deterministic = 2, "OgsConfig.deterministic"),
             (|c| c.async_mapping = -2, "OgsConfig.async_mapping"),
             (|c| c.threads = -5, "OgsConfig.threads"),
+            (|c| c.localisation_only = 2, "OgsConfig.localisation_only"),
             (|c| c.camera.fx = f64::NAN, "camera"),
             (
                 |c| {

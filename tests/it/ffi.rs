@@ -652,6 +652,30 @@ fn sessions_save_load_and_continue_through_the_c_api() {
         OgsStatus::InvalidState
     );
 
+    drop(slam);
+
+    // Localisation only through the struct's field: the same, without a file.
+    let mut lf = c;
+    lf.localisation_only = 1;
+    let (s, slam) = load(&second, &lf);
+    assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+    let slam = Instance(slam);
+    let keyframes = slam.status().keyframes;
+    let (s, r) = push_frame(slam.0, SAVED + 2);
+    assert_eq!(s, OgsStatus::Ok, "{}", last_error());
+    assert_eq!(r.is_keyframe, 0);
+    assert_eq!(slam.status().keyframes, keyframes);
+    drop(slam);
+    lf.localisation_only = 2;
+    let (s, out) = load(&second, &lf);
+    assert_eq!(s, OgsStatus::InvalidInput, "{}", last_error());
+    assert!(out.is_null());
+    assert!(
+        last_error().contains("OgsConfig.localisation_only"),
+        "{}",
+        last_error()
+    );
+
     // Another camera, and a truncated map.
     let mut wrong = c;
     wrong.camera.fx += 2.0;
