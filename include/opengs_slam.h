@@ -269,6 +269,10 @@ typedef struct OgsConfig {
     // map loaded with `ogs_load_session` and never change it (no insertion, no bundle
     // adjustment); 0: the preset's (off in every preset) or the TOML file's.
     uint32_t localisation_only;
+    // Per-frame time budget in ms (`[tracking] frame_time_budget_ms`): the photometric
+    // refinement stops at its first iteration boundary past it. 0: the preset's (none in every
+    // preset) or the TOML file's. Refused with deterministic mode (results would depend on load).
+    double frame_time_budget_ms;
 } OgsConfig;
 
 // A borrowed 8-bit image: `height` rows of `width` pixels, `stride_bytes` apart, in a buffer of
@@ -382,6 +386,8 @@ typedef struct OgsSlamStatus {
     // The last error the mapping thread reported ("" if none; it keeps running), NUL-terminated,
     // truncated to fit.
     uint8_t mapper_error[OGS_MAPPER_ERROR_LEN];
+    // Frames whose photometric refinement the per-frame time budget stopped.
+    uint64_t budget_exhausted_frames;
 } OgsSlamStatus;
 
 #ifdef __cplusplus

@@ -98,6 +98,10 @@ pub struct OgsConfig {
     /// map loaded with `ogs_load_session` and never change it (no insertion, no bundle
     /// adjustment); 0: the preset's (off in every preset) or the TOML file's.
     pub localisation_only: u32,
+    /// Per-frame time budget in ms (`[tracking] frame_time_budget_ms`): the photometric
+    /// refinement stops at its first iteration boundary past it. 0: the preset's (none in every
+    /// preset) or the TOML file's. Refused with deterministic mode (results would depend on load).
+    pub frame_time_budget_ms: f64,
 }
 
 impl OgsConfig {
@@ -126,6 +130,7 @@ impl OgsConfig {
             max_map_bytes: 0,
             config_toml_path: std::ptr::null(),
             localisation_only: 0,
+            frame_time_budget_ms: 0.0,
         }
     }
 
@@ -234,6 +239,17 @@ impl OgsConfig {
                     format!("{l} is not 0 or 1"),
                 ));
             }
+        }
+        if self.frame_time_budget_ms != 0.0 {
+            // Range (finite, >= 0, not with deterministic mode) is checked by `validate` below,
+            // whose error names the TOML field; name the C field here for the obvious cases.
+            if !(self.frame_time_budget_ms.is_finite() && self.frame_time_budget_ms > 0.0) {
+                return Err(Error::invalid(
+                    "OgsConfig.frame_time_budget_ms",
+                    format!("{} is not finite and >= 0", self.frame_time_budget_ms),
+                ));
+            }
+            c.tracking.frame_time_budget_ms = self.frame_time_budget_ms;
         }
         if !self.config_toml_path.is_null() {
             // SAFETY: non-null, and NUL-terminated per this function's contract.
@@ -399,6 +415,10 @@ mod tests {
         let mut c = filled();
         c.localisation_only = 1;
         assert!(convert(c).unwrap().mapping.localisation_only);
+        let mut c = filled();
+        c.deterministic = 0;
+        c.frame_time_budget_ms = 25.0;
+        assert_eq!(convert(c).unwrap().tracking.frame_time_budget_ms, 25.0);
     }
 
     #[test]
@@ -413,6 +433,21 @@ mod tests {
             (|c| c.async_mapping = -2, "OgsConfig.async_mapping"),
             (|c| c.threads = -5, "OgsConfig.threads"),
             (|c| c.localisation_only = 2, "OgsConfig.localisation_only"),
+            (
+                |c| c.frame_time_budget_ms = -1.0,
+                "OgsConfig.frame_time_budget_ms",
+            ),
+            (
+                |c| c.frame_time_budget_ms = f64::INFINITY,
+                "OgsConfig.frame_time_budget_ms",
+            ),
+            (
+                |c| {
+                    c.deterministic = 1;
+                    c.frame_time_budget_ms = 10.0;
+                },
+                "tracking.frame_time_budget_ms",
+            ),
             (|c| c.camera.fx = f64::NAN, "camera"),
             (
                 |c| {

@@ -45,6 +45,8 @@ pub struct OgsSlamStatus {
     /// The last error the mapping thread reported ("" if none; it keeps running), NUL-terminated,
     /// truncated to fit.
     pub mapper_error: [u8; OGS_MAPPER_ERROR_LEN],
+    /// Frames whose photometric refinement the per-frame time budget stopped.
+    pub budget_exhausted_frames: u64,
 }
 
 /// Fills `*out` with the instance's status. Cheap; never waits for the mapper.
@@ -93,6 +95,7 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
             refine_ms: t.refine_ms,
             mapping_ms: t.mapping_ms,
             mapper_error,
+            budget_exhausted_frames: s.budget_exhausted_frames,
         };
         // SAFETY: the caller promises `size >= known` writable bytes at `out`; the bytes a
         // newer header knows and this library does not are zeroed.

@@ -12,7 +12,8 @@
 //!   150 mapping iterations per keyframe).
 //! - `cpu`: the CPU profile: quarter-size mapping, Levenberg-Marquardt tracking on a 3-level
 //!   pyramid, capped iterations, aimed at a 51-frame KITTI run in about 15 minutes on 2 cores.
-//! - `ci`: tiny images and iteration counts for scenario tests.
+//! - `ci`: small images and iteration counts for scenario tests (60 mapping iterations per
+//!   keyframe, 8 LM tracking iterations on a 2-level pyramid).
 
 use std::path::Path;
 
@@ -98,6 +99,24 @@ pub struct CameraSection {
     pub t_vehicle_camera: Option<[f64; 16]>,
 }
 
+impl CameraSection {
+    /// The camera section of a calibrated camera: its native-resolution intrinsics and lens (if
+    /// any), no vehicle extrinsic.
+    pub fn new(intrinsics: Intrinsics, lens: Option<RadialTangential>) -> Self {
+        let k = intrinsics;
+        Self {
+            width: k.width,
+            height: k.height,
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            distortion: lens.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
+            t_vehicle_camera: None,
+        }
+    }
+}
+
 impl Default for CameraSection {
     /// KITTI 06's left grey camera (image_0) geometry, so a default config is usable.
     fn default() -> Self {
@@ -154,6 +173,12 @@ pub struct TrackingSection {
     pub gate_step_fraction: f64,
     /// Gate: largest accepted rotation correction, degrees.
     pub gate_max_rotation_deg: f64,
+    /// Per-frame time budget in milliseconds, counted from the start of tracking a frame: the
+    /// photometric refinement stops at its first iteration boundary past it, so a live caller is
+    /// not stalled (the frame can overrun it by one solver iteration plus two renders). 0: no
+    /// budget (every preset). Results then depend on machine load, so deterministic mode refuses
+    /// a budget.
+    pub frame_time_budget_ms: f64,
 }
 
 impl Default for TrackingSection {
@@ -166,6 +191,7 @@ impl Default for TrackingSection {
             max_iterations: 100,
             gate_step_fraction: 0.3,
             gate_max_rotation_deg: 2.0,
+            frame_time_budget_ms: 0.0,
         }
     }
 }
@@ -334,7 +360,11 @@ impl SlamConfig {
                 c.frame.pyramid_levels = 2;
                 c.tracking.solver = SolverKind::Lm;
                 c.tracking.max_iterations = 8;
-                c.mapping.iterations_per_keyframe = 30;
+                // 60, not 30: on the KITTI 06 stride replays at 307x93, 30 iterations left the map
+                // loose enough for its rendered depth (the PnP prior's 3D points) to drift the
+                // scale by ~30% along a replay; 60 took the five replays' mean ATE from 0.70 m to
+                // 0.20 m and the 51-frame run's from 0.185 m to 0.108 m (README, "Measured results").
+                c.mapping.iterations_per_keyframe = 60;
                 c.mapping.initial_ba_iterations = 40;
                 c.mapping.init_iterations = 100;
                 c.mapping.random_older_keyframes = 1;
@@ -463,6 +493,22 @@ impl SlamConfig {
             return Err(bad(
                 "tracking.gate_max_rotation_deg",
                 format!("{} is not in (0, 180]", t.gate_max_rotation_deg),
+            ));
+        }
+        if !(t.frame_time_budget_ms.is_finite() && t.frame_time_budget_ms >= 0.0) {
+            return Err(bad(
+                "tracking.frame_time_budget_ms",
+                format!("{} is not finite and >= 0", t.frame_time_budget_ms),
+            ));
+        }
+        if t.frame_time_budget_ms > 0.0 && self.runtime.deterministic {
+            return Err(bad(
+                "tracking.frame_time_budget_ms",
+                format!(
+                    "{} ms with runtime.deterministic = true: a time budget makes results \
+                     depend on machine load",
+                    t.frame_time_budget_ms
+                ),
             ));
         }
         match &t.frontend {

@@ -101,6 +101,8 @@ pub(crate) struct Pipeline {
     timings: StageTimings,
     mapper_error: Option<String>,
     keyframes_mapped: u32,
+    /// Frames whose refinement the per-frame time budget cut short.
+    budget_exhausted_frames: u64,
     render_out: Option<RenderOutput>,
     /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
     /// 0 again, and they must not meet the saved keyframes' tracks.
@@ -179,6 +181,7 @@ impl Pipeline {
             timings: StageTimings::default(),
             mapper_error: None,
             keyframes_mapped: 0,
+            budget_exhausted_frames: 0,
             render_out: None,
             track_id_base: 0,
         })
@@ -351,6 +354,8 @@ impl Pipeline {
         c.photometric.lm.max_iterations = t.max_iterations;
         c.gate.max_step_fraction = t.gate_step_fraction;
         c.gate.max_rotation_deg = t.gate_max_rotation_deg;
+        c.frame_budget = (t.frame_time_budget_ms > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(t.frame_time_budget_ms * 1e-3));
         c.validate()?;
         Ok(c)
     }
@@ -607,6 +612,9 @@ impl Pipeline {
         self.timings.frontend_ms = out.timings.front_end_s * 1e3;
         self.timings.prior_ms = (out.timings.prior_render_s + out.timings.pnp_s) * 1e3;
         self.timings.refine_ms = out.timings.refine_s * 1e3;
+        if out.refine.budget_exhausted {
+            self.budget_exhausted_frames += 1;
+        }
         let state = state_of(out.state);
         self.frames_since_keyframe += 1;
         let observations = out
@@ -989,6 +997,7 @@ impl Pipeline {
             initialized: self.scale.is_some(),
             mapper_busy: self.mapper.as_ref().is_some_and(|m| m.busy()),
             keyframes_mapped: self.keyframes_mapped,
+            budget_exhausted_frames: self.budget_exhausted_frames,
             timings: self.timings,
             mapper_error: self.mapper_error.clone(),
             metric: self.metric,

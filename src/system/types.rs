@@ -122,6 +122,8 @@ pub struct SlamStatus {
     pub mapper_busy: bool,
     /// Keyframes the mapper has finished.
     pub keyframes_mapped: u32,
+    /// Frames whose photometric refinement was stopped by `tracking.frame_time_budget_ms`.
+    pub budget_exhausted_frames: u64,
     /// Latest stage timings.
     pub timings: StageTimings,
     /// The last error the mapping thread reported, if any (it keeps running).

@@ -158,6 +158,7 @@ mod tests {
             final_cost: fin,
             coverage,
             levels: Vec::new(),
+            budget_exhausted: false,
         }
     }
 

@@ -27,9 +27,11 @@ pub use keyframe_policy::{
 pub use motion::{MotionKind, MotionModel, MotionPrediction};
 pub use photometric::{
     AdamConfig, ExposureMode, LevelReport, LmConfig, PhotometricConfig, RefineResult, Solver,
-    refine,
+    refine, refine_until,
 };
-pub use prior::{DepthSampling, LiftedPoints, PnpPrior, PriorConfig, PriorQuality};
+pub use prior::{
+    DepthSampling, LiftedPoints, MotionConsensus, PnpPrior, PriorConfig, PriorQuality,
+};
 pub use tracker::{PriorMode, PriorSource, StageTimings, TrackOutput, Tracker, TrackerConfig};
 
 #[cfg(test)]

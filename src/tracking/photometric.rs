@@ -265,8 +265,11 @@ pub struct RefineResult {
     /// Fraction of the full-resolution mask weight where the final render's opacity exceeds 0.5
     /// (how much of the observed frame the map explains).
     pub coverage: f64,
-    /// Per level, coarsest first.
+    /// Per level that ran, coarsest first (a level skipped by the deadline has none).
     pub levels: Vec<LevelReport>,
+    /// The deadline of [`refine_until`] stopped the iterations before their convergence test or
+    /// iteration cap did (the pose is the best reached by then; the gate judges it as any other).
+    pub budget_exhausted: bool,
 }
 
 /// What a solver reports for one level ([`refine`] adds the level, forwards and time).
@@ -275,6 +278,12 @@ struct SolverOutcome {
     initial_cost: f64,
     final_cost: f64,
     converged: bool,
+    budget_exhausted: bool,
+}
+
+/// Whether `deadline` has passed.
+fn past(deadline: Option<Instant>) -> bool {
+    deadline.is_some_and(|d| Instant::now() >= d)
 }
 
 /// One level's observation, mask and scratch buffers.
@@ -482,6 +491,22 @@ pub fn refine(
     raster: &mut dyn Rasterizer,
     config: &PhotometricConfig,
 ) -> Result<RefineResult> {
+    refine_until(map, prior_t_cw, frame, raster, config, None)
+}
+
+/// [`refine`] with a deadline (the tracker's per-frame time budget): once it has passed, every
+/// solver loop stops at its next iteration boundary (coarser levels end early, finer ones run no
+/// iteration) and [`RefineResult::budget_exhausted`] is set. The full-resolution costs at the
+/// prior and at the result are still evaluated, so the gate can judge the pose: the deadline
+/// can be overrun by one solver iteration plus those two renders.
+pub fn refine_until(
+    map: &GaussianMap,
+    prior_t_cw: &Se3,
+    frame: &PreparedFrame,
+    raster: &mut dyn Rasterizer,
+    config: &PhotometricConfig,
+    deadline: Option<Instant>,
+) -> Result<RefineResult> {
     config.validate()?;
     let available = frame.levels().len();
     let coarsest = config.coarsest_level.min(available.saturating_sub(1));
@@ -500,6 +525,7 @@ pub fn refine(
     let mut initial_cost = None;
     let mut final_cost = 0.0;
     let mut coverage = 0.0;
+    let mut budget_exhausted = false;
     for (l, mask) in masks.into_iter().enumerate().rev() {
         let level = frame
             .level(l)
@@ -510,29 +536,50 @@ pub fn refine(
             data.render(raster, map, prior_t_cw, &config.render)?;
             initial_cost = Some(data.cost(0.0, 0.0));
         }
-        let outcome = match config.solver {
-            Solver::Adam => adam_level(&mut data, map, raster, config, &mut t_cw, &mut exposure)?,
-            Solver::LevenbergMarquardt => {
-                lm_level(&mut data, map, raster, config, &mut t_cw, &mut exposure)?
-            }
-        };
-        let report = LevelReport {
-            level: l,
-            iterations: outcome.iterations,
-            forwards: data.forwards,
-            initial_cost: outcome.initial_cost,
-            final_cost: outcome.final_cost,
-            converged: outcome.converged,
-            seconds: started.elapsed().as_secs_f64(),
-        };
-        tracing::debug!(?report, solver = ?config.solver, "photometric level done");
-        iterations += report.iterations;
+        // A level that starts past the deadline runs no solver at all (not even its first
+        // evaluation); the costs at level 0 are still rendered below for the gate.
+        if past(deadline) {
+            budget_exhausted = true;
+        } else {
+            let outcome = match config.solver {
+                Solver::Adam => adam_level(
+                    &mut data,
+                    map,
+                    raster,
+                    config,
+                    &mut t_cw,
+                    &mut exposure,
+                    deadline,
+                )?,
+                Solver::LevenbergMarquardt => lm_level(
+                    &mut data,
+                    map,
+                    raster,
+                    config,
+                    &mut t_cw,
+                    &mut exposure,
+                    deadline,
+                )?,
+            };
+            budget_exhausted |= outcome.budget_exhausted;
+            let report = LevelReport {
+                level: l,
+                iterations: outcome.iterations,
+                forwards: data.forwards,
+                initial_cost: outcome.initial_cost,
+                final_cost: outcome.final_cost,
+                converged: outcome.converged,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            tracing::debug!(?report, solver = ?config.solver, "photometric level done");
+            iterations += report.iterations;
+            reports.push(report);
+        }
         if l == 0 {
             data.render(raster, map, &t_cw, &config.render)?;
             final_cost = data.cost(exposure.0, exposure.1);
             coverage = coverage_of(&data);
         }
-        reports.push(report);
     }
     Ok(RefineResult {
         t_cw,
@@ -542,6 +589,7 @@ pub fn refine(
         final_cost,
         coverage,
         levels: reports,
+        budget_exhausted,
     })
 }
 
@@ -567,6 +615,7 @@ fn adam_level(
     config: &PhotometricConfig,
     t_cw: &mut Se3,
     exposure: &mut (f64, f64),
+    deadline: Option<Instant>,
 ) -> Result<SolverOutcome> {
     let c = &config.adam;
     let (r, t, e) = (c.lr_rho, c.lr_theta, c.lr_exposure);
@@ -575,11 +624,17 @@ fn adam_level(
     let mut cost = 0.0;
     let mut iterations = 0;
     let mut converged = false;
+    let mut budget_exhausted = false;
     while iterations < c.max_iterations {
         data.render(raster, map, t_cw, &config.render)?;
         let (a, b) = *exposure;
         cost = data.cost(a, b);
         initial_cost.get_or_insert(cost);
+        // Checked after the cost so that the level still reports the cost it ends at.
+        if past(deadline) {
+            budget_exhausted = true;
+            break;
+        }
         let grad = data.l1_gradient(raster, a, b)?;
         let delta = adam.step(&grad)?;
         let tau = Vector6::from_column_slice(&delta[..6]);
@@ -597,6 +652,7 @@ fn adam_level(
         initial_cost: initial_cost.unwrap_or(cost),
         final_cost: cost,
         converged,
+        budget_exhausted,
     })
 }
 
@@ -638,6 +694,7 @@ fn lm_level(
     config: &PhotometricConfig,
     t_cw: &mut Se3,
     exposure: &mut (f64, f64),
+    deadline: Option<Instant>,
 ) -> Result<SolverOutcome> {
     let c = &config.lm;
     let (mut cost, e) = lm_evaluate(data, map, raster, config, t_cw, *exposure)?;
@@ -646,7 +703,12 @@ fn lm_level(
     let mut lambda = c.initial_lambda;
     let mut iterations = 0;
     let mut converged = false;
+    let mut budget_exhausted = false;
     'outer: while iterations < c.max_iterations {
+        if past(deadline) {
+            budget_exhausted = true;
+            break;
+        }
         iterations += 1;
         // The latest forward is at `t_cw` (either the first evaluation or the accepted candidate).
         let s = exposure.0.exp() as f32;
@@ -733,5 +795,6 @@ fn lm_level(
         initial_cost,
         final_cost: cost,
         converged,
+        budget_exhausted,
     })
 }

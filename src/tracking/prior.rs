@@ -26,7 +26,8 @@
 //! Fewer than [`PriorConfig::min_points`] lifted points, or a PnP failure, is an error (never a
 //! pose). A pose with fewer than [`PriorConfig::good_min_inliers`] inliers or an inlier ratio below
 //! [`PriorConfig::good_min_inlier_ratio`] is [`PriorQuality::Weak`]: the tracker then prefers the
-//! motion model where it has one.
+//! motion model where it has one, unless the motion model's prediction explains fewer of the
+//! lifted points than the PnP pose does ([`motion_consensus`]).
 
 use nalgebra::{Vector2, Vector3};
 
@@ -64,6 +65,11 @@ pub struct PriorConfig {
     pub good_min_inliers: usize,
     /// Lowest inlier ratio of a [`PriorQuality::Good`] prior (0.5).
     pub good_min_inlier_ratio: f64,
+    /// A weak PnP prior overrules the motion model when the model's predicted pose explains
+    /// fewer lifted points (within the PnP inlier threshold) than this fraction of the PnP
+    /// inliers' count (1.0: the better-supported hypothesis wins, the motion model on ties; 0:
+    /// the motion model always wins, the behaviour before). See [`motion_consensus`].
+    pub motion_min_consensus: f64,
 }
 
 impl Default for PriorConfig {
@@ -77,6 +83,7 @@ impl Default for PriorConfig {
             min_points: 12,
             good_min_inliers: 30,
             good_min_inlier_ratio: 0.5,
+            motion_min_consensus: 1.0,
         }
     }
 }
@@ -132,7 +139,73 @@ impl PriorConfig {
                 format!("{} is not in [0, 1]", self.good_min_inlier_ratio),
             ));
         }
+        if !(self.motion_min_consensus.is_finite()
+            && (0.0..=1.0).contains(&self.motion_min_consensus))
+        {
+            return Err(Error::invalid(
+                "prior.motion_min_consensus",
+                format!("{} is not in [0, 1]", self.motion_min_consensus),
+            ));
+        }
         Ok(())
+    }
+}
+
+/// Number of `lifted` points that `t_cw` reprojects within `threshold_px` of their pixels in
+/// frame `k` (points behind the camera count as outliers).
+pub fn count_consistent(
+    lifted: &LiftedPoints,
+    k_b: &Intrinsics,
+    t_cw: &Se3,
+    threshold_px: f64,
+) -> usize {
+    lifted
+        .points_w
+        .iter()
+        .zip(&lifted.pixels_b)
+        .filter(|(p_w, px)| {
+            k_b.project(&t_cw.transform_point(p_w))
+                .is_some_and(|uv| (uv - **px).norm() <= threshold_px)
+        })
+        .count()
+}
+
+/// How the motion model's predicted pose fares on the measurements behind a weak PnP prior
+/// ([`motion_consensus`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MotionConsensus {
+    /// Lifted points the predicted pose reprojects within the PnP inlier threshold.
+    pub explained: usize,
+    /// The PnP pose's inliers, the count to match.
+    pub pnp_inliers: usize,
+    /// `explained >= motion_min_consensus * pnp_inliers`: the prediction is as consistent with
+    /// the correspondences as the tracker requires, and it is preferred over the weak PnP pose.
+    pub agrees: bool,
+}
+
+/// Judges the motion model's predicted pose `predicted_t_cw` on the lifted points behind a weak
+/// PnP prior `pnp`: it agrees when it reprojects at least [`PriorConfig::motion_min_consensus`]
+/// times as many of them within the PnP inlier threshold as the PnP pose has inliers.
+///
+/// Why: a PnP pose from 12-30 inliers is rated weak and the tracker preferred constant velocity
+/// whenever it had one. On replays with uneven frame spacing (the KITTI stride replays: steps of
+/// 1-3 frames under uniform timestamps) the predicted step is off by up to 3x; the photometric
+/// refinement may move only 30% of the prior's step, so the frame kept the wrong length while the
+/// weak PnP pose had the right one. Both hypotheses are judged on the same evidence, as RANSAC
+/// judges its samples; with the default 1.0 the motion model wins ties, so wherever it explains
+/// the measurements (a smooth drive) nothing changes.
+pub fn motion_consensus(
+    lifted: &LiftedPoints,
+    pnp: &PnpPrior,
+    k_b: &Intrinsics,
+    predicted_t_cw: &Se3,
+    config: &PriorConfig,
+) -> MotionConsensus {
+    let explained = count_consistent(lifted, k_b, predicted_t_cw, config.pnp.threshold_px);
+    MotionConsensus {
+        explained,
+        pnp_inliers: pnp.num_inliers,
+        agrees: explained as f64 >= config.motion_min_consensus * pnp.num_inliers as f64,
     }
 }
 
@@ -536,6 +609,60 @@ mod tests {
             assert_eq!(prior.quality, PriorQuality::Good);
             assert!(et < 0.01 && er < 0.05, "{et} m, {er} deg");
         }
+    }
+
+    #[test]
+    fn the_motion_model_agrees_only_when_it_explains_as_many_points_as_pnp() {
+        // Exact lifted points: the true pose explains all of them.
+        let (corr, truth) = scripted();
+        let lifted = LiftedPoints {
+            points_w: truth.clone(),
+            pixels_b: corr.iter().map(|c| Vector2::from(c.pixel_b)).collect(),
+            correspondence_index: (0..corr.len()).collect(),
+            ..LiftedPoints::default()
+        };
+        let config = PriorConfig::default();
+        let pnp = estimate_prior(&lifted, &k(), &config).expect("prior");
+        assert_eq!(pnp.num_inliers, lifted.points_w.len());
+        let c_b = centre_of(&t_cw_b());
+        let c_a = t_wc_a().translation;
+        // A prediction with the right pose, and ones whose step from a is 1.5x / 0.5x the true
+        // one (a stride replay's constant-velocity error), same rotation.
+        let with_step = |f: f64| {
+            let c = c_a + f * (c_b - c_a);
+            let r = t_cw_b().rotation;
+            Se3::new(r, -(r.act(&c)))
+        };
+        let exact = motion_consensus(&lifted, &pnp, &k(), &with_step(1.0), &config);
+        assert!(exact.agrees, "{exact:?}");
+        assert_eq!(exact.explained, lifted.points_w.len());
+        for f in [1.5, 0.5] {
+            let off = motion_consensus(&lifted, &pnp, &k(), &with_step(f), &config);
+            assert!(!off.agrees, "step x{f}: {off:?}");
+            // Far points barely move with the step length: a wrong step still explains many of
+            // them (233 of 308 at x1.5 here), which is why the default ratio is 1, not a half.
+            assert!(off.explained < off.pnp_inliers, "step x{f}: {off:?}");
+            // With the ratio at 0 the motion model always wins (the behaviour before).
+            let lenient = PriorConfig {
+                motion_min_consensus: 0.0,
+                ..config
+            };
+            assert!(motion_consensus(&lifted, &pnp, &k(), &with_step(f), &lenient).agrees);
+        }
+        // A point behind the predicted camera is not explained.
+        assert_eq!(
+            count_consistent(&lifted, &k(), &with_step(40.0), config.pnp.threshold_px),
+            0
+        );
+        let bad = PriorConfig {
+            motion_min_consensus: 1.5,
+            ..config
+        };
+        assert!(bad.validate().is_err());
+    }
+
+    fn centre_of(t_cw: &Se3) -> Vector3<f64> {
+        -(t_cw.rotation.inverse().act(&t_cw.translation))
     }
 
     #[test]

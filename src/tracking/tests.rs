@@ -788,3 +788,60 @@ fn a_failed_prior_falls_back_to_the_motion_model_only_when_enabled() {
         assert!(tracker.set_previous_pose(p1).is_err());
     }
 }
+
+/// The per-frame time budget: a deadline that has already passed stops both solvers before
+/// their first iteration (the prior comes back, both costs evaluated, `budget_exhausted` set);
+/// a generous one changes nothing, bit for bit.
+#[test]
+fn a_passed_deadline_stops_the_refinement_and_a_far_one_changes_nothing() {
+    let (street, scenes) = scenes();
+    let scene = &scenes[0];
+    let truth = scaled_t_cw(street, scene.k, scene.median);
+    let frame = prepare(street, scene.k, 3);
+    let r0 = So3::exp(&Vector3::new(0.0, 0.3f64.to_radians(), 0.0)) * truth.rotation;
+    let c0 = gate::centre(&truth) + Vector3::new(0.004, 0.0, 0.003);
+    let prior = Se3::new(r0, -(r0.act(&c0)));
+    let scale = SceneScale::monocular();
+    for cfg in [
+        PhotometricConfig::reference(&scale),
+        PhotometricConfig::gauss_newton(&scale),
+    ] {
+        let mut raster = CpuRasterizer::new();
+        let free = refine(&scene.map, &prior, &frame, &mut raster, &cfg).expect("refine");
+        assert!(!free.budget_exhausted && free.iterations > 0);
+        let far = refine_until(
+            &scene.map,
+            &prior,
+            &frame,
+            &mut raster,
+            &cfg,
+            Some(Instant::now() + std::time::Duration::from_secs(3600)),
+        )
+        .expect("refine");
+        // Identical but for the levels' wall times.
+        let untimed = |mut r: RefineResult| {
+            r.levels.iter_mut().for_each(|l| l.seconds = 0.0);
+            r
+        };
+        assert_eq!(untimed(far), untimed(free), "{:?}", cfg.solver);
+        let cut = refine_until(
+            &scene.map,
+            &prior,
+            &frame,
+            &mut raster,
+            &cfg,
+            Some(Instant::now()),
+        )
+        .expect("refine");
+        assert!(cut.budget_exhausted, "{:?}", cfg.solver);
+        assert_eq!(cut.iterations, 0);
+        assert!(cut.levels.is_empty());
+        assert_eq!(cut.t_cw, prior);
+        // Both full-resolution costs are real evaluations at the prior, for the gate.
+        assert!(cut.initial_cost > 0.0 && cut.initial_cost == cut.final_cost);
+        assert!(cut.coverage > 0.5, "coverage {}", cut.coverage);
+        let decision = gate(&prior, &prior, &cut, &GateConfig::default());
+        assert_eq!(decision.reason, GateReason::NoImprovement);
+        assert_eq!(decision.t_cw, prior);
+    }
+}

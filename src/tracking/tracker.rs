@@ -12,8 +12,9 @@
 //!    the constant-velocity model ([`super::motion`]) takes over when
 //!    [`TrackerConfig::motion_fallback`] is on and it has two poses; otherwise a failed PnP leaves
 //!    the previous pose (constant position) and a weak one is used as it is.
-//! 3. Refinement ([`super::photometric::refine`]) from the prior, then the gate
-//!    ([`super::gate::gate`]) accepts the refined pose or keeps the prior.
+//! 3. Refinement ([`super::photometric::refine_until`], with the frame budget's deadline) from
+//!    the prior, then the gate ([`super::gate::gate`]) accepts the refined pose or keeps the
+//!    prior.
 //! 4. A final render at the chosen pose gives the per-Gaussian `touched` counts and the median
 //!    rendered depth (`depth / opacity` over pixels with opacity above
 //!    [`TrackerConfig::median_depth_min_opacity`]) for the keyframe policy.
@@ -39,12 +40,12 @@ use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOutput};
 use crate::time::Timestamp;
 
-use super::gate::{GateConfig, GateDecision, TrackingState, gate};
+use super::gate::{GateConfig, GateDecision, TrackingState, centre, gate};
 use super::motion::{MotionKind, MotionModel};
-use super::photometric::{PhotometricConfig, RefineResult, refine};
+use super::photometric::{PhotometricConfig, RefineResult, refine_until};
 use super::prior::{
-    LiftedPoints, PnpPrior, PriorConfig, PriorQuality, estimate_prior, lift_from_pointmap,
-    lift_from_render,
+    LiftedPoints, MotionConsensus, PnpPrior, PriorConfig, PriorQuality, estimate_prior,
+    lift_from_pointmap, lift_from_render, motion_consensus,
 };
 
 /// Where the 3D points of the PnP prior come from, or whether PnP runs at all.
@@ -77,6 +78,11 @@ pub struct TrackerConfig {
     /// while the map does not change between frames: call [`Tracker::invalidate_render`] after
     /// every map update, or leave this off (the default).
     pub reuse_last_render: bool,
+    /// Per-frame time budget, counted from the start of [`Tracker::track`]: the photometric
+    /// refinement stops at its first iteration boundary past it ([`refine_until`]), so a live
+    /// caller is not stalled by a slow frame. `None` (the default): no budget. A budget makes
+    /// results depend on machine load (the system config refuses it in deterministic mode).
+    pub frame_budget: Option<std::time::Duration>,
 }
 
 impl TrackerConfig {
@@ -92,6 +98,7 @@ impl TrackerConfig {
             motion_fallback: true,
             median_depth_min_opacity: 0.5,
             reuse_last_render: false,
+            frame_budget: None,
         }
     }
 
@@ -186,6 +193,9 @@ pub struct TrackOutput {
     pub pnp: Option<PnpPrior>,
     /// Why PnP produced no pose, when it ran and failed.
     pub pnp_failure: Option<String>,
+    /// How the motion model's prediction fared against a weak PnP prior (`None` unless both
+    /// existed and the motion fallback is on).
+    pub motion_consensus: Option<MotionConsensus>,
     /// The points lifted for PnP and why the others were dropped (`None` when PnP did not run).
     pub lifted: Option<LiftedPoints>,
     /// The front end's result (`None` in motion-only mode), for mapping and the scale mapper.
@@ -601,14 +611,25 @@ impl Tracker {
         } else {
             PriorSource::MapPnp
         };
+        let mut consensus = None;
         let (prior_source, prior_t_cw) = match (&pnp, config.prior_mode) {
             (_, PriorMode::MotionOnly) => match velocity {
                 Some(v) => (PriorSource::ConstantVelocity, v.t_cw),
                 None => (PriorSource::ConstantPosition, prev.t_cw),
             },
             (Some(p), _) if p.quality == PriorQuality::Good => (pnp_source, p.t_cw),
-            (Some(p), _) => match velocity {
-                Some(v) if config.motion_fallback => (PriorSource::ConstantVelocity, v.t_cw),
+            // A weak PnP pose gives way to the motion model unless the lifted points contradict
+            // the model's prediction (`motion_consensus`).
+            (Some(p), _) => match (velocity, &lifted) {
+                (Some(v), Some(l)) if config.motion_fallback => {
+                    let c = motion_consensus(l, p, &k_b, &v.t_cw, &config.prior);
+                    consensus = Some(c);
+                    if c.agrees {
+                        (PriorSource::ConstantVelocity, v.t_cw)
+                    } else {
+                        (pnp_source, p.t_cw)
+                    }
+                }
                 _ => (pnp_source, p.t_cw),
             },
             (None, _) => match velocity {
@@ -619,7 +640,15 @@ impl Tracker {
 
         // 3. Refinement and gate.
         let t = Instant::now();
-        let refined = refine(map, &prior_t_cw, frame, raster, &config.photometric)?;
+        let deadline = config.frame_budget.map(|b| started + b);
+        let refined = refine_until(
+            map,
+            &prior_t_cw,
+            frame,
+            raster,
+            &config.photometric,
+            deadline,
+        )?;
         timings.refine_s = t.elapsed().as_secs_f64();
         timings.refine_levels_s = refined
             .levels
@@ -649,6 +678,7 @@ impl Tracker {
         let touched = out.touched.clone();
         timings.final_render_s = t.elapsed().as_secs_f64();
 
+        let prev_centre = centre(&prev.t_cw);
         // State update (infallible from here: the timestamp was checked against the motion
         // model's last one, which is the previous frame's).
         self.motion.observe(timestamp, decision.t_cw)?;
@@ -667,6 +697,14 @@ impl Tracker {
             ?prior_source,
             state = ?decision.state,
             inliers = pnp.as_ref().map(|p| p.num_inliers),
+            pnp_quality = ?pnp.as_ref().map(|p| p.quality),
+            lifted_n = lifted.as_ref().map(|l| l.points_w.len()),
+            motion_explained = consensus.map(|c| c.explained),
+            prior_step = (centre(&prior_t_cw) - prev_centre).norm(),
+            pnp_step = pnp.as_ref().map(|p| (centre(&p.t_cw) - prev_centre).norm()),
+            velocity_step = velocity.map(|v| (centre(&v.t_cw) - prev_centre).norm()),
+            final_step = (centre(&decision.t_cw) - prev_centre).norm(),
+            gate = ?decision.reason,
             total_s = timings.total_s,
             "frame tracked"
         );
@@ -679,6 +717,7 @@ impl Tracker {
             prior_t_cw,
             pnp,
             pnp_failure,
+            motion_consensus: consensus,
             lifted,
             pointmap,
             refine: refined,

@@ -8,13 +8,12 @@ use std::process::Command;
 use std::sync::Arc;
 
 use opengs_slam::Error;
-use opengs_slam::dataset::Sequence;
-use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+use opengs_slam::dataset::synthetic::SyntheticStreet;
 use opengs_slam::eval::lpips::Lpips;
 use opengs_slam::experiment::{RunOptions, compute_metrics, run_sequence};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::pointmap::onnx::OnnxConfig;
-use opengs_slam::system::{CameraSection, SlamConfig};
+use opengs_slam::system::SlamConfig;
 
 fn model_path() -> Option<PathBuf> {
     let p = crate::prereq::shared_path("models/lpips_alex.onnx")?;
@@ -218,25 +217,8 @@ fn a_model_with_other_ports_is_rejected_naming_the_port() {
 }
 
 fn street(frames: usize, width: u32, height: u32) -> (SyntheticStreet, SlamConfig) {
-    let seq = SyntheticStreet::new(SyntheticConfig {
-        width,
-        height,
-        frames,
-        ..SyntheticConfig::default()
-    })
-    .unwrap();
-    let k = seq.calibration().intrinsics;
-    let camera = CameraSection {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: None,
-        t_vehicle_camera: None,
-    };
-    let config = SlamConfig::preset("ci", camera).unwrap();
+    let seq = crate::system::street(frames, width, height);
+    let config = SlamConfig::preset("ci", crate::system::camera_of(&seq)).unwrap();
     (seq, config)
 }
 

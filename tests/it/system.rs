@@ -10,22 +10,12 @@ use opengs_slam::imgproc::{ImageView, PixelFormat};
 use opengs_slam::system::{CameraSection, FrameState, Slam, SlamConfig};
 use opengs_slam::{Error, Timestamp};
 
-fn camera_of(seq: &dyn Sequence) -> CameraSection {
+pub(crate) fn camera_of(seq: &dyn Sequence) -> CameraSection {
     let cal = seq.calibration();
-    let k = cal.intrinsics;
-    CameraSection {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: cal.distortion.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
-        t_vehicle_camera: None,
-    }
+    CameraSection::new(cal.intrinsics, cal.distortion)
 }
 
-fn street(frames: usize, width: u32, height: u32) -> SyntheticStreet {
+pub(crate) fn street(frames: usize, width: u32, height: u32) -> SyntheticStreet {
     SyntheticStreet::new(SyntheticConfig {
         width,
         height,
@@ -66,7 +56,7 @@ fn synthetic_street_beats_constant_velocity_and_renders() {
         m.seconds
     );
     // Issue 7's targets: ATE below half the constant-velocity baseline and at least 80% of frames
-    // `ok`. Both met by this build (measured: ATE 0.129 m against 1.400 m, 37 of 40 ok).
+    // `ok`. Both met by this build (measured: ATE 0.073 m against 1.400 m, 40 of 40 ok).
     assert!(ate < 0.5 * cv, "ATE {ate} not below half the baseline {cv}");
     assert!(
         m.ok_fraction >= 0.8,
@@ -76,13 +66,14 @@ fn synthetic_street_beats_constant_velocity_and_renders() {
     assert_eq!(m.states.lost + m.states.initializing, 0, "{:?}", m.states);
     assert!(m.keyframes >= 3, "{} keyframes", m.keyframes);
     assert!(m.frames_scored >= 10, "{} frames scored", m.frames_scored);
-    // Measured 24.2 dB without sky (24.9 dB full frame); the issue's 30 dB is not reached.
+    // Measured 25.0 dB without sky (25.8 dB full frame); the issue's 30 dB is not reached. The
+    // floor stated and asserted: 23 dB.
     let psnr = m.psnr_no_sky_db.expect("PSNR without sky");
-    assert!(psnr > 22.0, "non-keyframe PSNR without sky {psnr} dB");
+    assert!(psnr > 23.0, "non-keyframe PSNR without sky {psnr} dB");
 }
 
 #[test]
-fn kitti_replay_at_quarter_resolution_tracks_every_frame() {
+fn kitti_replay_at_quarter_resolution_beats_half_the_constant_velocity_baseline() {
     let Some(root) = crate::prereq::shared_path("data/kitti_odometry/sequences/06") else {
         return;
     };
@@ -107,18 +98,12 @@ fn kitti_replay_at_quarter_resolution_tracks_every_frame() {
          {cv:.3} m, states {:?}, keyframes {}, PSNR {:?}, {:.1} s",
         m.states, m.keyframes, m.psnr_db, m.seconds
     );
-    // Issue 7's target is ATE below half the in-run constant-velocity baseline: NOT met. This
-    // build gives every frame a pose on all five stride replays (the build before left 20 of
-    // 23-29 frames of four of them at the initialising identity: 11-14 m, or no map at all), at
-    // ATE 0.82-1.25 m against constant velocity's 1.00-1.54 m; on this seed it is 1.16 m against
-    // 1.00 m (the earlier build's 0.79 m here came with those failures elsewhere), from a scale
-    // drift of ~30% along the replay (first steps too long). Asserted: every frame tracked, none
-    // lost, and the ATE within 1.25x of the baseline, as a regression bound.
+    // Issue 7's target: ATE below half the in-run constant-velocity baseline. Met since the
+    // weak-PnP consensus test and 60 mapping iterations per keyframe (ci preset): measured
+    // 0.085 m against 1.00 m (was 1.16 m: a ~30% scale drift along the replay). Every frame
+    // must have been tracked, none lost.
     assert_eq!(m.states.initializing + m.states.lost, 0, "{:?}", m.states);
-    assert!(
-        ate < 1.25 * cv,
-        "ATE {ate} not within 1.25x the baseline {cv}"
-    );
+    assert!(ate < 0.5 * cv, "ATE {ate} not below half the baseline {cv}");
 }
 
 fn push_all(seq: &SyntheticStreet, slam: &mut Slam) {
@@ -164,6 +149,43 @@ fn deterministic_mode_repeats_bit_for_bit() {
     );
     assert!(runs[0].0 == runs[1].0, "trajectories differ");
     assert!(runs[0].1 == runs[1].1, "maps differ");
+}
+
+/// Issue 7's per-frame time budget: refused in deterministic mode (naming the field); with a
+/// budget no frame can meet, every tracked frame's refinement is cut (counted in the status) and
+/// keeps its prior, and every frame still gets a pose.
+#[test]
+fn the_frame_time_budget_cuts_refinement_and_is_refused_in_deterministic_mode() {
+    let seq = street(14, 160, 96);
+    let mut config = SlamConfig::preset("ci", camera_of(&seq)).unwrap();
+    config.tracking.frame_time_budget_ms = 5.0;
+    let err = Slam::new(config.clone())
+        .err()
+        .expect("deterministic + budget refused");
+    assert!(
+        err.to_string().contains("tracking.frame_time_budget_ms"),
+        "{err}"
+    );
+    config.runtime.deterministic = false;
+    // 1 ns: always past by the time refinement starts.
+    config.tracking.frame_time_budget_ms = 1e-6;
+    let mut slam = Slam::new(config).unwrap();
+    push_all(&seq, &mut slam);
+    let status = slam.status();
+    let trajectory = slam.trajectory();
+    assert_eq!(trajectory.len(), seq.len());
+    assert!(status.initialized, "{status:?}");
+    let ok = trajectory
+        .iter()
+        .filter(|f| f.state == FrameState::Ok)
+        .count();
+    assert!(status.budget_exhausted_frames >= 3, "{status:?}");
+    // A cut refinement never lowers the cost, so the gate keeps the prior: at most the frames
+    // localised during initialisation (by PnP on the two-view points, not refined) are `ok`.
+    assert!(
+        ok as u64 + status.budget_exhausted_frames <= seq.len() as u64,
+        "{ok} ok, {status:?}"
+    );
 }
 
 #[test]

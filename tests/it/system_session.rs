@@ -10,11 +10,11 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use opengs_slam::dataset::Sequence;
-use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+use opengs_slam::dataset::synthetic::SyntheticStreet;
 use opengs_slam::geometry::umeyama::align_sim3;
 use opengs_slam::geometry::{Se3, So3};
 use opengs_slam::imgproc::{ImageView, PixelFormat};
-use opengs_slam::system::{CameraSection, FrameResult, FrameState, KeyframeInfo, Slam, SlamConfig};
+use opengs_slam::system::{FrameResult, FrameState, KeyframeInfo, Slam, SlamConfig};
 use opengs_slam::{Error, Timestamp};
 
 /// Frames before the save.
@@ -36,20 +36,6 @@ pub struct Fixture {
     /// The saving instance's results for the next `MORE` frames.
     continued: Vec<FrameResult>,
     keyframes_continued: usize,
-}
-
-fn camera_of(seq: &dyn Sequence) -> CameraSection {
-    let k = seq.calibration().intrinsics;
-    CameraSection {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: None,
-        t_vehicle_camera: None,
-    }
 }
 
 fn push(slam: &mut Slam, seq: &SyntheticStreet, i: usize) -> opengs_slam::Result<FrameResult> {
@@ -78,14 +64,8 @@ fn render_first_keyframe(slam: &mut Slam, keyframes: &[KeyframeInfo]) -> Vec<f32
 pub fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
     FIXTURE.get_or_init(|| {
-        let seq = SyntheticStreet::new(SyntheticConfig {
-            width: 320,
-            height: 192,
-            frames: SAVED + MORE,
-            ..SyntheticConfig::default()
-        })
-        .unwrap();
-        let config = SlamConfig::preset("ci", camera_of(&seq)).unwrap();
+        let seq = crate::system::street(SAVED + MORE, 320, 192);
+        let config = SlamConfig::preset("ci", crate::system::camera_of(&seq)).unwrap();
         let mut slam = Slam::new(config.clone()).unwrap();
         let t = std::time::Instant::now();
         for i in 0..SAVED {

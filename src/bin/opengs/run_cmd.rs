@@ -120,17 +120,7 @@ pub fn build_config(
     sequence: &dyn Sequence,
 ) -> Result<SlamConfig, Box<dyn std::error::Error>> {
     let cal = sequence.calibration();
-    let k = cal.intrinsics;
-    let camera = CameraSection {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: cal.distortion.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
-        t_vehicle_camera: None,
-    };
+    let camera = CameraSection::new(cal.intrinsics, cal.distortion);
     let mut config = SlamConfig::preset(&args.preset, camera.clone())?;
     if let Some(path) = &args.config {
         let text =
