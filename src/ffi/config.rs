@@ -477,9 +477,14 @@ mod tests {
         let s = convert(c).unwrap();
         assert_eq!(s.mapping.window_size, 6);
         assert_eq!(s.runtime.seed, 9);
+        let ci = SlamConfig::preset("ci", CameraSection::default()).unwrap();
         assert_eq!(
-            s.mapping.iterations_per_keyframe, 30,
+            s.mapping.iterations_per_keyframe, ci.mapping.iterations_per_keyframe,
             "the ci preset's, kept"
+        );
+        assert_ne!(
+            ci.mapping.iterations_per_keyframe,
+            SlamConfig::default().mapping.iterations_per_keyframe
         );
         std::fs::write(&path, "[mapping]\nwindow_size = 1\n").unwrap();
         let err = convert(c).unwrap_err().to_string();

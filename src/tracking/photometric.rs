@@ -281,6 +281,17 @@ struct SolverOutcome {
     budget_exhausted: bool,
 }
 
+/// One level's solver ([`adam_level`], [`lm_level`]): updates the pose and exposure in place.
+type LevelSolver = fn(
+    &mut LevelData<'_>,
+    &GaussianMap,
+    &mut dyn Rasterizer,
+    &PhotometricConfig,
+    &mut Se3,
+    &mut (f64, f64),
+    Option<Instant>,
+) -> Result<SolverOutcome>;
+
 /// Whether `deadline` has passed.
 fn past(deadline: Option<Instant>) -> bool {
     deadline.is_some_and(|d| Instant::now() >= d)
@@ -541,26 +552,19 @@ pub fn refine_until(
         if past(deadline) {
             budget_exhausted = true;
         } else {
-            let outcome = match config.solver {
-                Solver::Adam => adam_level(
-                    &mut data,
-                    map,
-                    raster,
-                    config,
-                    &mut t_cw,
-                    &mut exposure,
-                    deadline,
-                )?,
-                Solver::LevenbergMarquardt => lm_level(
-                    &mut data,
-                    map,
-                    raster,
-                    config,
-                    &mut t_cw,
-                    &mut exposure,
-                    deadline,
-                )?,
+            let solve: LevelSolver = match config.solver {
+                Solver::Adam => adam_level,
+                Solver::LevenbergMarquardt => lm_level,
             };
+            let outcome = solve(
+                &mut data,
+                map,
+                raster,
+                config,
+                &mut t_cw,
+                &mut exposure,
+                deadline,
+            )?;
             budget_exhausted |= outcome.budget_exhausted;
             let report = LevelReport {
                 level: l,

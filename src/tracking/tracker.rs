@@ -8,10 +8,11 @@
 //!    `k-1`'s level-0 intrinsics (or the tracker reuses its own final render of `k-1`, when
 //!    [`TrackerConfig::reuse_last_render`] is set and nothing moved since), the correspondences
 //!    are lifted with that depth and PnP gives `T_cw(k)`; in [`PriorMode::Pointmap`] the points
-//!    are the source's times the caller's scale. Where PnP fails, or is [`PriorQuality::Weak`],
-//!    the constant-velocity model ([`super::motion`]) takes over when
-//!    [`TrackerConfig::motion_fallback`] is on and it has two poses; otherwise a failed PnP leaves
-//!    the previous pose (constant position) and a weak one is used as it is.
+//!    are the source's times the caller's scale. Where PnP fails the constant-velocity model
+//!    ([`super::motion`]) takes over when [`TrackerConfig::motion_fallback`] is on and it has two
+//!    poses; where PnP is [`PriorQuality::Weak`] it takes over only if its prediction explains the
+//!    lifted points as well as the PnP pose does ([`super::prior::motion_consensus`]). Otherwise a
+//!    failed PnP leaves the previous pose (constant position) and a weak one is used as it is.
 //! 3. Refinement ([`super::photometric::refine_until`], with the frame budget's deadline) from
 //!    the prior, then the gate ([`super::gate::gate`]) accepts the refined pose or keeps the
 //!    prior.
