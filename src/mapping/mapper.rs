@@ -8,7 +8,9 @@
 //!    triangulated with the window's (map-scale) poses ([`super::triangulate`]) and the new
 //!    points, expressed in the new keyframe's camera, go through the insertion policy
 //!    ([`super::insertion`]: only what the map does not explain, voxel-subsampled, under the
-//!    budget);
+//!    budget); a keyframe that brings dense points of a dense source gets them in map units by
+//!    a per-keyframe robust fit against the map's rendered depth ([`super::dense`]) and through
+//!    the same policy (instead of the depth fill);
 //! 4. local-window bundle adjustment ([`super::ba`]): the initial BA when the window first
 //!    fills, the per-keyframe schedule otherwise;
 //! 5. the refined poses and exposures go back to the keyframe store; the map snapshot is what
@@ -31,10 +33,12 @@ use crate::imgproc::ImageF32;
 use crate::render::{Camera, Rasterizer, RenderOutput};
 
 use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
+use super::dense::{DenseCandidates, DenseInsertionConfig, scale_dense_points};
 use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{FramePoints, InsertionConfig, InsertionContext, MapView, insert_points};
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
 use super::lr::{AdaptiveLr, AdaptiveLrConfig};
+use super::scale::ScaleEstimate;
 use super::triangulate::{TrackObservation, TriangulationConfig, triangulate_tracks};
 use super::window::Visibility;
 
@@ -56,8 +60,10 @@ pub struct MapperConfig {
     /// Iterations fitting the initial map.
     pub init_iterations: usize,
     /// Dense candidates interpolated from the sparse points of each keyframe; `None`: sparse
-    /// points only.
+    /// points only. Not used for a keyframe that brings dense points of its own.
     pub depth_fill: Option<DepthFillConfig>,
+    /// A dense source's points (per-keyframe scale fit, [`super::dense`]).
+    pub dense: DenseInsertionConfig,
 }
 
 impl MapperConfig {
@@ -78,6 +84,7 @@ impl MapperConfig {
             budget: MapBudget::default(),
             init_iterations: 1050,
             depth_fill: Some(DepthFillConfig::default()),
+            dense: DenseInsertionConfig::default(),
         }
     }
 
@@ -87,6 +94,7 @@ impl MapperConfig {
         self.insertion.validate()?;
         self.triangulation.validate()?;
         self.store.validate()?;
+        self.dense.validate()?;
         if let Some(lr) = &self.adaptive_lr {
             lr.validate()?;
         }
@@ -119,6 +127,8 @@ pub struct NewKeyframe {
     pub mask: Option<ImageF32>,
     /// Persistent track observations in this frame, pixels of `image`.
     pub observations: Vec<(u64, [f64; 2])>,
+    /// Dense points of this frame from a dense source (in its camera, the source's units).
+    pub dense: Option<DenseCandidates>,
 }
 
 /// What one mapper step did.
@@ -132,6 +142,10 @@ pub struct MapperReport {
     pub inserted: usize,
     /// Gaussians removed by coarsening to stay in budget.
     pub coarsened: usize,
+    /// The per-keyframe scale fit of the keyframe's dense points (`None` without them).
+    pub dense_scale: Option<ScaleEstimate>,
+    /// Gaussians inserted from the dense points (included in `inserted`).
+    pub dense_inserted: usize,
     /// BA iterations run.
     pub iterations: usize,
     /// BA loss at start and end.
@@ -433,6 +447,8 @@ impl Mapper {
             triangulated: points_c0.len(),
             inserted: inserted.0,
             coarsened: inserted.1,
+            dense_scale: None,
+            dense_inserted: 0,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -443,7 +459,7 @@ impl Mapper {
     }
 
     /// Maps one new keyframe (module docs).
-    pub fn add_keyframe(&mut self, keyframe: NewKeyframe) -> Result<MapperReport> {
+    pub fn add_keyframe(&mut self, mut keyframe: NewKeyframe) -> Result<MapperReport> {
         if self.store.is_empty() {
             return Err(Error::InvalidState("mapper: not initialised".into()));
         }
@@ -457,9 +473,20 @@ impl Mapper {
         // rule and the "already explained" test of insertion.
         let cam = Camera::new(keyframe.t_cw, keyframe.intrinsics);
         let render = self.render_at(&cam)?;
+        let dense = keyframe.dense.take();
         let id = self.push_keyframe(keyframe, Some(Visibility::from_touched(&render.touched)?))?;
-        let (triangulated, inserted, coarsened) = self.insert_tracks(id, &cam, &render)?;
+        let (triangulated, mut inserted, mut coarsened) =
+            self.insert_tracks(id, &cam, &render, dense.is_none())?;
         self.render = Some(render);
+        let (dense_scale, dense_inserted) = match &dense {
+            Some(c) => {
+                let (estimate, n, removed) = self.insert_dense(id, &cam, c)?;
+                inserted += n;
+                coarsened += removed;
+                (Some(estimate), n)
+            }
+            None => (None, 0),
+        };
         let window_full = self.store.is_window_full();
         let initial = window_full && !self.initial_ba_done;
         let iterations = if initial {
@@ -477,6 +504,8 @@ impl Mapper {
             triangulated,
             inserted,
             coarsened,
+            dense_scale,
+            dense_inserted,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -557,12 +586,14 @@ impl Mapper {
     }
 
     /// Triangulates the window's tracks not yet in the map and inserts them from the new
-    /// keyframe's camera. Returns (triangulated, inserted, coarsened).
+    /// keyframe's camera, with the depth fill when `fill` (and configured). Returns
+    /// (triangulated, inserted, coarsened).
     fn insert_tracks(
         &mut self,
         id: KeyframeId,
         cam: &Camera,
         render: &RenderOutput,
+        fill: bool,
     ) -> Result<(usize, usize, usize)> {
         let window: BTreeSet<u64> = self
             .store
@@ -603,7 +634,7 @@ impl Mapper {
         }
         // Tracks already in the map are offered again: the insertion policy skips what the map
         // explains, and they anchor the dense fill.
-        if let Some(fc) = &self.config.depth_fill {
+        if let Some(fc) = self.config.depth_fill.as_ref().filter(|_| fill) {
             let filled = fill_depth(&image, &k, &pts, fc)?;
             pts.extend(filled.points_c);
             cols.extend(filled.colors);
@@ -611,6 +642,56 @@ impl Mapper {
         }
         let (inserted, coarsened) = self.insert(frame_id, cam, render, &pts, &cols, &conf, id)?;
         Ok((points.len(), inserted, coarsened))
+    }
+
+    /// Fits the scale of the new keyframe's dense points against the map (rendered at its pose
+    /// on the points' grid) and inserts them from its camera ([`super::dense`]). Returns (the
+    /// fit, inserted, coarsened).
+    fn insert_dense(
+        &mut self,
+        id: KeyframeId,
+        cam: &Camera,
+        candidates: &DenseCandidates,
+    ) -> Result<(ScaleEstimate, usize, usize)> {
+        let grid_render = self.render_at(&Camera::new(cam.t_cw, candidates.intrinsics))?;
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: new keyframe missing".into()));
+        };
+        let frame_id = kf.frame_id();
+        let (estimate, points) = scale_dense_points(
+            candidates,
+            &grid_render,
+            kf.image(),
+            kf.intrinsics(),
+            &self.config.dense,
+            &mut Vec::new(),
+        )?;
+        self.render = Some(grid_render);
+        tracing::debug!(
+            keyframe = id,
+            scale = estimate.scale,
+            verdict = ?estimate.verdict,
+            support = estimate.support,
+            inliers = estimate.inliers,
+            candidates = points.points_c.len(),
+            "dense keyframe scale"
+        );
+        if points.points_c.is_empty() {
+            return Ok((estimate, 0, 0));
+        }
+        // The map as it is after the tracks' insertion, for the "already explained" test.
+        let render = self.render_at(cam)?;
+        let (inserted, coarsened) = self.insert(
+            frame_id,
+            cam,
+            &render,
+            &points.points_c,
+            &points.colors,
+            &points.confidences,
+            id,
+        )?;
+        self.render = Some(render);
+        Ok((estimate, inserted, coarsened))
     }
 
     fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
@@ -798,3 +879,6 @@ pub const MAX_RESTORED_ITERATIONS: u64 = 1_000_000_000;
 pub fn extra_bytes_per_gaussian() -> u64 {
     3 * 14 * 4 + 8
 }
+
+#[cfg(test)]
+mod tests;

@@ -46,6 +46,7 @@
 
 pub mod ba;
 pub mod background;
+pub mod dense;
 pub mod densify;
 pub mod depth_fill;
 pub mod initializer;
@@ -60,6 +61,7 @@ pub mod sky;
 pub mod triangulate;
 pub mod window;
 
+pub use dense::{DenseCandidates, DenseInsertionConfig, ScaledDensePoints, scale_dense_points};
 pub use insertion::{
     FramePoints, InitialScale, InsertionConfig, InsertionContext, InsertionReport, MapView,
     PoseLookup, insert_points,

@@ -113,6 +113,22 @@ pub trait PointmapSource: Send {
     /// a scene without enough texture or motion is not an error but a sparse or point-less result.
     fn pair(&mut self, a: &PointmapFrame<'_>, b: &PointmapFrame<'_>) -> Result<PairPointmap>;
 
+    /// The dense points of frame `a` paired with `b`, for the mapper's insertion of a new
+    /// keyframe `a` (the points are then in the keyframe's own camera), computed without
+    /// changing what [`PointmapSource::pair`] keeps along the sequence (tracks). `Ok(None)` for
+    /// sources without dense points (the default).
+    ///
+    /// # Errors
+    /// As [`PointmapSource::pair`].
+    fn dense_pointmap(
+        &mut self,
+        a: &PointmapFrame<'_>,
+        b: &PointmapFrame<'_>,
+    ) -> Result<Option<DensePointmap>> {
+        let _ = (a, b);
+        Ok(None)
+    }
+
     /// A short name for logs and configs (e.g. `"geometric"`).
     fn name(&self) -> &str;
 }

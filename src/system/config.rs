@@ -220,6 +220,10 @@ pub struct MappingSection {
     pub max_stored_keyframes: usize,
     /// A learnable background colour (sky model).
     pub learn_background: bool,
+    /// How the pointmap prior (`tracking.prior = "pointmap"`) gets its scale per pair: `fit`
+    /// (a robust fit against the map's rendered depth, default) or `chained` (the paper's
+    /// scale mapper, eq. 9-10; [`crate::system::pair_scale`]).
+    pub pointmap_scale: crate::system::pair_scale::PointmapScaleMode,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
     /// mapper, so nothing is inserted, densified, pruned or bundle-adjusted. An instance in this
@@ -240,6 +244,7 @@ impl Default for MappingSection {
             adaptive_lr: true,
             max_stored_keyframes: 256,
             learn_background: true,
+            pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }
     }
@@ -342,6 +347,7 @@ impl SlamConfig {
             "reference" => {}
             "paper" => {
                 c.tracking.prior = PriorMode::Pointmap;
+                c.mapping.pointmap_scale = crate::system::pair_scale::PointmapScaleMode::Chained;
                 c.tracking.solver = SolverKind::Adam;
                 c.tracking.motion_fallback = false;
             }

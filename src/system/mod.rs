@@ -11,6 +11,7 @@
 mod backend;
 pub mod config;
 mod mapper_thread;
+pub mod pair_scale;
 mod pipeline;
 pub mod session;
 pub mod slam;
@@ -20,5 +21,6 @@ pub use config::{
     BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection,
     PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
 };
+pub use pair_scale::{MapPairScale, PointmapScaleMode};
 pub use slam::Slam;
 pub use types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageTimings};

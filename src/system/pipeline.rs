@@ -29,10 +29,12 @@ use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
+use crate::mapping::DenseCandidates;
 use crate::mapping::initializer::{InitializerConfig, TwoViewInitializer, TwoViewStart};
 use crate::mapping::mapper::{Mapper, MapperConfig, MapperState, NewKeyframe};
 use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOptions, RenderOutput};
+use crate::system::pair_scale::MapPairScale;
 use crate::tracking::keyframe_policy::{
     KeyframeInputs, KeyframePolicyConfig, centre_distance, decide_keyframe,
 };
@@ -85,6 +87,8 @@ pub(crate) struct Pipeline {
     backend_reason: String,
     source: Box<dyn PointmapSource>,
     tracker: Option<Tracker>,
+    /// The pointmap prior's per-pair scale (used in `tracking.prior = "pointmap"` only).
+    pair_scale: MapPairScale,
     mapper: Option<MapperHandle>,
     snapshot: Arc<GaussianMap>,
     background: [f32; 3],
@@ -160,6 +164,7 @@ impl Pipeline {
             backend_reason,
             source,
             tracker: None,
+            pair_scale: MapPairScale::new(config.mapping.pointmap_scale, config.runtime.seed)?,
             mapper: None,
             snapshot: Arc::new(GaussianMap::new()),
             background: [0.0; 3],
@@ -397,6 +402,23 @@ impl Pipeline {
         }
     }
 
+    /// The dense points of the new keyframe `input` paired with frame `b` (the previous one),
+    /// from a dense source; `None` from the others.
+    fn dense_of(
+        &mut self,
+        input: &FrameInput,
+        b: &PointmapFrame<'_>,
+    ) -> Result<Option<DenseCandidates>> {
+        let a = self.pm_frame(input.frame_id, &input.tracking);
+        Ok(self
+            .source
+            .dense_pointmap(&a, b)?
+            .map(|points| DenseCandidates {
+                points,
+                intrinsics: self.k_track,
+            }))
+    }
+
     fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: (f64, f64)) -> NewKeyframe {
         NewKeyframe {
             frame_id: b.input.frame_id,
@@ -411,6 +433,7 @@ impl Pipeline {
                 .iter()
                 .map(|&(t, p)| (t, self.to_mapping_px(p)))
                 .collect(),
+            dense: None,
         }
     }
 
@@ -513,6 +536,7 @@ impl Pipeline {
                 ref_pose,
             )?;
             let mut last_pose = (first.input.timestamp, ref_pose);
+            self.pair_scale.reset();
             for b in &buffer[1..] {
                 let is_k = b.input.frame_id == last.input.frame_id;
                 // Frames between the reference and k* see the initial triangulation's tracks:
@@ -527,6 +551,7 @@ impl Pipeline {
                     two_view.pose_of(&b.observations, &self.k_track, self.config.runtime.seed)
                 };
                 let (t_cw, state) = if let Some(t_cw) = from_tracks {
+                    self.pair_scale.reset();
                     tracker.restore_previous(
                         b.input.tracking.color().clone(),
                         self.k_track,
@@ -544,7 +569,7 @@ impl Pipeline {
                         &self.snapshot,
                         self.raster.as_mut(),
                         self.source.as_mut(),
-                        None,
+                        pointmap_scale(&self.config, &mut self.pair_scale),
                     ) {
                         Ok(o) => (o.t_cw, state_of(o.state)),
                         Err(e) => {
@@ -600,6 +625,10 @@ impl Pipeline {
             .tracker
             .as_mut()
             .ok_or_else(|| Error::InvalidState("tracking before initialisation".into()))?;
+        // Frame k-1 as the tracker holds it, for a dense source's keyframe pair (k, k-1).
+        let previous = tracker
+            .previous_frame()
+            .map(|p| (p.id, p.image.clone(), p.intrinsics));
         let out = tracker.track(
             &input.tracking,
             id,
@@ -607,7 +636,7 @@ impl Pipeline {
             &self.snapshot,
             self.raster.as_mut(),
             self.source.as_mut(),
-            None,
+            pointmap_scale(&self.config, &mut self.pair_scale),
         )?;
         self.timings.frontend_ms = out.timings.front_end_s * 1e3;
         self.timings.prior_ms = (out.timings.prior_render_s + out.timings.pnp_s) * 1e3;
@@ -638,7 +667,15 @@ impl Pipeline {
                 is_keyframe: false,
             }]);
         }
-        let kf = self.keyframe_of(&buffered, out.t_cw, out.refine.exposure);
+        let mut kf = self.keyframe_of(&buffered, out.t_cw, out.refine.exposure);
+        if let Some((prev_id, prev_image, prev_k)) = &previous {
+            let b = PointmapFrame {
+                id: *prev_id,
+                image: prev_image,
+                intrinsics: *prev_k,
+            };
+            kf.dense = self.dense_of(&buffered.input, &b)?;
+        }
         let mut updates = self.map_keyframe(kf)?;
         let t_cw = updates
             .iter()
@@ -674,7 +711,7 @@ impl Pipeline {
             }
             None => Vec::new(),
         };
-        self.previous_external = Some(SavedFrame {
+        let previous_for_dense = self.previous_external.replace(SavedFrame {
             frame_id: id,
             timestamp: input.timestamp,
             t_cw,
@@ -699,7 +736,15 @@ impl Pipeline {
                 is_keyframe: false,
             }]);
         }
-        let kf = self.keyframe_of(&buffered, t_cw, (0.0, 0.0));
+        let mut kf = self.keyframe_of(&buffered, t_cw, (0.0, 0.0));
+        if let Some(prev) = &previous_for_dense {
+            let b = PointmapFrame {
+                id: prev.frame_id,
+                image: &prev.image,
+                intrinsics: self.k_track,
+            };
+            kf.dense = self.dense_of(&buffered.input, &b)?;
+        }
         let mut updates = self.map_keyframe(kf)?;
         updates.retain(|u| u.frame_id != id);
         updates.push(PoseUpdate {
@@ -909,6 +954,7 @@ impl Pipeline {
             last.t_cw,
             state.before_last,
         )?;
+        self.pair_scale.reset();
         self.snapshot = snapshot;
         self.background = background;
         self.scale = Some(scale);
@@ -946,7 +992,9 @@ impl Pipeline {
                         .into(),
                 )
             })?
-            .place(t_cw)
+            .place(t_cw)?;
+        self.pair_scale.reset();
+        Ok(())
     }
 
     pub fn metric(&self) -> bool {
@@ -1177,4 +1225,13 @@ mod tests {
         }
         assert!(points.pose_of(&scrambled, &k(), 7).is_none());
     }
+}
+
+/// The tracker's scale provider in the pointmap prior mode, else none.
+fn pointmap_scale<'a>(
+    config: &SlamConfig,
+    pair_scale: &'a mut MapPairScale,
+) -> Option<&'a mut dyn crate::tracking::PairScale> {
+    (config.tracking.prior == PriorMode::Pointmap)
+        .then_some(pair_scale as &mut dyn crate::tracking::PairScale)
 }

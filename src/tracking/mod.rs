@@ -4,6 +4,8 @@
 //!   keyframe policy needs), with the map, rasterizer and pointmap source injected.
 //! - [`prior`]: the PnP pose prior, its 3D points from the map's rendered depth (default) or the
 //!   scaled pointmap.
+//! - [`pair_scale`]: the [`PairScale`] through which the map's owner supplies the pointmap
+//!   prior's scale per pair.
 //! - [`motion`]: the constant-velocity motion model, the prior where PnP fails or is weak.
 //! - [`photometric`]: refinement of a pose prior by minimising the masked photometric error of
 //!   the map's render (Adam, as the paper, or Levenberg-Marquardt on the rasterizer's normal
@@ -16,6 +18,7 @@
 pub mod gate;
 pub mod keyframe_policy;
 pub mod motion;
+pub mod pair_scale;
 pub mod photometric;
 pub mod prior;
 pub mod tracker;
@@ -25,6 +28,7 @@ pub use keyframe_policy::{
     KeyframeDecision, KeyframeInputs, KeyframePolicyConfig, KeyframeReason, decide_keyframe,
 };
 pub use motion::{MotionKind, MotionModel, MotionPrediction};
+pub use pair_scale::{FixedScale, PairScale};
 pub use photometric::{
     AdamConfig, ExposureMode, LevelReport, LmConfig, PhotometricConfig, RefineResult, Solver,
     refine, refine_until,

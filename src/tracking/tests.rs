@@ -721,9 +721,22 @@ fn bad_input_is_an_error_and_leaves_the_tracker_unchanged() {
     })
     .expect("tracker");
     pm.seed(&frame, 0, ts(100), seed).expect("seed");
-    for scale in [None, Some(0.0), Some(f64::INFINITY)] {
+    assert!(matches!(
+        pm.track(&frame, 1, ts(200), &map, &mut raster, &mut source, None),
+        Err(crate::Error::InvalidInput { .. })
+    ));
+    for scale in [0.0, f64::INFINITY, f64::NAN] {
+        let mut fixed = FixedScale(scale);
         assert!(matches!(
-            pm.track(&frame, 1, ts(200), &map, &mut raster, &mut source, scale),
+            pm.track(
+                &frame,
+                1,
+                ts(200),
+                &map,
+                &mut raster,
+                &mut source,
+                Some(&mut fixed)
+            ),
             Err(crate::Error::InvalidInput { .. })
         ));
     }

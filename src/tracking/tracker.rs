@@ -8,7 +8,8 @@
 //!    `k-1`'s level-0 intrinsics (or the tracker reuses its own final render of `k-1`, when
 //!    [`TrackerConfig::reuse_last_render`] is set and nothing moved since), the correspondences
 //!    are lifted with that depth and PnP gives `T_cw(k)`; in [`PriorMode::Pointmap`] the points
-//!    are the source's times the caller's scale. Where PnP fails the constant-velocity model
+//!    are the source's times the per-pair scale of the caller's [`super::PairScale`] (which may
+//!    ask for the same render of `k-1`; a pair without a scale has no prior). Where PnP fails the constant-velocity model
 //!    ([`super::motion`]) takes over when [`TrackerConfig::motion_fallback`] is on and it has two
 //!    poses; where PnP is [`PriorQuality::Weak`] it takes over only if its prediction explains the
 //!    lifted points as well as the PnP pose does ([`super::prior::motion_consensus`]). Otherwise a
@@ -24,7 +25,7 @@
 //! The tracker owns only frame `k-1` (its id, time, pose, level-0 image and intrinsics), the
 //! motion model and its last render; the map, the rasterizer and the source are injected per
 //! call. Any error leaves that state as it was (the injected rasterizer and source may have
-//! updated their own caches). The first frame is seeded with a known pose ([`Tracker::seed`]);
+//! updated their own caches, and so may an injected `PairScale`). The first frame is seeded with a known pose ([`Tracker::seed`]);
 //! [`Tracker::set_previous_pose`] takes in mapping's correction of `k-1`'s pose. A saved session
 //! reads frame `k-1` with [`Tracker::previous_frame`] and puts it back with
 //! [`Tracker::restore_previous`]; [`Tracker::place`] moves the tracker to a pose where it has
@@ -43,6 +44,7 @@ use crate::time::Timestamp;
 
 use super::gate::{GateConfig, GateDecision, TrackingState, centre, gate};
 use super::motion::{MotionKind, MotionModel};
+use super::pair_scale::PairScale;
 use super::photometric::{PhotometricConfig, RefineResult, refine_until};
 use super::prior::{
     LiftedPoints, MotionConsensus, PnpPrior, PriorConfig, PriorQuality, estimate_prior,
@@ -194,6 +196,9 @@ pub struct TrackOutput {
     pub pnp: Option<PnpPrior>,
     /// Why PnP produced no pose, when it ran and failed.
     pub pnp_failure: Option<String>,
+    /// The pointmap prior's scale for this pair (map units per pointmap unit; `None` outside
+    /// [`PriorMode::Pointmap`] or when the [`PairScale`] had none).
+    pub pointmap_scale: Option<f64>,
     /// How the motion model's prediction fared against a weak PnP prior (`None` unless both
     /// existed and the motion fallback is on).
     pub motion_consensus: Option<MotionConsensus>,
@@ -254,6 +259,47 @@ pub struct Tracker {
     final_render: Option<RenderOutput>,
     final_render_pose: Option<Se3>,
     depth_scratch: Vec<f32>,
+}
+
+/// The tracker's two render slots, borrowed apart from its previous frame.
+struct PreviousRenders<'r> {
+    prior: &'r mut Option<RenderOutput>,
+    last: &'r Option<RenderOutput>,
+    last_pose: Option<Se3>,
+}
+
+/// The map rendered at the previous frame's pose: the last final render when it was made at that
+/// pose (and `reuse_last_render` is on), else a fresh render into the prior slot.
+fn render_previous<'r>(
+    slots: PreviousRenders<'r>,
+    prev: &Previous,
+    map: &GaussianMap,
+    raster: &mut dyn Rasterizer,
+    config: &TrackerConfig,
+    timings: &mut StageTimings,
+) -> Result<&'r RenderOutput> {
+    if config.reuse_last_render
+        && slots.last_pose == Some(prev.t_cw)
+        && let Some(last) = slots.last.as_ref()
+    {
+        return Ok(last);
+    }
+    let t = Instant::now();
+    let out = match slots.prior {
+        Some(out) => out,
+        slot => slot.insert(RenderOutput::new(
+            prev.intrinsics.width as usize,
+            prev.intrinsics.height as usize,
+        )?),
+    };
+    raster.forward(
+        map,
+        &Camera::new(prev.t_cw, prev.intrinsics),
+        &config.photometric.render,
+        out,
+    )?;
+    timings.prior_render_s = t.elapsed().as_secs_f64();
+    Ok(out)
 }
 
 fn check_pose(t_cw: &Se3, what: &str) -> Result<()> {
@@ -445,13 +491,13 @@ impl Tracker {
     }
 
     /// Tracks `frame` (module docs) against `map`, with `raster` and `source` injected.
-    /// `pointmap_scale` (map units per pointmap unit) is required in [`PriorMode::Pointmap`] and
-    /// ignored otherwise.
+    /// `pointmap_scale` (map units per pointmap unit, per pair: [`PairScale`]) is required in
+    /// [`PriorMode::Pointmap`] and ignored otherwise.
     ///
     /// # Errors
     /// No seeded frame (`InvalidState`); a frame whose size differs from the previous one
     /// (`SizeMismatch`); a timestamp not after the previous one, the previous frame's id again,
-    /// or a missing or invalid scale in pointmap mode (`InvalidInput`); the source's and the
+    /// or a missing scale provider or an invalid scale from it in pointmap mode (`InvalidInput`); the source's and the
     /// rasterizer's errors. A PnP that finds no pose is not an error (see `pnp_failure`). On
     /// error the tracker's state is unchanged.
     #[allow(clippy::too_many_arguments)]
@@ -463,7 +509,7 @@ impl Tracker {
         map: &GaussianMap,
         raster: &mut dyn Rasterizer,
         source: &mut dyn PointmapSource,
-        pointmap_scale: Option<f64>,
+        pointmap_scale: Option<&mut dyn PairScale>,
     ) -> Result<TrackOutput> {
         let started = Instant::now();
         let mut config = self.config;
@@ -496,17 +542,11 @@ impl Tracker {
                 format!("{frame_id} is the previous frame's id again"),
             ));
         }
-        let scale = match (config.prior_mode, pointmap_scale) {
+        let mut scaler = match (config.prior_mode, pointmap_scale) {
             (PriorMode::Pointmap, None) => {
                 return Err(Error::invalid(
                     "pointmap_scale",
                     "required in the pointmap prior mode",
-                ));
-            }
-            (PriorMode::Pointmap, Some(s)) if !(s.is_finite() && s > 0.0) => {
-                return Err(Error::invalid(
-                    "pointmap_scale",
-                    format!("{s} is not finite and > 0"),
                 ));
             }
             (PriorMode::Pointmap, s) => s,
@@ -538,54 +578,76 @@ impl Tracker {
         // 2. PnP prior.
         let t_wc_prev = prev.t_cw.inverse();
         let mut lifted: Option<LiftedPoints> = None;
+        let mut pnp_failure = None;
+        let mut pointmap_scale_used = None;
         if let Some(pair) = &pointmap {
             match config.prior_mode {
                 PriorMode::Map => {
-                    let reuse = config.reuse_last_render
-                        && self.final_render_pose == Some(prev.t_cw)
-                        && self.final_render.is_some();
-                    let render = if reuse {
-                        self.final_render.as_ref()
-                    } else {
-                        let t = Instant::now();
-                        let out = match &mut self.prior_render {
-                            Some(out) => out,
-                            slot => slot.insert(RenderOutput::new(
-                                prev.intrinsics.width as usize,
-                                prev.intrinsics.height as usize,
-                            )?),
-                        };
-                        raster.forward(
-                            map,
-                            &Camera::new(prev.t_cw, prev.intrinsics),
-                            &config.photometric.render,
-                            out,
-                        )?;
-                        timings.prior_render_s = t.elapsed().as_secs_f64();
-                        self.prior_render.as_ref()
-                    };
-                    if let Some(render) = render {
-                        let t = Instant::now();
-                        lifted = Some(lift_from_render(
-                            render,
-                            &prev.intrinsics,
-                            &t_wc_prev,
-                            &pair.correspondences,
-                            &config.prior,
-                        )?);
-                        timings.pnp_s += t.elapsed().as_secs_f64();
-                    }
+                    let render = render_previous(
+                        PreviousRenders {
+                            prior: &mut self.prior_render,
+                            last: &self.final_render,
+                            last_pose: self.final_render_pose,
+                        },
+                        prev,
+                        map,
+                        raster,
+                        &config,
+                        &mut timings,
+                    )?;
+                    let t = Instant::now();
+                    lifted = Some(lift_from_render(
+                        render,
+                        &prev.intrinsics,
+                        &t_wc_prev,
+                        &pair.correspondences,
+                        &config.prior,
+                    )?);
+                    timings.pnp_s += t.elapsed().as_secs_f64();
                 }
                 PriorMode::Pointmap => {
-                    // `scale` is `Some` in this mode (checked above).
-                    if let Some(s) = scale {
+                    // `scaler` is `Some` in this mode (checked above).
+                    if let Some(scaler) = scaler.as_mut() {
+                        let render = if scaler.needs_render() {
+                            Some(render_previous(
+                                PreviousRenders {
+                                    prior: &mut self.prior_render,
+                                    last: &self.final_render,
+                                    last_pose: self.final_render_pose,
+                                },
+                                prev,
+                                map,
+                                raster,
+                                &config,
+                                &mut timings,
+                            )?)
+                        } else {
+                            None
+                        };
                         let t = Instant::now();
-                        lifted = Some(lift_from_pointmap(
-                            &pair.correspondences,
-                            &t_wc_prev,
-                            s,
-                            &config.prior,
-                        )?);
+                        let s = scaler.scale_for(pair, render)?;
+                        if let Some(s) = s
+                            && !(s.is_finite() && s > 0.0)
+                        {
+                            return Err(Error::invalid(
+                                "pointmap_scale",
+                                format!("{s} is not finite and > 0"),
+                            ));
+                        }
+                        pointmap_scale_used = s;
+                        match s {
+                            Some(s) => {
+                                lifted = Some(lift_from_pointmap(
+                                    &pair.correspondences,
+                                    &t_wc_prev,
+                                    s,
+                                    &config.prior,
+                                )?);
+                            }
+                            None => {
+                                pnp_failure = Some("no scale for this pair".to_owned());
+                            }
+                        }
                         timings.pnp_s += t.elapsed().as_secs_f64();
                     }
                 }
@@ -593,7 +655,6 @@ impl Tracker {
             }
         }
         let mut pnp = None;
-        let mut pnp_failure = None;
         if let Some(l) = &lifted {
             let t = Instant::now();
             match estimate_prior(l, &k_b, &config.prior) {
@@ -718,6 +779,7 @@ impl Tracker {
             prior_t_cw,
             pnp,
             pnp_failure,
+            pointmap_scale: pointmap_scale_used,
             motion_consensus: consensus,
             lifted,
             pointmap,

@@ -465,6 +465,22 @@ impl PointmapSource for Dust3rOnnx {
         Ok(out)
     }
 
+    /// The pair run with dense output on; the pair itself keeps no state but the encoder cache
+    /// (which `(k, k-1)` after `(k-1, k)` reuses) and the last pair's info, which stays the
+    /// tracking pair's.
+    fn dense_pointmap(
+        &mut self,
+        a: &PointmapFrame<'_>,
+        b: &PointmapFrame<'_>,
+    ) -> Result<Option<DensePointmap>> {
+        let (dense, info) = (self.config.dense, self.last_info);
+        self.config.dense = true;
+        let out = self.pair(a, b);
+        self.config.dense = dense;
+        self.last_info = info;
+        Ok(out?.dense)
+    }
+
     fn name(&self) -> &str {
         "dust3r"
     }
