@@ -24,18 +24,47 @@ const HEIGHT: u32 = 192;
 const STRIDE: usize = 2;
 /// Gaussian standard deviation as a fraction of the grid spacing's footprint at its depth.
 const SIGMA_PER_SPACING: f64 = 0.5;
-/// Opacity of every Gaussian.
-const OPACITY: f32 = 0.95;
-/// Colour-fitting iterations and step.
+/// Initial opacity of every Gaussian (the full fit then adjusts it): high enough that the
+/// render saturates between splat centres, so the PnP prior lifts at its default 0.95.
+const OPACITY: f32 = 0.99;
+/// Colour-fitting iterations and step (a warm start for the full fit).
 const COLOUR_FIT_ITERATIONS: usize = 30;
 const COLOUR_FIT_STEP: f32 = 0.25;
+/// Iterations of the full photometric fit ([`fit_all`]), each one forward and backward per view.
+const FULL_FIT_ITERATIONS: usize = 40;
+/// Its Adam learning rates. Means in map units (median depth 1, where a pixel is about 1/190):
+/// 2e-4 is about 0.04 px per step, at most 1.5 px over the fit: enough to move a splat to where
+/// the views agree, too little to drift.
+const FIT_LRS: crate::optim::GaussianLrs = crate::optim::GaussianLrs {
+    means: 2e-4,
+    rotations: 1e-3,
+    log_scales: 5e-3,
+    opacity_logits: 5e-2,
+    colors: 5e-3,
+};
 
 /// A map from the ground-truth depth of the frames `views`, in units where the median depth of
 /// `views[0]` is 1; returns it with that median depth (metres). `views[0]` is sampled on the
 /// whole grid; every further view only where the map built so far renders with opacity < 0.5
-/// from it (the gaps: disocclusions and the edges of the view), as mapping inserts. A map from
-/// one view only biases refinement by 0.13-0.41 % of the median depth (its splats' footprints
-/// and compositing fit that one view); seen from several, the colours are fitted to all.
+/// from it (the gaps: disocclusions and the edges of the view), as mapping inserts. Then the
+/// colours are fitted ([`fit_colours`]) and every parameter ([`fit_all`]) to all the views with
+/// their true poses, as mapping does with its keyframes.
+///
+/// The full fit is what makes the map's photometric optimum the true pose. The splats as
+/// initialised (round-ish surfels on a 2-px grid from the centre-ray depth, colours fitted
+/// alone) do not reproduce the images: the tent-filtered, supersampled synthetic renders are not
+/// a sum of such splats, and front-to-back compositing of overlapping splats shifts the render
+/// towards nearer surfaces. Measured at frame `k` (never in the map), refining from the *true*
+/// pose with exposure held at 0 the level-0 cost still falls towards a pose 0.1-0.33 % of the
+/// median depth away (turn / slope / speed change: LM 2..0 ends 0.27 / 0.31 / 0.35 %, Adam 0.10 /
+/// 0.33 / 0.27 %), and LM's closed-form exposure absorbs the contrast mismatch (gain exp(a) =
+/// 0.74-0.97 where the truth is 1). After the full fit the cost at the true pose halves
+/// (0.0123 / 0.0195 / 0.0181 -> 0.0070 / 0.0090 / 0.0086), the level-0 optimum lies within
+/// 0.05 % of the truth, and refining from the truth ends 0.04 / 0.08 / 0.09 % away (LM 2..0) and
+/// 0.02 / 0.06 / 0.06 % (Adam). Neither a pixel-centre mismatch (the synthetic renderer, the
+/// rasterizer and `back_project` all put pixel `x`'s centre at `x`, the renderer's strata and
+/// tent filter are symmetric about it) nor more colour-only iterations (100: unchanged) nor
+/// opacity 0.99 alone (unchanged) explained the bias.
 fn map_from_depths(street: &SyntheticStreet, views: &[usize]) -> (GaussianMap, f64) {
     let renders: Vec<_> = views
         .iter()
@@ -95,6 +124,7 @@ fn map_from_depths(street: &SyntheticStreet, views: &[usize]) -> (GaussianMap, f
         poses.push(t_cw);
     }
     fit_colours(&mut map, &poses, &images, &k);
+    fit_all(&mut map, &poses, &images, &k);
     (map, median)
 }
 
@@ -161,10 +191,8 @@ fn surfel(
 }
 
 /// Fits the colours (only) to the images they came from by Jacobi-like gradient steps on
-/// `0.5 |render - image|^2` summed over the views: front-to-back compositing of overlapping
-/// splats otherwise shifts the render by a fraction of a pixel towards nearer surfaces (a grazing
-/// road smears upwards), which biases any pose fitted to it. Mapping does this (and more) in the
-/// real system.
+/// `0.5 |render - image|^2` summed over the views: a cheap warm start for [`fit_all`] (colours
+/// alone leave the map's optimum 0.1-0.33 % off the truth, see [`map_from_depths`]).
 fn fit_colours(
     map: &mut GaussianMap,
     poses: &[Se3],
@@ -212,6 +240,83 @@ fn fit_colours(
                 c[j] = (c[j] - lr * s[j]).clamp(0.0, 1.5);
             }
         }
+    }
+}
+
+/// A short photometric fit of every parameter (means, rotations, scales, opacities, colours) to
+/// the views with their true poses: dense Adam on `0.5 |render - image|^2` summed over the views
+/// (one step per pass over all of them), as mapping does with its keyframes.
+fn fit_all(
+    map: &mut GaussianMap,
+    poses: &[Se3],
+    images: &[ImageF32],
+    k: &crate::geometry::Intrinsics,
+) {
+    use crate::optim::{AdamHyper, AdamMode, GaussianAdam, GaussianAdamConfig, GaussianGrads};
+    use crate::render::{Camera, GradientRequest, Gradients, OutputGradients, RenderOutput};
+    let mut adam = GaussianAdam::new(
+        GaussianAdamConfig {
+            lrs: FIT_LRS,
+            hyper: AdamHyper::GAUSSIANS,
+            mode: AdamMode::Dense,
+        },
+        map.len(),
+    )
+    .expect("adam");
+    let opts = PhotometricConfig::default().render;
+    let mut raster = CpuRasterizer::new();
+    let (w, h) = (k.width as usize, k.height as usize);
+    let mut out = RenderOutput::new(w, h).expect("out");
+    let mut up = ImageF32::zeros(w, h, 3).expect("up");
+    let mut g = Gradients::default();
+    let n = map.len();
+    let mut acc: [Vec<f32>; 5] = [
+        vec![0.0; 3 * n],
+        vec![0.0; 4 * n],
+        vec![0.0; 3 * n],
+        vec![0.0; n],
+        vec![0.0; 3 * n],
+    ];
+    for _ in 0..FULL_FIT_ITERATIONS {
+        acc.iter_mut().for_each(|a| a.fill(0.0));
+        for (t_cw, image) in poses.iter().zip(images) {
+            raster
+                .forward(map, &Camera::new(*t_cw, *k), &opts, &mut out)
+                .expect("forward");
+            for ((u, r), o) in up
+                .data_mut()
+                .iter_mut()
+                .zip(out.color.data())
+                .zip(image.data())
+            {
+                *u = r - o;
+            }
+            let upstream = OutputGradients {
+                color: Some(&up),
+                ..Default::default()
+            };
+            raster
+                .backward(&upstream, GradientRequest::All, &mut g)
+                .expect("backward");
+            let parts: [&[f32]; 5] = [
+                g.means.as_flattened(),
+                g.rotations.as_flattened(),
+                g.log_scales.as_flattened(),
+                &g.opacity_logits,
+                g.colors.as_flattened(),
+            ];
+            for (a, p) in acc.iter_mut().zip(parts) {
+                a.iter_mut().zip(p).for_each(|(a, p)| *a += p);
+            }
+        }
+        let grads = GaussianGrads {
+            means: &acc[0],
+            rotations: &acc[1],
+            log_scales: &acc[2],
+            opacity_logits: &acc[3],
+            colors: &acc[4],
+        };
+        adam.step(map, &grads, &[]).expect("step");
     }
 }
 
@@ -333,16 +438,14 @@ fn the_tracker_tracks_turn_slope_and_speed_change_frames() {
         eprintln!("{}", describe(street, scene));
         let k = scene.k;
         let truth = scaled_t_cw(street, k, scene.median);
-        let mut config = TrackerConfig {
+        let config = TrackerConfig {
             motion_fallback: false,
             ..TrackerConfig::default()
         };
-        // This test map's splats (sigma half the 2-pixel grid spacing, opacity 0.95) saturate to
-        // only 0.84-0.9 between their centres, where a trained map is opaque; with the issue's
-        // 0.95 too few correspondences lift (8-16 of 60-110). Wider splats (0.7 spacings) pass
-        // 0.95 but blur the map and bias the refinement further (0.3-0.42 % instead of
-        // 0.13-0.31 %).
-        config.prior.min_opacity = 0.8;
+        // The prior lifts at the default (the issue's) min_opacity 0.95: the fitted map saturates
+        // between splat centres (39-68 points lift). The map as it was before the full fit
+        // (opacity 0.95, colours only) saturated to 0.84-0.9 there and needed 0.8.
+        assert_eq!(config.prior.min_opacity, 0.95);
         let mut tracker = Tracker::new(config).expect("tracker");
         tracker
             .seed(
@@ -405,12 +508,13 @@ fn the_tracker_tracks_turn_slope_and_speed_change_frames() {
                 scene.name, out.state, out.gate
             ));
         }
-        // The issue asks for 0.2 % / 0.2 deg. Achieved (seed 0): PnP prior 0.14-0.46 % /
-        // 0.02-0.14 deg, tracked 0.14-0.35 % / 0.02-0.20 deg; the refinement's own bias on this
-        // map (see the perturbed-start test) is what keeps it above 0.2 %.
-        if !(et < 0.005 && er < 0.3) {
+        // The issue's 0.2 % / 0.2 deg. Achieved (seed 0), turn / slope / speed change: PnP
+        // prior 0.39 / 0.39 / 0.61 % (0.09 / 0.09 / 0.16 deg), tracked 0.042 / 0.083 / 0.092 %
+        // (0.038 / 0.033 / 0.058 deg). With the map before the full fit (colours only, see
+        // `map_from_depths`) the tracked error was 0.14 / 0.31 / 0.35 %, the map's own bias.
+        if !(et < 0.002 && er < 0.2) {
             failures.push(format!(
-                "{}: {:.3}% / {er:.3} deg is not within 0.5% / 0.3 deg",
+                "{}: {:.3}% / {er:.3} deg is not within 0.2% / 0.2 deg",
                 scene.name,
                 100.0 * et
             ));
@@ -493,14 +597,17 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
             if res.final_cost.is_nan() || res.final_cost >= res.initial_cost {
                 failures.push(format!("{} {label}: cost did not drop", scene.name));
             }
-            // The issue asks for 0.2 % / 0.2 deg. Achieved (seed 0, this 4-view map): Adam
-            // 0.09-0.26 % / 0.04-0.12 deg, LM 0.29-0.31 % / 0.09-0.19 deg; a map from frame k-1
-            // alone gave 0.13-0.41 %. Adam ends *below* the cost at the true pose (the map's own
-            // optimum is off the truth: splats fitted in colour only); LM ends above it (its 8
-            // iterations per level stop short), so part of LM's error is under-convergence.
-            if !(et < 0.005 && er < 0.3) {
+            // The issue's 0.2 % / 0.2 deg. Achieved (seed 0), turn / slope / speed change: Adam
+            // 0.045 / 0.059 / 0.070 % (0.015 / 0.016 / 0.034 deg), LM 0.034 / 0.083 / 0.092 %
+            // (0.035 / 0.033 / 0.058 deg). With the map before the full fit (colours only): Adam
+            // 0.09 / 0.35 / 0.26 %, LM 0.29-0.31 %, and Adam ended well below the cost at the true
+            // pose (0.0193 vs 0.0195 on the slope: the map's optimum was off the truth). Adam
+            // still ends slightly below it (0.0089 vs 0.0090): that cost uses LM's closed-form
+            // (least-squares) exposure, not the L1-optimal one Adam fits, so it is no longer a
+            // sign of a biased optimum.
+            if !(et < 0.002 && er < 0.2) {
                 failures.push(format!(
-                    "{} {label}: {:.3}% / {er:.3} deg is not within 0.5% / 0.3 deg",
+                    "{} {label}: {:.3}% / {er:.3} deg is not within 0.2% / 0.2 deg",
                     scene.name,
                     100.0 * et
                 ));
