@@ -57,6 +57,7 @@ pub struct Keyframe {
     image: ImageF32,
     intrinsics: Intrinsics,
     mask: Option<ImageF32>,
+    sky: Option<ImageF32>,
     median_depth: f64,
     observations: Option<Vec<TrackObservation>>,
 }
@@ -138,6 +139,7 @@ impl Keyframe {
             image,
             intrinsics,
             mask: None,
+            sky: None,
             median_depth,
             observations: None,
         })
@@ -159,21 +161,37 @@ impl Keyframe {
     /// [`Error::InvalidInput`] for a mask that is not single-plane, [`Error::SizeMismatch`] for
     /// one of another size.
     pub fn with_mask(mut self, mask: ImageF32) -> Result<Self> {
-        if mask.channels() != 1 {
-            return Err(Error::invalid(
-                "keyframe.mask",
-                format!("must have 1 plane, has {}", mask.channels()),
-            ));
-        }
-        if mask.width() != self.image.width() || mask.height() != self.image.height() {
-            return Err(Error::size_mismatch(
-                "keyframe.mask",
-                format!("{}x{}", self.image.width(), self.image.height()),
-                format!("{}x{}", mask.width(), mask.height()),
-            ));
-        }
+        self.check_plane("keyframe.mask", &mask)?;
         self.mask = Some(mask);
         Ok(self)
+    }
+
+    /// Adds a sky mask (1 plane, same size as the image, 1 = sky) for the bundle adjustment's
+    /// sky term ([`super::ba`]).
+    ///
+    /// # Errors
+    /// As [`Keyframe::with_mask`].
+    pub fn with_sky(mut self, sky: ImageF32) -> Result<Self> {
+        self.check_plane("keyframe.sky", &sky)?;
+        self.sky = Some(sky);
+        Ok(self)
+    }
+
+    fn check_plane(&self, what: &str, plane: &ImageF32) -> Result<()> {
+        if plane.channels() != 1 {
+            return Err(Error::invalid(
+                what,
+                format!("must have 1 plane, has {}", plane.channels()),
+            ));
+        }
+        if plane.width() != self.image.width() || plane.height() != self.image.height() {
+            return Err(Error::size_mismatch(
+                what,
+                format!("{}x{}", self.image.width(), self.image.height()),
+                format!("{}x{}", plane.width(), plane.height()),
+            ));
+        }
+        Ok(())
     }
 
     /// Adds sparse track observations (any order; stored sorted by track id).
@@ -247,6 +265,11 @@ impl Keyframe {
     /// The pixel mask, if any (1 plane; `> 0.5` counts).
     pub fn mask(&self) -> Option<&ImageF32> {
         self.mask.as_ref()
+    }
+
+    /// The sky mask (1 = sky), if one was made for this keyframe.
+    pub fn sky(&self) -> Option<&ImageF32> {
+        self.sky.as_ref()
     }
 
     /// Median rendered depth, map units.
@@ -684,6 +707,17 @@ impl KeyframeStore {
     ///
     /// # Errors
     /// [`Error::InvalidInput`] for an unknown id or a depth that is not finite and positive.
+    /// Sets keyframe `id`'s sky mask ([`Keyframe::with_sky`]).
+    ///
+    /// # Errors
+    /// An unknown id; as [`Keyframe::with_sky`].
+    pub fn set_sky(&mut self, id: KeyframeId, sky: ImageF32) -> Result<()> {
+        let entry = self.entry_mut(id, "keyframe sky update")?;
+        entry.keyframe.check_plane("keyframe.sky", &sky)?;
+        entry.keyframe.sky = Some(sky);
+        Ok(())
+    }
+
     pub fn set_median_depth(&mut self, id: KeyframeId, median_depth: f64) -> Result<()> {
         check_median_depth("keyframe median depth update", median_depth)?;
         self.entry_mut(id, "keyframe median depth update")?

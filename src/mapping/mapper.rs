@@ -12,7 +12,9 @@
 //!    a per-keyframe robust fit against the map's rendered depth ([`super::dense`]) and through
 //!    the same policy (instead of the depth fill);
 //! 4. local-window bundle adjustment ([`super::ba`]): the initial BA when the window first
-//!    fills, the per-keyframe schedule otherwise;
+//!    fills, the per-keyframe schedule otherwise; then, with sky masks on, the keyframe's sky
+//!    mask from the map as the BA left it ([`super::sky::heuristic_sky_mask`]), which the
+//!    following BAs' sky term uses;
 //! 5. the refined poses and exposures go back to the keyframe store; the map snapshot is what
 //!    the tracker renders next.
 //!
@@ -39,6 +41,7 @@ use super::insertion::{FramePoints, InsertionConfig, InsertionContext, MapView, 
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
 use super::lr::{AdaptiveLr, AdaptiveLrConfig};
 use super::scale::ScaleEstimate;
+use super::sky::{SkyConfig, heuristic_sky_mask};
 use super::triangulate::{TrackObservation, TriangulationConfig, triangulate_tracks};
 use super::window::Visibility;
 
@@ -64,6 +67,10 @@ pub struct MapperConfig {
     pub depth_fill: Option<DepthFillConfig>,
     /// A dense source's points (per-keyframe scale fit, [`super::dense`]).
     pub dense: DenseInsertionConfig,
+    /// Sky masks for the bundle adjustment's sky term, by the heuristic of
+    /// [`super::sky::heuristic_sky_mask`] on each keyframe after its insertion; `None`: no sky
+    /// masks (the background colour still learns where the map is transparent).
+    pub sky_mask: Option<SkyConfig>,
 }
 
 impl MapperConfig {
@@ -85,6 +92,8 @@ impl MapperConfig {
             init_iterations: 1050,
             depth_fill: Some(DepthFillConfig::default()),
             dense: DenseInsertionConfig::default(),
+            // Off: measured on the synthetic street it cost accuracy (README, "Sky masks").
+            sky_mask: None,
         }
     }
 
@@ -95,6 +104,9 @@ impl MapperConfig {
         self.triangulation.validate()?;
         self.store.validate()?;
         self.dense.validate()?;
+        if let Some(sky) = &self.sky_mask {
+            sky.validate()?;
+        }
         if let Some(lr) = &self.adaptive_lr {
             lr.validate()?;
         }
@@ -146,6 +158,8 @@ pub struct MapperReport {
     pub dense_scale: Option<ScaleEstimate>,
     /// Gaussians inserted from the dense points (included in `inserted`).
     pub dense_inserted: usize,
+    /// Pixels of the keyframe's sky mask (`None` without sky masks).
+    pub sky_pixels: Option<usize>,
     /// BA iterations run.
     pub iterations: usize,
     /// BA loss at start and end.
@@ -441,6 +455,21 @@ impl Mapper {
         let inserted = self.insert(frame0, &cam0, &empty, &pts, &cols, &conf, id0)?;
         self.store.set_initialised();
         let (iterations, loss) = self.optimise(self.config.init_iterations, true)?;
+        let sky_pixels = match (self.make_sky_mask(id0)?, self.make_sky_mask(id1)?) {
+            (Some(a), Some(b)) => {
+                // The background starts at the mean sky colour instead of black.
+                let masked: Vec<(&ImageF32, &ImageF32)> = [id0, id1]
+                    .iter()
+                    .filter_map(|id| self.store.get(*id))
+                    .filter_map(|k| k.sky().map(|s| (k.image(), s)))
+                    .collect();
+                if self.config.ba.background.learnable {
+                    self.ba.background_mut().initialise_from_sky(&masked)?;
+                }
+                Some(a + b)
+            }
+            _ => None,
+        };
         self.refresh_window_visibility()?;
         let report = MapperReport {
             keyframe_id: id1,
@@ -449,6 +478,7 @@ impl Mapper {
             coarsened: inserted.1,
             dense_scale: None,
             dense_inserted: 0,
+            sky_pixels,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -498,6 +528,9 @@ impl Mapper {
         if initial {
             self.initial_ba_done = true;
         }
+        // After the BA: what the map still leaves transparent then is sky, not geometry the
+        // insertion has not covered yet (the next BAs use the mask).
+        let sky_pixels = self.make_sky_mask(id)?;
         self.refresh_window_visibility()?;
         let report = MapperReport {
             keyframe_id: id,
@@ -506,6 +539,7 @@ impl Mapper {
             coarsened,
             dense_scale,
             dense_inserted,
+            sky_pixels,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -694,6 +728,30 @@ impl Mapper {
         Ok((estimate, inserted, coarsened))
     }
 
+    /// Makes keyframe `id`'s sky mask from the map as it is now (when sky masks are on);
+    /// returns its pixel count.
+    fn make_sky_mask(&mut self, id: KeyframeId) -> Result<Option<usize>> {
+        let Some(config) = self.config.sky_mask else {
+            return Ok(None);
+        };
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: keyframe missing".into()));
+        };
+        let (frame_id, cam) = (kf.frame_id(), Camera::new(*kf.t_cw(), *kf.intrinsics()));
+        let render = self.render_at(&cam)?;
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: keyframe missing".into()));
+        };
+        let view = MapView::new(frame_id, cam, &render)?;
+        let mask = heuristic_sky_mask(kf.image(), &view, &config)?;
+        let count = mask.iter().filter(|&&s| s).count();
+        let plane: Vec<f32> = mask.iter().map(|&s| if s { 1.0 } else { 0.0 }).collect();
+        let plane = ImageF32::from_planar(cam.width(), cam.height(), 1, plane)?;
+        self.render = Some(render);
+        self.store.set_sky(id, plane)?;
+        Ok(Some(count))
+    }
+
     fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
         self.store
             .iter()
@@ -857,7 +915,7 @@ fn ba_view(k: &Keyframe) -> BaView<'_> {
         keyframe_id: k.id(),
         image: k.image(),
         mask: k.mask(),
-        sky: None,
+        sky: k.sky(),
         intrinsics: *k.intrinsics(),
     }
 }

@@ -41,12 +41,17 @@ pub struct SkyConfig {
     pub min_luminance: f32,
     /// Opacity of a far-field Gaussian.
     pub opacity: f32,
+    /// Heuristic mask: keep only the candidate regions 4-connected to the image's top row (the
+    /// sky of an upright camera reaches it; a bright, untextured patch of road that the map
+    /// has not covered yet does not).
+    pub top_connected: bool,
 }
 
 impl Default for SkyConfig {
     /// 50 median depths, 16-pixel blocks at least half sky, heuristic opacity < 0.5 (the
-    /// insertion's "not explained") and luminance >= 0.45, opacity 0.9 (the sky is opaque; the
-    /// reference's 0.5 would leave half the background black until optimised).
+    /// insertion's "not explained") and luminance >= 0.45 in regions connected to the top row,
+    /// opacity 0.9 (the sky is opaque; the reference's 0.5 would leave half the background
+    /// black until optimised).
     fn default() -> Self {
         Self {
             distance_factor: 50.0,
@@ -55,6 +60,7 @@ impl Default for SkyConfig {
             max_map_opacity: 0.5,
             min_luminance: 0.45,
             opacity: 0.9,
+            top_connected: true,
         }
     }
 }
@@ -114,12 +120,45 @@ pub fn heuristic_sky_mask(
     check_image(image, view)?;
     let opacity = view.render().opacity.data();
     let (r, g, b) = (image.plane(0), image.plane(1), image.plane(2));
-    Ok((0..opacity.len())
+    let candidates: Vec<bool> = (0..opacity.len())
         .map(|i| {
             let luma = 0.2126 * r[i] + 0.7152 * g[i] + 0.0722 * b[i];
             opacity[i] < config.max_map_opacity && luma >= config.min_luminance
         })
-        .collect())
+        .collect();
+    Ok(if config.top_connected {
+        connected_to_top(&candidates, image.width())
+    } else {
+        candidates
+    })
+}
+
+/// The pixels of `mask` (row-major, `width` wide) 4-connected through `mask` to its top row.
+pub fn connected_to_top(mask: &[bool], width: usize) -> Vec<bool> {
+    let mut out = vec![false; mask.len()];
+    if width == 0 {
+        return out;
+    }
+    let mut stack: Vec<usize> = (0..width.min(mask.len())).filter(|&i| mask[i]).collect();
+    for &i in &stack {
+        out[i] = true;
+    }
+    while let Some(i) = stack.pop() {
+        let (x, y) = (i % width, i / width);
+        let neighbours = [
+            (x > 0).then(|| i - 1),
+            (x + 1 < width).then(|| i + 1),
+            (y > 0).then(|| i - width),
+            (i + width < mask.len()).then(|| i + width),
+        ];
+        for j in neighbours.into_iter().flatten() {
+            if mask[j] && !out[j] {
+                out[j] = true;
+                stack.push(j);
+            }
+        }
+    }
+    out
 }
 
 fn check_image(image: &ImageF32, view: &MapView<'_>) -> Result<()> {
@@ -258,4 +297,44 @@ pub fn insert_sky(
     let inserted = gate.insert(map, &gaussians, keyframe)?;
     tracing::debug!(sky = inserted.len(), map = map.len(), "inserted far field");
     Ok(SkyReport { inserted, coarsen })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::connected_to_top;
+
+    #[test]
+    fn only_regions_reaching_the_top_row_are_kept() {
+        // 5x4: a region touching the top (left), a blob below that does not (right), joined
+        // to nothing; an L-shaped region reaching the top through a thin column.
+        #[rustfmt::skip]
+        let m = [
+            1, 1, 0, 0, 1,
+            1, 0, 0, 0, 1,
+            0, 0, 1, 1, 1,
+            0, 1, 1, 0, 0,
+        ].map(|v| v == 1);
+        #[rustfmt::skip]
+        let want = [
+            1, 1, 0, 0, 1,
+            1, 0, 0, 0, 1,
+            0, 0, 1, 1, 1,
+            0, 1, 1, 0, 0,
+        ].map(|v| v == 1);
+        assert_eq!(connected_to_top(&m, 5), want);
+        #[rustfmt::skip]
+        let island = [
+            1, 0, 0,
+            0, 0, 0,
+            0, 1, 1,
+        ].map(|v| v == 1);
+        #[rustfmt::skip]
+        let kept = [
+            1, 0, 0,
+            0, 0, 0,
+            0, 0, 0,
+        ].map(|v| v == 1);
+        assert_eq!(connected_to_top(&island, 3), kept);
+        assert!(connected_to_top(&[], 0).is_empty());
+    }
 }

@@ -220,9 +220,16 @@ pub struct MappingSection {
     pub max_stored_keyframes: usize,
     /// A learnable background colour (sky model).
     pub learn_background: bool,
+    /// Sky masks for the bundle adjustment: each keyframe's pixels that the map leaves
+    /// transparent, that are bright and that connect to the image's top row count as sky, where
+    /// the mapping loss drives the map's opacity down so that the learnt background colour
+    /// shows (`crate::mapping::sky`). Off by default: on the synthetic street it made tracking
+    /// and rendering worse (README, "Sky masks").
+    pub sky_mask: bool,
     /// How the pointmap prior (`tracking.prior = "pointmap"`) gets its scale per pair: `fit`
-    /// (a robust fit against the map's rendered depth, default) or `chained` (the paper's
-    /// scale mapper, eq. 9-10; [`crate::system::pair_scale`]).
+    /// (a robust fit against the map's rendered depth, default), `chained` (the paper's
+    /// scale mapper, eq. 9-10) or `fixed` (the ablation without a scale mapper: the first
+    /// pair's scale for all; [`crate::system::pair_scale`]).
     pub pointmap_scale: crate::system::pair_scale::PointmapScaleMode,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
@@ -244,6 +251,7 @@ impl Default for MappingSection {
             adaptive_lr: true,
             max_stored_keyframes: 256,
             learn_background: true,
+            sky_mask: false,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }

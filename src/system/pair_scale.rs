@@ -12,6 +12,8 @@
 //!   whose link failed a guard, or after [`MapPairScale::reset`] - with one `fit` against the map;
 //!   the paper starts it from the initialisation pair's normalisation, which our initialiser
 //!   already put into the map.
+//! - **`fixed`** (the ablation without the scale mapper): the first pair's fit, then that scale
+//!   for every later pair.
 //!
 //! A guard that fails (too few samples, too few inliers, too much spread) gives the tracker no
 //! scale for that pair (`None`: it has no pointmap prior and falls back as on a failed PnP). The
@@ -40,6 +42,9 @@ pub enum PointmapScaleMode {
     Fit,
     /// The paper's chained scale mapper (eq. 9-10), started from a fit.
     Chained,
+    /// The ablation "without the scale mapper" (the paper's Table II): the first pair's fit,
+    /// then every pair's points at that one scale, whatever their own.
+    Fixed,
 }
 
 /// Rendered opacity from which a pixel's rendered depth counts as the map's surface (the
@@ -65,6 +70,8 @@ pub struct MapPairScale {
     chained_config: ChainedScaleConfig,
     /// The running chain; `None` until a fit starts it (and after a failed link).
     chain: Option<ChainedScaleMapper>,
+    /// The `fixed` mode's scale, once fitted.
+    fixed: Option<f64>,
     /// The previous pair's points, keyed by their id in the previous pair's frame b.
     previous_points: Vec<ScalePoint>,
     last: Option<PairScaleReport>,
@@ -89,6 +96,7 @@ impl MapPairScale {
             fit,
             chained_config,
             chain: None,
+            fixed: None,
             previous_points: Vec::new(),
             last: None,
             samples: Vec::new(),
@@ -159,7 +167,11 @@ fn scale_points(pair: &PairPointmap, in_b: bool) -> Vec<ScalePoint> {
 
 impl PairScale for MapPairScale {
     fn needs_render(&self) -> bool {
-        self.mode == PointmapScaleMode::Fit || self.chain.is_none()
+        match self.mode {
+            PointmapScaleMode::Fit => true,
+            PointmapScaleMode::Chained => self.chain.is_none(),
+            PointmapScaleMode::Fixed => self.fixed.is_none(),
+        }
     }
 
     fn scale_for(
@@ -167,6 +179,9 @@ impl PairScale for MapPairScale {
         pair: &PairPointmap,
         render_a: Option<&RenderOutput>,
     ) -> Result<Option<f64>> {
+        if let (PointmapScaleMode::Fixed, Some(m)) = (self.mode, self.fixed) {
+            return Ok(Some(m));
+        }
         let chained = self.chain.is_some() && self.mode == PointmapScaleMode::Chained;
         let estimate = if chained {
             let current = scale_points(pair, false);
@@ -181,6 +196,9 @@ impl PairScale for MapPairScale {
         };
         self.last = Some(PairScaleReport { chained, estimate });
         let ok = estimate.verdict == ScaleVerdict::Ok;
+        if self.mode == PointmapScaleMode::Fixed && ok {
+            self.fixed = Some(estimate.scale);
+        }
         if self.mode == PointmapScaleMode::Chained {
             if ok {
                 if !chained {
@@ -363,6 +381,25 @@ mod tests {
         // reset() breaks the chain too.
         s.reset();
         assert!(s.needs_render());
+    }
+
+    #[test]
+    fn the_fixed_ablation_keeps_the_first_pairs_scale() {
+        let points = scene();
+        let mut s = MapPairScale::new(PointmapScaleMode::Fixed, 0).unwrap();
+        let r = render(&points, 0, 0.25);
+        let first = s
+            .scale_for(&pair(&points, 0, 0.37, 0.0), Some(&r))
+            .unwrap()
+            .expect("fit");
+        assert!((first / truth(0.37, 0.25) - 1.0).abs() < 0.01, "{first}");
+        assert!(!s.needs_render());
+        for (a, per_unit) in [(1usize, 2.9), (2, 1.0)] {
+            let got = s.scale_for(&pair(&points, a, per_unit, 0.0), None).unwrap();
+            assert_eq!(got, Some(first), "pair {a}");
+        }
+        s.reset();
+        assert!(!s.needs_render());
     }
 
     #[test]

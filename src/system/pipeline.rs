@@ -107,6 +107,8 @@ pub(crate) struct Pipeline {
     keyframes_mapped: u32,
     /// Frames whose refinement the per-frame time budget cut short.
     budget_exhausted_frames: u64,
+    pointmap_priors: u64,
+    pointmap_scale_missing: u64,
     render_out: Option<RenderOutput>,
     /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
     /// 0 again, and they must not meet the saved keyframes' tracks.
@@ -187,6 +189,8 @@ impl Pipeline {
             mapper_error: None,
             keyframes_mapped: 0,
             budget_exhausted_frames: 0,
+            pointmap_priors: 0,
+            pointmap_scale_missing: 0,
             render_out: None,
             track_id_base: 0,
         })
@@ -380,6 +384,9 @@ impl Pipeline {
         c.ba.isotropic_weight = m.lambda_iso as f32;
         c.ba.seed = self.config.runtime.seed;
         c.ba.background.learnable = m.learn_background;
+        if !m.sky_mask {
+            c.sky_mask = None;
+        }
         c.store.window.size = m.window_size;
         c.store.max_outside_window = m.max_stored_keyframes.saturating_sub(m.window_size);
         c.store.seed = self.config.runtime.seed;
@@ -643,6 +650,15 @@ impl Pipeline {
         self.timings.refine_ms = out.timings.refine_s * 1e3;
         if out.refine.budget_exhausted {
             self.budget_exhausted_frames += 1;
+        }
+        if out.prior_source == crate::tracking::PriorSource::PointmapPnp {
+            self.pointmap_priors += 1;
+        }
+        if self.config.tracking.prior == PriorMode::Pointmap
+            && out.pointmap.is_some()
+            && out.pointmap_scale.is_none()
+        {
+            self.pointmap_scale_missing += 1;
         }
         let state = state_of(out.state);
         self.frames_since_keyframe += 1;
@@ -1046,6 +1062,8 @@ impl Pipeline {
             mapper_busy: self.mapper.as_ref().is_some_and(|m| m.busy()),
             keyframes_mapped: self.keyframes_mapped,
             budget_exhausted_frames: self.budget_exhausted_frames,
+            pointmap_priors: self.pointmap_priors,
+            pointmap_scale_missing: self.pointmap_scale_missing,
             timings: self.timings,
             mapper_error: self.mapper_error.clone(),
             metric: self.metric,

@@ -124,6 +124,11 @@ pub struct SlamStatus {
     pub keyframes_mapped: u32,
     /// Frames whose photometric refinement was stopped by `tracking.frame_time_budget_ms`.
     pub budget_exhausted_frames: u64,
+    /// Frames whose pose prior was PnP on the scaled pointmap (`tracking.prior = "pointmap"`).
+    pub pointmap_priors: u64,
+    /// Frames of that mode for which the scale estimator had no trustworthy scale (their prior
+    /// fell back; `crate::system::pair_scale`).
+    pub pointmap_scale_missing: u64,
     /// Latest stage timings.
     pub timings: StageTimings,
     /// The last error the mapping thread reported, if any (it keeps running).

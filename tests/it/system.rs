@@ -106,6 +106,50 @@ fn kitti_replay_at_quarter_resolution_beats_half_the_constant_velocity_baseline(
     assert!(ate < 0.5 * cv, "ATE {ate} not below half the baseline {cv}");
 }
 
+/// Issue 6: the paper's pointmap prior runs end to end in both scale modes (a per-pair fit to
+/// the map, the chained mapper of eq. 9-10), its priors are the pointmap's, and it tracks well
+/// below the constant-velocity baseline. Measured here (16 frames, 320x192): ATE 0.058 m (fit)
+/// and 0.051 m (chained) against 0.127 m; over 24 frames 0.156 / 0.153 m against 0.264 m, where
+/// the map prior (the default) reaches 0.073 m. At 160x96 no prior beats constant velocity on
+/// this street (map 0.29, fit 0.25, chained 0.24 m against 0.18 m over 20 frames).
+#[test]
+fn the_pointmap_prior_tracks_in_both_scale_modes() {
+    use opengs_slam::system::{PointmapScaleMode, PriorMode};
+    let seq = street(16, 320, 192);
+    for mode in [PointmapScaleMode::Fit, PointmapScaleMode::Chained] {
+        let mut config = SlamConfig::preset("ci", camera_of(&seq)).unwrap();
+        config.tracking.prior = PriorMode::Pointmap;
+        config.mapping.pointmap_scale = mode;
+        let run =
+            run_sequence(&seq, &config, &RunOptions::default(), None, &mut |_| {}).expect("run");
+        let m = compute_metrics(&run, None).unwrap();
+        let ate = m.ate_all.expect("ATE").rmse;
+        let cv = m.ate_constant_velocity.expect("constant-velocity ATE").rmse;
+        let s = &run.status;
+        eprintln!(
+            "pointmap prior, {mode:?} scale: ATE {ate:.4} m, constant velocity {cv:.4} m, \
+             states {:?}, {} pointmap priors, {} pairs without a scale, {:.1} s",
+            m.states, s.pointmap_priors, s.pointmap_scale_missing, m.seconds
+        );
+        assert_eq!(
+            m.states.lost + m.states.initializing,
+            0,
+            "{mode:?}: {:?}",
+            m.states
+        );
+        let tracked = m.states.ok + m.states.weak;
+        assert!(
+            s.pointmap_priors as f64 >= 0.5 * tracked as f64,
+            "{mode:?}: only {} of {tracked} priors from the pointmap",
+            s.pointmap_priors
+        );
+        assert!(
+            ate < 0.75 * cv,
+            "{mode:?}: ATE {ate} not below 0.75x the baseline {cv}"
+        );
+    }
+}
+
 fn push_all(seq: &SyntheticStreet, slam: &mut Slam) {
     for i in 0..seq.len() {
         let f = seq.frame(i).unwrap();

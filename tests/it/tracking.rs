@@ -9,7 +9,9 @@ use opengs_slam::geometry::Se3;
 use opengs_slam::imgproc::frame::{FrameConfig, FramePreparer};
 use opengs_slam::pointmap::{Geometric, GeometricConfig};
 use opengs_slam::render::cpu::CpuRasterizer;
-use opengs_slam::tracking::{PriorMode, PriorSource, Tracker, TrackerConfig, TrackingState};
+use opengs_slam::tracking::{
+    FixedScale, PriorMode, PriorSource, Tracker, TrackerConfig, TrackingState,
+};
 
 fn centre(t_cw: &Se3) -> nalgebra::Vector3<f64> {
     t_cw.inverse().translation
@@ -54,7 +56,7 @@ fn pointmap_prior_on_kitti_06_recovers_the_true_pose_given_the_scale() {
                 &map,
                 &mut raster,
                 &mut source,
-                Some(step),
+                Some(&mut FixedScale(step)),
             )
             .expect("track");
         let pnp = out.pnp.as_ref().expect("a PnP prior");

@@ -260,3 +260,68 @@ fn a_dense_keyframe_is_inserted_at_the_map_scale_whatever_the_sources_scale() {
     assert!(med < 0.08, "median relative depth error {med}");
     assert!(med < med_truth, "{med} vs {med_truth}");
 }
+
+#[test]
+fn keyframe_sky_masks_mark_the_sky_and_not_the_street() {
+    let s = Street::new(6);
+    let scale = SceneScale::monocular();
+    let mut c = config(&scale);
+    c.sky_mask = Some(crate::mapping::sky::SkyConfig::default());
+    let mut mapper = Mapper::new(c, scale, Box::new(CpuRasterizer::new())).unwrap();
+    let k = s.street.intrinsics();
+    let image0 = s.keyframe(0).image;
+    let init: Vec<[f32; 3]> = s.points(0, 1.0, 3).into_iter().map(|(_, p)| p).collect();
+    let colors: Vec<[f32; 3]> = init
+        .iter()
+        .map(|p| {
+            let u = k.fx * f64::from(p[0] / p[2]) + k.cx;
+            let v = k.fy * f64::from(p[1] / p[2]) + k.cy;
+            image0.bilinear_rgb(u, v).unwrap_or([0.5; 3])
+        })
+        .collect();
+    let report = mapper
+        .initialise(
+            s.keyframe(0),
+            s.keyframe(2),
+            &init,
+            &colors,
+            &vec![1.0; init.len()],
+        )
+        .unwrap();
+    assert!(report.sky_pixels.is_some_and(|n| n > 0), "{report:?}");
+    let report = mapper.add_keyframe(s.keyframe(4)).unwrap();
+    assert!(report.sky_pixels.is_some_and(|n| n > 0), "{report:?}");
+    for kf in mapper.store().iter() {
+        let truth = s.street.render(kf.frame_id() as usize).unwrap().sky_mask();
+        let mask = kf.sky().expect("a sky mask");
+        let (mut tp, mut fp, mut sky) = (0usize, 0usize, 0usize);
+        for (&t, &m) in truth.iter().zip(mask.data()) {
+            sky += usize::from(t);
+            match (t, m > 0.5) {
+                (true, true) => tp += 1,
+                (false, true) => fp += 1,
+                _ => {}
+            }
+        }
+        let precision = tp as f64 / (tp + fp).max(1) as f64;
+        let recall = tp as f64 / sky.max(1) as f64;
+        eprintln!(
+            "keyframe {} (frame {}): sky mask precision {precision:.3}, recall {recall:.3} \
+             ({sky} sky pixels)",
+            kf.id(),
+            kf.frame_id()
+        );
+        // Precision is what matters (the sky term drives the map's opacity down where the mask
+        // says sky). Recall is low because the mask is made after the keyframe's BA, whose
+        // splats have grown into the sky above the buildings (measured: precision 1.000, recall
+        // 0.16-0.26; made before the BA, 0.46-0.51, but the pipeline then tracked worse: README).
+        assert!(precision > 0.95, "precision {precision}");
+        assert!(recall > 0.1, "recall {recall}");
+    }
+    // The background starts at the sky's colour, not black.
+    assert!(
+        mapper.background().iter().all(|&c| c > 0.3),
+        "{:?}",
+        mapper.background()
+    );
+}
