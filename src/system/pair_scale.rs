@@ -145,7 +145,7 @@ fn shared_id(track_id: Option<u64>, pixel: [f64; 2]) -> Option<u64> {
         return Some(t);
     }
     let (x, y) = (pixel[0].round(), pixel[1].round());
-    (x >= 0.0 && y >= 0.0 && x < 4.0e9 && y < 4.0e9).then(|| ((y as u64) << 32) | x as u64)
+    (x >= 0.0 && y >= 0.0 && x < 4.0e9 && y < 4.0e9).then_some(((y as u64) << 32) | x as u64)
 }
 
 /// The pair's points keyed by their id in frame `a` (as the current pair) or `b` (as the

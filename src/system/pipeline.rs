@@ -1151,6 +1151,15 @@ impl TwoViewPoints {
     }
 }
 
+/// The tracker's scale provider in the pointmap prior mode, else none.
+fn pointmap_scale<'a>(
+    config: &SlamConfig,
+    pair_scale: &'a mut MapPairScale,
+) -> Option<&'a mut dyn crate::tracking::PairScale> {
+    (config.tracking.prior == PriorMode::Pointmap)
+        .then_some(pair_scale as &mut dyn crate::tracking::PairScale)
+}
+
 #[cfg(test)]
 mod tests {
     use nalgebra::{Vector3, Vector6};
@@ -1243,13 +1252,4 @@ mod tests {
         }
         assert!(points.pose_of(&scrambled, &k(), 7).is_none());
     }
-}
-
-/// The tracker's scale provider in the pointmap prior mode, else none.
-fn pointmap_scale<'a>(
-    config: &SlamConfig,
-    pair_scale: &'a mut MapPairScale,
-) -> Option<&'a mut dyn crate::tracking::PairScale> {
-    (config.tracking.prior == PriorMode::Pointmap)
-        .then_some(pair_scale as &mut dyn crate::tracking::PairScale)
 }

@@ -581,20 +581,30 @@ impl Tracker {
         let mut pnp_failure = None;
         let mut pointmap_scale_used = None;
         if let Some(pair) = &pointmap {
-            match config.prior_mode {
-                PriorMode::Map => {
-                    let render = render_previous(
-                        PreviousRenders {
-                            prior: &mut self.prior_render,
-                            last: &self.final_render,
-                            last_pose: self.final_render_pose,
-                        },
-                        prev,
-                        map,
-                        raster,
-                        &config,
-                        &mut timings,
-                    )?;
+            // The map at k-1: the map prior's depth, and the scale estimator's when it asks.
+            let wants_render = match config.prior_mode {
+                PriorMode::Map => true,
+                PriorMode::Pointmap => scaler.as_ref().is_some_and(|s| s.needs_render()),
+                PriorMode::MotionOnly => false,
+            };
+            let render = if wants_render {
+                Some(render_previous(
+                    PreviousRenders {
+                        prior: &mut self.prior_render,
+                        last: &self.final_render,
+                        last_pose: self.final_render_pose,
+                    },
+                    prev,
+                    map,
+                    raster,
+                    &config,
+                    &mut timings,
+                )?)
+            } else {
+                None
+            };
+            match (config.prior_mode, render) {
+                (PriorMode::Map, Some(render)) => {
                     let t = Instant::now();
                     lifted = Some(lift_from_render(
                         render,
@@ -605,25 +615,9 @@ impl Tracker {
                     )?);
                     timings.pnp_s += t.elapsed().as_secs_f64();
                 }
-                PriorMode::Pointmap => {
+                (PriorMode::Pointmap, render) => {
                     // `scaler` is `Some` in this mode (checked above).
                     if let Some(scaler) = scaler.as_mut() {
-                        let render = if scaler.needs_render() {
-                            Some(render_previous(
-                                PreviousRenders {
-                                    prior: &mut self.prior_render,
-                                    last: &self.final_render,
-                                    last_pose: self.final_render_pose,
-                                },
-                                prev,
-                                map,
-                                raster,
-                                &config,
-                                &mut timings,
-                            )?)
-                        } else {
-                            None
-                        };
                         let t = Instant::now();
                         let s = scaler.scale_for(pair, render)?;
                         if let Some(s) = s
@@ -651,7 +645,7 @@ impl Tracker {
                         timings.pnp_s += t.elapsed().as_secs_f64();
                     }
                 }
-                PriorMode::MotionOnly => {}
+                _ => {}
             }
         }
         let mut pnp = None;

@@ -59,6 +59,26 @@ impl Street {
         }
     }
 
+    /// Starts `mapper` from keyframes 0 and 2 with frame 0's true depth on a 3-pixel grid (map
+    /// units), coloured from its image.
+    fn initialise(&self, mapper: &mut Mapper) -> MapperReport {
+        let init: Vec<[f32; 3]> = self.points(0, 1.0, 3).into_iter().map(|(_, p)| p).collect();
+        let image0 = self.keyframe(0).image;
+        let k = self.street.intrinsics();
+        let colors: Vec<[f32; 3]> = init
+            .iter()
+            .map(|p| {
+                let u = k.fx * f64::from(p[0] / p[2]) + k.cx;
+                let v = k.fy * f64::from(p[1] / p[2]) + k.cy;
+                image0.bilinear_rgb(u, v).unwrap_or([0.5; 3])
+            })
+            .collect();
+        let conf = vec![1.0; init.len()];
+        mapper
+            .initialise(self.keyframe(0), self.keyframe(2), &init, &colors, &conf)
+            .unwrap()
+    }
+
     /// Frame `i`'s ground-truth depth as camera points, `units_per_map_unit` source units per map
     /// unit, every `stride`-th pixel (for the initial map) or all of them.
     fn points(&self, i: usize, units_per_map_unit: f64, stride: usize) -> Vec<(usize, [f32; 3])> {
@@ -119,22 +139,8 @@ fn a_dense_keyframe_is_inserted_at_the_map_scale_whatever_the_sources_scale() {
     let s = Street::new(10);
     let scale = SceneScale::monocular();
     let mut mapper = Mapper::new(config(&scale), scale, Box::new(CpuRasterizer::new())).unwrap();
-    // The initial map: frame 0's true depth on a 3-pixel grid (map units).
-    let init: Vec<[f32; 3]> = s.points(0, 1.0, 3).into_iter().map(|(_, p)| p).collect();
-    let image0 = s.keyframe(0).image;
     let k = s.street.intrinsics();
-    let colors: Vec<[f32; 3]> = init
-        .iter()
-        .map(|p| {
-            let u = k.fx * f64::from(p[0] / p[2]) + k.cx;
-            let v = k.fy * f64::from(p[1] / p[2]) + k.cy;
-            image0.bilinear_rgb(u, v).unwrap_or([0.5; 3])
-        })
-        .collect();
-    let conf = vec![1.0; init.len()];
-    mapper
-        .initialise(s.keyframe(0), s.keyframe(2), &init, &colors, &conf)
-        .unwrap();
+    s.initialise(&mut mapper);
     let before = mapper.map().len();
 
     // Frame 4 from a dense source at 3.7 source units per map unit, 10 % of the pixels at a
@@ -268,26 +274,7 @@ fn keyframe_sky_masks_mark_the_sky_and_not_the_street() {
     let mut c = config(&scale);
     c.sky_mask = Some(crate::mapping::sky::SkyConfig::default());
     let mut mapper = Mapper::new(c, scale, Box::new(CpuRasterizer::new())).unwrap();
-    let k = s.street.intrinsics();
-    let image0 = s.keyframe(0).image;
-    let init: Vec<[f32; 3]> = s.points(0, 1.0, 3).into_iter().map(|(_, p)| p).collect();
-    let colors: Vec<[f32; 3]> = init
-        .iter()
-        .map(|p| {
-            let u = k.fx * f64::from(p[0] / p[2]) + k.cx;
-            let v = k.fy * f64::from(p[1] / p[2]) + k.cy;
-            image0.bilinear_rgb(u, v).unwrap_or([0.5; 3])
-        })
-        .collect();
-    let report = mapper
-        .initialise(
-            s.keyframe(0),
-            s.keyframe(2),
-            &init,
-            &colors,
-            &vec![1.0; init.len()],
-        )
-        .unwrap();
+    let report = s.initialise(&mut mapper);
     assert!(report.sky_pixels.is_some_and(|n| n > 0), "{report:?}");
     let report = mapper.add_keyframe(s.keyframe(4)).unwrap();
     assert!(report.sky_pixels.is_some_and(|n| n > 0), "{report:?}");
