@@ -113,6 +113,12 @@ pub trait PointmapSource: Send {
     /// a scene without enough texture or motion is not an error but a sparse or point-less result.
     fn pair(&mut self, a: &PointmapFrame<'_>, b: &PointmapFrame<'_>) -> Result<PairPointmap>;
 
+    /// Whether [`PointmapSource::dense_pointmap`] gives points (callers skip the work of
+    /// preparing its frames otherwise); `false` by default.
+    fn provides_dense(&self) -> bool {
+        false
+    }
+
     /// The dense points of frame `a` paired with `b`, for the mapper's insertion of a new
     /// keyframe `a` (the points are then in the keyframe's own camera), computed without
     /// changing what [`PointmapSource::pair`] keeps along the sequence (tracks). `Ok(None)` for

@@ -633,9 +633,13 @@ impl Pipeline {
             .as_mut()
             .ok_or_else(|| Error::InvalidState("tracking before initialisation".into()))?;
         // Frame k-1 as the tracker holds it, for a dense source's keyframe pair (k, k-1).
-        let previous = tracker
-            .previous_frame()
-            .map(|p| (p.id, p.image.clone(), p.intrinsics));
+        let previous = if self.source.provides_dense() {
+            tracker
+                .previous_frame()
+                .map(|p| (p.id, p.image.clone(), p.intrinsics))
+        } else {
+            None
+        };
         let out = tracker.track(
             &input.tracking,
             id,
@@ -753,7 +757,10 @@ impl Pipeline {
             }]);
         }
         let mut kf = self.keyframe_of(&buffered, t_cw, (0.0, 0.0));
-        if let Some(prev) = &previous_for_dense {
+        if let Some(prev) = previous_for_dense
+            .as_ref()
+            .filter(|_| self.source.provides_dense())
+        {
             let b = PointmapFrame {
                 id: prev.frame_id,
                 image: &prev.image,

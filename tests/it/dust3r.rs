@@ -417,6 +417,43 @@ fn the_split_export_matches_the_single_graph() {
     }
 }
 
+/// The mapper's keyframe pair: `dense_pointmap(k, k-1)` gives the dense points of the keyframe
+/// even with dense output off for tracking, equal to the pair's own, and leaves the last pair's
+/// info as the tracking pair's.
+#[test]
+fn dense_pointmap_gives_the_keyframes_points_and_keeps_the_tracking_pairs_info() {
+    let Some(()) = onnx_runtime() else { return };
+    let Some(dir) = test_models() else { return };
+    let scene = DEFAULT_SCENE;
+    let mut config = single(dir.path(), "dust3r_single.onnx");
+    config.dense = false;
+    let mut src = Dust3rOnnx::new(config).expect("source");
+    assert!(src.provides_dense());
+    let imgs = [scene.image(0.1), scene.image(0.5)];
+    let frame = |i: usize| PointmapFrame {
+        id: i as u64,
+        image: &imgs[i],
+        intrinsics: scene.k(),
+    };
+    let tracking = src.pair(&frame(0), &frame(1)).expect("tracking pair");
+    assert!(tracking.dense.is_none());
+    let info = src.last_pair_info();
+    let dense = src
+        .dense_pointmap(&frame(1), &frame(0))
+        .expect("dense")
+        .expect("dense points");
+    assert_eq!(src.last_pair_info(), info);
+    let mut with_dense = Dust3rOnnx::new(single(dir.path(), "dust3r_single.onnx")).expect("source");
+    let want = with_dense
+        .pair(&frame(1), &frame(0))
+        .expect("pair")
+        .dense
+        .expect("dense");
+    assert_eq!(dense, want);
+    assert_eq!((dense.width, dense.height), (scene.width, scene.height));
+    assert!(dense.confidence.iter().any(|&c| c > 0.0));
+}
+
 #[test]
 fn bad_models_frames_and_providers_are_clear_errors() {
     let dir = tempfile::tempdir().expect("tempdir");

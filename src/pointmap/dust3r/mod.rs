@@ -465,6 +465,10 @@ impl PointmapSource for Dust3rOnnx {
         Ok(out)
     }
 
+    fn provides_dense(&self) -> bool {
+        true
+    }
+
     /// The pair run with dense output on; the pair itself keeps no state but the encoder cache
     /// (which `(k, k-1)` after `(k-1, k)` reuses) and the last pair's info, which stays the
     /// tracking pair's.
