@@ -10,8 +10,10 @@
 //!                    available, up to a cap, as the "random older keyframes" of the BA
 //!   2. learning rate AdaptiveLr::on_keyframe: the rotation since the previous keyframe moves the
 //!                    position-lr counter back (eq. 10 of the paper)
-//!   3. scale         new geometry in map units: a robust per-keyframe fit of pointmap depth to
-//!                    rendered depth (default), or the paper's chained scale mapper (eq. 9-10)
+//!   3. scale         new geometry in map units: tracks triangulated with the window's poses
+//!                    (sparse sources), a robust per-keyframe fit of a dense source's depth to the
+//!                    rendered depth ([`dense`]); the pointmap prior's per-pair scale (fit or the
+//!                    paper's chained mapper, eq. 9-10) is the system's (`system::pair_scale`)
 //!   4. insertion     confident points where the map does not explain the pixel, hierarchically
 //!                    subsampled, through the budget gate
 //!   5. local BA      Gaussians + the newest window poses + exposures over the window and two
@@ -28,9 +30,10 @@
 //! - [`ba`]: the local-window bundle adjustment; [`densify`] (clone/split/prune), [`iso`] (the
 //!   isotropic regulariser, eq. 11-12), [`background`] (the learnable background colour).
 //! - [`insertion`]: the insertion policy; [`triangulate`]: multi-view triangulation of persistent
-//!   tracks with the window's map-scale poses; [`sky`]: far-field Gaussians for the sky.
-//! - [`keyframes`]: [`Keyframe`] (image, intrinsics, pose, exposure, mask, median depth, sparse
-//!   track observations) and [`KeyframeStore`] (the window, the retained older keyframes, seeded
+//!   tracks with the window's map-scale poses; [`dense`]: a dense source's keyframe points at the
+//!   map's scale; [`sky`]: the sky-mask heuristic and far-field Gaussians for the sky.
+//! - [`keyframes`]: [`Keyframe`] (image, intrinsics, pose, exposure, mask, sky mask, median depth,
+//!   sparse track observations) and [`KeyframeStore`] (the window, the retained older keyframes, seeded
 //!   sampling, the pose/exposure update API).
 //! - [`window`]: the window's eviction rule on per-Gaussian visibility sets ([`Visibility`],
 //!   [`WindowConfig`], [`select_eviction`]).
