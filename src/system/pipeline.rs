@@ -410,20 +410,21 @@ impl Pipeline {
     }
 
     /// The dense points of the new keyframe `input` paired with frame `b` (the previous one),
-    /// from a dense source; `None` from the others.
-    fn dense_of(
-        &mut self,
-        input: &FrameInput,
-        b: &PointmapFrame<'_>,
-    ) -> Result<Option<DenseCandidates>> {
+    /// from a dense source; `None` from the others. The frame is already tracked when this runs,
+    /// so a failing source (e.g. an ONNX Runtime error) is logged and the keyframe is mapped
+    /// without dense points rather than the frame refused.
+    fn dense_of(&mut self, input: &FrameInput, b: &PointmapFrame<'_>) -> Option<DenseCandidates> {
         let a = self.pm_frame(input.frame_id, &input.tracking);
-        Ok(self
-            .source
-            .dense_pointmap(&a, b)?
-            .map(|points| DenseCandidates {
+        match self.source.dense_pointmap(&a, b) {
+            Ok(points) => points.map(|points| DenseCandidates {
                 points,
                 intrinsics: self.k_track,
-            }))
+            }),
+            Err(e) => {
+                tracing::warn!(frame = input.frame_id, error = %e, "dense points of a keyframe failed; mapping it without them");
+                None
+            }
+        }
     }
 
     fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: (f64, f64)) -> NewKeyframe {
@@ -694,7 +695,7 @@ impl Pipeline {
                 image: prev_image,
                 intrinsics: *prev_k,
             };
-            kf.dense = self.dense_of(&buffered.input, &b)?;
+            kf.dense = self.dense_of(&buffered.input, &b);
         }
         let mut updates = self.map_keyframe(kf)?;
         let t_cw = updates
@@ -766,7 +767,7 @@ impl Pipeline {
                 image: &prev.image,
                 intrinsics: self.k_track,
             };
-            kf.dense = self.dense_of(&buffered.input, &b)?;
+            kf.dense = self.dense_of(&buffered.input, &b);
         }
         let mut updates = self.map_keyframe(kf)?;
         updates.retain(|u| u.frame_id != id);
