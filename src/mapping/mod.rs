@@ -13,7 +13,8 @@
 //!   3. scale         new geometry in map units: tracks triangulated with the window's poses
 //!                    (sparse sources), a robust per-keyframe fit of a dense source's depth to the
 //!                    rendered depth ([`dense`]); the pointmap prior's per-pair scale (fit or the
-//!                    paper's chained mapper, eq. 9-10) is the system's (`system::pair_scale`)
+//!                    paper's chained mapper, eq. 9-10) is estimated in [`scale`] and handed to
+//!                    the tracker by the system (`system::pair_scale`)
 //!   4. insertion     confident points where the map does not explain the pixel, hierarchically
 //!                    subsampled, through the budget gate
 //!   5. local BA      Gaussians + the newest window poses + exposures over the window and two
@@ -38,7 +39,8 @@
 //! - [`window`]: the window's eviction rule on per-Gaussian visibility sets ([`Visibility`],
 //!   [`WindowConfig`], [`select_eviction`]).
 //! - [`lr`]: the adaptive learning rate of eq. 10 ([`AdaptiveLr`]).
-//! - [`scale`]: scale of new geometry ([`fit_depth_scale`], [`ChainedScaleMapper`]).
+//! - [`scale`]: scale of new geometry and of the pointmap prior, in map units ([`fit_depth_scale`],
+//!   [`ChainedScaleMapper`], the per-pair estimator of `mapping.pointmap_scale`).
 //!
 //! The keyframe *decision* belongs to the tracker (`crate::tracking::keyframe_policy`): it sees the
 //! frame first and must not wait for the mapper.
