@@ -25,6 +25,7 @@ pub mod dataset;
 pub mod error;
 pub mod eval;
 pub mod experiment;
+pub mod exposure;
 pub mod ffi;
 pub mod gaussians;
 pub mod geometry;

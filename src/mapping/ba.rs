@@ -48,6 +48,7 @@
 use std::time::Instant;
 
 use crate::error::{Error, Result};
+use crate::exposure::Exposure;
 use crate::gaussians::map::ParamGroup;
 use crate::gaussians::{BudgetGate, GaussianMap, SceneScale};
 use crate::geometry::ransac::Pcg32;
@@ -125,8 +126,8 @@ impl BaView<'_> {
 pub struct ViewState {
     /// Camera-from-world pose.
     pub t_cw: Se3,
-    /// `[a, b]`.
-    pub exposure: [f64; 2],
+    /// `(a, b)`.
+    pub exposure: Exposure,
 }
 
 impl ViewState {
@@ -134,7 +135,7 @@ impl ViewState {
     pub fn new(t_cw: Se3) -> Self {
         Self {
             t_cw,
-            exposure: [0.0; 2],
+            exposure: Exposure::IDENTITY,
         }
     }
 }
@@ -673,8 +674,8 @@ impl LocalBundleAdjuster {
                     let tau = nalgebra::Vector6::from_column_slice(&delta[..6]);
                     state.t_cw = state.t_cw.left_update(&tau);
                 }
-                state.exposure[0] += delta[EXPOSURE_A];
-                state.exposure[1] += delta[EXPOSURE_B];
+                state.exposure.log_gain += delta[EXPOSURE_A];
+                state.exposure.bias += delta[EXPOSURE_B];
             }
             self.background.step(&bg_grad)?;
             times.step += t.elapsed().as_secs_f64();
@@ -707,7 +708,7 @@ impl LocalBundleAdjuster {
     /// the upstream gradients and returns `(loss, dL/da, dL/db)`.
     fn view_loss(&mut self, view: &BaView<'_>, state: &ViewState) -> Result<(f64, f64, f64)> {
         let s = &mut self.scratch;
-        let (a, b) = (state.exposure[0], state.exposure[1]);
+        let (a, b) = (state.exposure.log_gain, state.exposure.bias);
         let gain = a.exp() as f32;
         let bf = b as f32;
         let obs = view.image;

@@ -28,6 +28,7 @@ use std::time::Instant;
 
 use crate::Timestamp;
 use crate::error::{Error, Result};
+use crate::exposure::Exposure;
 use crate::gaussians::coarsen::CoarsenInputs;
 use crate::gaussians::{BudgetGate, GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
@@ -130,7 +131,7 @@ pub struct NewKeyframe {
     /// Tracked camera-from-world pose (map units).
     pub t_cw: Se3,
     /// Tracked exposure `(a, b)`.
-    pub exposure: (f64, f64),
+    pub exposure: Exposure,
     /// The frame at the mapping resolution, RGB.
     pub image: ImageF32,
     /// Intrinsics of `image`.
@@ -872,8 +873,7 @@ impl Mapper {
         };
         for (id, s) in window_ids.iter().zip(&states) {
             self.store.set_pose(*id, s.t_cw)?;
-            self.store
-                .set_exposure(*id, (s.exposure[0], s.exposure[1]))?;
+            self.store.set_exposure(*id, s.exposure)?;
         }
         if let Some(lr) = self.lr.as_mut() {
             for _ in 0..report.iterations {
@@ -922,8 +922,7 @@ fn ba_view(k: &Keyframe) -> BaView<'_> {
 
 fn view_state(k: &Keyframe) -> ViewState {
     let mut s = ViewState::new(*k.t_cw());
-    let (a, b) = k.exposure();
-    s.exposure = [a, b];
+    s.exposure = k.exposure();
     s
 }
 

@@ -26,6 +26,7 @@ use std::time::Instant;
 
 use crate::Timestamp;
 use crate::error::{Error, Result};
+use crate::exposure::Exposure;
 use crate::gaussians::{GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
@@ -427,7 +428,7 @@ impl Pipeline {
         }
     }
 
-    fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: (f64, f64)) -> NewKeyframe {
+    fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: Exposure) -> NewKeyframe {
         NewKeyframe {
             frame_id: b.input.frame_id,
             timestamp: b.input.timestamp,
@@ -482,8 +483,8 @@ impl Pipeline {
             raster,
             self.config.runtime.async_mapping,
         )?;
-        let kf0 = self.keyframe_of(first, t_cw_ref, (0.0, 0.0));
-        let kf1 = self.keyframe_of(last, t_cw_k, (0.0, 0.0));
+        let kf0 = self.keyframe_of(first, t_cw_ref, Exposure::IDENTITY);
+        let kf1 = self.keyframe_of(last, t_cw_k, Exposure::IDENTITY);
         let t0 = Instant::now();
         let two_view = TwoViewPoints::new(&start, &t_cw_ref, self.track_id_base);
         let init = mapper.initialise(kf0, kf1, start.points_ref, colors, start.confidences)?;
@@ -757,7 +758,7 @@ impl Pipeline {
                 is_keyframe: false,
             }]);
         }
-        let mut kf = self.keyframe_of(&buffered, t_cw, (0.0, 0.0));
+        let mut kf = self.keyframe_of(&buffered, t_cw, Exposure::IDENTITY);
         if let Some(prev) = previous_for_dense
             .as_ref()
             .filter(|_| self.source.provides_dense())

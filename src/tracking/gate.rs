@@ -143,6 +143,7 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
+    use crate::exposure::Exposure;
     use crate::geometry::So3;
 
     fn pose_at(c: Vector3<f64>, r: So3) -> Se3 {
@@ -152,7 +153,7 @@ mod tests {
     fn result(t_cw: Se3, initial: f64, fin: f64, coverage: f64) -> RefineResult {
         RefineResult {
             t_cw,
-            exposure: (0.0, 0.0),
+            exposure: Exposure::IDENTITY,
             iterations: 1,
             initial_cost: initial,
             final_cost: fin,

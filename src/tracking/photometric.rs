@@ -1,7 +1,7 @@
 //! Photometric pose refinement: the pose of a frame is refined by minimising the masked,
 //! opacity-weighted L1 difference between the map's render and the observed image (OpenGS-SLAM
-//! section III-B; the reference code's loop is `../shared/research/reference-implementations.md`
-//! §1.6).
+//! section III-B; the reference code's loop is `tracking` in OpenGS-SLAM's `utils/slam_frontend.py`:
+//! Adam on the pose twist and exposure, the exposure reset to zero per frame).
 //!
 //! # Cost
 //! Per pixel `p` and channel `c`, with the render `I`, its opacity `o`, the observation `O`, the
@@ -35,9 +35,10 @@
 
 use std::time::Instant;
 
-use nalgebra::{Matrix2, Matrix6, Vector2, Vector6};
+use nalgebra::{Matrix2, Vector2, Vector6};
 
 use crate::error::{Error, Result};
+use crate::exposure::Exposure;
 use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
@@ -46,9 +47,12 @@ use crate::imgproc::resample::downsample_2x;
 use crate::optim::small_adam::{EXPOSURE_A, EXPOSURE_B, REFERENCE_CAMERA_ROTATION_LR};
 use crate::optim::{AdamHyper, PoseExposureAdam, reference_pose_exposure_lrs};
 use crate::render::{
-    Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,
-    RenderOutput,
+    Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
 };
+
+mod lm;
+
+use lm::lm_level;
 
 /// Which optimiser refines the pose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -255,7 +259,7 @@ pub struct RefineResult {
     /// The refined camera-from-world pose.
     pub t_cw: Se3,
     /// The fitted exposure `(a, b)`: the render compares as `exp(a) I + b`.
-    pub exposure: (f64, f64),
+    pub exposure: Exposure,
     /// Iterations over all levels.
     pub iterations: usize,
     /// Full-resolution cost at the prior with the exposure reset to `(0, 0)`.
@@ -288,7 +292,7 @@ type LevelSolver = fn(
     &mut dyn Rasterizer,
     &PhotometricConfig,
     &mut Se3,
-    &mut (f64, f64),
+    &mut Exposure,
     Option<Instant>,
 ) -> Result<SolverOutcome>;
 
@@ -425,7 +429,7 @@ impl<'a> LevelData<'a> {
     /// Weighted least-squares gain and offset of the latest render against the observation with
     /// weights `m o` (times the Huber weight at the exposure `(a0, b0)`); `None` when the fit is
     /// degenerate (no weight or a flat render) or the gain is not positive.
-    fn fit_exposure(&self, huber: Option<f64>, a0: f64, b0: f64) -> Option<(f64, f64)> {
+    fn fit_exposure(&self, huber: Option<f64>, a0: f64, b0: f64) -> Option<Exposure> {
         let s0 = a0.exp();
         let m = self.mask.data();
         let o = self.out.opacity.data();
@@ -449,7 +453,8 @@ impl<'a> LevelData<'a> {
         }
         let n = Matrix2::new(sii, si, si, sw);
         let sol = n.try_inverse()? * Vector2::new(sio, so);
-        (sol[0] > 1e-6 && sol.iter().all(|v| v.is_finite())).then(|| (sol[0].ln(), sol[1]))
+        (sol[0] > 1e-6 && sol.iter().all(|v| v.is_finite()))
+            .then(|| Exposure::new(sol[0].ln(), sol[1]))
     }
 }
 
@@ -530,7 +535,7 @@ pub fn refine_until(
     }
     let masks = level_masks(frame, coarsest + 1)?;
     let mut t_cw = *prior_t_cw;
-    let mut exposure = (0.0, 0.0);
+    let mut exposure = Exposure::IDENTITY;
     let mut reports = Vec::with_capacity(coarsest + 1);
     let mut iterations = 0;
     let mut initial_cost = None;
@@ -581,7 +586,7 @@ pub fn refine_until(
         }
         if l == 0 {
             data.render(raster, map, &t_cw, &config.render)?;
-            final_cost = data.cost(exposure.0, exposure.1);
+            final_cost = data.cost(exposure.log_gain, exposure.bias);
             coverage = coverage_of(&data);
         }
     }
@@ -618,7 +623,7 @@ fn adam_level(
     raster: &mut dyn Rasterizer,
     config: &PhotometricConfig,
     t_cw: &mut Se3,
-    exposure: &mut (f64, f64),
+    exposure: &mut Exposure,
     deadline: Option<Instant>,
 ) -> Result<SolverOutcome> {
     let c = &config.adam;
@@ -631,7 +636,7 @@ fn adam_level(
     let mut budget_exhausted = false;
     while iterations < c.max_iterations {
         data.render(raster, map, t_cw, &config.render)?;
-        let (a, b) = *exposure;
+        let (a, b) = (exposure.log_gain, exposure.bias);
         cost = data.cost(a, b);
         initial_cost.get_or_insert(cost);
         // Checked after the cost so that the level still reports the cost it ends at.
@@ -643,8 +648,8 @@ fn adam_level(
         let delta = adam.step(&grad)?;
         let tau = Vector6::from_column_slice(&delta[..6]);
         *t_cw = t_cw.left_update(&tau);
-        exposure.0 += delta[EXPOSURE_A];
-        exposure.1 += delta[EXPOSURE_B];
+        exposure.log_gain += delta[EXPOSURE_A];
+        exposure.bias += delta[EXPOSURE_B];
         iterations += 1;
         if step_small(&tau, c.convergence_rho, c.convergence_theta) {
             converged = true;
@@ -669,136 +674,4 @@ fn sign(v: f32) -> f32 {
     } else {
         0.0
     }
-}
-
-/// Renders at `t_cw`, fits the exposure when configured, returns `(cost, exposure)`.
-fn lm_evaluate(
-    data: &mut LevelData<'_>,
-    map: &GaussianMap,
-    raster: &mut dyn Rasterizer,
-    config: &PhotometricConfig,
-    t_cw: &Se3,
-    exposure: (f64, f64),
-) -> Result<(f64, (f64, f64))> {
-    data.render(raster, map, t_cw, &config.render)?;
-    let exposure = match config.lm.exposure {
-        ExposureMode::Fixed => (0.0, 0.0),
-        ExposureMode::ClosedForm => data
-            .fit_exposure(config.lm.huber_delta, exposure.0, exposure.1)
-            .unwrap_or(exposure),
-    };
-    Ok((data.cost(exposure.0, exposure.1), exposure))
-}
-
-/// Levenberg-Marquardt on one level (module docs); `t_cw` and `exposure` are updated in place.
-fn lm_level(
-    data: &mut LevelData<'_>,
-    map: &GaussianMap,
-    raster: &mut dyn Rasterizer,
-    config: &PhotometricConfig,
-    t_cw: &mut Se3,
-    exposure: &mut (f64, f64),
-    deadline: Option<Instant>,
-) -> Result<SolverOutcome> {
-    let c = &config.lm;
-    let (mut cost, e) = lm_evaluate(data, map, raster, config, t_cw, *exposure)?;
-    *exposure = e;
-    let initial_cost = cost;
-    let mut lambda = c.initial_lambda;
-    let mut iterations = 0;
-    let mut converged = false;
-    let mut budget_exhausted = false;
-    'outer: while iterations < c.max_iterations {
-        if past(deadline) {
-            budget_exhausted = true;
-            break;
-        }
-        iterations += 1;
-        // The latest forward is at `t_cw` (either the first evaluation or the accepted candidate).
-        let s = exposure.0.exp() as f32;
-        let b = exposure.1 as f32;
-        let m = data.mask.data();
-        let o = data.out.opacity.data();
-        for ch in 0..3 {
-            let img = data.out.color.plane(ch);
-            let obs = data.observed.plane(ch);
-            let (gc, wc) = (
-                data.upstream_color.plane_mut(ch),
-                data.weights.plane_mut(ch),
-            );
-            for i in 0..m.len() {
-                let res = s * img[i] + b - obs[i];
-                let w = m[i] * o[i] * huber_weight(f64::from(res), c.huber_delta) as f32;
-                wc[i] = w * s * s;
-                gc[i] = w * s * res;
-            }
-        }
-        let up = OutputGradients {
-            color: Some(&data.upstream_color),
-            ..Default::default()
-        };
-        let weights = OutputWeights {
-            color: Some(&data.weights),
-            ..Default::default()
-        };
-        raster.backward(
-            &up,
-            GradientRequest::PoseNormalEquations(weights),
-            &mut data.grads,
-        )?;
-        let Some(h) = data.grads.pose_hessian else {
-            return Err(Error::InvalidState(format!(
-                "rasterizer '{}' returned no pose normal equations",
-                raster.name()
-            )));
-        };
-        let g = data.grads.pose;
-        if h.trace() <= 0.0 || !g.iter().all(|v| v.is_finite()) {
-            tracing::debug!("photometric LM: no information at this level");
-            break;
-        }
-        let diag = Matrix6::from_diagonal(&h.diagonal().map(|d| d.max(1e-12 * h.trace())));
-        let mut rejections = 0;
-        loop {
-            let Some(step) = (h + diag * lambda).cholesky().map(|ch| -ch.solve(&g)) else {
-                lambda *= 10.0;
-                rejections += 1;
-                if rejections > c.max_rejections {
-                    break 'outer;
-                }
-                continue;
-            };
-            let candidate = t_cw.left_update(&step);
-            let (new_cost, new_exposure) =
-                lm_evaluate(data, map, raster, config, &candidate, *exposure)?;
-            if new_cost < cost {
-                *t_cw = candidate;
-                *exposure = new_exposure;
-                cost = new_cost;
-                lambda = (lambda / 3.0).max(1e-9);
-                if step_small(&step, c.convergence_rho, c.convergence_theta) {
-                    converged = true;
-                    break 'outer;
-                }
-                break;
-            }
-            lambda *= 4.0;
-            rejections += 1;
-            if rejections > c.max_rejections
-                || step_small(&step, c.convergence_rho, c.convergence_theta)
-            {
-                // No descent even for tiny steps: at a minimum of the true cost (or stuck).
-                converged = step_small(&step, c.convergence_rho, c.convergence_theta);
-                // The latest forward is the rejected candidate's; the caller re-renders.
-                break 'outer;
-            }
-        }
-    }
-    Ok(SolverOutcome {
-        iterations,
-        initial_cost,
-        final_cost: cost,
-        converged,
-        budget_exhausted,
-    })
 }

@@ -50,7 +50,7 @@ impl Street {
             frame_id: i as u64,
             timestamp: self.street.timestamp(i).expect("ts"),
             t_cw: self.t_cw(i),
-            exposure: (0.0, 0.0),
+            exposure: crate::exposure::Exposure::IDENTITY,
             image: ImageF32::from_rgb8(&f.rgb),
             intrinsics: self.street.intrinsics(),
             mask: None,

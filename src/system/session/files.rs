@@ -9,6 +9,7 @@ use std::path::Path;
 
 use crate::Timestamp;
 use crate::error::{Error, Result};
+use crate::exposure::Exposure;
 use crate::gaussians::GaussianMap;
 use crate::geometry::Se3;
 use crate::imgproc::ImageF32;
@@ -287,7 +288,7 @@ pub struct KeyframeRecord {
     /// Median rendered depth, map units.
     pub median_depth: f64,
     /// Exposure `(a, b)`.
-    pub exposure: (f64, f64),
+    pub exposure: Exposure,
     /// Whether a mask file exists.
     pub has_mask: bool,
     /// Camera-from-world pose.
@@ -308,8 +309,8 @@ pub fn encode_keyframes(records: &[KeyframeRecord]) -> String {
             k.frame_id,
             k.timestamp.nanos(),
             k.median_depth,
-            k.exposure.0,
-            k.exposure.1,
+            k.exposure.log_gain,
+            k.exposure.bias,
             u8::from(k.has_mask)
         ));
         for v in k.t_cw.to_rows_3x4() {
@@ -411,7 +412,7 @@ pub fn decode_keyframes(text: &str, path: &Path) -> Result<Vec<KeyframeRecord>> 
             frame_id: l.parse(1, "frame id")?,
             timestamp: Timestamp::from_nanos(l.parse(2, "timestamp")?),
             median_depth: l.finite(3, "median depth")?,
-            exposure: (l.finite(4, "exposure a")?, l.finite(5, "exposure b")?),
+            exposure: Exposure::new(l.finite(4, "exposure a")?, l.finite(5, "exposure b")?),
             has_mask: l.flag(6, "mask flag")?,
             t_cw,
         });
@@ -599,7 +600,7 @@ mod tests {
                 frame_id: 10 * u64::from(i),
                 timestamp: Timestamp::from_nanos(-5 + i64::from(i)),
                 median_depth: 1.0 / 3.0,
-                exposure: (1e-17, -0.25),
+                exposure: Exposure::new(1e-17, -0.25),
                 has_mask: i == 1,
                 t_cw: pose(f64::from(i)),
             })
