@@ -9,7 +9,8 @@
 //! so masking pixels out would still let the sky into the windows or features around them, and
 //! filling the sky with one colour in both images would add a region of zero distance that
 //! lowers the mean. The reference implementation's evaluation scores SSIM and LPIPS (AlexNet) on
-//! the full image too (`../shared/research/reference-implementations.md`, section 1.14).
+//! the full image too (OpenGS-SLAM's `utils/eval_utils.py`: SSIM with an 11x11 Gaussian window,
+//! LPIPS through torchmetrics).
 
 use serde::Serialize;
 

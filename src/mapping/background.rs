@@ -2,8 +2,8 @@
 //! (the rasterizer's `T_final x background`), so that the sky of an outdoor frame, a third of
 //! the image, renders as sky instead of black.
 //!
-//! The reference renders on black and has no sky handling (it even inserts sky points,
-//! `../shared/research/reference-implementations.md` §1.10, §1.16.5); this is ours.
+//! The reference renders on black and has no sky handling (it even inserts sky points: its
+//! pointmap insertion applies no confidence or sky mask); this is ours.
 //!
 //! - The colour is optimised with the bundle adjustment through the rasterizer's
 //!   `dL/dbackground` (Adam, its own moments kept across keyframes: it belongs to the map).

@@ -1,6 +1,6 @@
 //! Densification (clone, split) and pruning of the map during local-window mapping, as 3DGS's
-//! `densify_and_prune` that OpenGS-SLAM runs through MonoGS
-//! (`../shared/research/reference-implementations.md` §1.3, §1.9), plus the covisibility prune
+//! `densify_and_prune` that OpenGS-SLAM runs through MonoGS (with the thresholds of its
+//! `configs/mono/waymo/base_config.yaml`), plus the covisibility prune
 //! that follows each keyframe's bundle adjustment.
 //!
 //! # Statistics

@@ -1,5 +1,5 @@
 //! Dense candidate points for a keyframe from its sparse triangulated points, without weights
-//! (a simple form of the "dense weight-free depth" option).
+//! (a simple form of dense depth without per-point weights).
 //!
 //! A sparse front end gives a few hundred points per keyframe at low resolution: inserted alone
 //! they leave the map full of holes, and photometric tracking against a map with holes has

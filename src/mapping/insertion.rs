@@ -1,9 +1,9 @@
 //! Insertion of new Gaussians: confident points the map does not yet explain, subsampled by the
 //! depth-adaptive voxel hierarchy, placed with the pose of the camera they are expressed in, and
-//! admitted through the budget gate after coarsening the map if needed (paper sec. III-D; issue 6
-//! "Insertion with sparse hierarchical subsampling").
+//! admitted through the budget gate after coarsening the map if needed (paper sec. III-D, the
+//! sparse hierarchical subsampling of new points).
 //!
-//! # Which pose places the points (reference bug §1.16.6, fixed by construction)
+//! # Which pose places the points (a reference bug, fixed by construction)
 //! The reference places DUSt3R's points with the *current* keyframe's pose although they are in
 //! the pair's *reference* camera, which is the previous frame about half the time (an offset of one
 //! inter-frame motion). Here [`FramePoints`] names the frame its points are expressed in and the

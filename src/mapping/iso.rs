@@ -5,8 +5,8 @@
 //! which keeps the needle-like splats a monocular map otherwise grows from a few views.
 //!
 //! **Mean, not sum.** The paper writes a sum over Gaussians; the reference code (and MonoGS)
-//! takes the mean over Gaussians *and axes* (`torch.abs(s - s.mean(1)).mean()`, §1.9 and §1.16.10
-//! of `../shared/research/reference-implementations.md`) and weights it by 10. We use the code's
+//! takes the mean over Gaussians *and axes* (`torch.abs(s - s.mean(1)).mean()` in its mapping
+//! loss) and weights it by 10. We use the code's
 //! mean: with a sum the term would grow with the map and swamp the photometric loss, whose
 //! per-view L1 is itself a mean over pixels. The weight (10 reference units) comes from
 //! [`SceneScale::isotropic_weight`](crate::gaussians::SceneScale::isotropic_weight).

@@ -1,6 +1,6 @@
 //! Exact k-nearest-neighbour distances over a 3D point set, with an implicit k-d tree
 //! (`O(n log n)` build, about `O(log n)` per query): what the reference initial-scale rule
-//! (`0.1 x RMS distance to the 3 nearest neighbours`, reference-implementations.md §1.10) needs
+//! (`0.1 x RMS distance to the 3 nearest neighbours`, the reference's `create_pcd_from_dust3r`) needs
 //! for thousands of new points per keyframe. The reference's `distCUDA2` is approximate (Morton
 //! boxes); this one is exact, which the tests check against brute force.
 

@@ -10,7 +10,7 @@
 //! so the rate rises again after a turn (10 degrees: x 0.67 of the counter; 90 degrees and more:
 //! back to the start), and decays on straight roads.
 //!
-//! # Fixes of the reference (notes §1.11, §1.16.7)
+//! # Fixes of the reference (`slam_frontend.add_new_keyframe` of OpenGS-SLAM)
 //! - `theta` comes from `2 atan2(|v|, w)` of the relative quaternion with `w >= 0`
 //!   ([`rotation_angle_deg`]); the reference's `acos((tr R - 1) / 2)` is unclamped (NaN just above
 //!   1 by rounding, which skips the adjustment) and loses all precision near 0.

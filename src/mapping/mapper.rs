@@ -29,21 +29,20 @@ use std::time::Instant;
 use crate::Timestamp;
 use crate::error::{Error, Result};
 use crate::exposure::Exposure;
-use crate::gaussians::coarsen::CoarsenInputs;
 use crate::gaussians::{BudgetGate, GaussianMap, MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::render::{Camera, Rasterizer, RenderOutput};
 
 use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
-use super::dense::{DenseCandidates, DenseInsertionConfig, scale_dense_points};
+use super::dense::{DenseCandidates, DenseInsertionConfig};
 use super::depth_fill::{DepthFillConfig, fill_depth};
-use super::insertion::{FramePoints, InsertionConfig, InsertionContext, MapView, insert_points};
+use super::insertion::{InsertionConfig, MapView};
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
 use super::lr::{AdaptiveLr, AdaptiveLrConfig};
 use super::scale::ScaleEstimate;
 use super::sky::{SkyConfig, heuristic_sky_mask};
-use super::triangulate::{TrackObservation, TriangulationConfig, triangulate_tracks};
+use super::triangulate::{TrackObservation, TriangulationConfig};
 use super::window::Visibility;
 
 /// Everything the mapper is configured with.
@@ -620,115 +619,6 @@ impl Mapper {
         Ok(out)
     }
 
-    /// Triangulates the window's tracks not yet in the map and inserts them from the new
-    /// keyframe's camera, with the depth fill when `fill` (and configured). Returns
-    /// (triangulated, inserted, coarsened).
-    fn insert_tracks(
-        &mut self,
-        id: KeyframeId,
-        cam: &Camera,
-        render: &RenderOutput,
-        fill: bool,
-    ) -> Result<(usize, usize, usize)> {
-        let window: BTreeSet<u64> = self
-            .store
-            .window_ids()
-            .iter()
-            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
-            .collect();
-        let obs: Vec<TrackObservation> = self
-            .observations
-            .iter()
-            .filter(|o| window.contains(&o.frame_id))
-            .copied()
-            .collect();
-        let poses = self.pose_table();
-        let Some(kf) = self.store.get(id) else {
-            return Err(Error::InvalidState("mapper: new keyframe missing".into()));
-        };
-        let frame_id = kf.frame_id();
-        let (points, _stats) =
-            triangulate_tracks(&obs, &poses, kf.intrinsics(), &self.config.triangulation)?;
-        let image = kf.image().clone();
-        let k = *kf.intrinsics();
-        let mut pts = Vec::with_capacity(points.len());
-        let mut cols = Vec::with_capacity(points.len());
-        let mut conf = Vec::with_capacity(points.len());
-        for p in &points {
-            let pw = nalgebra::Vector3::new(p.point_w[0], p.point_w[1], p.point_w[2]);
-            let pc = cam.t_cw.transform_point(&pw);
-            if pc.z <= 0.0 {
-                continue;
-            }
-            let u = k.fx * pc.x / pc.z + k.cx;
-            let v = k.fy * pc.y / pc.z + k.cy;
-            let color = image.bilinear_rgb(u, v).unwrap_or([0.5; 3]);
-            pts.push([pc.x as f32, pc.y as f32, pc.z as f32]);
-            cols.push(color);
-            conf.push(p.confidence);
-        }
-        // Tracks already in the map are offered again: the insertion policy skips what the map
-        // explains, and they anchor the dense fill.
-        if let Some(fc) = self.config.depth_fill.as_ref().filter(|_| fill) {
-            let filled = fill_depth(&image, &k, &pts, fc)?;
-            pts.extend(filled.points_c);
-            cols.extend(filled.colors);
-            conf.extend(filled.confidences);
-        }
-        let (inserted, coarsened) = self.insert(frame_id, cam, render, &pts, &cols, &conf, id)?;
-        Ok((points.len(), inserted, coarsened))
-    }
-
-    /// Fits the scale of the new keyframe's dense points against the map (rendered at its pose
-    /// on the points' grid) and inserts them from its camera ([`super::dense`]). Returns (the
-    /// fit, inserted, coarsened).
-    fn insert_dense(
-        &mut self,
-        id: KeyframeId,
-        cam: &Camera,
-        candidates: &DenseCandidates,
-    ) -> Result<(ScaleEstimate, usize, usize)> {
-        let grid_render = self.render_at(&Camera::new(cam.t_cw, candidates.intrinsics))?;
-        let Some(kf) = self.store.get(id) else {
-            return Err(Error::InvalidState("mapper: new keyframe missing".into()));
-        };
-        let frame_id = kf.frame_id();
-        let (estimate, points) = scale_dense_points(
-            candidates,
-            &grid_render,
-            kf.image(),
-            kf.intrinsics(),
-            &self.config.dense,
-            &mut Vec::new(),
-        )?;
-        self.render = Some(grid_render);
-        tracing::debug!(
-            keyframe = id,
-            scale = estimate.scale,
-            verdict = ?estimate.verdict,
-            support = estimate.support,
-            inliers = estimate.inliers,
-            candidates = points.points_c.len(),
-            "dense keyframe scale"
-        );
-        if points.points_c.is_empty() {
-            return Ok((estimate, 0, 0));
-        }
-        // The map as it is after the tracks' insertion, for the "already explained" test.
-        let render = self.render_at(cam)?;
-        let (inserted, coarsened) = self.insert(
-            frame_id,
-            cam,
-            &render,
-            &points.points_c,
-            &points.colors,
-            &points.confidences,
-            id,
-        )?;
-        self.render = Some(render);
-        Ok((estimate, inserted, coarsened))
-    }
-
     /// Makes keyframe `id`'s sky mask from the map as it is now (when sky masks are on);
     /// returns its pixel count.
     fn make_sky_mask(&mut self, id: KeyframeId) -> Result<Option<usize>> {
@@ -751,72 +641,6 @@ impl Mapper {
         self.render = Some(render);
         self.store.set_sky(id, plane)?;
         Ok(Some(count))
-    }
-
-    fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
-        self.store
-            .iter()
-            .map(|k| (k.frame_id(), *k.t_cw()))
-            .collect()
-    }
-
-    /// Inserts points in frame `frame_id`'s camera; returns (inserted, coarsened away).
-    #[allow(clippy::too_many_arguments)]
-    fn insert(
-        &mut self,
-        frame_id: u64,
-        cam: &Camera,
-        render: &RenderOutput,
-        points_c: &[[f32; 3]],
-        colors: &[[f32; 3]],
-        confidences: &[f32],
-        keyframe: KeyframeId,
-    ) -> Result<(usize, usize)> {
-        if points_c.is_empty() {
-            return Ok((0, 0));
-        }
-        let poses = self.pose_table();
-        let view = MapView::new(frame_id, *cam, render)?;
-        let centres: Vec<[f64; 3]> = self
-            .store
-            .window_ids()
-            .iter()
-            .filter_map(|id| self.store.get(*id))
-            .map(|k| {
-                let c = k.centre();
-                [c.x, c.y, c.z]
-            })
-            .collect();
-        let report = {
-            let ctx = InsertionContext {
-                poses: &poses,
-                scale: &self.scale,
-                gate: &self.gate,
-                coarsen_inputs: CoarsenInputs {
-                    window_centres_w: &centres,
-                    distance_scale: self.scale.scene_extent(),
-                },
-                keyframe,
-            };
-            insert_points(
-                &mut self.map,
-                &FramePoints {
-                    frame_id,
-                    points_c,
-                    colors,
-                    confidences,
-                },
-                &view,
-                &ctx,
-                &self.config.insertion,
-            )?
-        };
-        let removed = report.coarsen.removed;
-        if report.coarsen.removed > 0 {
-            self.ba.retain(&report.coarsen.keep)?;
-            self.store.retain_gaussians(&report.coarsen.keep)?;
-        }
-        Ok((report.inserted.len(), removed))
     }
 
     /// Runs the BA over the window (newest first) plus random older keyframes.
@@ -936,6 +760,8 @@ pub const MAX_RESTORED_ITERATIONS: u64 = 1_000_000_000;
 pub fn extra_bytes_per_gaussian() -> u64 {
     3 * 14 * 4 + 8
 }
+
+mod insert;
 
 #[cfg(test)]
 mod tests;

@@ -1,6 +1,6 @@
 //! The far-field background: Gaussians on a sphere far beyond the median depth, where a keyframe
-//! sees sky, so that renders of other frames are not black there (issue 6, "Sky and background",
-//! far-field option). Outdoor frames are a third sky; without this the photometric loss either
+//! sees sky, so that renders of other frames are not black there (the far-field alternative to
+//! the learnable background colour). Outdoor frames are a third sky; without this the photometric loss either
 //! pulls foreground Gaussians into the sky or leaves holes.
 //!
 //! For every `stride x stride` block of the keyframe whose pixels are mostly sky, one Gaussian is

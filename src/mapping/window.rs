@@ -1,6 +1,6 @@
 //! The local window's eviction rule: which keyframe leaves the window when a new one joins.
 //!
-//! # The reference rule (MonoGS `add_to_window`, unchanged in OpenGS-SLAM; notes §1.8)
+//! # The reference rule (MonoGS `add_to_window`, unchanged in OpenGS-SLAM)
 //! With the new keyframe at the front of the window (newest first) and the `N = 2` newest
 //! protected:
 //! 1. every older member whose overlap coefficient (Szymkiewicz-Simpson,

@@ -1,7 +1,9 @@
 //! The "do no harm" gate: a photometrically refined pose replaces its prior (PnP or motion
 //! model) only when it explains the frame better *and* stays close to that prior.
 //!
-//! The trust region is centred on the prior, never on the previous pose (issue 5): the refined
+//! The trust region is centred on the prior, never on the previous pose (the prior already
+//! carries the frame's motion; around the previous pose a refinement that fell back to it would
+//! pass and a correct large step would not): the refined
 //! camera centre may move at most [`GateConfig::max_step_fraction`] of the prior's step length
 //! (the distance between the previous camera centre and the prior's), but never less than
 //! [`GateConfig::min_translation`] (so that a stationary camera can still be refined), and

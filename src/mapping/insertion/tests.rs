@@ -1,4 +1,5 @@
-//! Tests of the insertion policy, the budget scenario of issue 6 and the far field, on data the
+//! Tests of the insertion policy, the map-budget scenario (insertion under a byte budget with
+//! coarsening) and the far field, on data the
 //! tests make themselves (the synthetic street's exact depth and poses).
 
 use std::collections::BTreeMap;
@@ -63,7 +64,8 @@ fn gate_unlimited() -> BudgetGate {
 fn points_are_placed_with_the_pose_of_their_own_frame() {
     // DUSt3R's pair (current 2, previous 1) with the previous frame as reference: the points are
     // in frame 1's camera. The API takes the frame id, never a pose, so they land where frame 1
-    // sees them, not one inter-frame motion off (reference bug §1.16.6).
+    // sees them, not one inter-frame motion off (the reference places them with the current
+    // keyframe's pose whichever camera they are in).
     let k = k_small();
     let poses: BTreeMap<u64, Se3> = [
         (1, pose(0.0, [0.0, 0.0, 0.0])),
