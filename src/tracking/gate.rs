@@ -1,7 +1,9 @@
 //! The "do no harm" gate: a photometrically refined pose replaces its prior (PnP or motion
 //! model) only when it explains the frame better *and* stays close to that prior.
 //!
-//! The trust region is centred on the prior, never on the previous pose (issue 5): the refined
+//! The trust region is centred on the prior, never on the previous pose (the prior already
+//! carries the frame's motion; around the previous pose a refinement that fell back to it would
+//! pass and a correct large step would not): the refined
 //! camera centre may move at most [`GateConfig::max_step_fraction`] of the prior's step length
 //! (the distance between the previous camera centre and the prior's), but never less than
 //! [`GateConfig::min_translation`] (so that a stationary camera can still be refined), and
@@ -143,6 +145,7 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
+    use crate::exposure::Exposure;
     use crate::geometry::So3;
 
     fn pose_at(c: Vector3<f64>, r: So3) -> Se3 {
@@ -152,7 +155,7 @@ mod tests {
     fn result(t_cw: Se3, initial: f64, fin: f64, coverage: f64) -> RefineResult {
         RefineResult {
             t_cw,
-            exposure: (0.0, 0.0),
+            exposure: Exposure::IDENTITY,
             iterations: 1,
             initial_cost: initial,
             final_cost: fin,
