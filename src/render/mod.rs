@@ -387,6 +387,10 @@ impl<F> Default for Gradients<F> {
 /// instance what the following backward needs (per-tile sorted lists, per-pixel final
 /// transmittance and last contributor, projected parameters), so a backward always refers to
 /// the latest forward of the same instance.
+///
+/// [`Rasterizer::forward`] and [`Rasterizer::backward`] validate their inputs, the same checks in
+/// the same order for every backend, and then call the backend's
+/// [`Rasterizer::forward_validated`] / [`Rasterizer::backward_validated`], which may rely on them.
 pub trait Rasterizer: Send {
     /// Short backend name for logs (`"cpu"`, `"wgpu"`).
     fn name(&self) -> &'static str;
@@ -394,18 +398,67 @@ pub trait Rasterizer: Send {
     /// Renders `map` from `camera` into `out` (resized as needed). Errors on invalid camera,
     /// options or map storage; Gaussians with non-finite parameters are culled and counted in
     /// [`RenderStats::culled_invalid`], never rendered.
+    ///
+    /// Checks, in this order: the map's storage, the camera, then (after sizing `out` for the
+    /// camera) the options. The latest forward is forgotten first, so after an error a backward
+    /// errors too.
     fn forward(
         &mut self,
         map: &GaussianMap,
         camera: &Camera,
         options: &RenderOptions,
         out: &mut RenderOutput,
-    ) -> Result<()>;
+    ) -> Result<()> {
+        self.discard_forward();
+        let gaussians = validate_map(map)?;
+        camera.validate()?;
+        out.ensure_size(camera.width(), camera.height())?;
+        options.validate()?;
+        self.forward_validated(map, gaussians, camera, options, out)
+    }
 
     /// Gradients of the loss whose output gradients are `upstream`, for the latest forward.
     /// Errors when no forward ran, or when `upstream` (or the request's weights) has the wrong
     /// size or non-finite values.
     fn backward(
+        &mut self,
+        upstream: &OutputGradients<'_>,
+        request: GradientRequest<'_>,
+        out: &mut Gradients,
+    ) -> Result<()> {
+        let Some((width, height)) = self.forward_image_size() else {
+            return Err(no_forward_error());
+        };
+        upstream.validate(width, height)?;
+        if let GradientRequest::PoseNormalEquations(weights) = request {
+            weights.validate(width, height)?;
+        }
+        self.backward_validated(upstream, request, out)
+    }
+
+    /// Forgets the latest forward: until the next successful one, a backward errors.
+    fn discard_forward(&mut self);
+
+    /// The image size `(width, height)` of the latest successful forward, `None` when there is
+    /// none.
+    fn forward_image_size(&self) -> Option<(usize, usize)>;
+
+    /// [`Rasterizer::forward`] after its checks: `map` holds `gaussians` Gaussians (storage
+    /// consistent, indices fit 32 bits), `camera` and `options` are valid and `out` has the
+    /// camera's size.
+    fn forward_validated(
+        &mut self,
+        map: &GaussianMap,
+        gaussians: usize,
+        camera: &Camera,
+        options: &RenderOptions,
+        out: &mut RenderOutput,
+    ) -> Result<()>;
+
+    /// [`Rasterizer::backward`] after its checks: a forward of size
+    /// [`Rasterizer::forward_image_size`] exists and `upstream` (and the request's weights) have
+    /// its size and finite values.
+    fn backward_validated(
         &mut self,
         upstream: &OutputGradients<'_>,
         request: GradientRequest<'_>,
@@ -423,6 +476,11 @@ pub trait Rasterizer: Send {
         self.forward(map, camera, options, &mut out)?;
         Ok(out)
     }
+}
+
+/// The error of a backward with no successful forward before it.
+pub(crate) fn no_forward_error() -> Error {
+    Error::InvalidState("rasterizer backward called without a successful forward".into())
 }
 
 /// Checks that the map's parameter arrays agree in length and that indices fit in 32 bits;

@@ -9,9 +9,9 @@
 //! `a = o G`, `G = exp(power)`: `da/do = G`, `da/dpower = a` (both zero where `a` is clamped).
 
 use super::binning::{Band, PixelScratch, key_index};
-use super::composite::{LANES, Rule, TileEntry, lane_aligned, splat_at};
+use super::composite::{LANES, RasterParams, Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
-use super::projection::{CameraF, GeomParams, RasterParams, SPLAT_GRAD_LEN, project_backward};
+use super::projection::{CameraF, GeomParams, SPLAT_GRAD_LEN, project_backward};
 use crate::render::TILE_SIZE;
 
 /// The upstream gradients and the forward's per-pixel state, whole images (read-only).

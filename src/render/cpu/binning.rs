@@ -18,9 +18,16 @@
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-use super::composite::TileEntry;
+use super::composite::{RasterParams, TileEntry};
 use super::float::Float;
-use super::projection::{RasterParams, Rect, SplatGrad};
+use super::projection::{Rect, SplatGrad};
+
+/// Rows `d(u, v, A, B, C, z) / d tau` of one Gaussian (the normal equations' per-Gaussian
+/// twist rows, kept per tile in [`Band::ne_rows`]).
+pub(crate) type PoseRows<F> = [[F; 6]; 6];
+
+/// Upper triangle of a symmetric 6x6 matrix, row by row ([`Band::hessian`]).
+pub(crate) type Sym6 = [f64; 21];
 
 /// One row of tiles and its buffers (reused across frames: no allocation after warm-up).
 #[derive(Debug, Default)]
@@ -48,13 +55,13 @@ pub(crate) struct Band<F> {
     /// Backward: this band's part of `dL/dbackground`.
     pub background: [f64; 3],
     /// Normal equations scratch: the current tile's per-Gaussian twist rows.
-    pub ne_rows: Vec<super::normal_equations::PoseRows<F>>,
+    pub ne_rows: Vec<PoseRows<F>>,
     /// Normal equations scratch: per pixel of the tile, `d output / d tau` per channel.
     pub ne_jac: Vec<[[F; 6]; 5]>,
     /// Normal equations scratch: per pixel of the tile, the channel weights.
     pub ne_w: Vec<[F; 5]>,
     /// Normal equations: this band's part of `J^T W J` (upper triangle).
-    pub hessian: super::normal_equations::Sym6,
+    pub hessian: Sym6,
 }
 
 /// Per-pixel state of one tile while compositing it Gaussian by Gaussian, structure of arrays

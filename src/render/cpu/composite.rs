@@ -1,11 +1,11 @@
-//! The per-pixel compositing rule, in one place: its constants ([`Rule`]), a splat's value at a
+//! The per-pixel compositing rule, in one place: what it reads of a projected Gaussian
+//! ([`RasterParams`], written by `projection`), its constants ([`Rule`]), a splat's value at a
 //! pixel ([`splat_at`], shared by the forward and backward row loops so their decisions cannot
 //! drift apart), and the [`footprint`] outside which a splat never passes the alpha threshold
 //! (the row loops only visit its pixels). [`eval`] states the rule for one pixel in plain
 //! scalar form; the tests check the vectorised forward against it bit for bit.
 
 use super::float::Float;
-use super::projection::RasterParams;
 use crate::render::{ALPHA_MAX, ALPHA_MIN, TOUCHED_TRANSMITTANCE, TRANSMITTANCE_MIN};
 
 /// Margin (in the exponent) between the footprint's threshold and the exact alpha test.
@@ -49,6 +49,23 @@ pub(crate) fn footprint<F: Float>(conic: [F; 3], opacity: F) -> [F; 2] {
     let ext_x = (r2 * c / det).sqrt() * grow + 1e-3;
     let ext_y = (r2 * a / det).sqrt() * grow + 1e-3;
     [F::from_f64(ext_x), F::from_f64(ext_y)]
+}
+
+/// What compositing needs of a visible Gaussian (gathered per tile).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct RasterParams<F> {
+    /// Pixel coordinates of the projected mean.
+    pub mean: [F; 2],
+    /// Inverse 2D covariance `(A, B, C)` for `[[A, B], [B, C]]`.
+    pub conic: [F; 3],
+    /// `sigmoid(logit)`.
+    pub opacity: F,
+    /// Half-extents of the pixels where alpha can pass (see [`footprint`]).
+    pub extent: [F; 2],
+    /// Camera-space `z` of the mean.
+    pub depth: F,
+    /// rgb clamped at 0.
+    pub color: [F; 3],
 }
 
 /// A Gaussian as gathered into a tile's list.

@@ -6,9 +6,10 @@
 use std::sync::atomic::{AtomicU32, Ordering};
 
 use super::binning::{Band, key_index};
+use super::composite::RasterParams;
 use super::composite::{Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
-use super::projection::{CameraF, RasterParams};
+use super::projection::CameraF;
 use crate::render::TILE_SIZE;
 
 /// The band's rows of every per-pixel output (row-major, `width` per row).

@@ -45,14 +45,16 @@ use rayon::prelude::*;
 
 use self::backward::{BandMode, PixelInputs};
 use self::binning::Band;
+use self::binning::PoseRows;
+use self::composite::RasterParams;
 use self::float::Float;
 use self::forward::BandPixels;
-use self::normal_equations::{PoseRows, WeightInputs};
-use self::projection::{CameraF, GeomParams, Projected, RasterParams, Rect, SPLAT_GRAD_LEN};
+use self::normal_equations::WeightInputs;
+use self::projection::{CameraF, GeomParams, Projected, Rect, SPLAT_GRAD_LEN};
 use self::source::GaussianSource;
 use super::{
     Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
-    RenderStats, TILE_SIZE, validate_map,
+    RenderStats, TILE_SIZE, no_forward_error,
 };
 use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
@@ -172,7 +174,8 @@ impl<F: Float> Engine<F> {
         out.extend(self.touched.iter().map(|a| a.load(Ordering::Relaxed)));
     }
 
-    /// Renders `src` (its storage already validated) into `out`.
+    /// Renders `src` (its storage already validated) into `out`. `camera` and `options` must be
+    /// valid ([`Rasterizer::forward`] checks them; the tests pass valid ones).
     pub fn forward<S: GaussianSource<F>>(
         &mut self,
         src: &S,
@@ -182,8 +185,6 @@ impl<F: Float> Engine<F> {
     ) -> Result<RenderStats> {
         // Whatever happens below, the previous forward's state is gone.
         self.cam = None;
-        camera.validate()?;
-        options.validate()?;
         let cam = CameraF::<F>::new(camera, options);
         let (width, height) = (cam.width, cam.height);
         let npix = width * height;
@@ -350,9 +351,7 @@ impl<F: Float> Engine<F> {
         out: &mut Gradients<F>,
     ) -> Result<()> {
         let Some(cam) = self.cam else {
-            return Err(Error::InvalidState(
-                "rasterizer backward called without a successful forward".into(),
-            ));
+            return Err(no_forward_error());
         };
         let npix = cam.width * cam.height;
         up.check_len(npix, "dL/d")?;
@@ -540,17 +539,22 @@ impl Rasterizer for CpuRasterizer {
         "cpu"
     }
 
-    fn forward(
+    fn discard_forward(&mut self) {
+        self.engine.invalidate();
+    }
+
+    fn forward_image_size(&self) -> Option<(usize, usize)> {
+        self.engine.image_size()
+    }
+
+    fn forward_validated(
         &mut self,
         map: &GaussianMap,
+        _gaussians: usize,
         camera: &Camera,
         options: &RenderOptions,
         out: &mut RenderOutput,
     ) -> Result<()> {
-        self.engine.invalidate();
-        validate_map(map)?;
-        camera.validate()?;
-        out.ensure_size(camera.width(), camera.height())?;
         let stats = self.engine.forward(
             map,
             camera,
@@ -568,23 +572,16 @@ impl Rasterizer for CpuRasterizer {
         Ok(())
     }
 
-    fn backward(
+    fn backward_validated(
         &mut self,
         upstream: &OutputGradients<'_>,
         request: GradientRequest<'_>,
         out: &mut Gradients,
     ) -> Result<()> {
-        let Some((w, h)) = self.engine.image_size() else {
-            return Err(Error::InvalidState(
-                "rasterizer backward called without a successful forward".into(),
-            ));
-        };
-        upstream.validate(w, h)?;
         let request = match request {
             GradientRequest::Pose => Request::Pose,
             GradientRequest::All => Request::All,
             GradientRequest::PoseNormalEquations(weights) => {
-                weights.validate(w, h)?;
                 Request::PoseNormalEquations(UpstreamPlanes {
                     color: weights.color.map(|i| i.data()),
                     depth: weights.depth.map(|i| i.data()),

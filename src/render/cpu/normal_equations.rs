@@ -12,23 +12,16 @@
 use rayon::prelude::*;
 
 use super::backward::PixelInputs;
-use super::binning::{Band, key_index};
-use super::composite::{Rule, splat_at};
+use super::binning::{Band, PoseRows, Sym6, key_index};
+use super::composite::{RasterParams, Rule, splat_at};
 use super::float::Float;
 use super::projection::{
-    CameraF, G_CONIC, G_DEPTH, G_MEAN_X, G_MEAN_Y, GeomParams, RasterParams, SPLAT_GRAD_LEN,
-    project_backward,
+    CameraF, G_CONIC, G_DEPTH, G_MEAN_X, G_MEAN_Y, GeomParams, SPLAT_GRAD_LEN, project_backward,
 };
 use crate::render::TILE_SIZE;
 
-/// Rows `d(u, v, A, B, C, z) / d tau` of one Gaussian.
-pub(crate) type PoseRows<F> = [[F; 6]; 6];
-
 /// Number of output channels: r, g, b, depth, opacity.
 const CHANNELS: usize = 5;
-
-/// Upper triangle of a symmetric 6x6 matrix, row by row.
-pub(crate) type Sym6 = [f64; 21];
 
 /// The per-Gaussian rows for every visible Gaussian (others: zeros).
 pub(crate) fn pose_rows<F: Float>(

@@ -10,7 +10,7 @@
 //! the chain rule back to the map's parameters and to the camera twist (paths: 2D mean and depth
 //! through `p_c`; covariance through `J(p_c)` and through `W`).
 
-use super::composite::footprint;
+use super::composite::{RasterParams, footprint};
 use super::float::Float;
 use super::source::GaussianParams;
 use crate::render::{COV2D_DILATION, Camera, MIN_QUATERNION_NORM2, RenderOptions, TILE_SIZE};
@@ -123,23 +123,6 @@ impl Rect {
     pub fn width(&self) -> u32 {
         u32::from(self.x1 - self.x0)
     }
-}
-
-/// What compositing needs of a visible Gaussian (gathered per tile).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub(crate) struct RasterParams<F> {
-    /// Pixel coordinates of the projected mean.
-    pub mean: [F; 2],
-    /// Inverse 2D covariance `(A, B, C)` for `[[A, B], [B, C]]`.
-    pub conic: [F; 3],
-    /// `sigmoid(logit)`.
-    pub opacity: F,
-    /// Half-extents of the pixels where alpha can pass (see `composite::footprint`).
-    pub extent: [F; 2],
-    /// Camera-space `z` of the mean.
-    pub depth: F,
-    /// rgb clamped at 0.
-    pub color: [F; 3],
 }
 
 /// Bit of [`GeomParams::flags`]: `x/z` was clamped inside `J`.

@@ -3,6 +3,11 @@
 //!
 //! Layouts are always explicit: wgpu's automatic layout drops the bindings an entry point does
 //! not use, which makes one bind group unusable across the entry points of a stage.
+//!
+//! A stage can declare its bindings once, as a table of [`Binding`]s (index, the buffer's role,
+//! [`Access`]): [`Stage::with_bindings`] makes the layout from it and [`bind_declared`] the bind
+//! group, so the two cannot disagree; the shader's `@binding` lines are the only other copy
+//! (the rasterizer's tables are checked against them in `pipelines`' tests).
 
 use std::num::NonZeroU64;
 
@@ -52,6 +57,123 @@ fn compose(ctx: &GpuContext, source: &str) -> String {
     format!("{common}\n{source}")
 }
 
+/// How a stage's shader declares one binding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Access {
+    /// `var<uniform>` of a `bytes`-wide struct, one slot of a buffer picked by dynamic offset.
+    Uniform { bytes: u64 },
+    /// `var<storage, read>` of an array of `element_bytes`-wide elements.
+    Read { element_bytes: u64 },
+    /// `var<storage, read_write>` of an array of `element_bytes`-wide elements.
+    ReadWrite { element_bytes: u64 },
+}
+
+/// One binding of a stage's table: its `@binding` index, which buffer it binds (`R`: the
+/// stage's buffer roles) and how the shader accesses it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Binding<R> {
+    pub index: u32,
+    pub role: R,
+    pub access: Access,
+}
+
+impl<R> Binding<R> {
+    /// A uniform of `bytes` at `index`.
+    pub const fn uniform(index: u32, role: R, bytes: u64) -> Self {
+        Binding {
+            index,
+            role,
+            access: Access::Uniform { bytes },
+        }
+    }
+
+    /// A read-only storage array at `index`.
+    pub const fn read(index: u32, role: R, element_bytes: u64) -> Self {
+        Binding {
+            index,
+            role,
+            access: Access::Read { element_bytes },
+        }
+    }
+
+    /// A read-write storage array at `index`.
+    pub const fn read_write(index: u32, role: R, element_bytes: u64) -> Self {
+        Binding {
+            index,
+            role,
+            access: Access::ReadWrite { element_bytes },
+        }
+    }
+
+    /// The layout entry: uniforms with a dynamic offset, storage arrays whose minimum binding
+    /// size is one element.
+    pub fn layout_entry(&self) -> wgpu::BindGroupLayoutEntry {
+        match self.access {
+            Access::Uniform { bytes } => uniform_slot_entry(self.index, bytes),
+            Access::Read { element_bytes } => storage_array_entry(self.index, true, element_bytes),
+            Access::ReadWrite { element_bytes } => {
+                storage_array_entry(self.index, false, element_bytes)
+            }
+        }
+    }
+}
+
+/// The bind group of a stage declared by `bindings`, from the cache while the buffers
+/// `buffer(role)` binds stay the same. Uniforms bind one `uniform_slot_bytes` slot, storage
+/// buffers as [`storage_binding`].
+pub(crate) fn bind_declared<'a, R: Copy>(
+    ctx: &GpuContext,
+    cache: &mut BindGroupCache,
+    layout: &wgpu::BindGroupLayout,
+    label: &str,
+    bindings: &[Binding<R>],
+    uniform_slot_bytes: u64,
+    buffer: impl Fn(R) -> &'a wgpu::Buffer,
+) -> Result<wgpu::BindGroup> {
+    let groups = cache.get_keyed(bindings.iter().map(|b| buffer(b.role)), || {
+        vec![declared_group(
+            ctx,
+            layout,
+            label,
+            bindings,
+            uniform_slot_bytes,
+            &buffer,
+        )]
+    });
+    groups
+        .first()
+        .cloned()
+        .ok_or_else(|| Error::Gpu("bind group cache returned no group".into()))
+}
+
+/// A new bind group of a stage declared by `bindings` (see [`bind_declared`]).
+pub(crate) fn declared_group<'a, R: Copy>(
+    ctx: &GpuContext,
+    layout: &wgpu::BindGroupLayout,
+    label: &str,
+    bindings: &[Binding<R>],
+    uniform_slot_bytes: u64,
+    buffer: &impl Fn(R) -> &'a wgpu::Buffer,
+) -> wgpu::BindGroup {
+    let entries: Vec<wgpu::BindGroupEntry<'_>> = bindings
+        .iter()
+        .map(|b| wgpu::BindGroupEntry {
+            binding: b.index,
+            resource: match b.access {
+                Access::Uniform { .. } => uniform_slot_binding(buffer(b.role), uniform_slot_bytes),
+                Access::Read { .. } | Access::ReadWrite { .. } => {
+                    storage_binding(ctx, buffer(b.role))
+                }
+            },
+        })
+        .collect();
+    ctx.device().create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(label),
+        layout,
+        entries: &entries,
+    })
+}
+
 /// One entry point of a WGSL stage with its pipeline.
 pub(crate) struct Kernel {
     pub pipeline: wgpu::ComputePipeline,
@@ -99,6 +221,17 @@ impl Stage {
         })
     }
 
+    /// Compiles `source` with the layout its binding table declares.
+    pub fn with_bindings<R>(
+        ctx: &GpuContext,
+        label: &'static str,
+        source: &str,
+        bindings: &[Binding<R>],
+    ) -> Result<Self> {
+        let entries: Vec<_> = bindings.iter().map(Binding::layout_entry).collect();
+        Self::new(ctx, label, source, &entries)
+    }
+
     /// The pipeline of entry point `entry`.
     pub fn kernel(&self, ctx: &GpuContext, entry: &str) -> Result<Kernel> {
         ctx.scoped(
@@ -138,10 +271,20 @@ impl BindGroupCache {
         key: &[&wgpu::Buffer],
         build: impl FnOnce() -> Vec<wgpu::BindGroup>,
     ) -> &[wgpu::BindGroup] {
-        let hit = self.key.len() == key.len() && self.key.iter().zip(key).all(|(a, b)| a == *b);
+        self.get_keyed(key.iter().copied(), build)
+    }
+
+    /// [`BindGroupCache::get`] with the key as an iterator (no key array to build).
+    pub fn get_keyed<'a>(
+        &mut self,
+        key: impl ExactSizeIterator<Item = &'a wgpu::Buffer> + Clone,
+        build: impl FnOnce() -> Vec<wgpu::BindGroup>,
+    ) -> &[wgpu::BindGroup] {
+        let hit =
+            self.key.len() == key.len() && self.key.iter().zip(key.clone()).all(|(a, b)| a == b);
         if !hit {
             self.groups = build();
-            self.key = key.iter().map(|b| (*b).clone()).collect();
+            self.key = key.cloned().collect();
         }
         &self.groups
     }
@@ -156,6 +299,25 @@ pub(crate) fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLay
             ty: wgpu::BufferBindingType::Storage { read_only },
             has_dynamic_offset: false,
             min_binding_size: NonZeroU64::new(4),
+        },
+        count: None,
+    }
+}
+
+/// A storage-buffer layout entry for compute of an array whose element is `element_bytes` wide
+/// (the minimum binding size covers one element).
+pub(crate) fn storage_array_entry(
+    binding: u32,
+    read_only: bool,
+    element_bytes: u64,
+) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: NonZeroU64::new(element_bytes),
         },
         count: None,
     }

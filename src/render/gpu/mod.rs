@@ -8,7 +8,11 @@
 //! - [`buffers`]: storage buffers that grow within the adapter's binding limit, and readback.
 //! - [`raster`]: [`GpuRasterizer`], the [`crate::render::Rasterizer`] on the device, with its
 //!   stages in `shaders/` (projection, key emission, tile ranges, forward and backward
-//!   compositing, projection backward, fixed-order reductions).
+//!   compositing, projection backward, fixed-order reductions). Its parts mirror `cpu/`:
+//!   `forward` and `backward` (the two passes), `reduce` (the twist / background / `J^T W J`
+//!   sums), `pipelines` (each stage's binding table, from which both its layout and its bind
+//!   groups are made), `raster_buffers` (the persistent buffers, by name) and `frame` (the
+//!   uniform and the packed parameters the host writes).
 //! - [`prefix_sum`] and [`sort`]: an exclusive scan of `u32` and a stable key-value radix sort, both
 //!   reduce-then-scan with no forward-progress or subgroup-size assumption (see `shaders/`).
 //! - [`timing`]: opt-in device-side stage times from timestamp queries
@@ -18,12 +22,17 @@
 //! object of a process, while the objects themselves (sorters, scans, buffers) belong to one thread.
 
 pub mod backend;
+pub(crate) mod backward;
 pub mod buffers;
 pub mod context;
+pub(crate) mod forward;
+pub(crate) mod frame;
 mod kernel;
 mod pipelines;
 pub mod prefix_sum;
 pub mod raster;
+pub(crate) mod raster_buffers;
+pub(crate) mod reduce;
 pub mod sort;
 pub mod timing;
 
