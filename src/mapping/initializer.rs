@@ -1,7 +1,7 @@
-//! Two-view initialisation for sparse sources (issue 6, "Initialisation"): a sparse front end
-//! cannot start a map from one image, so the first frame is a reference and every following
-//! frame is tested against it through the persistent tracks; the first frame `k*` with enough
-//! matches and enough median parallax starts the map.
+//! Two-view initialisation for sparse sources: a sparse front end cannot start a map from one
+//! image, so the first frame is a reference and every following frame is tested against it
+//! through the persistent tracks; the first frame `k*` with enough matches and enough median
+//! parallax starts the map.
 //!
 //! - Monocular: the relative pose comes from the five-point essential matrix (RANSAC + LM on the
 //!   Sampson distance); its `|t| = 1` scale is replaced by the map's: the inliers are
@@ -12,6 +12,10 @@
 //!
 //! Points come back in the reference camera's frame with a confidence from their parallax
 //! (depth uncertainty) and reprojection error, for [`super::insertion`].
+//!
+//! The frames buffered between the reference and `k*` are localised on the start's own
+//! triangulation ([`TwoViewPoints`]: RANSAC-PnP of their track observations), so that every frame
+//! of the initialisation gets a pose in the start's geometry.
 
 use std::collections::HashMap;
 
@@ -290,6 +294,83 @@ impl TwoViewInitializer {
     }
 }
 
+/// The initial two-view triangulation by track id, in world coordinates (map units): what the
+/// frames buffered between the reference and `k*` are localised against (by PnP on the tracks
+/// they share with it), so that every frame of the initialisation gets a pose in the start's own
+/// geometry.
+pub(crate) struct TwoViewPoints {
+    points_w: std::collections::HashMap<u64, nalgebra::Vector3<f64>>,
+}
+
+impl TwoViewPoints {
+    /// Fewest track points, and the lowest inlier fraction, for a pose from them.
+    const MIN_POINTS: usize = 12;
+    const MIN_INLIER_FRACTION: f64 = 0.5;
+
+    /// `start`'s points (reference camera) put into the world with the reference pose; track ids
+    /// offset by `track_id_base` as the pipeline's observations are.
+    pub(crate) fn new(start: &TwoViewStart, t_cw_ref: &Se3, track_id_base: u64) -> Self {
+        let t_wr = t_cw_ref.inverse();
+        let points_w = start
+            .reference_observations
+            .iter()
+            .zip(&start.points_ref)
+            .filter_map(|(&(track, _), p)| {
+                let id = track.checked_add(track_id_base)?;
+                let p = nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                Some((id, t_wr.transform_point(&p)))
+            })
+            .collect();
+        Self { points_w }
+    }
+
+    /// RANSAC-PnP of a frame's track observations (tracking-resolution pixels) against the
+    /// points; `None` when too few points are seen or too few of them agree.
+    pub(crate) fn pose_of(
+        &self,
+        observations: &[(u64, [f64; 2])],
+        k: &Intrinsics,
+        seed: u64,
+    ) -> Option<Se3> {
+        let (points, pixels): (Vec<_>, Vec<_>) = observations
+            .iter()
+            .filter_map(|(id, px)| {
+                self.points_w
+                    .get(id)
+                    .map(|p| (*p, nalgebra::Vector2::new(px[0], px[1])))
+            })
+            .unzip();
+        if points.len() < Self::MIN_POINTS {
+            return None;
+        }
+        let config = crate::geometry::pnp::PnpConfig {
+            seed,
+            ..Default::default()
+        };
+        match crate::geometry::pnp::solve_pnp_ransac(&points, &pixels, k, &config) {
+            Ok(sol)
+                if sol.num_inliers >= Self::MIN_POINTS
+                    && sol.num_inliers as f64
+                        >= Self::MIN_INLIER_FRACTION * points.len() as f64 =>
+            {
+                Some(sol.t_cw)
+            }
+            Ok(sol) => {
+                tracing::debug!(
+                    inliers = sol.num_inliers,
+                    points = points.len(),
+                    "initialisation frame: too few PnP inliers on the two-view points"
+                );
+                None
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "initialisation frame: no PnP pose on the two-view points");
+                None
+            }
+        }
+    }
+}
+
 fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return 0.0;
@@ -427,5 +508,99 @@ mod tests {
             })
             .is_err()
         );
+    }
+}
+
+#[cfg(test)]
+mod two_view_points_tests {
+    use nalgebra::{Vector3, Vector6};
+
+    use super::*;
+
+    fn k() -> Intrinsics {
+        Intrinsics {
+            fx: 177.0,
+            fy: 177.0,
+            cx: 153.0,
+            cy: 46.0,
+            width: 307,
+            height: 93,
+        }
+    }
+
+    /// A start whose reference sees 60 points 4-20 units ahead; a frame 0.3 units further on,
+    /// slightly turned, observes them with ids offset by the track id base.
+    fn scene(base: u64) -> (TwoViewStart, Se3, Vec<(u64, [f64; 2])>) {
+        let k = k();
+        let mut points = Vec::new();
+        let mut obs_ref = Vec::new();
+        for i in 0..60u64 {
+            let f = i as f64;
+            let p = Vector3::new(
+                -3.0 + 0.1 * f,
+                -1.0 + 0.6 * (f * 0.37).sin(),
+                4.0 + (f * 7.3) % 16.0,
+            );
+            let px = k.project(&p).expect("in front");
+            points.push([p.x as f32, p.y as f32, p.z as f32]);
+            obs_ref.push((100 + i, [px.x, px.y]));
+        }
+        let t_ir = Se3::exp(&Vector6::new(0.02, -0.01, -0.3, 0.004, 0.01, -0.002));
+        let observations = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let q = t_ir.transform_point(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let px = k.project(&q).expect("in front");
+                (100 + i as u64 + base, [px.x, px.y])
+            })
+            .collect();
+        let start = TwoViewStart {
+            reference_id: 0,
+            frame_id: 3,
+            t_kr: t_ir,
+            pixels_ref: obs_ref.iter().map(|o| o.1).collect(),
+            points_ref: points,
+            confidences: vec![1.0; 60],
+            median_parallax_deg: 2.0,
+            scale_factor: 1.0,
+            reference_observations: obs_ref,
+        };
+        (start, t_ir, observations)
+    }
+
+    #[test]
+    fn initialisation_frames_are_localised_on_the_two_view_points() {
+        for base in [0, 1 << 40] {
+            let (start, t_ir, observations) = scene(base);
+            // A reference that is not the origin: the frame's pose is T_ir T_cw_ref.
+            let t_cw_ref = Se3::exp(&Vector6::new(1.0, 0.0, 2.0, 0.0, 0.1, 0.0));
+            let points = TwoViewPoints::new(&start, &t_cw_ref, base);
+            let pose = points.pose_of(&observations, &k(), 7).expect("a pose");
+            let truth = t_ir * t_cw_ref;
+            let err = (pose.inverse().translation - truth.inverse().translation).norm();
+            let rot = (pose.rotation * truth.rotation.inverse())
+                .angle()
+                .to_degrees();
+            assert!(err < 1e-3 && rot < 0.01, "{err} units, {rot} deg");
+        }
+    }
+
+    #[test]
+    fn initialisation_frames_with_too_few_or_inconsistent_tracks_get_no_pose() {
+        let (start, _, observations) = scene(0);
+        let points = TwoViewPoints::new(&start, &Se3::identity(), 0);
+        // Too few points seen.
+        assert!(points.pose_of(&observations[..11], &k(), 7).is_none());
+        // Ids the start does not know.
+        let foreign: Vec<_> = observations.iter().map(|&(id, p)| (id + 1000, p)).collect();
+        assert!(points.pose_of(&foreign, &k(), 7).is_none());
+        // Pixels scrambled: no pose agrees with half of them.
+        let mut scrambled = observations.clone();
+        let n = scrambled.len();
+        for i in 0..n {
+            scrambled[i].1 = observations[(i * 17 + 5) % n].1;
+        }
+        assert!(points.pose_of(&scrambled, &k(), 7).is_none());
     }
 }

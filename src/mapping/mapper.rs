@@ -208,6 +208,21 @@ pub struct MapperState {
     pub counters: MapperCounters,
 }
 
+/// A stored keyframe as [`Mapper::keyframes`] lists it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframePose {
+    /// The keyframe's id.
+    pub keyframe_id: KeyframeId,
+    /// The frame it was made from.
+    pub frame_id: u64,
+    /// That frame's time.
+    pub timestamp: Timestamp,
+    /// Its current (mapping-refined) camera-from-world pose.
+    pub t_cw: Se3,
+    /// Whether it is in the local window.
+    pub in_window: bool,
+}
+
 /// The mapper (module docs).
 pub struct Mapper {
     config: MapperConfig,
@@ -380,19 +395,17 @@ impl Mapper {
         self.ba.background().color()
     }
 
-    /// The keyframes: (keyframe id, frame id, timestamp, current T_cw, in window).
-    pub fn keyframes(&self) -> Vec<(KeyframeId, u64, Timestamp, Se3, bool)> {
+    /// The stored keyframes with their current poses.
+    pub fn keyframes(&self) -> Vec<KeyframePose> {
         let window: BTreeSet<KeyframeId> = self.store.window_ids().iter().copied().collect();
         self.store
             .iter()
-            .map(|k| {
-                (
-                    k.id(),
-                    k.frame_id(),
-                    k.timestamp(),
-                    *k.t_cw(),
-                    window.contains(&k.id()),
-                )
+            .map(|k| KeyframePose {
+                keyframe_id: k.id(),
+                frame_id: k.frame_id(),
+                timestamp: k.timestamp(),
+                t_cw: *k.t_cw(),
+                in_window: window.contains(&k.id()),
             })
             .collect()
     }

@@ -20,19 +20,16 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::gaussians::{MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, RadialTangential};
+use crate::mapping::initializer::InitializerConfig;
+use crate::mapping::mapper::MapperConfig;
+use crate::tracking::keyframe_policy::KeyframePolicyConfig;
+use crate::tracking::{PhotometricConfig, TrackerConfig};
 
-/// Where the pose prior's 3D points come from (issue 5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PriorMode {
-    /// 3D from the map's rendered depth at the previous frame (scale belongs to the map).
-    Map,
-    /// 3D from the pair pointmap times the chained scale (the paper).
-    Pointmap,
-    /// Constant velocity only (no PnP).
-    Motion,
-}
+/// Where the pose prior's 3D points come from (`tracking.prior`: `"map"`, `"pointmap"` or
+/// `"motion"`): the tracker's own setting, so that the config needs no copy of it to map.
+pub use crate::tracking::PriorMode;
 
 /// Photometric refinement solver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -627,74 +624,85 @@ impl SlamConfig {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn presets_validate_and_round_trip_through_toml() {
-        for name in PRESETS {
-            let c = SlamConfig::preset(name, CameraSection::default()).unwrap();
-            c.validate().unwrap();
-            let text = c.to_toml_string().unwrap();
-            let back = SlamConfig::from_toml_str(&text).unwrap();
-            assert_eq!(back, c, "{name}");
-            assert_eq!(back.hash(), c.hash());
+/// The stage configurations, derived from the one config (module docs).
+impl SlamConfig {
+    /// The two-view initialiser's settings: the defaults, its essential-matrix RANSAC seeded
+    /// with `runtime.seed`.
+    pub(crate) fn initializer_config(&self) -> InitializerConfig {
+        InitializerConfig {
+            essential: crate::geometry::essential::EssentialConfig {
+                seed: self.runtime.seed,
+                ..Default::default()
+            },
+            ..InitializerConfig::default()
         }
-        assert!(SlamConfig::preset("fast", CameraSection::default()).is_err());
-        let a = SlamConfig::preset("cpu", CameraSection::default()).unwrap();
-        let b = SlamConfig::preset("ci", CameraSection::default()).unwrap();
-        assert_ne!(a.hash(), b.hash());
     }
 
-    #[test]
-    fn partial_files_take_defaults_and_errors_name_the_field() {
-        let c = SlamConfig::from_toml_str(
-            "[camera]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 239.5\n\
-             [mapping]\nwindow_size = 6\n[tracking.frontend]\nkind = \"xfeat\"\nmodel = \"x.onnx\"\n",
-        )
-        .unwrap();
-        assert_eq!(c.mapping.window_size, 6);
-        assert_eq!(c.mapping.pose_window, 3);
-        assert_eq!(
-            c.tracking.frontend,
-            FrontendKind::Xfeat {
-                model: "x.onnx".into()
-            }
-        );
-        let err = SlamConfig::from_toml_str("[mapping]\nwindow_size = 1\n")
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("mapping.window_size"), "{err}");
-        let err = SlamConfig::from_toml_str("[mapping]\nwindow = 8\n")
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("window"), "{err}");
-        let err = SlamConfig::from_toml_str("[frame]\ntracking_scale = 1.5\n")
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("frame.tracking_scale"), "{err}");
-        let err = SlamConfig::from_toml_str(
-            "[runtime]\ndeterministic = true\nasync_mapping = true\nbackend = \"cpu\"\nthreads = 2\n",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(err.contains("runtime.async_mapping"), "{err}");
-        let c = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = true\n").unwrap();
-        assert!(c.mapping.localisation_only);
-        assert!(!SlamConfig::default().mapping.localisation_only);
-        let back = SlamConfig::from_toml_str(&c.to_toml_string().unwrap()).unwrap();
-        assert_eq!(back, c);
-        assert_ne!(c.hash(), SlamConfig::default().hash());
-        let err = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = 1\n")
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("localisation_only"), "{err}");
-        let err = SlamConfig::from_toml_str(
-            "[camera]\nwidth = 0\nheight = 1\nfx = 1.0\nfy = 1.0\ncx = 0.0\ncy = 0.0\n",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(err.contains("camera"), "{err}");
+    /// The tracker's settings for a map of scale `scale` (validated).
+    pub(crate) fn tracker_config(&self, scale: &SceneScale) -> Result<TrackerConfig> {
+        let mut c = TrackerConfig::for_scale(scale);
+        let t = &self.tracking;
+        c.prior_mode = t.prior;
+        c.motion_fallback = t.motion_fallback;
+        c.photometric = match t.solver {
+            SolverKind::Lm => PhotometricConfig::gauss_newton(scale),
+            SolverKind::Adam => PhotometricConfig::reference(scale),
+        };
+        c.photometric.coarsest_level = self.frame.pyramid_levels.saturating_sub(1);
+        c.photometric.adam.max_iterations = t.max_iterations;
+        c.photometric.lm.max_iterations = t.max_iterations;
+        c.gate.max_step_fraction = t.gate_step_fraction;
+        c.gate.max_rotation_deg = t.gate_max_rotation_deg;
+        c.frame_budget = (t.frame_time_budget_ms > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(t.frame_time_budget_ms * 1e-3));
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The mapper's settings for a map of scale `scale` (validated); `fixed_poses` when the
+    /// poses are external.
+    pub(crate) fn mapper_config(
+        &self,
+        scale: &SceneScale,
+        fixed_poses: bool,
+    ) -> Result<MapperConfig> {
+        let m = &self.mapping;
+        let mut c = MapperConfig::reference(scale);
+        c.ba.window_size = m.window_size;
+        // External poses are the truth the caller has: the BA must not move them.
+        c.ba.pose_window = if fixed_poses { 0 } else { m.pose_window };
+        if fixed_poses {
+            c.ba.initial_pose_window = 0;
+        }
+        c.ba.iterations_per_keyframe = m.iterations_per_keyframe;
+        c.ba.initial_iterations = m.initial_ba_iterations;
+        c.ba.random_older_views = m.random_older_keyframes;
+        c.ba.isotropic_weight = m.lambda_iso as f32;
+        c.ba.seed = self.runtime.seed;
+        c.ba.background.learnable = m.learn_background;
+        if !m.sky_mask {
+            c.sky_mask = None;
+        }
+        c.store.window.size = m.window_size;
+        c.store.max_outside_window = m.max_stored_keyframes.saturating_sub(m.window_size);
+        c.store.seed = self.runtime.seed;
+        if !m.adaptive_lr {
+            c.adaptive_lr = None;
+        }
+        c.budget = MapBudget::new(self.budget.max_gaussians, self.budget.max_bytes);
+        c.init_iterations = m.init_iterations;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The keyframe policy's thresholds.
+    pub(crate) fn policy_config(&self) -> KeyframePolicyConfig {
+        KeyframePolicyConfig {
+            window_size: self.mapping.window_size,
+            ..KeyframePolicyConfig::default()
+        }
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -15,11 +15,10 @@ use std::sync::Arc;
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 
-use crate::Timestamp;
 use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::Se3;
-use crate::mapping::mapper::{Mapper, MapperConfig, MapperReport, NewKeyframe};
+use crate::mapping::mapper::{KeyframePose, Mapper, MapperConfig, MapperReport, NewKeyframe};
 use crate::render::Rasterizer;
 
 /// What the mapper hands back after a keyframe.
@@ -29,8 +28,8 @@ pub(crate) struct MapperDone {
     pub background: [f32; 3],
     /// (frame id, refined T_cw) of the window's keyframes.
     pub keyframe_poses: Vec<(u64, Se3)>,
-    /// Every stored keyframe: (keyframe id, frame id, timestamp, T_cw, in window).
-    pub keyframe_poses_full: Vec<(u32, u64, Timestamp, Se3, bool)>,
+    /// Every stored keyframe.
+    pub keyframe_poses_full: Vec<KeyframePose>,
 }
 
 fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
@@ -39,7 +38,11 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
         report,
         snapshot: mapper.snapshot(),
         background: mapper.background(),
-        keyframe_poses: full.iter().filter(|k| k.4).map(|k| (k.1, k.3)).collect(),
+        keyframe_poses: full
+            .iter()
+            .filter(|k| k.in_window)
+            .map(|k| (k.frame_id, k.t_cw))
+            .collect(),
         keyframe_poses_full: full,
     }
 }
@@ -77,7 +80,7 @@ pub(crate) struct InitDone {
     pub report: MapperReport,
     pub snapshot: Arc<GaussianMap>,
     pub background: [f32; 3],
-    pub keyframe_poses_full: Vec<(u32, u64, Timestamp, Se3, bool)>,
+    pub keyframe_poses_full: Vec<KeyframePose>,
 }
 
 impl InitDone {
@@ -85,8 +88,8 @@ impl InitDone {
     pub fn pose_of(&self, frame_id: u64) -> Option<Se3> {
         self.keyframe_poses_full
             .iter()
-            .find(|k| k.1 == frame_id)
-            .map(|k| k.3)
+            .find(|k| k.frame_id == frame_id)
+            .map(|k| k.t_cw)
     }
 }
 

@@ -16,7 +16,7 @@ use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
-use crate::render::{Camera, RenderOptions};
+use crate::render::Camera;
 
 use super::config::SlamConfig;
 use super::pipeline::{FrameInput, Pipeline, PoseUpdate};
@@ -225,10 +225,7 @@ impl Slam {
             let m = mp.prepare_image(rgb)?;
             Ok((t, m))
         };
-        let (tracking, mapping) = match &self.pool {
-            Some(pool) => pool.install(prepare)?,
-            None => prepare()?,
-        };
+        let (tracking, mapping) = install(self.pool.as_ref(), prepare)?;
         let (mut tracking, mut mapping) = (tracking, mapping);
         let map_mask = match &mask_native {
             Some(m) => {
@@ -272,13 +269,7 @@ impl Slam {
             is_keyframe: false,
             metric: self.pipeline.metric(),
         });
-        let updates = {
-            let pipeline = &mut self.pipeline;
-            match &self.pool {
-                Some(pool) => pool.install(|| pipeline.process(input, external_t_cw)),
-                None => pipeline.process(input, external_t_cw),
-            }
-        };
+        let updates = self.in_pool(|p| p.process(input, external_t_cw));
         let updates = match updates {
             Ok(u) => u,
             Err(e) => {
@@ -340,16 +331,8 @@ impl Slam {
         let camera = Camera::new(t_wc.inverse(), *intrinsics);
         camera.validate()?;
         let map = self.pipeline.map_snapshot();
-        let options = RenderOptions {
-            background: self.pipeline.background(),
-            near: self.pipeline.near_plane(),
-            ..RenderOptions::default()
-        };
-        let pipeline = &mut self.pipeline;
-        let out = match &self.pool {
-            Some(pool) => pool.install(|| pipeline.render(&map, &camera, &options)),
-            None => pipeline.render(&map, &camera, &options),
-        }?;
+        let options = self.pipeline.render_options();
+        let out = self.in_pool(|p| p.render(&map, &camera, &options))?;
         let mut depth = out.depth.clone();
         for (d, &a) in depth.data_mut().iter_mut().zip(out.opacity.data()) {
             *d = if a > 1e-3 { *d / a } else { 0.0 };
@@ -364,10 +347,7 @@ impl Slam {
     /// Runs `f` in the configured thread pool (the CPU rasterizer's workers), if there is one.
     pub(super) fn in_pool<R: Send>(&mut self, f: impl FnOnce(&mut Pipeline) -> R + Send) -> R {
         let pipeline = &mut self.pipeline;
-        match &self.pool {
-            Some(pool) => pool.install(|| f(pipeline)),
-            None => f(pipeline),
-        }
+        install(self.pool.as_ref(), || f(pipeline))
     }
 
     /// Writes the latest map snapshot as a 3DGS PLY.
@@ -407,6 +387,14 @@ impl Slam {
         s.rejected_frames = self.rejected_frames;
         s.timings.prepare_ms = self.prepare_ms;
         s
+    }
+}
+
+/// Runs `f` in `pool` (the CPU rasterizer's workers) when there is one, else in this thread.
+fn install<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(pool) => pool.install(f),
+        None => f(),
     }
 }
 

@@ -1,6 +1,6 @@
 //! The keyframe decision: a pure function of what the tracker measured on the current frame.
 //!
-//! # The reference rule (MonoGS `is_keyframe` and its caller, unchanged in OpenGS-SLAM; notes §1.8)
+//! # The reference rule (MonoGS `is_keyframe` and its caller, which OpenGS-SLAM keeps unchanged)
 //! With `IoU` the intersection over union of the Gaussians visible (touched-pixel count > 0) in
 //! the current frame and in the last keyframe, `t` the distance between their camera centres and
 //! `D` the current frame's median rendered depth:
@@ -9,8 +9,8 @@
 //! - never while the mapper is still busy with the previous keyframe (asynchronous mode).
 //!
 //! # Deviations (each switchable)
-//! - [`KeyframePolicyConfig::filling_translation_override`] (on by default, as issue 6 asks):
-//!   while the window fills, `t > 0.08 D` also makes a keyframe before the 5-frame interval. The
+//! - [`KeyframePolicyConfig::filling_translation_override`] (on by default): while the window
+//!   fills, `t > 0.08 D` also makes a keyframe before the 5-frame interval. The
 //!   reference rule needs at least 35 frames to fill an 8-keyframe window, so a 25-frame replay
 //!   would never leave the filling phase; a car at 10 m/s covers 0.08 D in one or two frames.
 //!   [`KeyframePolicyConfig::reference`] turns it off.

@@ -14,13 +14,19 @@
 //!   and stays in a trust region around its prior, and the per-frame [`TrackingState`].
 //! - [`keyframe_policy`]: whether the frame becomes a keyframe (covisibility and translation
 //!   against the median rendered depth), as a pure function of what the tracker measured.
+//! - `stage`: the tracking stage as the system runs it: the one owner of the pointmap source,
+//!   the tracker once a map exists, and the renders the keyframe policy needs.
+//! - `external`: frames whose pose the caller gives: their pairs for track observations, the
+//!   keyframe policy's inputs at the given pose, the partner of a keyframe's dense points.
 
+pub(crate) mod external;
 pub mod gate;
 pub mod keyframe_policy;
 pub mod motion;
 pub mod pair_scale;
 pub mod photometric;
 pub mod prior;
+pub(crate) mod stage;
 pub mod tracker;
 
 pub use gate::{GateConfig, GateDecision, GateReason, TrackingState, gate};

@@ -23,9 +23,11 @@
 //!
 //! # State
 //! The tracker owns only frame `k-1` (its id, time, pose, level-0 image and intrinsics), the
-//! motion model and its last render; the map, the rasterizer and the source are injected per
-//! call. Any error leaves that state as it was (the injected rasterizer and source may have
-//! updated their own caches, and so may an injected `PairScale`). The first frame is seeded with a known pose ([`Tracker::seed`]);
+//! frame that `k-1` was paired with (a keyframe's partner for dense points,
+//! [`Tracker::keyframe_partner`]), the motion model and its last render; the map, the rasterizer
+//! and the source are injected per call. Any error leaves that state as it was (the injected
+//! rasterizer and source may have updated their own caches, and so may an injected
+//! `PairScale`). The first frame is seeded with a known pose ([`Tracker::seed`]);
 //! [`Tracker::set_previous_pose`] takes in mapping's correction of `k-1`'s pose. A saved session
 //! reads frame `k-1` with [`Tracker::previous_frame`] and puts it back with
 //! [`Tracker::restore_previous`]; [`Tracker::place`] moves the tracker to a pose where it has
@@ -38,27 +40,36 @@ use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::imgproc::frame::PreparedFrame;
-use crate::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
+use crate::pointmap::{PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOutput};
 use crate::time::Timestamp;
 
-use super::gate::{GateConfig, GateDecision, TrackingState, centre, gate};
+use super::gate::{GateConfig, centre, gate};
 use super::motion::{MotionKind, MotionModel};
 use super::pair_scale::PairScale;
-use super::photometric::{PhotometricConfig, RefineResult, refine_until};
+use super::photometric::{PhotometricConfig, refine_until};
 use super::prior::{
-    LiftedPoints, MotionConsensus, PnpPrior, PriorConfig, PriorQuality, estimate_prior,
-    lift_from_pointmap, lift_from_render, motion_consensus,
+    LiftedPoints, PriorConfig, PriorQuality, estimate_prior, lift_from_pointmap, lift_from_render,
+    motion_consensus,
 };
 
-/// Where the 3D points of the PnP prior come from, or whether PnP runs at all.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+mod output;
+
+pub use output::{PriorSource, StageTimings, TrackOutput};
+
+/// Where the 3D points of the PnP prior come from, or whether PnP runs at all. The system
+/// config's `tracking.prior` is this type; its TOML spellings are `"map"`, `"pointmap"` and
+/// `"motion"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PriorMode {
     /// Depth of the map rendered at frame `k-1` (the default; scale belongs to the map).
     Map,
     /// The pointmap source's points times a caller-supplied scale (the paper).
     Pointmap,
-    /// No front end and no PnP: the motion model only.
+    /// No front end and no PnP: the motion model only (constant velocity). Spelled `"motion"`
+    /// in a config file.
+    #[serde(rename = "motion")]
     MotionOnly,
 }
 
@@ -144,81 +155,6 @@ impl Default for TrackerConfig {
     }
 }
 
-/// Which prior a frame's refinement started from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PriorSource {
-    /// PnP on points lifted with the map's rendered depth.
-    MapPnp,
-    /// PnP on the scaled pointmap.
-    PointmapPnp,
-    /// The constant-velocity motion model.
-    ConstantVelocity,
-    /// The previous pose (no velocity yet, or PnP failed with the fallback off).
-    ConstantPosition,
-}
-
-/// Wall time of each stage of one frame, seconds.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct StageTimings {
-    /// The pointmap source (0 in motion-only mode).
-    pub front_end_s: f64,
-    /// Rendering frame `k-1` for the map prior (0 when reused or not in map mode).
-    pub prior_render_s: f64,
-    /// Lifting and RANSAC-PnP.
-    pub pnp_s: f64,
-    /// The whole photometric refinement.
-    pub refine_s: f64,
-    /// Per pyramid level, coarsest first: `(level, seconds)`.
-    pub refine_levels_s: Vec<(usize, f64)>,
-    /// The final render (touched counts, median depth).
-    pub final_render_s: f64,
-    /// The whole call.
-    pub total_s: f64,
-}
-
-/// Everything [`Tracker::track`] found out about one frame.
-#[derive(Debug, Clone)]
-pub struct TrackOutput {
-    /// The frame's id.
-    pub frame_id: u64,
-    /// The frame's time.
-    pub timestamp: Timestamp,
-    /// The tracked camera-from-world pose (the gate's choice).
-    pub t_cw: Se3,
-    /// The frame's tracking state (the gate's).
-    pub state: TrackingState,
-    /// Which prior the refinement started from.
-    pub prior_source: PriorSource,
-    /// That prior's pose.
-    pub prior_t_cw: Se3,
-    /// The PnP result when PnP ran and produced a pose (also when the motion model was preferred
-    /// over a weak one).
-    pub pnp: Option<PnpPrior>,
-    /// Why PnP produced no pose, when it ran and failed.
-    pub pnp_failure: Option<String>,
-    /// The pointmap prior's scale for this pair (map units per pointmap unit; `None` outside
-    /// [`PriorMode::Pointmap`] or when the [`PairScale`] had none).
-    pub pointmap_scale: Option<f64>,
-    /// How the motion model's prediction fared against a weak PnP prior (`None` unless both
-    /// existed and the motion fallback is on).
-    pub motion_consensus: Option<MotionConsensus>,
-    /// The points lifted for PnP and why the others were dropped (`None` when PnP did not run).
-    pub lifted: Option<LiftedPoints>,
-    /// The front end's result (`None` in motion-only mode), for mapping and the scale mapper.
-    pub pointmap: Option<PairPointmap>,
-    /// The photometric refinement.
-    pub refine: RefineResult,
-    /// The gate's decision.
-    pub gate: GateDecision,
-    /// Per-stage wall times.
-    pub timings: StageTimings,
-    /// Per Gaussian of the map: pixels it touched in the final render (covisibility).
-    pub touched: Vec<u32>,
-    /// Median rendered depth of the final render (map units); `None` when no pixel is opaque
-    /// enough.
-    pub median_depth: Option<f64>,
-}
-
 /// Frame `k-1` as the tracker keeps it.
 #[derive(Debug, Clone)]
 struct Previous {
@@ -259,6 +195,9 @@ pub struct Tracker {
     final_render: Option<RenderOutput>,
     final_render_pose: Option<Se3>,
     depth_scratch: Vec<f32>,
+    /// The frame the last tracked frame was paired with (its `k-1`), kept after tracking so
+    /// that a keyframe's dense points can be asked for with it ([`Tracker::keyframe_partner`]).
+    paired: Option<Previous>,
 }
 
 /// The tracker's two render slots, borrowed apart from its previous frame.
@@ -325,6 +264,7 @@ impl Tracker {
             final_render: None,
             final_render_pose: None,
             depth_scratch: Vec::new(),
+            paired: None,
         })
     }
 
@@ -341,6 +281,18 @@ impl Tracker {
     /// Frame `k-1`: what [`Tracker::restore_previous`] needs to continue after it.
     pub fn previous_frame(&self) -> Option<PreviousFrame<'_>> {
         self.previous.as_ref().map(|p| PreviousFrame {
+            id: p.id,
+            timestamp: p.timestamp,
+            t_cw: p.t_cw,
+            image: &p.image,
+            intrinsics: p.intrinsics,
+        })
+    }
+
+    /// The frame the last tracked frame was paired with (its `k-1`, at the pose it had then or
+    /// was placed at); `None` before the first [`Tracker::track`] after a seed or restore.
+    pub fn keyframe_partner(&self) -> Option<PreviousFrame<'_>> {
+        self.paired.as_ref().map(|p| PreviousFrame {
             id: p.id,
             timestamp: p.timestamp,
             t_cw: p.t_cw,
@@ -390,6 +342,7 @@ impl Tracker {
             image,
             intrinsics,
         });
+        self.paired = None;
         self.placed = false;
         self.final_render_pose = None;
         Ok(())
@@ -444,6 +397,7 @@ impl Tracker {
             image: frame.color().clone(),
             intrinsics: *frame.intrinsics(),
         });
+        self.paired = None;
         self.placed = false;
         self.final_render_pose = None;
         Ok(())
@@ -485,6 +439,7 @@ impl Tracker {
     /// Forgets everything: the next frame must be seeded.
     pub fn reset(&mut self) {
         self.previous = None;
+        self.paired = None;
         self.motion.reset();
         self.placed = false;
         self.final_render_pose = None;
@@ -738,7 +693,7 @@ impl Tracker {
         // State update (infallible from here: the timestamp was checked against the motion
         // model's last one, which is the previous frame's).
         self.motion.observe(timestamp, decision.t_cw)?;
-        self.previous = Some(Previous {
+        self.paired = self.previous.replace(Previous {
             id: frame_id,
             timestamp,
             t_cw: decision.t_cw,
@@ -812,80 +767,4 @@ pub fn median_rendered_depth(
 }
 
 #[cfg(test)]
-mod session_tests {
-    use nalgebra::Vector3;
-
-    use super::*;
-    use crate::geometry::So3;
-
-    fn pose(x: f64) -> Se3 {
-        Se3::new(
-            So3::exp(&Vector3::new(0.0, 0.1 * x, 0.0)),
-            Vector3::new(x, 0.0, 0.0),
-        )
-    }
-
-    #[test]
-    fn a_restored_previous_frame_reads_back_and_bad_input_changes_nothing() {
-        let k = Intrinsics::new(8.0, 8.0, 3.5, 2.5, 8, 6).unwrap();
-        let image = ImageF32::filled(8, 6, 3, 0.25).unwrap();
-        let mut t = Tracker::new(TrackerConfig::default()).unwrap();
-        assert!(t.previous_frame().is_none());
-        let e = t.place(pose(0.0)).unwrap_err();
-        assert!(matches!(e, Error::InvalidState(_)), "{e}");
-        t.restore_previous(
-            image.clone(),
-            k,
-            7,
-            Timestamp::from_nanos(200),
-            pose(1.0),
-            Some((Timestamp::from_nanos(100), pose(0.5))),
-        )
-        .unwrap();
-        let p = t.previous_frame().unwrap();
-        assert_eq!(
-            (p.id, p.timestamp, p.t_cw),
-            (7, Timestamp::from_nanos(200), pose(1.0))
-        );
-        assert_eq!(p.image.data(), image.data());
-        // The motion history carries on: constant velocity from (0.5 at 100) to (1 at 200)
-        // predicts `D T_2` with `D = T_2 T_1^-1` at 300.
-        let expected = pose(1.0) * pose(0.5).inverse() * pose(1.0);
-        let predicted = t
-            .motion
-            .predict(Timestamp::from_nanos(300))
-            .unwrap()
-            .unwrap();
-        assert_eq!(predicted.kind, MotionKind::ConstantVelocity);
-        assert!((predicted.t_cw.translation - expected.translation).norm() < 1e-9);
-        assert!((predicted.t_cw.rotation.matrix() - expected.rotation.matrix()).norm() < 1e-9);
-
-        let nan = Se3::new(So3::identity(), Vector3::new(f64::NAN, 0.0, 0.0));
-        let small = ImageF32::filled(4, 6, 3, 0.25).unwrap();
-        let late = Some((Timestamp::from_nanos(300), pose(0.5)));
-        for (img, t_cw, before) in [
-            (image.clone(), nan, None),
-            (small, pose(2.0), None),
-            (image.clone(), pose(2.0), late),
-        ] {
-            let mut u = t.clone();
-            assert!(
-                u.restore_previous(img, k, 8, Timestamp::from_nanos(250), t_cw, before)
-                    .is_err()
-            );
-        }
-        assert!(t.place(nan).is_err());
-        assert_eq!(t.previous_pose(), Some(pose(1.0)));
-
-        // A placed tracker forgets the velocity and starts from the placed pose.
-        t.place(pose(5.0)).unwrap();
-        assert_eq!(t.previous_pose(), Some(pose(5.0)));
-        assert!(
-            t.motion
-                .predict(Timestamp::from_nanos(300))
-                .unwrap()
-                .is_none()
-        );
-        assert!(t.placed);
-    }
-}
+mod tests;

@@ -1,0 +1,87 @@
+//! Tests of the system config: presets, TOML round trips, field-naming errors.
+
+use super::*;
+
+#[test]
+fn presets_validate_and_round_trip_through_toml() {
+    for name in PRESETS {
+        let c = SlamConfig::preset(name, CameraSection::default()).unwrap();
+        c.validate().unwrap();
+        let text = c.to_toml_string().unwrap();
+        let back = SlamConfig::from_toml_str(&text).unwrap();
+        assert_eq!(back, c, "{name}");
+        assert_eq!(back.hash(), c.hash());
+    }
+    assert!(SlamConfig::preset("fast", CameraSection::default()).is_err());
+    let a = SlamConfig::preset("cpu", CameraSection::default()).unwrap();
+    let b = SlamConfig::preset("ci", CameraSection::default()).unwrap();
+    assert_ne!(a.hash(), b.hash());
+}
+
+#[test]
+fn partial_files_take_defaults_and_errors_name_the_field() {
+    let c = SlamConfig::from_toml_str(
+        "[camera]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 239.5\n\
+         [mapping]\nwindow_size = 6\n[tracking.frontend]\nkind = \"xfeat\"\nmodel = \"x.onnx\"\n",
+    )
+    .unwrap();
+    assert_eq!(c.mapping.window_size, 6);
+    assert_eq!(c.mapping.pose_window, 3);
+    assert_eq!(
+        c.tracking.frontend,
+        FrontendKind::Xfeat {
+            model: "x.onnx".into()
+        }
+    );
+    let err = SlamConfig::from_toml_str("[mapping]\nwindow_size = 1\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("mapping.window_size"), "{err}");
+    let err = SlamConfig::from_toml_str("[mapping]\nwindow = 8\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("window"), "{err}");
+    let err = SlamConfig::from_toml_str("[frame]\ntracking_scale = 1.5\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("frame.tracking_scale"), "{err}");
+    let err = SlamConfig::from_toml_str(
+        "[runtime]\ndeterministic = true\nasync_mapping = true\nbackend = \"cpu\"\nthreads = 2\n",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("runtime.async_mapping"), "{err}");
+    let c = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = true\n").unwrap();
+    assert!(c.mapping.localisation_only);
+    assert!(!SlamConfig::default().mapping.localisation_only);
+    let back = SlamConfig::from_toml_str(&c.to_toml_string().unwrap()).unwrap();
+    assert_eq!(back, c);
+    assert_ne!(c.hash(), SlamConfig::default().hash());
+    let err = SlamConfig::from_toml_str("[mapping]\nlocalisation_only = 1\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("localisation_only"), "{err}");
+    let err = SlamConfig::from_toml_str(
+        "[camera]\nwidth = 0\nheight = 1\nfx = 1.0\nfy = 1.0\ncx = 0.0\ncy = 0.0\n",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("camera"), "{err}");
+}
+
+#[test]
+fn prior_modes_keep_their_toml_spelling() {
+    for (text, mode) in [
+        ("map", PriorMode::Map),
+        ("pointmap", PriorMode::Pointmap),
+        ("motion", PriorMode::MotionOnly),
+    ] {
+        let c = SlamConfig::from_toml_str(&format!("[tracking]\nprior = \"{text}\"\n")).unwrap();
+        assert_eq!(c.tracking.prior, mode);
+        let toml = c.to_toml_string().unwrap();
+        assert!(toml.contains(&format!("prior = \"{text}\"")), "{toml}");
+        let scale = crate::gaussians::SceneScale::monocular();
+        assert_eq!(c.tracker_config(&scale).unwrap().prior_mode, mode);
+    }
+    assert!(SlamConfig::from_toml_str("[tracking]\nprior = \"motion_only\"\n").is_err());
+}

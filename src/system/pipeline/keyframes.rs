@@ -1,0 +1,137 @@
+//! Keyframes between the stages: the keyframe policy's decision on what tracking measured, the
+//! hand-over of a frame to the mapper, and what the mapper hands back (a new snapshot, refined
+//! keyframe poses) flowing into the trajectory, the keyframe list and the tracker.
+
+use crate::error::{Error, Result};
+use crate::geometry::Se3;
+use crate::mapping::mapper::{KeyframePose, NewKeyframe};
+use crate::tracking::keyframe_policy::{KeyframeInputs, centre_distance, decide_keyframe};
+
+use super::super::types::KeyframeInfo;
+use super::{Buffered, LastKeyframe, Pipeline, PoseUpdate};
+
+impl Pipeline {
+    /// The keyframe policy's decision for a frame at `t_cw` with the render's `touched` counts
+    /// and median depth there; `false` before the map exists.
+    pub(super) fn wants_keyframe(
+        &self,
+        t_cw: &Se3,
+        touched: &[u32],
+        median_depth: Option<f64>,
+    ) -> bool {
+        let (Some(last), Some(scale), Some(mapper)) =
+            (&self.last_keyframe, &self.scale, &self.mapper)
+        else {
+            return false;
+        };
+        let decision = decide_keyframe(
+            &KeyframeInputs {
+                touched_current: touched,
+                touched_last_keyframe: &last.touched,
+                translation: centre_distance(t_cw, &last.t_cw),
+                median_depth,
+                scene: *scale,
+                frames_since_keyframe: self.frames_since_keyframe,
+                window_len: mapper.window_len(),
+                mapper_busy: mapper.busy(),
+            },
+            &self.config.policy_config(),
+        );
+        tracing::debug!(?decision, "keyframe policy");
+        decision.is_keyframe
+    }
+
+    /// The keyframe made from `b` at `t_cw` (observations at the mapping resolution; no dense
+    /// points).
+    pub(super) fn keyframe_of(&self, b: &Buffered, t_cw: Se3, exposure: (f64, f64)) -> NewKeyframe {
+        NewKeyframe {
+            frame_id: b.input.frame_id,
+            timestamp: b.input.timestamp,
+            t_cw,
+            exposure,
+            image: b.input.mapping.color().clone(),
+            intrinsics: self.k_map,
+            mask: b.input.map_mask.clone(),
+            observations: b
+                .observations
+                .iter()
+                .map(|&(t, p)| (t, self.to_mapping_px(p)))
+                .collect(),
+            dense: None,
+        }
+    }
+
+    /// Hands a keyframe to the mapper; inline mode returns the refined poses at once.
+    pub(super) fn map_keyframe(&mut self, kf: NewKeyframe) -> Result<Vec<PoseUpdate>> {
+        let t_cw = kf.t_cw;
+        let mapper = self
+            .mapper
+            .as_mut()
+            .ok_or_else(|| Error::InvalidState("mapping before initialisation".into()))?;
+        mapper.submit(kf)?;
+        self.frames_since_keyframe = 0;
+        let updates = self.collect_mapper_results()?;
+        // The policy compares against the newest keyframe as the current map shows it.
+        let pose = updates
+            .iter()
+            .rev()
+            .find(|u| u.is_keyframe)
+            .map(|u| u.t_cw)
+            .unwrap_or(t_cw);
+        self.last_keyframe = Some(LastKeyframe {
+            t_cw: pose,
+            touched: self.touched_at(&pose)?,
+        });
+        Ok(updates)
+    }
+
+    /// Applies what the mapper finished: new snapshot, refined keyframe poses.
+    pub(super) fn collect_mapper_results(&mut self) -> Result<Vec<PoseUpdate>> {
+        let Some(mapper) = self.mapper.as_mut() else {
+            return Ok(Vec::new());
+        };
+        let mut updates = Vec::new();
+        for done in mapper.poll() {
+            match done {
+                Ok(d) => {
+                    self.snapshot = d.snapshot;
+                    self.background = d.background;
+                    self.timings.mapping_ms = d.report.seconds * 1e3;
+                    self.keyframes_mapped += 1;
+                    for &(frame_id, t_cw) in &d.keyframe_poses {
+                        updates.push(PoseUpdate {
+                            frame_id,
+                            t_cw,
+                            state: None,
+                            is_keyframe: true,
+                        });
+                    }
+                    self.refresh_keyframes(&d.keyframe_poses_full);
+                    if let Some(t) = self.tracking.tracker_mut() {
+                        t.set_background(d.background)?;
+                        t.invalidate_render();
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "mapping a keyframe failed; the map is unchanged");
+                    self.mapper_error = Some(e.to_string());
+                }
+            }
+        }
+        Ok(updates)
+    }
+
+    /// The keyframe list as the mapper's keyframes stand now.
+    pub(super) fn refresh_keyframes(&mut self, full: &[KeyframePose]) {
+        self.keyframes = full
+            .iter()
+            .map(|k| KeyframeInfo {
+                keyframe_id: k.keyframe_id,
+                frame_id: k.frame_id,
+                timestamp: k.timestamp,
+                t_wc: k.t_cw.inverse(),
+                in_window: k.in_window,
+            })
+            .collect();
+    }
+}
