@@ -32,9 +32,12 @@ pub mod imgproc;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod mapping;
+#[cfg(feature = "onnx")]
+pub(crate) mod onnx;
 pub mod optim;
 pub mod pointmap;
 pub mod render;
+pub(crate) mod rng;
 pub mod system;
 pub mod time;
 pub mod tracking;

@@ -25,7 +25,7 @@ use std::sync::Mutex;
 
 use crate::error::{Error, Result};
 use crate::imgproc::ImageF32;
-use crate::pointmap::onnx::{ElementType, HostTensor, OnnxConfig, OnnxModel};
+use crate::onnx::{ElementType, HostTensor, OnnxConfig, OnnxModel};
 
 /// Input and output names of the model contract (module docs).
 const INPUT_A: &str = "img0";

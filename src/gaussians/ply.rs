@@ -382,20 +382,13 @@ fn parse_header(bytes: &[u8], source: &Path) -> Result<Header> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A small deterministic generator (no RNG crate in the dependencies).
-    fn lcg(state: &mut u64) -> f32 {
-        *state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*state >> 40) as f32) / ((1u64 << 24) as f32)
-    }
+    use crate::rng::Lcg64;
 
     fn random_map(n: usize, seed: u64) -> GaussianMap {
-        let mut s = seed;
+        let mut rng = Lcg64::from_state(seed);
         let mut map = GaussianMap::new();
         for k in 0..n {
-            let mut r = || lcg(&mut s);
+            let mut r = || rng.uniform_f32();
             let g = Gaussian {
                 mean: [10.0 * r() - 5.0, 10.0 * r() - 5.0, 30.0 * r()],
                 rotation_wxyz: [r() + 0.1, r() - 0.5, r() - 0.5, r() - 0.5],

@@ -7,8 +7,9 @@
 //! 9.3 for a metric KITTI map).
 //!
 //! # Where the reference values come from and how they are carried over
-//! The reference code (OpenGS-SLAM = MonoGS; `../shared/research/reference-implementations.md`
-//! §1.3, §1.9, §1.16.11) uses absolute numbers in whatever units DUSt3R's normalisation of the first
+//! The reference code (OpenGS-SLAM = MonoGS: the hyperparameters of its
+//! `configs/mono/waymo/base_config.yaml` and its mapping's culling, splitting and pruning
+//! thresholds) uses absolute numbers in whatever units DUSt3R's normalisation of the first
 //! (identical) pair produced. DUSt3R normalises its pointmaps to a unit mean distance, so in that
 //! scene the first frame's median depth is of order one: we take [`REFERENCE_MEDIAN_DEPTH`] = 1 as the
 //! calibration point (an estimate; it is one constant to change if a measurement says otherwise).

@@ -1,8 +1,8 @@
 //! The depth-adaptive voxel hierarchy that subsamples new geometry: one Gaussian per occupied
 //! cell, with cells that grow with depth from the inserting camera, so near geometry stays dense
 //! and far geometry sparse (the paper's "sparse hierarchical subsampling", sec. III-D; the
-//! reference code only samples 1/64 of the points at random, reference-implementations.md
-//! §1.16.4).
+//! reference code, `create_pcd_from_dust3r` in OpenGS-SLAM's `gaussian_model.py`, only samples
+//! 1/64 of the points at random, with no hierarchy).
 //!
 //! # The hierarchy
 //! Level `l` is a world-aligned grid of cubes of side `finest_cell * 2^l`, so every cell of level
@@ -338,6 +338,7 @@ impl Acc {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::SplitMix64;
 
     fn hierarchy() -> VoxelHierarchy {
         VoxelHierarchy::new(VoxelConfig {
@@ -354,18 +355,6 @@ mod tests {
             color: [0.5; 3],
             weight: 1.0,
             depth,
-        }
-    }
-
-    /// A small deterministic generator (SplitMix64) for test points.
-    struct Mix(u64);
-    impl Mix {
-        fn f(&mut self) -> f32 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
         }
     }
 
@@ -446,9 +435,18 @@ mod tests {
     #[test]
     fn limit_picks_the_finest_fitting_offset() {
         let h = hierarchy();
-        let mut rng = Mix(3);
+        let mut rng = SplitMix64::from_state(3);
         let pts: Vec<_> = (0..5000)
-            .map(|_| pt([rng.f() * 4.0, rng.f() * 4.0, 3.0 + rng.f()], 3.0))
+            .map(|_| {
+                pt(
+                    [
+                        rng.uniform_f32() * 4.0,
+                        rng.uniform_f32() * 4.0,
+                        3.0 + rng.uniform_f32(),
+                    ],
+                    3.0,
+                )
+            })
             .collect();
         let all = h.subsample(&pts, usize::MAX);
         let limit = all.cells.len() / 5;
@@ -470,13 +468,17 @@ mod tests {
     #[test]
     fn result_is_independent_of_input_order() {
         let h = hierarchy();
-        let mut rng = Mix(11);
+        let mut rng = SplitMix64::from_state(11);
         let mut pts: Vec<_> = (0..3000)
             .map(|_| VoxelPoint {
-                position_w: [rng.f() * 2.0, rng.f(), 1.0 + 6.0 * rng.f()],
-                color: [rng.f(), rng.f(), rng.f()],
-                weight: 0.1 + rng.f(),
-                depth: 1.0 + 6.0 * rng.f(),
+                position_w: [
+                    rng.uniform_f32() * 2.0,
+                    rng.uniform_f32(),
+                    1.0 + 6.0 * rng.uniform_f32(),
+                ],
+                color: [rng.uniform_f32(), rng.uniform_f32(), rng.uniform_f32()],
+                weight: 0.1 + rng.uniform_f32(),
+                depth: 1.0 + 6.0 * rng.uniform_f32(),
             })
             .collect();
         let a = h.subsample(&pts, 700);

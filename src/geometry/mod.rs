@@ -30,53 +30,11 @@ pub use se3::Se3;
 pub use sim3::Sim3;
 pub use so3::So3;
 
-/// Test-only helpers shared by the geometry tests: a seeded generator (no `rand` dependency) and an
-/// independent matrix exponential to check the closed-form Lie-group maps against.
+/// Test-only helper shared by the geometry tests: an independent matrix exponential to check the
+/// closed-form Lie-group maps against (their seeded generator is `crate::rng::SplitMix64`).
 #[cfg(test)]
 pub(crate) mod test_support {
-    use nalgebra::{SMatrix, Vector3};
-
-    /// SplitMix64: small, seeded, good enough for test inputs.
-    pub struct Rng(u64);
-
-    impl Rng {
-        pub fn new(seed: u64) -> Self {
-            Self(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03)
-        }
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        /// Uniform in [0, 1).
-        pub fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        /// Uniform in [lo, hi).
-        pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * self.uniform()
-        }
-        /// Uniform in the cube [-1, 1)^3.
-        pub fn cube3(&mut self) -> Vector3<f64> {
-            Vector3::new(
-                self.range(-1.0, 1.0),
-                self.range(-1.0, 1.0),
-                self.range(-1.0, 1.0),
-            )
-        }
-        /// Uniform on the unit sphere (rejection sampling in the cube).
-        pub fn unit3(&mut self) -> Vector3<f64> {
-            loop {
-                let v = self.cube3();
-                let n = v.norm();
-                if n > 0.1 && n <= 1.0 {
-                    return v / n;
-                }
-            }
-        }
-    }
+    use nalgebra::SMatrix;
 
     /// The matrix exponential by scaling and squaring of a 50-term Taylor series: slow and
     /// branch-free, hence an independent reference for the closed forms.

@@ -6,10 +6,13 @@
 //! models with equal inlier counts by how well they fit, and the number of iterations shrinks as
 //! the best inlier ratio `w` grows: `N = log(1 - p) / log(1 - w^s)` (Fischler & Bolles 1981).
 //!
-//! Determinism: the only randomness is a private PCG32 generator seeded from
-//! [`RansacConfig::seed`].
+//! Determinism: the only randomness is a private PCG32 generator (`crate::rng::Pcg32`) seeded
+//! from [`RansacConfig::seed`].
 
 use crate::error::{Error, Result};
+/// Re-exported where the sampler used to live, for the callers outside `geometry` that import it
+/// from here.
+pub(crate) use crate::rng::Pcg32;
 
 /// Settings of one RANSAC run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -209,82 +212,6 @@ pub fn adaptive_iterations(count: usize, n: usize, s: usize, p: f64) -> usize {
         k.ceil().max(1.0) as usize
     } else {
         usize::MAX
-    }
-}
-
-/// PCG32 (XSH-RR, O'Neill 2014): a tiny, seedable, portable generator, so that every run with the
-/// same seed draws the same samples on every platform.
-#[derive(Debug, Clone)]
-pub(crate) struct Pcg32 {
-    state: u64,
-    inc: u64,
-}
-
-impl Pcg32 {
-    const MULTIPLIER: u64 = 6_364_136_223_846_793_005;
-
-    /// A generator seeded with `seed` (stream fixed).
-    pub(crate) fn new(seed: u64) -> Self {
-        let mut rng = Self {
-            state: 0,
-            inc: (0xda3e_39cb_94b9_5bdb << 1) | 1,
-        };
-        rng.next_u32();
-        rng.state = rng.state.wrapping_add(seed);
-        rng.next_u32();
-        rng
-    }
-
-    /// The next 32 random bits.
-    pub(crate) fn next_u32(&mut self) -> u32 {
-        let old = self.state;
-        self.state = old.wrapping_mul(Self::MULTIPLIER).wrapping_add(self.inc);
-        let xorshifted = (((old >> 18) ^ old) >> 27) as u32;
-        let rot = (old >> 59) as u32;
-        xorshifted.rotate_right(rot)
-    }
-
-    /// Uniform in `0..n` without modulo bias (Lemire's method with rejection); `n` must be > 0.
-    pub(crate) fn below(&mut self, n: u32) -> u32 {
-        debug_assert!(n > 0);
-        let threshold = n.wrapping_neg() % n;
-        loop {
-            let m = u64::from(self.next_u32()) * u64::from(n);
-            if (m as u32) >= threshold {
-                return (m >> 32) as u32;
-            }
-        }
-    }
-
-    /// Uniform in [0, 1) with 53 random bits; used by the tests' synthetic data.
-    #[cfg(test)]
-    pub(crate) fn next_f64(&mut self) -> f64 {
-        let hi = u64::from(self.next_u32()) << 21;
-        let lo = u64::from(self.next_u32()) >> 11;
-        (hi | lo) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Standard normal deviate (Box-Muller); used by the tests' synthetic data.
-    #[cfg(test)]
-    pub(crate) fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.next_f64(); // (0, 1]
-        let u2 = self.next_f64();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-
-    /// Fills `out` with distinct indices in `0..n` (rejection; `out.len()` is small and `<= n`).
-    pub(crate) fn sample_distinct(&mut self, n: usize, out: &mut [usize]) {
-        debug_assert!(out.len() <= n);
-        let bound = u32::try_from(n).unwrap_or(u32::MAX);
-        for k in 0..out.len() {
-            loop {
-                let c = self.below(bound) as usize;
-                if !out[..k].contains(&c) {
-                    out[k] = c;
-                    break;
-                }
-            }
-        }
     }
 }
 

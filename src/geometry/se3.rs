@@ -263,7 +263,8 @@ impl std::ops::Mul for Se3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::test_support::{Rng, expm};
+    use crate::geometry::test_support::expm;
+    use crate::rng::SplitMix64;
     use std::f64::consts::PI;
 
     const ANGLES: [f64; 10] = [
@@ -283,7 +284,7 @@ mod tests {
         Vector6::new(rho.x, rho.y, rho.z, theta.x, theta.y, theta.z)
     }
 
-    fn random_pose(rng: &mut Rng, angle: f64) -> Se3 {
+    fn random_pose(rng: &mut SplitMix64, angle: f64) -> Se3 {
         Se3::exp(&tau_of(rng.cube3() * 5.0, rng.unit3() * angle))
     }
 
@@ -302,7 +303,7 @@ mod tests {
 
     #[test]
     fn exp_matches_matrix_exponential() {
-        let mut rng = Rng::new(11);
+        let mut rng = SplitMix64::new(11);
         for &t in &ANGLES {
             let tau = tau_of(rng.cube3() * 3.0, rng.unit3() * t);
             let err = max_abs4(&(Se3::exp(&tau).matrix() - expm(&twist(&tau))));
@@ -312,7 +313,7 @@ mod tests {
 
     #[test]
     fn log_exp_round_trips() {
-        let mut rng = Rng::new(12);
+        let mut rng = SplitMix64::new(12);
         let mut worst_tau = 0.0f64;
         let mut worst_t = 0.0f64;
         for &t in &ANGLES {
@@ -336,7 +337,7 @@ mod tests {
 
     #[test]
     fn composition_inverse_and_matrices_agree() {
-        let mut rng = Rng::new(13);
+        let mut rng = SplitMix64::new(13);
         let a = random_pose(&mut rng, 2.0);
         let b = random_pose(&mut rng, 3.1);
         let p = rng.cube3() * 10.0;
@@ -357,7 +358,7 @@ mod tests {
 
     #[test]
     fn adjoint_moves_a_tangent_through_the_group() {
-        let mut rng = Rng::new(14);
+        let mut rng = SplitMix64::new(14);
         for &t in &[0.0, 0.7, 3.0] {
             let pose = random_pose(&mut rng, t);
             let tau = tau_of(rng.cube3(), rng.unit3() * 1.3);
@@ -373,7 +374,7 @@ mod tests {
     #[test]
     fn left_jacobian_by_finite_differences() {
         // Exp(tau + h e_i) Exp(tau)^-1 = Exp(h J_l e_i + O(h^2)); central differences.
-        let mut rng = Rng::new(15);
+        let mut rng = SplitMix64::new(15);
         let h = 1e-6;
         for &t in &[0.0, 1e-7, 0.05, 0.3, 0.7, 2.0, 3.0] {
             let tau = tau_of(rng.cube3() * 2.0, rng.unit3() * t);
@@ -413,7 +414,7 @@ mod tests {
     #[test]
     fn point_left_update_derivative_by_finite_differences() {
         // d(Exp(tau) T p_w)/d tau at 0 = [I, -hat(T p_w)].
-        let mut rng = Rng::new(16);
+        let mut rng = SplitMix64::new(16);
         let h = 1e-6;
         for _ in 0..5 {
             let pose = random_pose(&mut rng, 2.5);
@@ -434,7 +435,7 @@ mod tests {
 
     #[test]
     fn matrix_and_row_layouts_round_trip() {
-        let mut rng = Rng::new(17);
+        let mut rng = SplitMix64::new(17);
         let pose = random_pose(&mut rng, 1.9);
         let rows = pose.to_rows_3x4();
         assert_eq!(rows[3], pose.translation.x);
@@ -448,7 +449,7 @@ mod tests {
 
     #[test]
     fn from_matrix_rejects_bad_matrices() {
-        let mut rng = Rng::new(18);
+        let mut rng = SplitMix64::new(18);
         let good = random_pose(&mut rng, 1.0).matrix();
         let mut m = good;
         m[(3, 3)] = f64::NAN;

@@ -304,7 +304,8 @@ pub fn left_jacobian_inverse(omega: &Vector3<f64>) -> Matrix3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::test_support::{Rng, expm};
+    use crate::geometry::test_support::expm;
+    use crate::rng::SplitMix64;
     use std::f64::consts::PI;
 
     /// The rotation angles every round-trip test visits, including both ends of the branches.
@@ -336,7 +337,7 @@ mod tests {
 
     #[test]
     fn exp_matches_matrix_exponential() {
-        let mut rng = Rng::new(1);
+        let mut rng = SplitMix64::new(1);
         for &t in &ANGLES {
             for _ in 0..5 {
                 let omega = rng.unit3() * t;
@@ -349,7 +350,7 @@ mod tests {
 
     #[test]
     fn log_exp_round_trip_over_all_angles() {
-        let mut rng = Rng::new(2);
+        let mut rng = SplitMix64::new(2);
         let mut worst = 0.0f64;
         for &t in &ANGLES {
             for _ in 0..20 {
@@ -384,7 +385,7 @@ mod tests {
 
     #[test]
     fn angle_is_the_norm_of_the_log() {
-        let mut rng = Rng::new(3);
+        let mut rng = SplitMix64::new(3);
         for &t in &ANGLES {
             let r = So3::exp(&(rng.unit3() * t));
             assert!((r.angle() - t).abs() < 1e-15, "{t}: {}", r.angle());
@@ -407,7 +408,7 @@ mod tests {
 
     #[test]
     fn quaternion_round_trips_and_normalises() {
-        let mut rng = Rng::new(4);
+        let mut rng = SplitMix64::new(4);
         for &t in &ANGLES {
             let r = So3::exp(&(rng.unit3() * t));
             let q = r.quaternion_wxyz();
@@ -481,7 +482,7 @@ mod tests {
     fn left_jacobian_by_finite_differences() {
         // Exp(omega + h e_i) Exp(omega)^-1 = Exp(h J_l e_i + O(h^2)); central differences of the
         // log cancel the O(h^2) term.
-        let mut rng = Rng::new(5);
+        let mut rng = SplitMix64::new(5);
         let h = 1e-6;
         for &t in &[0.0, 1e-9, 1e-4, 0.05, 0.5, 2.0, 3.0, PI - 1e-3] {
             let omega = rng.unit3() * t;
@@ -503,7 +504,7 @@ mod tests {
     fn left_jacobian_matches_its_series_definition() {
         // J_l = sum_n K^n / (n + 1)!, summed directly (independent of the closed form and its
         // branches), checked on both sides of SERIES_ANGLE and SMALL_ANGLE.
-        let mut rng = Rng::new(6);
+        let mut rng = SplitMix64::new(6);
         for &t in &[
             1e-6,
             SMALL_ANGLE * 0.99,
@@ -527,7 +528,7 @@ mod tests {
 
     #[test]
     fn left_jacobian_inverse_is_the_inverse() {
-        let mut rng = Rng::new(7);
+        let mut rng = SplitMix64::new(7);
         for &t in &ANGLES {
             let omega = rng.unit3() * t;
             let prod = left_jacobian_inverse(&omega) * left_jacobian(&omega);

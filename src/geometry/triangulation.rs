@@ -311,8 +311,8 @@ pub fn triangulate_pixels(
 #[cfg(test)]
 mod tests {
     use super::super::So3;
-    use super::super::ransac::Pcg32;
     use super::*;
+    use crate::rng::Pcg32;
 
     fn kitti() -> Intrinsics {
         Intrinsics::new(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370).expect("k")

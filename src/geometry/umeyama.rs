@@ -183,25 +183,16 @@ fn umeyama(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::SplitMix64;
 
-    /// A deterministic pseudo-random generator (splitmix64), so the tests need no crate.
-    struct Rng(u64);
-    impl Rng {
-        fn next_f64(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 / (1u64 << 53) as f64
-        }
-        /// Uniform in [-1, 1).
-        fn sym(&mut self) -> f64 {
-            2.0 * self.next_f64() - 1.0
-        }
-        fn vec(&mut self, half_extent: f64) -> Vector3<f64> {
-            Vector3::new(self.sym(), self.sym(), self.sym()) * half_extent
-        }
+    /// Uniform in [-1, 1).
+    fn sym(rng: &mut SplitMix64) -> f64 {
+        2.0 * rng.uniform() - 1.0
+    }
+
+    /// Uniform in the cube [-half_extent, half_extent)^3.
+    fn vec(rng: &mut SplitMix64, half_extent: f64) -> Vector3<f64> {
+        Vector3::new(sym(rng), sym(rng), sym(rng)) * half_extent
     }
 
     fn rotation_error_deg(a: &So3, b: &So3) -> f64 {
@@ -210,17 +201,17 @@ mod tests {
 
     #[test]
     fn recovers_known_sim3_from_noisy_points() {
-        let mut rng = Rng(7);
+        let mut rng = SplitMix64::from_state(7);
         let axis = Vector3::new(0.3, -0.8, 0.5).normalize();
         let rot = So3::exp(&(axis * 50f64.to_radians()));
         assert!(rot.angle().to_degrees() > 30.0);
         let scale = 3.7;
         let trans = Vector3::new(1.5, -2.0, 0.7);
-        let src: Vec<_> = (0..200).map(|_| rng.vec(5.0)).collect();
+        let src: Vec<_> = (0..200).map(|_| vec(&mut rng, 5.0)).collect();
         // Noise of 1 cm on coordinates spread over +-18 m (after scaling).
         let dst: Vec<_> = src
             .iter()
-            .map(|p| rot.act(p) * scale + trans + rng.vec(0.01))
+            .map(|p| rot.act(p) * scale + trans + vec(&mut rng, 0.01))
             .collect();
         let est = align_sim3(&src, &dst).unwrap();
         let rot_err = rotation_error_deg(&est.rotation, &rot);
@@ -243,10 +234,10 @@ mod tests {
 
     #[test]
     fn se3_keeps_unit_scale_and_recovers_rigid_motion() {
-        let mut rng = Rng(11);
+        let mut rng = SplitMix64::from_state(11);
         let rot = So3::exp(&Vector3::new(-1.2, 0.4, 2.0));
         let trans = Vector3::new(-3.0, 0.2, 9.0);
-        let src: Vec<_> = (0..50).map(|_| rng.vec(2.0)).collect();
+        let src: Vec<_> = (0..50).map(|_| vec(&mut rng, 2.0)).collect();
         let dst: Vec<_> = src.iter().map(|p| rot.act(p) + trans).collect();
         let est = align_se3(&src, &dst).unwrap();
         assert_eq!(est.scale, 1.0);
@@ -309,10 +300,10 @@ mod tests {
     #[test]
     fn coplanar_points_are_not_degenerate() {
         // Rank-2 covariance: the rotation is still unique thanks to the sign fix.
-        let mut rng = Rng(3);
+        let mut rng = SplitMix64::from_state(3);
         let rot = So3::exp(&Vector3::new(0.5, 1.0, -0.3));
         let src: Vec<_> = (0..30)
-            .map(|_| Vector3::new(rng.sym(), rng.sym(), 0.0) * 4.0)
+            .map(|_| Vector3::new(sym(&mut rng), sym(&mut rng), 0.0) * 4.0)
             .collect();
         let dst: Vec<_> = src.iter().map(|p| rot.act(p) * 0.5).collect();
         let est = align_sim3(&src, &dst).unwrap();

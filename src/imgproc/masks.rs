@@ -1,5 +1,5 @@
 //! The per-frame pixel masks of photometric tracking, as the reference implementation builds them
-//! (`../shared/research/reference-implementations.md` §1.6, the tracking loss
+//! (OpenGS-SLAM's tracking, inherited from MonoGS: `utils/slam_utils.py`, the tracking loss
 //! `|I' M - I M|` with `M = rgb_mask & edge_mask`):
 //!
 //! - **RGB boundary**: `R + G + B > rgb_boundary_threshold` (0.01): drops the black border that

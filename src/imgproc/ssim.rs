@@ -265,21 +265,11 @@ fn filter_row(taps: &[f64; SSIM_WINDOW], src: &[f64], dst: &mut [f64]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    struct Rng(u64);
-    impl Rng {
-        fn next_f32(&mut self) -> f32 {
-            self.0 = self
-                .0
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            ((self.0 >> 40) as f32) / (1u64 << 24) as f32
-        }
-    }
+    use crate::rng::Lcg64;
 
     fn random_image(w: usize, h: usize, c: usize, seed: u64) -> ImageF32 {
-        let mut rng = Rng(seed);
-        let data = (0..w * h * c).map(|_| rng.next_f32()).collect();
+        let mut rng = Lcg64::from_state(seed);
+        let data = (0..w * h * c).map(|_| rng.uniform_f32()).collect();
         ImageF32::from_planar(w, h, c, data).unwrap()
     }
 

@@ -282,26 +282,11 @@ fn triangulate_track(
 mod tests {
     use super::*;
     use crate::geometry::So3;
+    use crate::rng::SplitMix64;
     use nalgebra::Vector3;
 
     fn kitti() -> Intrinsics {
         Intrinsics::new(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370).unwrap()
-    }
-
-    /// SplitMix64 + Box-Muller.
-    struct Rng(u64);
-    impl Rng {
-        fn u(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn n(&mut self) -> f64 {
-            let u1 = 1.0 - self.u();
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * self.u()).cos()
-        }
     }
 
     /// Eight keyframes 1 m apart along z (a car driving forward), slightly yawing.
@@ -320,7 +305,7 @@ mod tests {
         k: &Intrinsics,
         points: &[Vector3<f64>],
         noise_px: f64,
-        rng: &mut Rng,
+        rng: &mut SplitMix64,
     ) -> Vec<TrackObservation> {
         let mut obs = Vec::new();
         for (t, p) in points.iter().enumerate() {
@@ -334,7 +319,10 @@ mod tests {
                 obs.push(TrackObservation {
                     track_id: t as u64,
                     frame_id: f,
-                    pixel: [uv.x + noise_px * rng.n(), uv.y + noise_px * rng.n()],
+                    pixel: [
+                        uv.x + noise_px * rng.normal(),
+                        uv.y + noise_px * rng.normal(),
+                    ],
                 });
             }
         }
@@ -345,15 +333,15 @@ mod tests {
     fn street_tracks_with_half_pixel_noise_give_depth_within_one_percent() {
         let k = kitti();
         let poses = window();
-        let mut rng = Rng(7);
+        let mut rng = SplitMix64::from_state(7);
         // Facade and parked-car points 3-9 m to the side, 10-40 m ahead of the first keyframe.
         let points: Vec<Vector3<f64>> = (0..400)
             .map(|i| {
                 let side = if i % 2 == 0 { -1.0 } else { 1.0 };
                 Vector3::new(
-                    side * (3.0 + 6.0 * rng.u()),
-                    -2.0 + 3.5 * rng.u(),
-                    10.0 + 30.0 * rng.u(),
+                    side * (3.0 + 6.0 * rng.uniform()),
+                    -2.0 + 3.5 * rng.uniform(),
+                    10.0 + 30.0 * rng.uniform(),
                 )
             })
             .collect();
@@ -407,7 +395,7 @@ mod tests {
     fn outliers_cheirality_and_missing_poses_are_handled() {
         let k = kitti();
         let poses = window();
-        let mut rng = Rng(1);
+        let mut rng = SplitMix64::from_state(1);
         let p = Vector3::new(-5.0, -1.0, 25.0);
         let mut obs = observe(&poses, &k, &[p], 0.0, &mut rng);
         assert_eq!(obs.len(), 8);
@@ -471,7 +459,7 @@ mod tests {
     fn confidence_follows_parallax() {
         let k = kitti();
         let poses = window();
-        let mut rng = Rng(2);
+        let mut rng = SplitMix64::from_state(2);
         let near = Vector3::new(-4.0, 0.0, 12.0);
         let far = Vector3::new(-6.0, 0.0, 30.0);
         let obs = observe(&poses, &k, &[near, far], 0.0, &mut rng);

@@ -5,11 +5,12 @@
 //! delay(t) = delay_mult + (1 - delay_mult) sin(pi/2 clamp(t / delay_steps, 0, 1))  if delay_steps > 0
 //!          = 1                                                                    otherwise
 //! ```
-//! The reference (`opt_params`, `../shared/research/reference-implementations.md` §1.3, §1.11)
+//! The reference (`opt_params` in OpenGS-SLAM's `configs/mono/waymo/base_config.yaml`)
 //! drives only the means' rate with it: 0.0096 -> 9.6e-6 over 30000 steps, no delay
 //! (`lr_delay_steps` = 0; its `delay_mult` 0.01 is therefore unused). The step is the mapper's
 //! iteration counter, which the adaptive learning rate (eq. 10 of the paper) may move back; it is
-//! unsigned here, so the reference's negative-counter bug (§1.11) cannot be expressed.
+//! unsigned here, so the reference's negative counter (its `iteration_count * (1 - sqrt(theta/90))`
+//! goes below zero for a rotation over 90 degrees) cannot be expressed.
 
 use crate::error::{Error, Result};
 use crate::gaussians::SceneScale;

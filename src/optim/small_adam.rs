@@ -2,7 +2,8 @@
 //! exposure `(a, b)` of the affine brightness model `exp(a) I + b`, each component with its own
 //! learning rate.
 //!
-//! The reference (MonoGS/OpenGS tracking, `../shared/research/reference-implementations.md` §1.6)
+//! The reference (MonoGS/OpenGS tracking, `tracking` in `utils/slam_frontend.py` and `update_pose`
+//! in `utils/pose_utils.py`)
 //! optimises zero-initialised deltas with torch's default Adam (eps 1e-8) and, after every step,
 //! applies `T_cw <- Exp(tau) T_cw` and zeroes `tau` while the Adam moments persist; the exposure
 //! is a persistent parameter. [`SmallAdam::step`] returns the increment for that use;

@@ -225,34 +225,11 @@ impl Geometric {
     }
 }
 
-/// The grey image of a frame, after checking it against its intrinsics and the other frame.
+/// The grey image of a frame, after checking it against its intrinsics
+/// ([`PointmapFrame::validate`]; the conversion cannot fail once the channel count is 1 or 3).
 fn grey_of(frame: &PointmapFrame<'_>, which: &str) -> Result<ImageF32> {
-    frame.intrinsics.validate()?;
-    let img = frame.image;
-    if (img.width(), img.height())
-        != (
-            frame.intrinsics.width as usize,
-            frame.intrinsics.height as usize,
-        )
-    {
-        return Err(Error::size_mismatch(
-            format!(
-                "pointmap frame {which} (id {}): image against intrinsics",
-                frame.id
-            ),
-            format!("{}x{}", frame.intrinsics.width, frame.intrinsics.height),
-            format!("{}x{}", img.width(), img.height()),
-        ));
-    }
-    img.to_grey().map_err(|_| {
-        Error::invalid(
-            format!("pointmap frame {which} (id {})", frame.id),
-            format!(
-                "needs a grey (1-channel) or RGB (3-channel) image, got {} channels",
-                img.channels()
-            ),
-        )
-    })
+    frame.validate(which)?;
+    frame.image.to_grey()
 }
 
 /// Smallest side the front end accepts: a KLT window and the corner border must fit.

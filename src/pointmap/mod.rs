@@ -6,9 +6,10 @@
 //! `|t| = 1` between the two frames; a network picks its own normalisation per pair. No consumer
 //! may read metres, scene units or even a scale consistent between two pairs into `point_a` or the
 //! dense points: the map owns the scale (`gaussians::SceneScale`), and the tracker takes its
-//! default 3D points from the map, using a source only for correspondences (design rule "scale
-//! belongs to the map", issue 5). A consumer that needs depths in map units must fit the scale
-//! itself (e.g. against rendered depth) and say so.
+//! default 3D points from the map, using a source only for correspondences (the scale belongs to
+//! the map: a per-pair scale would make every pair's points disagree with the map's). A consumer
+//! that needs depths in map units must fit the scale itself (e.g. against rendered depth) and say
+//! so.
 //!
 //! # Frames and caching
 //! A [`PointmapFrame`] carries a caller-chosen frame id. Sources may cache per-frame work keyed by
@@ -24,15 +25,19 @@
 #[cfg(feature = "onnx")]
 pub mod dust3r;
 pub mod geometric;
+/// The ONNX Runtime settings of the network sources, re-exported under their former path from
+/// `crate::onnx` (the runtime wrapper, shared with `eval::lpips`).
 #[cfg(feature = "onnx")]
-pub mod onnx;
+pub mod onnx {
+    pub use crate::onnx::{ExecutionProvider, OnnxConfig};
+}
 pub mod tracks;
 #[cfg(feature = "onnx")]
 pub mod xfeat;
 
 pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geometry::{Intrinsics, So3};
 use crate::imgproc::ImageF32;
 
@@ -46,6 +51,40 @@ pub struct PointmapFrame<'a> {
     pub image: &'a ImageF32,
     /// Intrinsics of `image` (its size must equal the image's).
     pub intrinsics: Intrinsics,
+}
+
+impl PointmapFrame<'_> {
+    /// Checks a frame handed to a source: valid intrinsics of the image's size, and a grey or RGB
+    /// image. `which` names it in errors (`"a"`, `"b"`).
+    pub(crate) fn validate(&self, which: &str) -> Result<()> {
+        self.intrinsics.validate()?;
+        let img = self.image;
+        if (img.width(), img.height())
+            != (
+                self.intrinsics.width as usize,
+                self.intrinsics.height as usize,
+            )
+        {
+            return Err(Error::size_mismatch(
+                format!(
+                    "pointmap frame {which} (id {}): image against intrinsics",
+                    self.id
+                ),
+                format!("{}x{}", self.intrinsics.width, self.intrinsics.height),
+                format!("{}x{}", img.width(), img.height()),
+            ));
+        }
+        if img.channels() != 1 && img.channels() != 3 {
+            return Err(Error::invalid(
+                format!("pointmap frame {which} (id {})", self.id),
+                format!(
+                    "needs a grey (1-channel) or RGB (3-channel) image, got {} channels",
+                    img.channels()
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// One pixel correspondence between frames a and b.

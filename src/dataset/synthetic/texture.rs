@@ -11,12 +11,8 @@
 //! octaves, so removing fine octaves lowers contrast (as a blur does) instead of boosting coarse
 //! ones.
 
-/// SplitMix64's finaliser: a bijective 64-bit mix with full avalanche.
-pub(crate) fn mix64(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+/// SplitMix64's finaliser, shared with the crate's generators.
+pub(crate) use crate::rng::mix64;
 
 /// Hash of a seed and two integers.
 pub(crate) fn hash2(seed: u64, a: i64, b: i64) -> u64 {

@@ -68,10 +68,10 @@ use std::path::PathBuf;
 use self::align::{frame_change, median_step, point, reciprocal_matches, weiszfeld_focal};
 use self::preprocess::{InputGeometry, PreprocessParams, Preprocessor};
 use self::session::Network;
-use super::onnx::{OnnxConfig, check_frame};
 use super::{Correspondence, DensePointmap, PairPointmap, PointmapFrame, PointmapSource};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
+use crate::onnx::OnnxConfig;
 
 /// Which export to load (module docs).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -296,8 +296,8 @@ impl PointmapSource for Dust3rOnnx {
                 "a frame cannot be paired with itself (same id)",
             ));
         }
-        check_frame(a, "a")?;
-        check_frame(b, "b")?;
+        a.validate("a")?;
+        b.validate("b")?;
         let size = (a.image.width(), a.image.height());
         if (b.image.width(), b.image.height()) != size {
             return Err(Error::size_mismatch(

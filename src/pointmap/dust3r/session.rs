@@ -3,8 +3,8 @@
 
 use std::path::Path;
 
-use super::super::onnx::{ElementType, HostTensor, OnnxConfig, OnnxModel};
 use crate::error::{Error, Result};
+use crate::onnx::{ElementType, HostTensor, OnnxConfig, OnnxModel};
 
 /// The four outputs of one run `(img1, img2)`, row-major over the network grid: `pts1` and `pts2`
 /// are `H x W x 3` points of images 1 and 2 **in image 1's camera frame**, `conf1` / `conf2`

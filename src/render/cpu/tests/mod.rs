@@ -22,34 +22,27 @@ use super::{Engine, Planes, UpstreamPlanes};
 use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3, So3};
 use crate::render::{Camera, Gradients, RenderOptions, TILE_SIZE};
+use crate::rng::SplitMix64;
 
-/// SplitMix64: small, seeded, good enough for test scenes.
-pub(crate) struct Rng(u64);
+/// The render tests' generator: [`SplitMix64`] seeded with `seed ^ GAMMA`, with the floored
+/// Box-Muller form as its normal deviate (the streams the tests' thresholds were set on).
+pub(crate) struct Rng(SplitMix64);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x9e37_79b9_7f4a_7c15)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        Self(SplitMix64::from_seed_xor_gamma(seed))
     }
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.uniform()
     }
     /// Uniform in [lo, hi).
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.uniform()
+        self.0.range(lo, hi)
     }
     /// Standard normal (Box-Muller).
     pub fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        self.0.normal_floored()
     }
 }
 

@@ -1,6 +1,8 @@
-//! ONNX Runtime plumbing shared by the network pointmap sources ([`super::xfeat`],
-//! [`super::dust3r`]): the process-wide runtime environment, execution providers, model loading
-//! with input/output checks, and plain host tensors in and out.
+//! ONNX Runtime plumbing (cargo feature `onnx`) shared by the network pointmap sources
+//! (`pointmap::xfeat`, `pointmap::dust3r`) and the LPIPS metric (`eval::lpips`): the process-wide
+//! runtime environment, execution providers, model loading with input/output checks, and plain
+//! host tensors in and out. It sits below both users, so an evaluation metric does not import a
+//! pointmap module for its runtime.
 //!
 //! # The runtime library
 //! `ort` is built with `load-dynamic`: the ONNX Runtime shared library is opened at run time
@@ -61,7 +63,7 @@ impl ExecutionProvider {
     }
 }
 
-/// How the network sources load ONNX Runtime and build their sessions.
+/// How the network sources and LPIPS load ONNX Runtime and build their sessions.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct OnnxConfig {
     /// The ONNX Runtime shared library; `None` reads `ORT_DYLIB_PATH`.
@@ -460,38 +462,6 @@ impl OnnxModel {
         }
         Ok(out)
     }
-}
-
-/// Checks a frame handed to a network source: valid intrinsics of the image's size, and a grey
-/// or RGB image. `which` names it in errors (`"a"`, `"b"`).
-pub(crate) fn check_frame(frame: &super::PointmapFrame<'_>, which: &str) -> Result<()> {
-    frame.intrinsics.validate()?;
-    let img = frame.image;
-    if (img.width(), img.height())
-        != (
-            frame.intrinsics.width as usize,
-            frame.intrinsics.height as usize,
-        )
-    {
-        return Err(Error::size_mismatch(
-            format!(
-                "pointmap frame {which} (id {}): image against intrinsics",
-                frame.id
-            ),
-            format!("{}x{}", frame.intrinsics.width, frame.intrinsics.height),
-            format!("{}x{}", img.width(), img.height()),
-        ));
-    }
-    if img.channels() != 1 && img.channels() != 3 {
-        return Err(Error::invalid(
-            format!("pointmap frame {which} (id {})", frame.id),
-            format!(
-                "needs a grey (1-channel) or RGB (3-channel) image, got {} channels",
-                img.channels()
-            ),
-        ));
-    }
-    Ok(())
 }
 
 #[cfg(test)]
