@@ -26,7 +26,7 @@ use nalgebra::Vector3;
 use opengs_slam::gaussians::GaussianMap;
 use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::render::cpu::CpuRasterizer;
+use opengs_slam::render::CpuRasterizer;
 use opengs_slam::render::gpu::{
     BackendChoice, GpuContext, GpuRasterOptions, GpuRasterizer, GpuStageTimings, MapResidency,
     SelectedBackend, select_backend,

@@ -10,12 +10,12 @@
 use std::time::Instant;
 
 use nalgebra::Vector3;
+use opengs_slam::bench_api::mapping::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
 use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
 use opengs_slam::gaussians::{BudgetGate, Gaussian, GaussianMap, MapBudget, SceneScale};
 use opengs_slam::geometry::Se3;
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::mapping::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
-use opengs_slam::render::cpu::CpuRasterizer;
+use opengs_slam::render::CpuRasterizer;
 
 fn case(width: u32, height: u32, iterations: usize) {
     let frames = 22;

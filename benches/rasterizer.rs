@@ -14,7 +14,7 @@ use nalgebra::Vector3;
 use opengs_slam::gaussians::GaussianMap;
 use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::render::cpu::CpuRasterizer;
+use opengs_slam::render::CpuRasterizer;
 use opengs_slam::render::{
     Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,
     RenderOutput,

@@ -21,17 +21,17 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use nalgebra::Vector3;
+use opengs_slam::bench_api::imgproc::{FrameConfig, FramePreparer, WorkingSize};
+use opengs_slam::bench_api::tracking::{PhotometricConfig, PriorConfig, Tracker, TrackerConfig};
+use opengs_slam::bench_api::tracking::{estimate_prior, lift_from_pointmap};
 use opengs_slam::dataset::synthetic::{CameraModel, SyntheticConfig, SyntheticStreet};
 use opengs_slam::dataset::{KittiCamera, Sequence, open_kitti};
 use opengs_slam::gaussians::{Gaussian, GaussianMap, SceneScale};
 use opengs_slam::geometry::{Intrinsics, Se3};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::imgproc::frame::{FrameConfig, FramePreparer, WorkingSize};
 use opengs_slam::pointmap::{Geometric, GeometricConfig, PointmapFrame, PointmapSource};
-use opengs_slam::render::cpu::CpuRasterizer;
+use opengs_slam::render::CpuRasterizer;
 use opengs_slam::render::{Camera, Rasterizer};
-use opengs_slam::tracking::prior::{estimate_prior, lift_from_pointmap};
-use opengs_slam::tracking::{PhotometricConfig, PriorConfig, Tracker, TrackerConfig};
 
 const KITTI_FULL: (u32, u32) = (1226, 370);
 /// The tracked frame of the street (inside its first turn).

@@ -15,17 +15,17 @@
 //! All text formats share one set of rules (1-based line numbers in errors, `#` comments, blank
 //! lines ignored, finite numbers only); every parse error names the file and line.
 
-pub mod calibration;
-pub mod folder;
-pub mod frame_list;
-pub mod kitti;
-pub mod open;
-pub mod sequence;
+pub(crate) mod calibration;
+pub(crate) mod folder;
+pub(crate) mod frame_list;
+pub(crate) mod kitti;
+pub(crate) mod open;
+pub(crate) mod sequence;
 pub mod synthetic;
 mod text;
-pub mod times;
-pub mod tum;
-pub mod waymo;
+pub(crate) mod times;
+pub(crate) mod tum;
+pub(crate) mod waymo;
 
 pub use calibration::{Calibration, INTRINSICS_FILE};
 pub use folder::{FolderOptions, open_folder};

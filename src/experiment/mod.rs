@@ -2,13 +2,13 @@
 //! `opengs run` / `opengs demo` and the end-to-end tests do. A shell over the system layer (it
 //! uses `dataset` and `eval`; nothing below `system` knows it).
 
-pub mod metrics;
-pub mod run;
+pub(crate) mod metrics;
+pub(crate) mod run;
 
 pub use metrics::{
     AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
 };
 pub use run::{
     EvalRender, FrameRecord, ImageScore, PerceptualDistance, Progress, RunOptions, RunOutcome,
-    run_sequence,
+    SkyMaskFn, run_sequence,
 };

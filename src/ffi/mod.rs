@@ -12,21 +12,21 @@
 //! `OGS_STATUS_INVALID_STATE`, and only `ogs_destroy` is useful.
 
 // The declaration order is the header's order (cbindgen reads the modules in this order).
-pub mod status;
+pub(crate) mod status;
 
-pub mod log;
+pub(crate) mod log;
 
-pub mod config;
+pub(crate) mod config;
 
-pub mod lifecycle;
+pub(crate) mod lifecycle;
 
-pub mod frames;
+pub(crate) mod frames;
 
-pub mod poses;
+pub(crate) mod poses;
 
-pub mod render;
+pub(crate) mod render;
 
-pub mod report;
+pub(crate) mod report;
 
 use std::ffi::{CStr, c_char};
 use std::panic::{self, AssertUnwindSafe};
@@ -35,13 +35,19 @@ use std::path::PathBuf;
 use crate::error::Error;
 use crate::system::Slam;
 
-pub use config::{OgsBackend, OgsConfig, OgsIntrinsics, OgsPreset};
-pub use frames::{OgsImage, OgsPixelFormat};
-pub use log::{OgsLogCallback, OgsLogLevel};
-pub use poses::{OgsFrameResult, OgsFrameState, OgsQuaternion};
-pub use render::OgsRenderBuffers;
-pub use report::OgsSlamStatus;
-pub use status::OgsStatus;
+pub use config::{OgsBackend, OgsConfig, OgsIntrinsics, OgsPreset, ogs_config_default};
+pub use frames::{OgsImage, OgsPixelFormat, ogs_push_frame, ogs_push_frame_with_pose};
+pub use lifecycle::{
+    ogs_create, ogs_destroy, ogs_export_map, ogs_finish, ogs_load_session, ogs_save_session,
+};
+pub use log::{OgsLogCallback, OgsLogLevel, ogs_set_log_callback};
+pub use poses::{
+    OGS_LATEST_FRAME, OgsFrameResult, OgsFrameState, OgsQuaternion, ogs_get_pose,
+    ogs_get_trajectory, ogs_set_initial_pose,
+};
+pub use render::{OgsRenderBuffers, ogs_render_view};
+pub use report::{OGS_MAPPER_ERROR_LEN, OgsSlamStatus, ogs_poll_status};
+pub use status::{OgsStatus, ogs_last_error, ogs_version};
 
 use status::{FfiError, FfiResult};
 

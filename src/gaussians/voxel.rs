@@ -136,6 +136,7 @@ impl VoxelHierarchy {
     }
 
     /// Its shape.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn config(&self) -> &VoxelConfig {
         &self.config
     }

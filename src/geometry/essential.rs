@@ -65,6 +65,7 @@ pub struct RelativePose {
     /// Number of inliers.
     pub num_inliers: usize,
     /// RANSAC samples drawn.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub ransac_iterations: usize,
 }
 
@@ -332,6 +333,7 @@ fn choose_by_cheirality(
 ///
 /// Errors: mismatched lengths, fewer than five points, non-finite input. An empty list means the
 /// configuration admits no real solution.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn five_point(x1: &[Vector2<f64>], x2: &[Vector2<f64>]) -> Result<Vec<Matrix3<f64>>> {
     validate_pairs(x1, x2, "5-point solver")?;
     let mut out = Vec::with_capacity(10);

@@ -11,24 +11,25 @@
 //! - Pixels: the centre of the top-left pixel is (0, 0) (see [`intrinsics`]); lens distortion acts
 //!   on normalised coordinates `(x/z, y/z)` (see [`distortion`]).
 
-pub mod distortion;
-pub mod essential;
-pub mod intrinsics;
-pub mod levenberg_marquardt;
-pub mod pnp;
+pub(crate) mod distortion;
+pub(crate) mod essential;
+pub(crate) mod intrinsics;
+pub(crate) mod levenberg_marquardt;
+pub(crate) mod pnp;
 mod poly;
-pub mod ransac;
-pub mod se3;
-pub mod sim3;
-pub mod so3;
-pub mod triangulation;
-pub mod umeyama;
+pub(crate) mod ransac;
+pub(crate) mod se3;
+pub(crate) mod sim3;
+pub(crate) mod so3;
+pub(crate) mod triangulation;
+pub(crate) mod umeyama;
 
 pub use distortion::RadialTangential;
 pub use intrinsics::Intrinsics;
 pub use se3::Se3;
 pub use sim3::Sim3;
 pub use so3::So3;
+pub use umeyama::{SimilarityTransform, align_se3, align_sim3};
 
 /// Test-only helpers shared by the geometry tests: a seeded generator (no `rand` dependency) and an
 /// independent matrix exponential to check the closed-form Lie-group maps against.

@@ -53,12 +53,14 @@ pub struct PnpSolution {
     /// Camera-from-world pose.
     pub t_cw: Se3,
     /// `inliers[i]`: correspondence `i` reprojects within the threshold under `t_cw`.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub inliers: Vec<bool>,
     /// Number of inliers.
     pub num_inliers: usize,
     /// RMS reprojection error over the inliers, in pixels.
     pub rms_px: f64,
     /// RANSAC samples drawn.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub ransac_iterations: usize,
 }
 
@@ -218,6 +220,7 @@ fn check_not_collinear<'a>(
 ///
 /// Errors: non-unit or non-finite bearings, non-finite points, coincident or collinear points
 /// (`invalid` / `degenerate`). An empty list means the data admit no pose (e.g. outliers).
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn p3p(bearings: &[Vector3<f64>; 3], points_w: &[Vector3<f64>; 3]) -> Result<Vec<Se3>> {
     for (i, f) in bearings.iter().enumerate() {
         if !f.iter().all(|v| v.is_finite()) || (f.norm() - 1.0).abs() > 1e-6 {

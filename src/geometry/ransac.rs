@@ -101,6 +101,7 @@ pub struct RansacOutput<M> {
     /// `inliers[i]` is true when datum `i`'s residual is below the threshold.
     pub inliers: Vec<bool>,
     /// Number of `true` entries in `inliers`.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub num_inliers: usize,
     /// Samples drawn.
     pub iterations: usize,

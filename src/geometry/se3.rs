@@ -186,6 +186,7 @@ impl Se3 {
 
 /// `d(Exp(tau) p) / d tau` at `tau = 0`: `[I_3 | -hat(p)]` (see the module docs). Pass the point
 /// already transformed by the pose being perturbed (`p_c = T_cw p_w`).
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn left_update_point_jacobian(p: &Vector3<f64>) -> Matrix3x6<f64> {
     let mut j = Matrix3x6::zeros();
     j.fixed_view_mut::<3, 3>(0, 0)

@@ -24,6 +24,7 @@ pub enum TriangulationMethod {
     #[default]
     Dlt,
     /// N-view midpoint: the point closest to all rays.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     Midpoint,
 }
 

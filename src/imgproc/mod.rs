@@ -2,19 +2,18 @@
 //!
 //! Named `imgproc` so it never shadows the `image` crate.
 
-pub mod corners;
-pub mod frame;
-pub mod image;
-pub mod klt;
-pub mod masks;
-pub mod pixels;
-pub mod pyramid;
-pub mod resample;
-pub mod ssim;
-pub mod undistort;
+pub(crate) mod corners;
+pub(crate) mod frame;
+pub(crate) mod image;
+pub(crate) mod klt;
+pub(crate) mod masks;
+pub(crate) mod pixels;
+pub(crate) mod pyramid;
+pub(crate) mod resample;
+pub(crate) mod ssim;
+pub(crate) mod undistort;
 
-pub use self::frame::{FrameConfig, FramePreparer, PreparedFrame, PyramidLevel, WorkingSize};
+pub(crate) use self::frame::{FrameConfig, FramePreparer, PreparedFrame, WorkingSize};
 pub use self::image::ImageF32;
 pub use self::pixels::{ImageView, PixelFormat};
-pub use self::resample::AreaResampler;
-pub use self::undistort::UndistortMap;
+pub(crate) use self::undistort::UndistortMap;

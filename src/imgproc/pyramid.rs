@@ -100,6 +100,7 @@ impl Pyramid {
 }
 
 /// Blurs `img` with the binomial kernel and keeps the even pixels: `ceil(w / 2) x ceil(h / 2)`.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn downsample(img: &ImageF32) -> Result<ImageF32> {
     let mut out = ImageF32::zeros(
         img.width().div_ceil(2),

@@ -45,6 +45,7 @@ pub fn gaussian_taps() -> [f64; SSIM_WINDOW] {
 }
 
 /// SSIM of two images of equal size (see the module docs). A convenience over [`Ssim`].
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn ssim(a: &ImageF32, b: &ImageF32) -> Result<f64> {
     Ssim::new().ssim(a, b)
 }
@@ -93,6 +94,7 @@ impl Ssim {
 
     /// SSIM of `a` and `b`, and its gradient `dSSIM/da` written to `grad_a` (same size as `a`).
     /// The D-SSIM loss `(1 - SSIM) / 2` has gradient `-grad_a / 2`.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn ssim_with_grad(
         &mut self,
         a: &ImageF32,

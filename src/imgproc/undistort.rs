@@ -128,16 +128,19 @@ impl UndistortMap {
     }
 
     /// Image width the map applies to.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn width(&self) -> usize {
         self.width
     }
 
     /// Image height the map applies to.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn height(&self) -> usize {
         self.height
     }
 
     /// True when the distortion is the identity (the map copies its input).
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn is_identity(&self) -> bool {
         self.identity
     }

@@ -56,6 +56,7 @@ impl<T> LatestFrame<T> {
     }
 
     /// Whether an item is waiting.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn is_full(&self) -> bool {
         !self.slot.is_empty()
     }

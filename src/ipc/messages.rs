@@ -14,12 +14,16 @@ use crate::imgproc::{ImageView, PixelFormat};
 use crate::system::FrameResult;
 
 /// iceoryx2 type name of [`FrameHeader`] (C++: `IOX2_TYPE_NAME`).
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const FRAME_HEADER_TYPE_NAME: &str = "opengs::ipc::FrameHeader";
 /// iceoryx2 type name of [`PoseMessage`].
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const POSE_MESSAGE_TYPE_NAME: &str = "opengs::ipc::PoseMessage";
 /// iceoryx2 type name of [`ControlRequest`].
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const CONTROL_REQUEST_TYPE_NAME: &str = "opengs::ipc::ControlRequest";
 /// iceoryx2 type name of [`ControlResponse`].
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const CONTROL_RESPONSE_TYPE_NAME: &str = "opengs::ipc::ControlResponse";
 
 /// Pixel format code of 8-bit grey (`FrameHeader::pixel_format`). 0 is never valid, so a zeroed

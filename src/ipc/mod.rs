@@ -20,8 +20,8 @@
 
 pub mod client;
 pub mod daemon;
-pub mod handoff;
-pub mod messages;
+pub(crate) mod handoff;
+pub(crate) mod messages;
 pub mod replay;
 
 use std::path::{Path, PathBuf};
@@ -30,6 +30,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 
 use crate::error::{Error, Result};
+pub use messages::{
+    CONTROL_TEXT_CAPACITY, PIXEL_FORMAT_BGR8, PIXEL_FORMAT_GRAY8, PIXEL_FORMAT_RGB8,
+    PIXEL_FORMAT_RGBA8,
+};
 pub use messages::{
     ControlCommand, ControlRequest, ControlResponse, DaemonStats, FrameHeader, HeaderRejection,
     PoseMessage,

@@ -133,6 +133,7 @@ impl DensifyStats {
     }
 
     /// Whether no Gaussian is covered.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn is_empty(&self) -> bool {
         self.denom.is_empty()
     }

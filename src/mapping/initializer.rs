@@ -132,6 +132,7 @@ impl TwoViewInitializer {
     }
 
     /// The current reference frame.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn reference(&self) -> Option<u64> {
         self.reference
     }

@@ -130,6 +130,7 @@ impl<'a> MapView<'a> {
     }
 
     /// The frame rendered.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn frame_id(&self) -> u64 {
         self.frame_id
     }
@@ -186,6 +187,7 @@ pub enum InitialScale {
     HalfCell,
     /// The reference rule: `sigma = factor x RMS distance to the 3 nearest new points`
     /// (factor 0.1 in the reference); a lone point falls back to half its cell.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     ReferenceKnn {
         /// The factor (0.1).
         factor: f32,

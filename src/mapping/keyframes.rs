@@ -171,6 +171,7 @@ impl Keyframe {
     ///
     /// # Errors
     /// As [`Keyframe::with_mask`].
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn with_sky(mut self, sky: ImageF32) -> Result<Self> {
         self.check_plane("keyframe.sky", &sky)?;
         self.sky = Some(sky);
@@ -278,11 +279,13 @@ impl Keyframe {
     }
 
     /// Sparse track observations sorted by track id, if the source tracks features.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn observations(&self) -> Option<&[TrackObservation]> {
         self.observations.as_deref()
     }
 
     /// Heap bytes held (image, mask, observations), for memory reports.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn size_in_bytes(&self) -> usize {
         let image = std::mem::size_of_val(self.image.data());
         let mask = self
@@ -297,6 +300,7 @@ impl Keyframe {
     }
 
     /// Pixel where track `track_id` was observed, if it was.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn observation(&self, track_id: u64) -> Option<[f64; 2]> {
         let obs = self.observations.as_deref()?;
         obs.binary_search_by_key(&track_id, |o| o.track_id)
@@ -468,6 +472,7 @@ impl KeyframeStore {
     }
 
     /// The configuration.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn config(&self) -> &KeyframeStoreConfig {
         &self.config
     }
@@ -568,6 +573,7 @@ impl KeyframeStore {
     }
 
     /// Window members, newest first.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn window_keyframes(&self) -> impl Iterator<Item = &Keyframe> {
         self.window.iter().filter_map(|id| self.get(*id))
     }
@@ -583,6 +589,7 @@ impl KeyframeStore {
     }
 
     /// Ids of the retained keyframes outside the window, increasing.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn outside_ids(&self) -> &[KeyframeId] {
         &self.outside
     }
@@ -598,6 +605,7 @@ impl KeyframeStore {
     }
 
     /// Heap bytes held by the keyframes and the window's visibility sets.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn size_in_bytes(&self) -> usize {
         self.entries
             .values()
@@ -616,6 +624,7 @@ impl KeyframeStore {
     }
 
     /// What window member `id` sees; `None` for keyframes outside the window.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn visibility(&self, id: KeyframeId) -> Option<&Visibility> {
         self.entries.get(&id).and_then(|e| e.visibility.as_ref())
     }

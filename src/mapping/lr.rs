@@ -134,6 +134,7 @@ impl AdaptiveLr {
     }
 
     /// The configuration.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn config(&self) -> &AdaptiveLrConfig {
         &self.config
     }
@@ -150,6 +151,7 @@ impl AdaptiveLr {
     }
 
     /// Mapping iterations run so far (never moved back; for densification schedules).
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn iteration(&self) -> u64 {
         self.iteration
     }

@@ -371,6 +371,7 @@ impl Mapper {
     }
 
     /// The map's units.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn scale(&self) -> &SceneScale {
         &self.scale
     }
@@ -398,6 +399,7 @@ impl Mapper {
     }
 
     /// Number of stored keyframes.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn keyframe_count(&self) -> usize {
         self.store.len()
     }
@@ -408,6 +410,7 @@ impl Mapper {
     }
 
     /// Current pose of the keyframe made from `frame_id`.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn keyframe_pose(&self, frame_id: u64) -> Option<Se3> {
         self.store
             .iter()
@@ -416,6 +419,7 @@ impl Mapper {
     }
 
     /// Bytes of the map with the optimiser state.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn map_bytes(&self) -> u64 {
         self.gate.bytes_used(&self.map)
     }

@@ -64,21 +64,8 @@ pub mod sky;
 pub mod triangulate;
 pub mod window;
 
-pub use dense::{DenseCandidates, DenseInsertionConfig, ScaledDensePoints, scale_dense_points};
-pub use insertion::{
-    FramePoints, InitialScale, InsertionConfig, InsertionContext, InsertionReport, MapView,
-    PoseLookup, insert_points,
-};
-pub use keyframes::{
-    InsertReport, Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig, TrackObservation,
-};
-pub use lr::{AdaptiveLr, AdaptiveLrConfig, LrAdjustment, adjusted_counter, rotation_angle_deg};
+pub use dense::DenseCandidates;
 pub use scale::{
-    ChainedScaleConfig, ChainedScaleMapper, DepthSample, DepthScaleConfig, RobustScaleConfig,
-    ScaleEstimate, ScalePoint, ScaleVerdict, WeakReason, collect_dense_depth_samples,
-    fit_depth_scale, rendered_depth_at,
-};
-pub use window::{
-    EvictionReason, Visibility, WindowConfig, WindowMember, distance_scores, overlap_coefficient,
-    select_eviction,
+    ChainedScaleConfig, ChainedScaleMapper, DepthSample, RobustScaleConfig, ScaleEstimate,
+    ScalePoint, ScaleVerdict, fit_depth_scale, rendered_depth_at,
 };

@@ -628,6 +628,7 @@ impl ChainedScaleMapper {
     }
 
     /// `m_k`: map units per unit of the latest pair passed to [`ChainedScaleMapper::update`].
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn scale(&self) -> f64 {
         self.scale
     }

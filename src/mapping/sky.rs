@@ -101,6 +101,7 @@ impl SkyConfig {
 
 /// Which pixels are sky.
 #[derive(Debug, Clone, Copy)]
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub enum SkyMask<'a> {
     /// Row-major, `true` = sky, one entry per pixel of the view.
     Given(&'a [bool]),
@@ -180,6 +181,7 @@ fn check_image(image: &ImageF32, view: &MapView<'_>) -> Result<()> {
 /// # Errors
 /// [`Error::InvalidInput`] for an invalid config, [`Error::SizeMismatch`] for an image or mask of
 /// the wrong size, [`Error::Degenerate`] when no median depth is given or rendered.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn sky_gaussians(
     image: &ImageF32,
     view: &MapView<'_>,
@@ -262,6 +264,7 @@ pub fn sky_gaussians(
 
 /// What [`insert_sky`] did.
 #[derive(Debug, Clone, Default, PartialEq)]
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub struct SkyReport {
     /// Map indices of the far-field Gaussians.
     pub inserted: Range<usize>,
@@ -275,6 +278,7 @@ pub struct SkyReport {
 /// # Errors
 /// As [`sky_gaussians`], [`coarsen_to_fit`] and [`BudgetGate::insert`].
 #[allow(clippy::too_many_arguments)]
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn insert_sky(
     map: &mut GaussianMap,
     gate: &BudgetGate,

@@ -63,6 +63,7 @@ impl Visibility {
     ///
     /// # Errors
     /// [`Error::InvalidInput`] naming the first index that is not above its predecessor.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn from_sorted_indices(indices: Vec<u32>) -> Result<Self> {
         if let Some(k) = indices.windows(2).position(|w| w[0] >= w[1]) {
             return Err(Error::invalid(
@@ -79,6 +80,7 @@ impl Visibility {
     }
 
     /// The visible Gaussians' map indices, increasing.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn indices(&self) -> &[u32] {
         &self.indices
     }
@@ -89,6 +91,7 @@ impl Visibility {
     }
 
     /// True when nothing is visible.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn is_empty(&self) -> bool {
         self.indices.is_empty()
     }

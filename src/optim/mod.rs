@@ -15,8 +15,8 @@ pub mod schedule;
 pub mod small_adam;
 
 pub use adam::AdamHyper;
-pub use gaussian_adam::{
-    AdamMode, GaussianAdam, GaussianAdamConfig, GaussianGrads, GaussianLrs, visible_indices,
-};
+#[cfg(test)]
+pub(crate) use gaussian_adam::{AdamMode, GaussianLrs};
+pub use gaussian_adam::{GaussianAdam, GaussianAdamConfig, GaussianGrads, visible_indices};
 pub use schedule::ExponLr;
 pub use small_adam::{PoseExposureAdam, SmallAdam, reference_pose_exposure_lrs};

@@ -16,8 +16,10 @@ use crate::error::{Error, Result};
 use crate::gaussians::SceneScale;
 
 /// Components of the pose twist's translation `rho` in a pose(+exposure) vector.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const POSE_RHO: Range<usize> = 0..3;
 /// Components of the pose twist's rotation `theta`.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub const POSE_THETA: Range<usize> = 3..6;
 /// The exposure gain's log `a` in a pose + exposure vector.
 pub const EXPOSURE_A: usize = 6;
@@ -72,6 +74,7 @@ impl<const N: usize> SmallAdam<N> {
     }
 
     /// The learning rates.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn lrs(&self) -> &[f64; N] {
         &self.lrs
     }
@@ -80,6 +83,7 @@ impl<const N: usize> SmallAdam<N> {
     ///
     /// # Errors
     /// [`Error::InvalidInput`] for `i >= N` or an invalid rate.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn set_lr(&mut self, i: usize, lr: f64) -> Result<()> {
         check_lr(&format!("SmallAdam lr[{i}]"), lr)?;
         let slot = self
@@ -95,6 +99,7 @@ impl<const N: usize> SmallAdam<N> {
     /// # Errors
     /// [`Error::InvalidInput`] for a range past `N` or a result that is not a valid rate; nothing
     /// changes then.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn scale_lrs(&mut self, components: Range<usize>, factor: f64) -> Result<()> {
         let mut lrs = self.lrs;
         let slice = lrs.get_mut(components.clone()).ok_or_else(|| {
@@ -112,6 +117,7 @@ impl<const N: usize> SmallAdam<N> {
     }
 
     /// Number of steps taken since creation or [`SmallAdam::reset`].
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn step_count(&self) -> u32 {
         self.t
     }
@@ -151,6 +157,7 @@ impl<const N: usize> SmallAdam<N> {
     ///
     /// # Errors
     /// As [`SmallAdam::step`]; `params` is unchanged then.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn step_params(&mut self, params: &mut [f64; N], grad: &[f64; N]) -> Result<()> {
         let delta = self.step(grad)?;
         for (p, d) in params.iter_mut().zip(delta) {

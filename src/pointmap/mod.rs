@@ -23,14 +23,16 @@
 
 #[cfg(feature = "onnx")]
 pub mod dust3r;
-pub mod geometric;
+pub(crate) mod geometric;
 #[cfg(feature = "onnx")]
-pub mod onnx;
-pub mod tracks;
+pub(crate) mod onnx;
+pub(crate) mod tracks;
 #[cfg(feature = "onnx")]
 pub mod xfeat;
 
 pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
+#[cfg(feature = "onnx")]
+pub use onnx::{ExecutionProvider, OnnxConfig};
 
 use crate::error::Result;
 use crate::geometry::{Intrinsics, So3};

@@ -53,7 +53,8 @@
 //! renders nothing and gets zero gradients. Finite extremes (log-scale `-60`: a point splat;
 //! opacity logits of `+-100`) render normally. Nothing non-finite reaches the outputs.
 
-pub mod cpu;
+pub(crate) mod cpu;
+pub use cpu::CpuRasterizer;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 

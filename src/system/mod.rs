@@ -9,18 +9,18 @@
 //! Every refusal happens before any state changes, so a bad frame is simply not there.
 
 mod backend;
-pub mod config;
+pub(crate) mod config;
 mod mapper_thread;
-pub mod pair_scale;
+pub(crate) mod pair_scale;
 mod pipeline;
-pub mod session;
-pub mod slam;
-pub mod types;
+pub(crate) mod session;
+pub(crate) mod slam;
+pub(crate) mod types;
 
 pub use config::{
-    BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection,
+    BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection, PRESETS,
     PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
 };
-pub use pair_scale::{MapPairScale, PointmapScaleMode};
+pub use pair_scale::PointmapScaleMode;
 pub use slam::Slam;
 pub use types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageTimings};

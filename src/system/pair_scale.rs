@@ -104,11 +104,13 @@ impl MapPairScale {
     }
 
     /// The mode.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn mode(&self) -> PointmapScaleMode {
         self.mode
     }
 
     /// The last pair's estimate, `None` before the first pair.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn last(&self) -> Option<&PairScaleReport> {
         self.last.as_ref()
     }

@@ -62,6 +62,7 @@ impl Default for KeyframePolicyConfig {
 
 impl KeyframePolicyConfig {
     /// The reference rule exactly (asynchronous mode): the default without the filling override.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn reference() -> Self {
         Self {
             filling_translation_override: false,
@@ -70,6 +71,7 @@ impl KeyframePolicyConfig {
     }
 
     /// Checks every field; errors name it (prefixed `tracking.keyframe.`).
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn validate(&self) -> Result<()> {
         if !(0.0..=1.0).contains(&self.max_iou) {
             return Err(Error::invalid(

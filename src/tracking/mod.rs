@@ -23,20 +23,15 @@ pub mod photometric;
 pub mod prior;
 pub mod tracker;
 
-pub use gate::{GateConfig, GateDecision, GateReason, TrackingState, gate};
-pub use keyframe_policy::{
-    KeyframeDecision, KeyframeInputs, KeyframePolicyConfig, KeyframeReason, decide_keyframe,
-};
-pub use motion::{MotionKind, MotionModel, MotionPrediction};
+pub use gate::TrackingState;
+#[cfg(test)]
+use gate::{GateConfig, GateReason, gate};
 pub use pair_scale::{FixedScale, PairScale};
-pub use photometric::{
-    AdamConfig, ExposureMode, LevelReport, LmConfig, PhotometricConfig, RefineResult, Solver,
-    refine, refine_until,
-};
-pub use prior::{
-    DepthSampling, LiftedPoints, MotionConsensus, PnpPrior, PriorConfig, PriorQuality,
-};
-pub use tracker::{PriorMode, PriorSource, StageTimings, TrackOutput, Tracker, TrackerConfig};
+pub use photometric::PhotometricConfig;
+#[cfg(test)]
+use photometric::{RefineResult, refine, refine_until};
+pub use prior::PriorConfig;
+pub use tracker::{PriorMode, PriorSource, Tracker, TrackerConfig};
 
 #[cfg(test)]
 mod tests;

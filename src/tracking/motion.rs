@@ -49,6 +49,7 @@ impl MotionModel {
     }
 
     /// The last observed pose and its time.
+    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn last(&self) -> Option<(Timestamp, Se3)> {
         self.last
     }

@@ -495,6 +495,7 @@ fn step_small(step: &Vector6<f64>, rho: f64, theta: f64) -> bool {
 /// An invalid configuration, a frame whose masks do not match its pyramid, or a rasterizer error
 /// (invalid map or camera). A degenerate cost (no pixel passes the mask, or the map covers none)
 /// is not an error: the prior comes back with zero cost and coverage, for the gate to judge.
+#[allow(dead_code, reason = "only the unit tests use it")]
 pub fn refine(
     map: &GaussianMap,
     prior_t_cw: &Se3,

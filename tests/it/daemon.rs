@@ -15,9 +15,7 @@ use std::time::Duration;
 use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
 use opengs_slam::imgproc::PixelFormat;
 use opengs_slam::ipc::client::{ControlClient, PoseListener};
-use opengs_slam::ipc::messages::{
-    ControlCommand, ControlRequest, ControlResponse, FrameHeader, PoseMessage,
-};
+use opengs_slam::ipc::{ControlCommand, ControlRequest, ControlResponse, FrameHeader, PoseMessage};
 use opengs_slam::ipc::{
     EVENT_DAEMON_READY, EVENT_FRAME_PUBLISHED, EVENT_FRAME_REJECTED, IpcSettings, ServiceNames,
     node_census, open_event_service, open_frame_service,
@@ -469,7 +467,7 @@ fn malformed_headers_are_rejected_counted_and_survived() {
         },
         // Size not matching width x height x bytes per pixel (RGBA claimed on RGB bytes).
         FrameHeader {
-            pixel_format: opengs_slam::ipc::messages::PIXEL_FORMAT_RGBA8,
+            pixel_format: opengs_slam::ipc::PIXEL_FORMAT_RGBA8,
             stride_bytes: W * 4,
             ..h
         },

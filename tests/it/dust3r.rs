@@ -12,8 +12,8 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use opengs_slam::Error;
 use opengs_slam::geometry::Intrinsics;
 use opengs_slam::imgproc::ImageF32;
+use opengs_slam::pointmap::ExecutionProvider;
 use opengs_slam::pointmap::dust3r::{Dust3rConfig, Dust3rModel, Dust3rOnnx, IntrinsicsMode};
-use opengs_slam::pointmap::onnx::ExecutionProvider;
 use opengs_slam::pointmap::{PairPointmap, PointmapFrame, PointmapSource};
 
 /// ONNX Runtime's library (`ORT_DYLIB_PATH`, set by scripts/env.sh), or a skip (a failure under CI).

@@ -5,22 +5,20 @@ use std::ffi::{CStr, CString, c_char, c_void};
 use std::ptr;
 use std::sync::Mutex;
 
-use opengs_slam::ffi::config::ogs_config_default;
-use opengs_slam::ffi::frames::{ogs_push_frame, ogs_push_frame_with_pose};
-use opengs_slam::ffi::lifecycle::{
-    ogs_create, ogs_destroy, ogs_export_map, ogs_finish, ogs_load_session, ogs_save_session,
-};
-use opengs_slam::ffi::log::ogs_set_log_callback;
-use opengs_slam::ffi::poses::{
-    OGS_LATEST_FRAME, ogs_get_pose, ogs_get_trajectory, ogs_set_initial_pose,
-};
-use opengs_slam::ffi::render::ogs_render_view;
-use opengs_slam::ffi::report::ogs_poll_status;
-use opengs_slam::ffi::status::{ogs_last_error, ogs_version};
+use opengs_slam::ffi::ogs_config_default;
+use opengs_slam::ffi::ogs_poll_status;
+use opengs_slam::ffi::ogs_render_view;
+use opengs_slam::ffi::ogs_set_log_callback;
+use opengs_slam::ffi::{OGS_LATEST_FRAME, ogs_get_pose, ogs_get_trajectory, ogs_set_initial_pose};
 use opengs_slam::ffi::{
     OgsConfig, OgsFrameResult, OgsImage, OgsPixelFormat, OgsPreset, OgsRenderBuffers, OgsSlam,
     OgsSlamStatus, OgsStatus,
 };
+use opengs_slam::ffi::{
+    ogs_create, ogs_destroy, ogs_export_map, ogs_finish, ogs_load_session, ogs_save_session,
+};
+use opengs_slam::ffi::{ogs_last_error, ogs_version};
+use opengs_slam::ffi::{ogs_push_frame, ogs_push_frame_with_pose};
 
 const W: u32 = 64;
 const H: u32 = 48;

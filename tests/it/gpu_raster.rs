@@ -20,10 +20,10 @@ use opengs_slam::Error;
 use opengs_slam::gaussians::{Gaussian, GaussianMap};
 use opengs_slam::geometry::{Intrinsics, Se3};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::render::cpu::CpuRasterizer;
+use opengs_slam::render::CpuRasterizer;
 use opengs_slam::render::gpu::{
     BackendChoice, BackendSelection, GpuCall, GpuContext, GpuRasterOptions, GpuRasterizer,
-    GpuStageTimings, MapResidency, SelectedBackend, select_backend, timing::stage,
+    GpuStageTimings, MapResidency, SelectedBackend, select_backend, stage,
 };
 use opengs_slam::render::{
     Camera, GradientRequest, Gradients, OutputGradients, OutputWeights, Rasterizer, RenderOptions,

@@ -9,10 +9,10 @@ use std::sync::Arc;
 
 use opengs_slam::Error;
 use opengs_slam::dataset::synthetic::SyntheticStreet;
-use opengs_slam::eval::lpips::Lpips;
+use opengs_slam::eval::Lpips;
 use opengs_slam::experiment::{RunOptions, compute_metrics, run_sequence};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::pointmap::onnx::OnnxConfig;
+use opengs_slam::pointmap::OnnxConfig;
 use opengs_slam::system::SlamConfig;
 
 fn model_path() -> Option<PathBuf> {

@@ -10,6 +10,7 @@ mod ffi;
 mod lpips;
 mod pointmap;
 mod prereq;
+mod public_api;
 mod system;
 mod system_session;
 mod tracking;

@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 
 use opengs_slam::dataset::Sequence;
 use opengs_slam::dataset::synthetic::SyntheticStreet;
-use opengs_slam::geometry::umeyama::align_sim3;
+use opengs_slam::geometry::align_sim3;
 use opengs_slam::geometry::{Se3, So3};
 use opengs_slam::imgproc::{ImageView, PixelFormat};
 use opengs_slam::system::{FrameResult, FrameState, KeyframeInfo, Slam, SlamConfig};

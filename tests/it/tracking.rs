@@ -3,15 +3,15 @@
 //! is checked against the ground truth. The map is empty (there is no KITTI map without mapping),
 //! so the refinement has nothing to fit and the frames are reported lost with the prior kept.
 
+use opengs_slam::bench_api::imgproc::{FrameConfig, FramePreparer};
+use opengs_slam::bench_api::tracking::{
+    FixedScale, PriorMode, PriorSource, Tracker, TrackerConfig, TrackingState,
+};
 use opengs_slam::dataset::{KittiCamera, Sequence, open_kitti};
 use opengs_slam::gaussians::GaussianMap;
 use opengs_slam::geometry::Se3;
-use opengs_slam::imgproc::frame::{FrameConfig, FramePreparer};
 use opengs_slam::pointmap::{Geometric, GeometricConfig};
-use opengs_slam::render::cpu::CpuRasterizer;
-use opengs_slam::tracking::{
-    FixedScale, PriorMode, PriorSource, Tracker, TrackerConfig, TrackingState,
-};
+use opengs_slam::render::CpuRasterizer;
 
 fn centre(t_cw: &Se3) -> nalgebra::Vector3<f64> {
     t_cw.inverse().translation

@@ -2,10 +2,10 @@
 //! synthetic warp.
 
 use nalgebra::Vector2;
+use opengs_slam::bench_api::imgproc::Pyramid;
+use opengs_slam::bench_api::imgproc::{CornerConfig, detect_corners};
+use opengs_slam::bench_api::imgproc::{KltConfig, TrackStatus, track_features};
 use opengs_slam::imgproc::ImageF32;
-use opengs_slam::imgproc::corners::{CornerConfig, detect_corners};
-use opengs_slam::imgproc::klt::{KltConfig, TrackStatus, track_features};
-use opengs_slam::imgproc::pyramid::Pyramid;
 
 /// Keys' cubic convolution kernel (a = -0.5), the test's own resampler: independent of the
 /// tracker's bilinear sampling.
@@ -143,8 +143,8 @@ fn corners_cover_every_textured_cell_of_a_kitti_frame() {
     // Every such cell must get a corner, unless its strongest pixel is already within
     // `min_distance` of a neighbour's corner (the spacing rule takes precedence; that texture is
     // tracked by the neighbour's corner).
-    let response =
-        opengs_slam::imgproc::corners::shi_tomasi_response(&img, config.window_radius).expect("r");
+    let response = opengs_slam::bench_api::imgproc::shi_tomasi_response(&img, config.window_radius)
+        .expect("r");
     let cs = config.cell_size;
     let (nx, ny) = (w.div_ceil(cs), h.div_ceil(cs));
     let (mut n_textured, mut covered_by_neighbour, mut missing) = (0, 0, Vec::new());

@@ -3,8 +3,8 @@
 
 use nalgebra::{Matrix3, Vector2, Vector3};
 use opengs_slam::Error;
+use opengs_slam::bench_api::geometry::sampson_distance;
 use opengs_slam::dataset::{KittiCamera, Sequence, open_kitti};
-use opengs_slam::geometry::essential::sampson_distance;
 use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::pointmap::xfeat::{XFeat, XFeatConfig, mutual_matches};

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use opengs_slam::dataset::Calibration;
 use opengs_slam::geometry::Se3;
-use opengs_slam::render::{Camera, Rasterizer, RenderOptions, cpu::CpuRasterizer};
+use opengs_slam::render::{Camera, CpuRasterizer, Rasterizer, RenderOptions};
 
 /// Arguments of `opengs render`.
 #[derive(clap::Args, Debug)]
@@ -38,7 +38,7 @@ pub fn run(args: RenderArgs) -> crate::anyhow_like::Result {
     } else {
         args.map.clone()
     };
-    let map = opengs_slam::gaussians::ply::load_ply(&ply)?;
+    let map = opengs_slam::gaussians::load_ply(&ply)?;
     let m: [f64; 16] = args
         .t_wc
         .as_slice()

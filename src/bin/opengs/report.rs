@@ -23,7 +23,7 @@ pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetric
         .map_err(|e| format!("creating {}: {e}", out.display()))?;
     let fonts = register_font();
     write_trajectories(out, run)?;
-    opengs_slam::gaussians::ply::save_ply(&run.map, &out.join("map.ply"))?;
+    opengs_slam::gaussians::save_ply(&run.map, &out.join("map.ply"))?;
     std::fs::write(out.join("config.toml"), run.config.to_toml_string()?)?;
     std::fs::write(out.join("metrics.json"), serde_json::to_string_pretty(m)?)?;
     for r in &run.renders {

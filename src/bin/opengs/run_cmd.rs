@@ -223,11 +223,9 @@ pub fn load_lpips(
     let Some(path) = path else { return Ok(None) };
     #[cfg(feature = "onnx")]
     {
-        let model = opengs_slam::eval::lpips::Lpips::load(
-            path,
-            &opengs_slam::pointmap::onnx::OnnxConfig::default(),
-        )
-        .map_err(|e| format!("--lpips {}: {e}", path.display()))?;
+        let model =
+            opengs_slam::eval::Lpips::load(path, &opengs_slam::pointmap::OnnxConfig::default())
+                .map_err(|e| format!("--lpips {}: {e}", path.display()))?;
         Ok(Some(Arc::new(model)))
     }
     #[cfg(not(feature = "onnx"))]

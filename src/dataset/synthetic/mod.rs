@@ -32,7 +32,7 @@ mod render;
 mod scene;
 mod texture;
 mod trajectory;
-pub mod writer;
+pub(crate) mod writer;
 
 use crate::error::{Error, Result};
 use crate::geometry::{Intrinsics, Se3};

@@ -17,21 +17,20 @@
 //! Everything here takes a [`GpuContext`]; one context (device + queue) is shared by every GPU
 //! object of a process, while the objects themselves (sorters, scans, buffers) belong to one thread.
 
-pub mod backend;
-pub mod buffers;
-pub mod context;
+pub(crate) mod backend;
+pub(crate) mod buffers;
+pub(crate) mod context;
 mod kernel;
 mod pipelines;
-pub mod prefix_sum;
-pub mod raster;
-pub mod sort;
-pub mod timing;
+pub(crate) mod prefix_sum;
+pub(crate) mod raster;
+pub(crate) mod sort;
+pub(crate) mod timing;
 
 pub use backend::{BackendChoice, BackendSelection, SelectedBackend, select_backend};
 pub use buffers::{GrowableBuffer, Readback, read_buffer};
 pub use context::{GpuCapabilities, GpuContext, SubgroupSizes};
-pub use kernel::workgroup_grid;
 pub use prefix_sum::PrefixSum;
 pub use raster::{GpuRasterOptions, GpuRasterizer, MapResidency};
 pub use sort::RadixSort;
-pub use timing::{GpuCall, GpuStageTime, GpuStageTimings};
+pub use timing::{GpuCall, GpuStageTime, GpuStageTimings, stage};
