@@ -156,6 +156,13 @@ impl AreaResampler {
     }
 
     /// The input size `(width, height)` this resampler accepts.
+    #[cfg_attr(
+        not(feature = "onnx"),
+        allow(
+            dead_code,
+            reason = "only the XFeat source (feature onnx) and the tests use it"
+        )
+    )]
     pub fn input_size(&self) -> (usize, usize) {
         (self.in_width, self.in_height)
     }
