@@ -24,17 +24,15 @@
 
 #[cfg(feature = "onnx")]
 pub mod dust3r;
-pub mod geometric;
-/// The ONNX Runtime settings of the network sources, re-exported under their former path from
-/// `crate::onnx` (the runtime wrapper, shared with `eval::lpips`).
-#[cfg(feature = "onnx")]
-pub mod onnx {
-    pub use crate::onnx::{ExecutionProvider, OnnxConfig};
-}
-pub mod tracks;
+pub(crate) mod geometric;
+pub(crate) mod tracks;
 #[cfg(feature = "onnx")]
 pub mod xfeat;
 
+/// The ONNX Runtime settings of the network sources (the runtime wrapper is shared with
+/// `eval::Lpips`).
+#[cfg(feature = "onnx")]
+pub use crate::onnx::{ExecutionProvider, OnnxConfig};
 pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
 
 use crate::error::{Error, Result};

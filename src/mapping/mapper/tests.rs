@@ -212,7 +212,7 @@ fn a_dense_keyframe_is_inserted_at_the_map_scale_whatever_the_sources_scale() {
         report.dense_inserted,
         report.gaussians
     );
-    assert_eq!(est.verdict, crate::mapping::ScaleVerdict::Ok);
+    assert_eq!(est.verdict, crate::mapping::scale::ScaleVerdict::Ok);
     // Scale belongs to the map: the fit follows the map's depth, and this young two-view map
     // (10 iterations) renders frame 4 short of the truth and unevenly (measured: rendered / true
     // depth ratios q25 0.70, q50 0.89, q75 0.98 over the pixels the fit may use; fit 0.2402

@@ -48,4 +48,4 @@ pub use depth_fit::{
 };
 pub(crate) use pair::PairScaleEstimator;
 pub use pair::{PairScaleReport, PointmapScaleMode};
-pub use robust::{RobustScaleConfig, ScaleEstimate, ScaleVerdict, WeakReason};
+pub use robust::{RobustScaleConfig, ScaleEstimate, ScaleVerdict};

@@ -1,5 +1,6 @@
 use nalgebra::Vector3;
 
+use super::robust::WeakReason;
 use super::*;
 use crate::geometry::So3;
 use crate::geometry::ransac::Pcg32;

@@ -21,26 +21,25 @@
 //! Everything here takes a [`GpuContext`]; one context (device + queue) is shared by every GPU
 //! object of a process, while the objects themselves (sorters, scans, buffers) belong to one thread.
 
-pub mod backend;
+pub(crate) mod backend;
 pub(crate) mod backward;
-pub mod buffers;
-pub mod context;
+pub(crate) mod buffers;
+pub(crate) mod context;
 pub(crate) mod forward;
 pub(crate) mod frame;
 mod kernel;
 mod pipelines;
-pub mod prefix_sum;
-pub mod raster;
+pub(crate) mod prefix_sum;
+pub(crate) mod raster;
 pub(crate) mod raster_buffers;
 pub(crate) mod reduce;
-pub mod sort;
-pub mod timing;
+pub(crate) mod sort;
+pub(crate) mod timing;
 
 pub use backend::{BackendChoice, BackendSelection, SelectedBackend, select_backend};
 pub use buffers::{GrowableBuffer, Readback, read_buffer};
 pub use context::{GpuCapabilities, GpuContext, SubgroupSizes};
-pub use kernel::workgroup_grid;
 pub use prefix_sum::PrefixSum;
 pub use raster::{GpuRasterOptions, GpuRasterizer, MapResidency};
 pub use sort::RadixSort;
-pub use timing::{GpuCall, GpuStageTime, GpuStageTimings};
+pub use timing::{GpuCall, GpuStageTime, GpuStageTimings, stage};
