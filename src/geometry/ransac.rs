@@ -10,9 +10,7 @@
 //! from [`RansacConfig::seed`].
 
 use crate::error::{Error, Result};
-/// Re-exported where the sampler used to live, for the callers outside `geometry` that import it
-/// from here.
-pub(crate) use crate::rng::Pcg32;
+use crate::rng::Pcg32;
 
 /// Settings of one RANSAC run.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -51,7 +51,6 @@ use crate::error::{Error, Result};
 use crate::exposure::Exposure;
 use crate::gaussians::map::ParamGroup;
 use crate::gaussians::{BudgetGate, GaussianMap, SceneScale};
-use crate::geometry::ransac::Pcg32;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::imgproc::masks::RGB_BOUNDARY_THRESHOLD;
@@ -63,6 +62,7 @@ use crate::optim::{
 use crate::render::{
     Camera, GradientRequest, Gradients, OutputGradients, Rasterizer, RenderOptions, RenderOutput,
 };
+use crate::rng::Pcg32;
 
 use super::background::{Background, BackgroundConfig, check_mask};
 use super::densify::{

@@ -39,8 +39,8 @@ use crate::error::{Error, Result};
 use crate::gaussians::map::{Gaussian, GaussianMap};
 use crate::gaussians::{BudgetGate, DensifyExtents, DensifyPhase, SceneScale};
 use crate::geometry::So3;
-use crate::geometry::ransac::Pcg32;
 use crate::optim::GaussianAdam;
+use crate::rng::Pcg32;
 
 /// Settings of [`densify_and_prune`].
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -78,7 +78,7 @@ fn isotropic_term(log_scale: &[f64; 3]) -> (f64, [f64; 3]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::ransac::Pcg32;
+    use crate::rng::Pcg32;
 
     /// The loss in f64 for a finite-difference reference.
     fn loss_f64(l: &[[f64; 3]], w: f64) -> f64 {

@@ -30,9 +30,9 @@ use super::window::{EvictionReason, Visibility, WindowConfig, WindowMember, sele
 use crate::Timestamp;
 use crate::error::{Error, Result};
 use crate::exposure::Exposure;
-use crate::geometry::ransac::Pcg32;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
+use crate::rng::Pcg32;
 
 /// Keyframe identifier: assigned in increasing order, never reused.
 pub type KeyframeId = u32;

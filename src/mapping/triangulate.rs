@@ -1,8 +1,7 @@
 //! New points in map scale by multi-view triangulation of persistent feature tracks with the
-//! tracked, map-scale window poses (issue 6, "Adaptive scale mapper ... scale of new geometry",
-//! first bullet): a track seen by several keyframes gets baselines of several metres instead of
-//! one frame pair's ~1 m, and its point inherits the map's scale from the poses, so no per-pair
-//! scale ever enters the map.
+//! tracked, map-scale window poses: new geometry must come in the map's scale, and a track seen by
+//! several keyframes gets baselines of several metres instead of one frame pair's ~1 m, while its
+//! point inherits the map's scale from the poses, so no per-pair scale ever enters the map.
 //!
 //! Per track (observations grouped by `track_id`, keyframes looked up in a [`PoseLookup`]):
 //! 1. all-view linear DLT (`geometry::triangulation`, unit-normalised rows), then Gauss-Newton on

@@ -1,7 +1,7 @@
 use nalgebra::Vector2;
 
 use super::*;
-use crate::geometry::ransac::Pcg32;
+use crate::rng::Pcg32;
 
 fn k(w: u32, h: u32) -> Intrinsics {
     let s = f64::from(w) / 160.0;

@@ -5,9 +5,9 @@ use nalgebra::Vector3;
 
 use super::*;
 use crate::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
-use crate::geometry::ransac::Pcg32;
 use crate::pointmap::DensePointmap;
 use crate::render::cpu::CpuRasterizer;
+use crate::rng::Pcg32;
 
 const WIDTH: u32 = 160;
 const HEIGHT: u32 = 96;

@@ -23,7 +23,7 @@
 //! `m_0 / m_k`; module docs of [`super`]).
 
 use crate::error::{Error, Result};
-use crate::geometry::ransac::Pcg32;
+use crate::rng::Pcg32;
 
 use super::robust::{
     Location, LogSample, MAD_TO_SIGMA, RobustScaleConfig, ScaleEstimate, WeakReason, judge,

@@ -3,9 +3,9 @@ use nalgebra::Vector3;
 use super::robust::WeakReason;
 use super::*;
 use crate::geometry::So3;
-use crate::geometry::ransac::Pcg32;
 use crate::imgproc::ImageF32;
 use crate::pointmap::DensePointmap;
+use crate::rng::Pcg32;
 
 /// Log-normal relative noise of ~`sigma`.
 fn noisy(rng: &mut Pcg32, v: f64, sigma: f64) -> f64 {

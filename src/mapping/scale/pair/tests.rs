@@ -1,9 +1,9 @@
 use nalgebra::{Vector2, Vector3};
 
 use super::*;
-use crate::geometry::ransac::Pcg32;
 use crate::geometry::{Intrinsics, Se3, So3};
 use crate::pointmap::Correspondence;
+use crate::rng::Pcg32;
 
 const W: u32 = 160;
 const H: u32 = 96;
