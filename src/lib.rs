@@ -41,8 +41,8 @@ mod error;
 pub mod eval;
 pub mod experiment;
 pub(crate) mod exposure;
-/// The C ABI: its `#[no_mangle]` functions are what the cdylib exports (`include/opengs_slam.h`);
-/// Rust users have [`system::Slam`]. Public (hidden from these docs) for the crate's own FFI tests.
+// The C ABI: its `#[no_mangle]` functions are what the cdylib exports (`include/opengs_slam.h`);
+// Rust users have `system::Slam`. Public, but hidden from the docs, for the crate's own FFI tests.
 #[doc(hidden)]
 pub mod ffi;
 pub mod gaussians;

@@ -124,7 +124,7 @@ pub fn parse_seconds_ns(s: &str) -> Option<i64> {
 }
 
 impl Timestamp {
-    /// Parses decimal seconds exactly (see [`parse_seconds_ns`]).
+    /// Parses decimal seconds exactly (see `parse_seconds_ns`).
     pub fn parse_decimal_seconds(s: &str) -> Option<Self> {
         parse_seconds_ns(s).map(Self)
     }

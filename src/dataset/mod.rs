@@ -6,11 +6,11 @@
 //! undistortion happens once, when a frame is prepared, not here), and optional ground truth as
 //! `T_cw` of the camera whose images are read. Images are listed up front and decoded on access.
 //!
-//! A [`FrameList`] replays only some frames, re-timestamped uniformly ([`frame_list`]).
+//! A [`FrameList`] replays only some frames, re-timestamped uniformly (`frame_list`).
 //!
-//! Readers: [`kitti`] (KITTI odometry), [`tum`] (TUM RGB-D), [`waymo`] (OpenGS-SLAM's Waymo
-//! segments), [`folder`] (images + `intrinsics.txt`); [`open_sequence`] picks one, detecting the
-//! layout when asked ([`open`] lists the rules).
+//! Readers: `kitti` (KITTI odometry), `tum` (TUM RGB-D), `waymo` (OpenGS-SLAM's Waymo
+//! segments), `folder` (images + `intrinsics.txt`); [`open_sequence`] picks one, detecting the
+//! layout when asked (`open` lists the rules).
 //!
 //! All text formats share one set of rules (1-based line numbers in errors, `#` comments, blank
 //! lines ignored, finite numbers only); every parse error names the file and line.

@@ -23,13 +23,13 @@ use crate::error::{Error, Result};
 /// The dataset layouts this module reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DatasetFormat {
-    /// KITTI odometry sequence folder ([`super::kitti`]).
+    /// KITTI odometry sequence folder (`super::kitti`).
     Kitti,
-    /// TUM RGB-D sequence folder ([`super::tum`]).
+    /// TUM RGB-D sequence folder (`super::tum`).
     Tum,
-    /// Waymo segment in OpenGS-SLAM's layout ([`super::waymo`]).
+    /// Waymo segment in OpenGS-SLAM's layout (`super::waymo`).
     Waymo,
-    /// A folder of images plus `intrinsics.txt` ([`super::folder`]).
+    /// A folder of images plus `intrinsics.txt` (`super::folder`).
     Folder,
 }
 

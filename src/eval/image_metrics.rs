@@ -96,7 +96,7 @@ pub fn psnr(rendered: &ImageF32, gt: &ImageF32, options: &PsnrOptions<'_>) -> Re
 }
 
 /// SSIM of the rendered image against the ground truth over the full frame (see
-/// [`crate::imgproc::ssim`]), the rendered image clamped to [0, 1] first when asked.
+/// `crate::imgproc::ssim`), the rendered image clamped to [0, 1] first when asked.
 pub fn ssim(rendered: &ImageF32, gt: &ImageF32, clamp_rendered: bool) -> Result<f64> {
     check_same_size(rendered, gt)?;
     let mut eval = Ssim::new();

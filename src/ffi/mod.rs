@@ -1,7 +1,7 @@
 //! The stable C ABI (`include/opengs_slam.h`, generated from this module by cbindgen).
 //!
 //! Every entry point checks its pointers and buffer sizes, runs its body under
-//! [`status::guard`] (panics are caught: nothing unwinds into C) and returns an [`OgsStatus`];
+//! `status::guard` (panics are caught: nothing unwinds into C) and returns an [`OgsStatus`];
 //! the message of a failure is in the thread-local [`status::ogs_last_error`].
 //!
 //! Threading contract (repeated per function in the header): an [`OgsSlam`] may be used from any

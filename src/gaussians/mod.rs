@@ -1,5 +1,5 @@
-//! The Gaussian map and everything that owns its memory: storage ([`map`]), the unit of length
-//! ([`scene_scale`]), the memory budget ([`budget`]) and PLY export/import ([`ply`]).
+//! The Gaussian map and everything that owns its memory: storage (`map`), the unit of length
+//! (`scene_scale`), the memory budget (`budget`) and PLY export/import (`ply`).
 
 pub(crate) mod budget;
 pub(crate) mod coarsen;

@@ -257,7 +257,7 @@ impl SceneScale {
     }
 
     /// Tracking stops when the step's |rho| is below this (and |theta| below
-    /// [`TRACKING_CONVERGENCE_ROTATION_RAD`]).
+    /// `TRACKING_CONVERGENCE_ROTATION_RAD`).
     pub fn tracking_convergence_translation(&self) -> f32 {
         REFERENCE_TRACKING_CONVERGENCE * self.unit_factor()
     }

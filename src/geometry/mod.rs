@@ -8,8 +8,8 @@
 //!   Sim(3) appends the log-scale: `[rho; theta; sigma]`, scale `= exp(sigma)`.
 //! - Quaternions are Hamilton, stored (w, x, y, z); every interface names its order.
 //! - Camera axes are OpenCV's: x right, y down, z forward.
-//! - Pixels: the centre of the top-left pixel is (0, 0) (see [`intrinsics`]); lens distortion acts
-//!   on normalised coordinates `(x/z, y/z)` (see [`distortion`]).
+//! - Pixels: the centre of the top-left pixel is (0, 0) (see `intrinsics`); lens distortion acts
+//!   on normalised coordinates `(x/z, y/z)` (see `distortion`).
 
 pub(crate) mod distortion;
 pub(crate) mod essential;

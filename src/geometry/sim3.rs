@@ -209,7 +209,7 @@ impl Sim3 {
     /// `[[V^-1, -V^-1 Q J^-1, V^-1 W rho], [0, J^-1, 0], [0, 0, 1]]`.
     ///
     /// Errors (`Degenerate`) for non-finite input and where `V` is numerically singular (its
-    /// smallest singular value below [`SINGULAR_V`]), which happens only near `sigma = 0,
+    /// smallest singular value below `SINGULAR_V`), which happens only near `sigma = 0,
     /// |theta| = 2 pi k` (`k != 0`), where `J_l(theta)^-1` is singular too.
     pub fn left_jacobian_inverse(tau: &Vector7) -> Result<Matrix7> {
         let (rho, theta, sigma) = split(tau);

@@ -110,7 +110,7 @@ impl So3 {
     /// Wraps a rotation matrix, projecting it onto the nearest rotation (Frobenius norm).
     ///
     /// Errors if the matrix is not finite or is far from a rotation (`|det - 1|` or any entry of
-    /// `R^T R - I` beyond [`ROTATION_TOLERANCE`]), since silently "fixing" a reflection or a
+    /// `R^T R - I` beyond `ROTATION_TOLERANCE`), since silently "fixing" a reflection or a
     /// scaled matrix would hide a caller's convention bug.
     pub fn from_matrix(m: &Matrix3<f64>) -> Result<Self> {
         if !m.iter().all(|x| x.is_finite()) {

@@ -12,8 +12,8 @@
 //! subscriber costs it nothing, and every process that starts cleans the stale resources of dead
 //! ones (iceoryx2 does this when a node is created; the daemon repeats it periodically).
 //!
-//! - [`messages`]: the `#[repr(C)]` wire types (also in `include/opengs_ipc.h`).
-//! - [`handoff`]: the one-deep latest-frame slot and sequence-gap accounting.
+//! - `messages`: the `#[repr(C)]` wire types (also in `include/opengs_ipc.h`).
+//! - `handoff`: the one-deep latest-frame slot and sequence-gap accounting.
 //! - [`daemon`]: the SLAM daemon's loop ([`daemon::Daemon`], run by `opengs-slamd`).
 //! - [`replay`]: a camera driver replaying a dataset ([`replay::run_replay`]).
 //! - [`client`]: pose listener and control client used by the tools and the tests.

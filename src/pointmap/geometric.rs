@@ -112,7 +112,7 @@ impl GeometricConfig {
     }
 }
 
-/// Settings of the two-view stage ([module docs](self)): from pixel matches to a relative
+/// Settings of the two-view stage (module docs): from pixel matches to a relative
 /// motion, triangulated points and confidences. Used by [`Geometric`] and by the XFeat source.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TwoViewConfig {

@@ -2,7 +2,7 @@
 //! network (Potje et al., "XFeat: Accelerated Features for Lightweight Image Matching", CVPR
 //! 2024) run through ONNX Runtime, mutual-nearest-neighbour matches linked over consecutive
 //! frames into persistent tracks, then the geometric source's two-view stage
-//! ([`super::geometric::two_view`]: 5-point RANSAC, triangulation, confidences).
+//! (`super::geometric::two_view`: 5-point RANSAC, triangulation, confidences).
 //!
 //! # The model
 //! The export of the authors' repository (`../shared/models/README.md`): input `input`

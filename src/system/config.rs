@@ -226,7 +226,7 @@ pub struct MappingSection {
     /// How the pointmap prior (`tracking.prior = "pointmap"`) gets its scale per pair: `fit`
     /// (a robust fit against the map's rendered depth, default), `chained` (the paper's
     /// scale mapper, eq. 9-10) or `fixed` (the ablation without a scale mapper: the first
-    /// pair's scale for all; [`crate::system::pair_scale`]).
+    /// pair's scale for all; `crate::system::pair_scale`).
     pub pointmap_scale: crate::system::pair_scale::PointmapScaleMode,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the

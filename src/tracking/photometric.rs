@@ -145,7 +145,7 @@ impl LmConfig {
     }
 }
 
-/// Settings of [`refine`].
+/// Settings of `refine`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PhotometricConfig {
     /// The solver.

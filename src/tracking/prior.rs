@@ -62,16 +62,16 @@ pub struct PriorConfig {
     pub min_confidence: f32,
     /// RANSAC-PnP settings (threshold in pixels of frame `k`).
     pub pnp: PnpConfig,
-    /// Fewest lifted points PnP is attempted with (12; at least [`PNP_MIN_POINTS`]).
+    /// Fewest lifted points PnP is attempted with (12; at least `PNP_MIN_POINTS`).
     pub min_points: usize,
-    /// Fewest inliers of a [`PriorQuality::Good`] prior (30).
+    /// Fewest inliers of a `PriorQuality::Good` prior (30).
     pub good_min_inliers: usize,
-    /// Lowest inlier ratio of a [`PriorQuality::Good`] prior (0.5).
+    /// Lowest inlier ratio of a `PriorQuality::Good` prior (0.5).
     pub good_min_inlier_ratio: f64,
     /// A weak PnP prior overrules the motion model when the model's predicted pose explains
     /// fewer lifted points (within the PnP inlier threshold) than this fraction of the PnP
     /// inliers' count (1.0: the better-supported hypothesis wins, the motion model on ties; 0:
-    /// the motion model always wins, the behaviour before). See [`motion_consensus`].
+    /// the motion model always wins, the behaviour before). See `motion_consensus`.
     pub motion_min_consensus: f64,
 }
 

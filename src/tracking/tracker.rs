@@ -93,7 +93,7 @@ pub struct TrackerConfig {
     /// every map update, or leave this off (the default).
     pub reuse_last_render: bool,
     /// Per-frame time budget, counted from the start of [`Tracker::track`]: the photometric
-    /// refinement stops at its first iteration boundary past it ([`refine_until`]), so a live
+    /// refinement stops at its first iteration boundary past it (`refine_until`), so a live
     /// caller is not stalled by a slow frame. `None` (the default): no budget. A budget makes
     /// results depend on machine load (the system config refuses it in deterministic mode).
     pub frame_budget: Option<std::time::Duration>,

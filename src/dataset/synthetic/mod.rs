@@ -13,7 +13,7 @@
 //! - `texture`: hashed-lattice gradient noise, band-limited.
 //! - `appearance`: materials, shading and sky.
 //! - `render`: supersampled colour and centre-ray depth.
-//! - [`writer`]: the TUM-like and KITTI layouts on disk.
+//! - `writer`: the TUM-like and KITTI layouts on disk.
 //!
 //! What every run guarantees (asserted by the tests from the poses, not assumed):
 //! - 200 frames or more turn by at least 90 degrees, climb a 6 % grade (about 4.5 m) and both

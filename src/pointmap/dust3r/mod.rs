@@ -20,7 +20,7 @@
 //! naming the model and the port.
 //!
 //! # Preprocessing
-//! As DUSt3R's `load_images` at size 512 ([`preprocess`]): long side to 512, centre crop to
+//! As DUSt3R's `load_images` at size 512 (`preprocess`): long side to 512, centre crop to
 //! multiples of 16, `(x - 0.5) / 0.5`; grey frames are replicated to RGB; the resize is the
 //! crate's area filter (DUSt3R uses PIL's LANCZOS). **Wide images**: DUSt3R's 512 models were
 //! trained at 512x384 ... 512x160, i.e. aspects up to 3.2 : 1, but a KITTI frame (1226x370)
@@ -38,7 +38,7 @@
 //! into a's frame by the similarity aligning a's points of the `(b, a)` run to a's points of
 //! the `(a, b)` run (Umeyama over confident pixels), of which only the rotation and the
 //! translation divided by the scale are applied, so the reference run's geometry and scale
-//! stand ([`align::frame_change`]). This replaces the PnP the reference code runs for the same
+//! stand (`align::frame_change`). This replaces the PnP the reference code runs for the same
 //! purpose: both runs already predict a dense pointmap of view a.
 //!
 //! # Intrinsics
@@ -47,7 +47,7 @@
 //!   points lie exactly on the pixels' calibrated rays.
 //! - [`IntrinsicsMode::EstimatedFocal`] (the paper): the focal estimated from a's pointmap with
 //!   the principal point at the network image's centre (DUSt3R's Weiszfeld estimate,
-//!   [`align::weiszfeld_focal`]; DUSt3R puts that centre at `(W/2, H/2)`, here it is the
+//!   `align::weiszfeld_focal`; DUSt3R puts that centre at `(W/2, H/2)`, here it is the
 //!   geometric centre `((W-1)/2, (H-1)/2)` of our pixel-centre convention).
 //!
 //! # Output

@@ -133,7 +133,7 @@ impl std::fmt::Debug for GpuContext {
 
 impl GpuContext {
     /// Creates the device and queue on `adapter`, with every limit it offers and the
-    /// [`WANTED_FEATURES`] it supports.
+    /// `WANTED_FEATURES` it supports.
     pub fn new(adapter: &wgpu::Adapter) -> Result<Self> {
         Self::with_limits(adapter, adapter.limits())
     }

@@ -242,7 +242,7 @@ impl Slam {
     /// the tracker, the keyframe store (window, images, poses, exposures), the tracker at the
     /// last saved frame, and the trajectory. New frames get ids after the last saved one and
     /// need timestamps after its. `config` may differ from the saved configuration except in
-    /// the camera and the frame scales (see the [module docs](super), which also list what is
+    /// the camera and the frame scales (see the module docs, which also list what is
     /// not restored).
     ///
     /// # Errors

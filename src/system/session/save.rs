@@ -161,7 +161,7 @@ impl Slam {
     /// Writes the session into `dir` (created if needed, or replaced when it holds a session):
     /// the map, the keyframes at the mapping resolution with their poses and exposures, the
     /// tracker's last frame, the scene scale, the trajectory and the configuration (layout and
-    /// guarantees in the [`session`](super) module docs). Waits for mapping first
+    /// guarantees in the `session` module docs). Waits for mapping first
     /// ([`Slam::finish`]).
     ///
     /// # Errors
