@@ -136,6 +136,7 @@ def baseline_binary(rev, target, features, out):
 
 def run_one(bin_path, args, backend, run_dir, log, timeout):
     shutil.rmtree(run_dir, ignore_errors=True)
+    os.makedirs(os.path.dirname(run_dir), exist_ok=True)
     cmd = [bin_path] + args + ["--backend", backend, "--out", run_dir]
     t0 = time.time()
     with open(log, "w") as lf:
