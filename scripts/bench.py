@@ -21,28 +21,28 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def workloads(kitti, lists_dir):
-    """name -> (opengs arguments without --backend/--out, data path that must exist or None,
-    frame list or None). The full set is c4ac998's measured workloads; a change to one is a new
+    """name -> (opengs arguments without --backend/--out, the data paths it needs, frame list or
+    None). The full set is c4ac998's measured workloads; a change to one is a new
     name, never an edit of an existing one."""
     seq06 = os.path.join(kitti, "sequences", "06")
     q = ["--preset", "ci", "--resolution-scale", "0.25"]
     w = {
         "synthetic40_ci": (["run", "synthetic", "--preset", "ci", "--synthetic-frames", "40",
-                            "--synthetic-size", "320x192"], None, None),
-        "kitti06_ci_q": (["run", seq06, "--format", "kitti"] + q, seq06, None),
-        "kitti06_default": (["run", seq06, "--format", "kitti"], seq06, None),
+                            "--synthetic-size", "320x192"], (), None),
+        "kitti06_ci_q": (["run", seq06, "--format", "kitti"] + q, (seq06,), None),
+        "kitti06_default": (["run", seq06, "--format", "kitti"], (seq06,), None),
     }
     for s in range(1, 6):
         fl = os.path.join(kitti, "frame_lists", f"06_stride1-3_seed{s}.txt")
         w[f"kitti06_stride_s{s}_ci_q"] = (["run", seq06, "--format", "kitti"] + q
-                                          + ["--frames", fl], fl, fl)
+                                          + ["--frames", fl], (seq06, fl), fl)
     quick = {
         "synthetic16_ci_small": (["run", "synthetic", "--preset", "ci", "--synthetic-frames", "16",
-                                  "--synthetic-size", "160x96"], None, None),
+                                  "--synthetic-size", "160x96"], (), None),
     }
     first10 = os.path.join(lists_dir, "kitti06_first10.txt")
     quick["kitti06_10f_ci_q"] = (["run", seq06, "--format", "kitti"] + q + ["--frames", first10],
-                                 seq06, first10)
+                                 (seq06,), first10)
     return w, quick
 
 
@@ -147,6 +147,16 @@ def run_one(bin_path, args, backend, run_dir, log, timeout):
     return rc, time.time() - t0
 
 
+def write_results(out, result):
+    result["machine"]["load_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    with open(os.path.join(out, "bench.json"), "w") as f:
+        json.dump(result, f, indent=2, default=str)
+    md = bf.markdown(result)
+    with open(os.path.join(out, "bench.md"), "w") as f:
+        f.write(md)
+    return md
+
+
 def main():
     p = argparse.ArgumentParser(prog="scripts/bench", description=__doc__)
     p.add_argument("--baseline", metavar="REV", help="also build REV and run it alternately")
@@ -208,7 +218,7 @@ def main():
     else:
         head_bin = build(ROOT, target, a.features, os.path.join(out, "bin", "head", "opengs"),
                          os.path.join(out, "build-head.log"))
-    result["builds"]["head"] = {"rev": "working tree", "sha": head_sha, "dirty": dirty,
+    result["builds"]["head"] = {"rev": "given binary" if a.bin else "working tree", "sha": head_sha, "dirty": dirty,
                                 "features": a.features, "bin": head_bin}
     sides = ["head"]
     if a.baseline:
@@ -220,14 +230,16 @@ def main():
     for name, (args, needs, frame_list) in chosen.items():
         w = {"name": name, "args": args + ["--backend", a.backend], "runs": {s: [] for s in sides},
              "notes": []}
+        missing = [n for n in needs if not os.path.exists(n)]
+        if missing:
+            w["skipped"] = f"{missing[0]} absent"
+            print(f"== {name}: skipped ({missing[0]} absent)", flush=True)
+            result["workloads"].append(w)
+            md = write_results(out, result)
+            continue
         if frame_list:
             with open(frame_list) as f:
                 w["frame_list"], w["frame_list_len"] = frame_list, sum(1 for x in f if x.strip())
-        if needs and not os.path.exists(needs):
-            w["skipped"] = f"{needs} absent"
-            print(f"== {name}: skipped ({needs} absent)", flush=True)
-            result["workloads"].append(w)
-            continue
         for k in range(a.repeat):
             # Alternate which build goes first, so that a drift in machine load does not always
             # favour the same one.
@@ -286,13 +298,9 @@ def main():
                     w["notes"].append(f"{k} measured differently: base {srcs[0].get(k)}, head "
                                       f"{srcs[1].get(k)}")
         result["workloads"].append(w)
+        # Written after every workload, so that a run cut short still leaves what it measured.
+        md = write_results(out, result)
 
-    result["machine"]["load_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    with open(os.path.join(out, "bench.json"), "w") as f:
-        json.dump(result, f, indent=2, default=str)
-    md = bf.markdown(result)
-    with open(os.path.join(out, "bench.md"), "w") as f:
-        f.write(md)
     print(md)
     print(f"== written {out}/bench.json and {out}/bench.md")
 

@@ -83,7 +83,9 @@ def parse_log(log_path):
                 out["mapper_seconds"].append(float(m.group(1)))
             m = PIPELINE.search(line)
             if m:
-                out["backend"], out["backend_reason"] = m.group(1), m.group(2).strip()
+                # The rasterizer's own name: "wgpu" is the GPU one.
+                name = {"wgpu": "gpu"}.get(m.group(1), m.group(1))
+                out["backend"], out["backend_reason"] = name, m.group(2).strip()
     return out
 
 
@@ -100,7 +102,7 @@ def extra_figures(obj, prefix=""):
     if isinstance(obj, dict):
         for k, v in obj.items():
             name = f"{prefix}{k}"
-            if EXTRA_KEY.search(k) and not isinstance(v, dict):
+            if EXTRA_KEY.search(k):
                 found[name] = v
             elif isinstance(v, dict):
                 found.update(extra_figures(v, name + "."))
