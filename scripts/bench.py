@@ -253,6 +253,10 @@ def main():
                 rec = {"repeat": k, "rc": rc, "wall_s": round(wall, 2), "dir": run_dir, "log": log}
                 if figs:
                     rec.update(figs)
+                else:
+                    # No metrics.json (failed or cut off): the log still says which rasterizer.
+                    lg = bf.parse_log(log)
+                    rec["backend"], rec["backend_reason"] = lg["backend"], lg["backend_reason"]
                 w["runs"][side].append(rec)
                 f = (figs or {}).get("figures", {})
                 print(f"== {name} {side} r{k}: exit {rc} in {wall:.0f} s; {bf.fmt(f.get('fps'))} "
@@ -284,8 +288,8 @@ def main():
                 got = (defs.get(side) or {}).get("backend")
                 if got and got != a.backend and a.backend != "auto":
                     w["notes"].append(f"{side} ran on the {got} rasterizer, not {a.backend}")
-                why = next((r["settings"]["backend_reason"] for r in w["runs"][side]
-                            if r.get("settings") and r["settings"].get("backend_reason")), "")
+                why = next((r.get("settings", r).get("backend_reason") for r in w["runs"][side]
+                            if r.get("settings", r).get("backend_reason")), "")
                 if "software" in why or "llvmpipe" in why:
                     w["notes"].append(f"{side}: a software adapter ({why}): no GPU figures")
         if w["median"].get("base") and w["median"].get("head"):

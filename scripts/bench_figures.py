@@ -245,7 +245,9 @@ def markdown(result):
         for side in sides:
             med = w["median"].get(side)
             if med is None:
-                lines.append(f"| {w['name']} | {side} | no metrics (see logs) |" + " |" * (len(head) - 3))
+                rcs = ",".join(str(r["rc"]) for r in w["runs"][side])
+                lines.append(f"| {w['name']} | {side} | no metrics (exit {rcs}; see the logs) |"
+                             + " |" * (len(head) - 3))
                 continue
             rcs = ",".join(str(r["rc"]) for r in w["runs"][side])
             lines.append("| " + " | ".join([w["name"], side] + [fmt(med.get(k)) for k, _ in FIGURES]

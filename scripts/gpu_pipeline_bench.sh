@@ -18,8 +18,9 @@
 #   scripts/bench --backend gpu --only '^synthetic40_ci$' -> $OUT/gpu_synthetic40/
 #   scripts/bench --backend cpu --only '^synthetic40_ci$' -> $OUT/cpu_synthetic40/
 # each writing bench.json and bench.md (maps and renders are dropped to keep $OUT small), and
-# $OUT/gpu_pipeline_bench.md, the three tables with the card's name. A software adapter
-# (lavapipe) is flagged in the tables: its figures are no GPU figures.
+# $OUT/gpu_pipeline_bench.md, the tables with the card's name. A software adapter (lavapipe) is
+# flagged in the tables and stops the call after the quick set (status 3): its figures are no GPU
+# figures.
 # GPU_PIPELINE_BENCH_TIMEOUT: seconds per opengs run (default 200), so that one stuck run cannot
 # take the whole call.
 set -euo pipefail
@@ -58,8 +59,14 @@ run)
   common=(--bin "$dir/opengs" --kitti "$dir/kitti_odometry" --timeout "${GPU_PIPELINE_BENCH_TIMEOUT:-200}")
   status=0
   scripts/bench "${common[@]}" --backend gpu --quick --out "$out/gpu_quick" || status=$?
-  scripts/bench "${common[@]}" --backend gpu --only '^synthetic40_ci$' --out "$out/gpu_synthetic40" || status=$?
-  scripts/bench "${common[@]}" --backend cpu --only '^synthetic40_ci$' --out "$out/cpu_synthetic40" || status=$?
+  if grep -q "a software adapter" "$out/gpu_quick/bench.md" 2>/dev/null; then
+    # As scripts/gpu_bench.sh: a CPU-type adapter's figures are no GPU figures; stop early.
+    echo "gpu_pipeline_bench: software adapter, aborted" >&2
+    status=3
+  else
+    scripts/bench "${common[@]}" --backend gpu --only '^synthetic40_ci$' --out "$out/gpu_synthetic40" || status=$?
+    scripts/bench "${common[@]}" --backend cpu --only '^synthetic40_ci$' --out "$out/cpu_synthetic40" || status=$?
+  fi
   find "$out" \( -name map.ply -o -name '*.png' \) -delete
   {
     echo "# scripts/gpu_pipeline_bench.sh on $card"
