@@ -169,6 +169,9 @@ def main():
                    help="cargo features of both builds (defaults stay on, as in scripts/measure)")
     p.add_argument("--bin", help="use this opengs as the head build instead of building the tree")
     p.add_argument("--kitti", default=os.path.join(ROOT, "..", "shared", "data", "kitti_odometry"))
+    p.add_argument("--lpips", metavar="MODEL",
+                   help="also score LPIPS with this ONNX model (e.g. ../shared/models/lpips_alex.onnx; "
+                        "evaluation runs after the timed pushes, so the speed figures do not change)")
     p.add_argument("--timeout", type=float, default=3600, help="seconds per opengs run")
     p.add_argument("--build-only", metavar="PATH",
                    help="build the working tree, copy its opengs to PATH and stop")
@@ -228,6 +231,8 @@ def main():
         sides = ["base", "head"]
 
     for name, (args, needs, frame_list) in chosen.items():
+        if a.lpips:
+            args = args + ["--lpips", os.path.abspath(a.lpips)]
         w = {"name": name, "args": args + ["--backend", a.backend], "runs": {s: [] for s in sides},
              "notes": []}
         missing = [n for n in needs if not os.path.exists(n)]

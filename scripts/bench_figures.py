@@ -129,6 +129,7 @@ def run_figures(run_dir, log_path):
         "ate_rmse": (m.get("ate_all") or {}).get("rmse"),
         "psnr_db": m.get("psnr_db"),
         "ssim": m.get("ssim"),
+        "lpips": m.get("lpips"),
         "gaussians": m.get("gaussians"),
         "peak_rss_mib": (m["peak_rss_bytes"] / 2**20) if m.get("peak_rss_bytes") else None,
     }
