@@ -75,21 +75,56 @@ def machine():
             "load_start": " ".join(f"{x:.2f}" for x in os.getloadavg()), "gpu": gpu}
 
 
-def built_from(exe, src_root):
-    """Whether exe was built in src_root: its debug info (the release profile keeps it) names the
-    compilation directory, NUL-terminated."""
-    marker = os.path.realpath(src_root).encode() + b"\0"
+def crate_roots(exe):
+    """The opengs-slam source trees whose code is in exe: each compilation unit's debug info (the
+    release profile keeps it) names its compilation directory, a NUL-terminated absolute path.
+    Dependencies compile under CARGO_HOME and the standard library under /rustc or /rust; of the
+    other directory paths, those holding this package's Cargo.toml, or no longer there (a removed
+    baseline worktree), are the trees."""
     with open(exe, "rb") as f:
-        return marker in f.read()
+        data = f.read()
+    cargo_home = os.path.realpath(os.environ.get("CARGO_HOME", os.path.expanduser("~/.cargo")))
+    roots = set()
+    for m in set(re.findall(rb"\0(/[\w.+-]+(?:/[\w.+-]+)+)\0", data)):
+        d = m.decode()
+        if (d.startswith((cargo_home + "/", "/rustc/", "/rust/"))
+                or re.search(r"\.[a-z]{1,4}$", d)):
+            continue
+        try:
+            with open(os.path.join(d, "Cargo.toml")) as f:
+                if 'name = "opengs-slam"' in f.read(2000):
+                    roots.add(os.path.realpath(d))
+        except FileNotFoundError:
+            if not os.path.exists(d):
+                roots.add(d)
+        except OSError:
+            pass
+    return roots
+
+
+def built_from(exe, src_root):
+    """Whether all of exe's crate code (library and binary) was compiled from src_root."""
+    return crate_roots(exe) == {os.path.realpath(src_root)}
+
+
+def touch_sources(src_root):
+    now = time.time()
+    for top in ("src", "build.rs", "Cargo.toml"):
+        path = os.path.join(src_root, top)
+        for dirpath, _, names in os.walk(path) if os.path.isdir(path) else [("", [], [path])]:
+            for n in names:
+                if os.path.exists(os.path.join(dirpath, n)):
+                    os.utime(os.path.join(dirpath, n), (now, now))
 
 
 def build(src_root, target, features, dest, log):
     """cargo build --release --bin opengs --features F in src_root; the binary copied to dest.
 
-    The target dir is shared with other worktrees' builds, which write the same
-    target/release/opengs (and the same deps/ file: the name's hash does not depend on the
-    path): the copy is kept only when its debug info names src_root, else the build is repeated
-    (cargo relinks what another tree's build replaced)."""
+    The target dir is shared with other worktrees' builds, and the crate's artifacts have the
+    same names in every tree (cargo's hash leaves the path out): another tree's build can
+    replace them between this build and the copy, and cargo then calls this tree's build fresh
+    (its sources are older than the artifacts). So the copy is kept only when its debug info
+    names src_root alone; else src_root's sources are touched and the build repeated."""
     cmd = ["cargo", "build", "--release", "--bin", "opengs", "--features", features]
     env = dict(os.environ, CARGO_TARGET_DIR=target)
     print(f"== building {src_root} ({' '.join(cmd)})", flush=True)
@@ -101,11 +136,13 @@ def build(src_root, target, features, dest, log):
         if r.returncode != 0:
             sys.exit(f"bench: build failed in {src_root}; see {log}")
         shutil.copy2(released, dest + ".tmp")
-        if built_from(dest + ".tmp", src_root):
+        roots = crate_roots(dest + ".tmp")
+        if roots == {os.path.realpath(src_root)}:
             os.replace(dest + ".tmp", dest)
             return dest
-        print("   (target/release/opengs was replaced by another tree's build meanwhile; again)",
-              flush=True)
+        print(f"   (the built opengs holds code of {sorted(roots)}: another tree's build got in; "
+              "touching the sources, again)", flush=True)
+        touch_sources(src_root)
     sys.exit(f"bench: could not get {src_root}'s own opengs out of {target}")
 
 
