@@ -32,6 +32,10 @@
 // Bytes of `OgsSlamStatus.mapper_error` (NUL included).
 #define OGS_MAPPER_ERROR_LEN 256
 
+// `sizeof(OgsSlamStatus)` of the first version (up to `budget_exhausted_frames`): the
+// smallest `struct_size` `ogs_poll_status` accepts.
+#define OGS_SLAM_STATUS_V1_SIZE 360
+
 // What every `ogs_*` call that can fail returns. Negative codes -1 .. -12 are the library's
 // error kinds (`Error::status_code`); -100 and below are the C layer's own.
 enum OgsStatus
@@ -201,6 +205,29 @@ enum OgsLogLevel
 typedef enum OgsLogLevel OgsLogLevel;
 #else
 typedef uint32_t OgsLogLevel;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+// What the mapper is doing (`OgsSlamStatus.mapper_state`).
+enum OgsMapperState
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+    // No map yet.
+    OGS_MAPPER_STATE_NOT_STARTED = 0,
+    // Waiting for a keyframe.
+    OGS_MAPPER_STATE_IDLE = 1,
+    // Mapping the keyframe of frame `OgsSlamStatus.mapper_frame_id` (asynchronous mode).
+    OGS_MAPPER_STATE_MAPPING = 2,
+    // The last keyframe failed to map (`mapper_error`); the map is unchanged.
+    OGS_MAPPER_STATE_FAILED = 3,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum OgsMapperState OgsMapperState;
+#else
+typedef uint32_t OgsMapperState;
 #endif // __STDC_VERSION__ >= 202311L
 #endif // __cplusplus
 
@@ -388,6 +415,16 @@ typedef struct OgsSlamStatus {
     uint8_t mapper_error[OGS_MAPPER_ERROR_LEN];
     // Frames whose photometric refinement the per-frame time budget stopped.
     uint64_t budget_exhausted_frames;
+    // The last frame's tracking time (front end, prior, refinement, keyframe decision), ms.
+    // Appended after the first version.
+    double tracking_ms;
+    // The frame whose keyframe the mapper is mapping when `mapper_state` is
+    // `OGS_MAPPER_STATE_MAPPING`, else 0.
+    uint64_t mapper_frame_id;
+    // An `OgsMapperState` value.
+    uint32_t mapper_state;
+    // Zero (keeps the struct free of padding).
+    uint32_t reserved;
 } OgsSlamStatus;
 
 #ifdef __cplusplus

@@ -21,6 +21,10 @@ use crate::geometry::Se3;
 use crate::system::FrameState;
 
 use super::run::RunOutcome;
+use super::stage_metrics::{
+    MappingMetrics, PerStage, RasterizerMetrics, RenderCalls, mapping_figures, rasterizer_figures,
+    stage_figures,
+};
 
 /// Summary of one ATE evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -102,9 +106,9 @@ pub struct RunMetrics {
     pub lpips_frames_scored: usize,
     /// Mapping iterations per keyframe (configured).
     pub mapping_iterations_per_keyframe: usize,
-    /// Wall time, seconds.
+    /// Wall time of the whole run (start-up, reading frames, pushes, evaluation), seconds.
     pub seconds: f64,
-    /// Frames per second over the run.
+    /// Frames per second over the run without its evaluation.
     pub frames_per_second: f64,
     /// Mean push time, milliseconds.
     pub mean_push_ms: f64,
@@ -114,6 +118,15 @@ pub struct RunMetrics {
     pub gaussians: usize,
     /// Bytes of the map at the end.
     pub map_bytes: u64,
+    /// Seconds per stage ([`crate::system::Stage`]); with inline mapping they add up to
+    /// `seconds` but for the gaps between the stage clock's spans (the frames' bookkeeping).
+    pub stage_seconds: PerStage<f64>,
+    /// Rasterizer calls per stage.
+    pub stage_renders: PerStage<RenderCalls>,
+    /// The rasterizers' totals (tracking and mapping).
+    pub rasterizer: RasterizerMetrics,
+    /// The mapper's work.
+    pub mapping: MappingMetrics,
 }
 
 /// Computes the run's metrics. Trajectory metrics need ground truth on at least 3 frames whose
@@ -232,6 +245,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
     let ssim = mean(run.image_scores.iter().map(|s| s.ssim).collect());
     let frames = run.frames.len();
     let mean_push_ms = mean(run.frames.iter().map(|f| f.push_ms).collect()).unwrap_or(0.0);
+    let (stage_seconds, stage_renders) = stage_figures(run);
     Ok(RunMetrics {
         frames,
         keyframes: run.keyframes.len(),
@@ -255,15 +269,22 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         lpips_frames_scored,
         mapping_iterations_per_keyframe: run.config.mapping.iterations_per_keyframe,
         seconds: run.seconds,
-        frames_per_second: if run.seconds > 0.0 {
-            frames as f64 / run.seconds
-        } else {
-            0.0
+        frames_per_second: {
+            let tracking_s = run.seconds - run.evaluation_seconds;
+            if tracking_s > 0.0 {
+                frames as f64 / tracking_s
+            } else {
+                0.0
+            }
         },
         mean_push_ms,
         peak_rss_bytes: peak_rss_bytes(),
         gaussians: run.status.gaussians,
         map_bytes: run.status.map_bytes,
+        stage_seconds,
+        stage_renders,
+        rasterizer: rasterizer_figures(run),
+        mapping: mapping_figures(run),
     })
 }
 

@@ -4,6 +4,7 @@
 
 pub(crate) mod metrics;
 pub(crate) mod run;
+pub(crate) mod stage_metrics;
 
 pub use metrics::{
     AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
@@ -12,3 +13,4 @@ pub use run::{
     EvalRender, FrameRecord, ImageScore, PerceptualDistance, Progress, RunOptions, RunOutcome,
     SkyMaskFn, run_sequence,
 };
+pub use stage_metrics::{MappingMetrics, PerStage, RasterizerMetrics, RenderCalls, run_stages};

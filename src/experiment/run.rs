@@ -11,7 +11,10 @@ use crate::error::{Error, Result};
 use crate::geometry::Se3;
 use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{ImageF32, ImageView, PixelFormat};
-use crate::system::{FrameResult, KeyframeInfo, Slam, SlamConfig, SlamStatus};
+use crate::render::RenderCounters;
+use crate::system::{
+    FrameResult, KeyframeInfo, Slam, SlamConfig, SlamStatus, Stage, StageBreakdown,
+};
 
 /// A perceptual image distance scored beside PSNR and SSIM on every evaluation frame: LPIPS
 /// ([`crate::eval::lpips::Lpips`], feature `onnx`, implements it). Lower = more similar.
@@ -106,6 +109,9 @@ pub struct FrameRecord {
     pub push_ms: f64,
     /// Gaussians after the frame.
     pub gaussians: usize,
+    /// Where the frame's time went: reading it from the sequence (as [`Stage::Prepare`]),
+    /// its push, and its evaluation after the run.
+    pub stages: StageBreakdown,
 }
 
 /// An evaluation render of a non-keyframe from the final map at its tracked pose.
@@ -134,8 +140,18 @@ pub struct RunOutcome {
     pub image_scores: Vec<ImageScore>,
     /// A few evaluation renders for pictures.
     pub renders: Vec<EvalRender>,
-    /// Wall time of the whole run (pushes + finish), seconds.
+    /// Wall time of the whole run (start-up, reading the frames, pushes, finish and the
+    /// evaluation), seconds.
     pub seconds: f64,
+    /// The part of `seconds` spent in the evaluation after the last frame.
+    pub evaluation_seconds: f64,
+    /// What the run's rasterizers (tracking and mapping) rendered, evaluation included;
+    /// `None` when a backend does not count.
+    pub render_counters: Option<RenderCounters>,
+    /// The tracking rasterizer's backend (`"cpu"`, `"wgpu"`) and kernel.
+    pub rasterizer: (String, String),
+    /// BA iterations over the run and the forward renders of its BA calls.
+    pub mapping_counts: (u64, u64),
     /// The config the run used.
     pub config: SlamConfig,
     /// The final map.
@@ -206,6 +222,8 @@ pub fn run_sequence(
     }
     let start = Instant::now();
     let mut slam = Slam::new(config.clone())?;
+    // Start-up (rasterizers, front end) is preparation of the first frame.
+    let mut startup_s = start.elapsed().as_secs_f64();
     if let Some(metric) = &options.lpips {
         let k = slam.mapping_intrinsics();
         if (k.width.min(k.height) as usize) < metric.min_side() {
@@ -224,7 +242,9 @@ pub fn run_sequence(
     let total = sequence.len();
     let mut frames = Vec::with_capacity(total);
     for index in 0..total {
+        let read = Instant::now();
         let frame = sequence.frame(index)?;
+        let read_s = read.elapsed().as_secs_f64() + std::mem::take(&mut startup_s);
         let (w, h) = frame.image.dimensions();
         let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
         let t0 = Instant::now();
@@ -240,6 +260,8 @@ pub fn run_sequence(
             slam.push_frame(&view, frame.timestamp, None)?
         };
         let push_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut stages = slam.last_frame_stages();
+        stages.add(Stage::Prepare, read_s, 0, 0);
         let gaussians = slam.status().gaussians;
         progress(&Progress {
             done: index + 1,
@@ -254,17 +276,30 @@ pub fn run_sequence(
             ground_truth_t_cw: frame.ground_truth_t_cw,
             push_ms,
             gaussians,
+            stages,
         });
     }
     slam.finish()?;
+    let late = slam.take_late_stages();
+    if let Some(last) = frames.last_mut() {
+        last.stages.accumulate(&late);
+    }
     for rec in &mut frames {
         if let Some(r) = slam.pose(rec.result.frame_id) {
             rec.result = r;
         }
     }
+    let evaluation = Instant::now();
+    let (image_scores, renders) =
+        score_images(&mut slam, sequence, &mut frames, options, sky_mask)?;
+    let evaluation_seconds = evaluation.elapsed().as_secs_f64();
     let seconds = start.elapsed().as_secs_f64();
-    let (image_scores, renders) = score_images(&mut slam, sequence, &frames, options, sky_mask)?;
+    let (render_counters, (backend, kernel)) = slam.render_counters();
     Ok(RunOutcome {
+        evaluation_seconds,
+        render_counters,
+        rasterizer: (backend.to_string(), kernel.to_string()),
+        mapping_counts: slam.mapping_counts(),
         keyframes: slam.keyframes(),
         status: slam.status(),
         frames,
@@ -277,34 +312,40 @@ pub fn run_sequence(
 }
 
 /// Renders every `eval_stride`-th non-keyframe from the final map at its final pose and scores
-/// it against the observed frame at the mapping resolution.
+/// it against the observed frame at the mapping resolution; the time and renders of each go to
+/// its frame's [`Stage::Evaluation`].
 fn score_images(
     slam: &mut Slam,
     sequence: &dyn Sequence,
-    frames: &[FrameRecord],
+    frames: &mut [FrameRecord],
     options: &RunOptions,
     sky_mask: Option<&SkyMaskFn<'_>>,
 ) -> Result<(Vec<ImageScore>, Vec<EvalRender>)> {
     let k = slam.mapping_intrinsics();
     let mut scores = Vec::new();
     let mut renders = Vec::new();
-    let candidates: Vec<&FrameRecord> = frames
+    let candidates: Vec<(usize, Se3)> = frames
         .iter()
-        .filter(|f| {
+        .enumerate()
+        .filter(|(_, f)| {
             !f.result.is_keyframe && f.result.state != crate::system::FrameState::Initializing
         })
+        .map(|(i, f)| (i, f.result.t_wc))
         .collect();
-    for rec in candidates.iter().step_by(options.eval_stride) {
-        let frame = sequence.frame(rec.index)?;
+    for &(position, t_wc) in candidates.iter().step_by(options.eval_stride) {
+        let started = Instant::now();
+        let counted = slam.render_counters().0;
+        let index = frames[position].index;
+        let frame = sequence.frame(index)?;
         let (w, h) = frame.image.dimensions();
         let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
         let observed = slam.observed_at_mapping_resolution(&view)?;
-        let rendered = slam.render(&rec.result.t_wc, &k)?.color;
+        let rendered = slam.render(&t_wc, &k)?.color;
         let psnr_db =
             crate::eval::psnr(&rendered, &observed, &crate::eval::PsnrOptions::default())?;
         let ssim = crate::eval::image_metrics::ssim(&rendered, &observed, true)?;
         let non_sky = match sky_mask {
-            Some(f) => match f(rec.index)? {
+            Some(f) => match f(index)? {
                 Some(sky) => Some(non_sky_at(&sky, w as usize, h as usize, &observed)?),
                 None => None,
             },
@@ -326,8 +367,18 @@ fn score_images(
             Some(metric) => Some(metric.distance(&rendered, &observed)?),
             None => None,
         };
+        let renders_made = match (counted, slam.render_counters().0) {
+            (Some(a), Some(b)) => b - a,
+            _ => RenderCounters::default(),
+        };
+        frames[position].stages.add(
+            Stage::Evaluation,
+            started.elapsed().as_secs_f64(),
+            renders_made.forward_calls,
+            renders_made.backward_calls,
+        );
         scores.push(ImageScore {
-            index: rec.index,
+            index,
             psnr_db,
             psnr_no_sky_db,
             ssim,
@@ -335,7 +386,7 @@ fn score_images(
         });
         if renders.len() < options.keep_renders {
             renders.push(EvalRender {
-                index: rec.index,
+                index,
                 rendered,
                 observed,
                 non_sky,

@@ -46,7 +46,9 @@ pub use poses::{
     ogs_get_trajectory, ogs_set_initial_pose,
 };
 pub use render::{OgsRenderBuffers, ogs_render_view};
-pub use report::{OGS_MAPPER_ERROR_LEN, OgsSlamStatus, ogs_poll_status};
+pub use report::{
+    OGS_MAPPER_ERROR_LEN, OGS_SLAM_STATUS_V1_SIZE, OgsMapperState, OgsSlamStatus, ogs_poll_status,
+};
 pub use status::{OgsStatus, ogs_last_error, ogs_version};
 
 use status::{FfiError, FfiResult};

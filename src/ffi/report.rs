@@ -1,12 +1,36 @@
 //! `ogs_poll_status`: the instance's counters, latencies and the mapper's state, in a versioned
 //! struct the caller owns.
+//!
+//! Versioning: fields are appended. A caller compiled against an older header passes its smaller
+//! `struct_size` (at least [`OGS_SLAM_STATUS_V1_SIZE`], the first version's) and gets exactly
+//! that many bytes written; a newer header's larger struct gets the bytes this library does not
+//! know zeroed.
 
 use super::config::check_struct_size;
 use super::status::{FfiError, OgsStatus, guard};
 use super::{OgsSlam, with_slam};
+use crate::system::MapperActivity;
 
 /// Bytes of `OgsSlamStatus.mapper_error` (NUL included).
 pub const OGS_MAPPER_ERROR_LEN: usize = 256;
+
+/// `sizeof(OgsSlamStatus)` of the first version (up to `budget_exhausted_frames`): the
+/// smallest `struct_size` `ogs_poll_status` accepts.
+pub const OGS_SLAM_STATUS_V1_SIZE: u32 = 360;
+
+/// What the mapper is doing (`OgsSlamStatus.mapper_state`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OgsMapperState {
+    /// No map yet.
+    NotStarted = 0,
+    /// Waiting for a keyframe.
+    Idle = 1,
+    /// Mapping the keyframe of frame `OgsSlamStatus.mapper_frame_id` (asynchronous mode).
+    Mapping = 2,
+    /// The last keyframe failed to map (`mapper_error`); the map is unchanged.
+    Failed = 3,
+}
 
 /// What `ogs_poll_status` reports. Set `struct_size = sizeof(OgsSlamStatus)` before the call.
 #[repr(C)]
@@ -47,6 +71,16 @@ pub struct OgsSlamStatus {
     pub mapper_error: [u8; OGS_MAPPER_ERROR_LEN],
     /// Frames whose photometric refinement the per-frame time budget stopped.
     pub budget_exhausted_frames: u64,
+    /// The last frame's tracking time (front end, prior, refinement, keyframe decision), ms.
+    /// Appended after the first version.
+    pub tracking_ms: f64,
+    /// The frame whose keyframe the mapper is mapping when `mapper_state` is
+    /// `OGS_MAPPER_STATE_MAPPING`, else 0.
+    pub mapper_frame_id: u64,
+    /// An `OgsMapperState` value.
+    pub mapper_state: u32,
+    /// Zero (keeps the struct free of padding).
+    pub reserved: u32,
 }
 
 /// Fills `*out` with the instance's status. Cheap; never waits for the mapper.
@@ -65,7 +99,7 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
         let known = std::mem::size_of::<OgsSlamStatus>();
         // SAFETY: non-null; struct_size is the first field of every version.
         let size = unsafe { std::ptr::addr_of!((*out).struct_size).read_unaligned() };
-        let size = check_struct_size("OgsSlamStatus", size, known)?;
+        let size = check_struct_size("OgsSlamStatus", size, OGS_SLAM_STATUS_V1_SIZE as usize)?;
         // SAFETY: per the contract.
         let s = unsafe { with_slam(slam, |s| Ok(s.status())) }?;
         let mut mapper_error = [0u8; OGS_MAPPER_ERROR_LEN];
@@ -96,13 +130,60 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
             mapping_ms: t.mapping_ms,
             mapper_error,
             budget_exhausted_frames: s.budget_exhausted_frames,
+            tracking_ms: s.tracking_ms,
+            mapper_frame_id: s.mapper.frame_id().unwrap_or(0),
+            mapper_state: mapper_state(s.mapper) as u32,
+            reserved: 0,
         };
-        // SAFETY: the caller promises `size >= known` writable bytes at `out`; the bytes a
-        // newer header knows and this library does not are zeroed.
+        // SAFETY: the caller promises `size` writable bytes at `out`: an older header's
+        // smaller struct gets its own bytes only, a newer one's tail is zeroed. `value` is
+        // plain old data without padding (the layout test checks it), read as bytes.
         unsafe {
-            out.write_unaligned(value);
-            std::ptr::write_bytes(out.cast::<u8>().add(known), 0, size - known);
+            let bytes = std::ptr::addr_of!(value).cast::<u8>();
+            std::ptr::copy_nonoverlapping(bytes, out.cast::<u8>(), size.min(known));
+            if size > known {
+                std::ptr::write_bytes(out.cast::<u8>().add(known), 0, size - known);
+            }
         }
         Ok(())
     })
+}
+
+/// The C code of the mapper's state.
+fn mapper_state(a: MapperActivity) -> OgsMapperState {
+    match a {
+        MapperActivity::NotStarted => OgsMapperState::NotStarted,
+        MapperActivity::Idle => OgsMapperState::Idle,
+        MapperActivity::Mapping { .. } => OgsMapperState::Mapping,
+        MapperActivity::Failed => OgsMapperState::Failed,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_version_ends_where_the_appended_fields_begin() {
+        assert_eq!(
+            std::mem::offset_of!(OgsSlamStatus, tracking_ms),
+            OGS_SLAM_STATUS_V1_SIZE as usize
+        );
+        // No padding: every field's bytes are the struct's bytes.
+        // Six u32, five u64 and five f64 of the first version, then the appended f64, u64, u32, u32.
+        let fields = 4 * 6 + 8 * 5 + 8 * 5 + OGS_MAPPER_ERROR_LEN + 8 + 8 + 4 * 2;
+        assert_eq!(std::mem::size_of::<OgsSlamStatus>(), fields);
+    }
+
+    #[test]
+    fn c_mapper_states_mirror_the_library_codes() {
+        for a in [
+            MapperActivity::NotStarted,
+            MapperActivity::Idle,
+            MapperActivity::Mapping { frame_id: 7 },
+            MapperActivity::Failed,
+        ] {
+            assert_eq!(mapper_state(a) as u32, a.code(), "{a:?}");
+        }
+    }
 }

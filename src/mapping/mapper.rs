@@ -168,6 +168,8 @@ pub struct MapperReport {
     pub gaussians: usize,
     /// Wall time, seconds.
     pub seconds: f64,
+    /// That time and the renders per stage.
+    pub stages: MapperStages,
 }
 
 /// The mapper's counters and flags that a saved session carries (with the map, the keyframes
@@ -451,6 +453,7 @@ impl Mapper {
             return Err(Error::InvalidState("mapper: already initialised".into()));
         }
         let start = Instant::now();
+        let mark0 = stages::Mark::now(self.raster.as_ref());
         let id0 = self.push_keyframe(first, None)?;
         let id1 = self.push_keyframe(second, None)?;
         self.fixed_keyframe = Some(id0);
@@ -471,7 +474,9 @@ impl Mapper {
         }
         let inserted = self.insert(frame0, &cam0, &empty, &pts, &cols, &conf, id0)?;
         self.store.set_initialised();
-        let (iterations, loss) = self.optimise(self.config.init_iterations, true)?;
+        let mark1 = stages::Mark::now(self.raster.as_ref());
+        let (iterations, loss, densify_s) = self.optimise(self.config.init_iterations, true)?;
+        let mark_ba = stages::Mark::now(self.raster.as_ref());
         let sky_pixels = match (self.make_sky_mask(id0)?, self.make_sky_mask(id1)?) {
             (Some(a), Some(b)) => {
                 // The background starts at the mean sky colour instead of black.
@@ -488,6 +493,7 @@ impl Mapper {
             _ => None,
         };
         self.refresh_window_visibility()?;
+        let mark2 = stages::Mark::now(self.raster.as_ref());
         let report = MapperReport {
             keyframe_id: id1,
             triangulated: points_c0.len(),
@@ -500,6 +506,7 @@ impl Mapper {
             loss,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
+            stages: MapperStages::from_marks(mark0, mark1, mark_ba, mark2, densify_s, iterations),
         };
         tracing::info!(?report, "map initialised");
         Ok(report)
@@ -511,6 +518,7 @@ impl Mapper {
             return Err(Error::InvalidState("mapper: not initialised".into()));
         }
         let start = Instant::now();
+        let mark0 = stages::Mark::now(self.raster.as_ref());
         if let (Some(lr), Some(prev)) = (self.lr.as_mut(), self.store.newest()) {
             let adj = lr.on_keyframe(&prev.t_cw().rotation, &keyframe.t_cw.rotation);
             self.ba.set_iteration_count(lr.lr_step());
@@ -534,6 +542,7 @@ impl Mapper {
             }
             None => (None, 0),
         };
+        let mark1 = stages::Mark::now(self.raster.as_ref());
         let window_full = self.store.is_window_full();
         let initial = window_full && !self.initial_ba_done;
         let iterations = if initial {
@@ -541,7 +550,8 @@ impl Mapper {
         } else {
             self.config.ba.iterations_per_keyframe
         };
-        let (iterations, loss) = self.optimise(iterations, initial)?;
+        let (iterations, loss, densify_s) = self.optimise(iterations, initial)?;
+        let mark_ba = stages::Mark::now(self.raster.as_ref());
         if initial {
             self.initial_ba_done = true;
         }
@@ -549,6 +559,7 @@ impl Mapper {
         // insertion has not covered yet (the next BAs use the mask).
         let sky_pixels = self.make_sky_mask(id)?;
         self.refresh_window_visibility()?;
+        let mark2 = stages::Mark::now(self.raster.as_ref());
         let report = MapperReport {
             keyframe_id: id,
             triangulated,
@@ -561,6 +572,7 @@ impl Mapper {
             loss,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
+            stages: MapperStages::from_marks(mark0, mark1, mark_ba, mark2, densify_s, iterations),
         };
         tracing::info!(
             keyframe = id,
@@ -661,9 +673,11 @@ impl Mapper {
     }
 
     /// Runs the BA over the window (newest first) plus random older keyframes.
-    fn optimise(&mut self, iterations: usize, initial: bool) -> Result<(usize, (f64, f64))> {
+    /// Runs the BA; returns its iterations, first and last loss, and the seconds it spent in
+    /// densification.
+    fn optimise(&mut self, iterations: usize, initial: bool) -> Result<(usize, (f64, f64), f64)> {
         if iterations == 0 {
-            return Ok((0, (0.0, 0.0)));
+            return Ok((0, (0.0, 0.0), 0.0));
         }
         let window_ids: Vec<KeyframeId> = self.store.window_ids().to_vec();
         let mut older_ids = Vec::new();
@@ -721,7 +735,11 @@ impl Mapper {
                 lr.step();
             }
         }
-        Ok((report.iterations, (report.initial_loss, report.final_loss)))
+        Ok((
+            report.iterations,
+            (report.initial_loss, report.final_loss),
+            report.times.densify,
+        ))
     }
 
     /// Densification and pruning renumber the Gaussians, so after a BA every window keyframe's
@@ -779,6 +797,8 @@ pub fn extra_bytes_per_gaussian() -> u64 {
 }
 
 mod insert;
+mod stages;
+pub use stages::MapperStages;
 
 #[cfg(test)]
 mod tests;

@@ -53,7 +53,9 @@
 //! renders nothing and gets zero gradients. Finite extremes (log-scale `-60`: a point splat;
 //! opacity logits of `+-100`) render normally. Nothing non-finite reaches the outputs.
 
+mod counters;
 pub(crate) mod cpu;
+pub use counters::RenderCounters;
 pub use cpu::CpuRasterizer;
 #[cfg(feature = "gpu")]
 pub mod gpu;
@@ -465,6 +467,18 @@ pub trait Rasterizer: Send {
         request: GradientRequest<'_>,
         out: &mut Gradients,
     ) -> Result<()>;
+
+    /// Which compositing kernel runs (`metrics.json` `rasterizer.kernel`): `"portable"` for
+    /// the CPU's plain Rust loops unless a backend says otherwise.
+    fn kernel(&self) -> &'static str {
+        "portable"
+    }
+
+    /// What this instance has rendered since it was made (successful calls only); `None` for a
+    /// backend that does not count.
+    fn counters(&self) -> Option<RenderCounters> {
+        None
+    }
 
     /// Convenience: a forward into a freshly allocated output.
     fn render(

@@ -73,6 +73,8 @@ pub(crate) struct MapperHandle {
     go_async: bool,
     ready: Vec<Result<MapperDone>>,
     window_len: usize,
+    /// The frame of the keyframe submitted last.
+    last_submitted: Option<u64>,
 }
 
 /// The initial map (always built synchronously: nothing can be tracked before it exists).
@@ -106,6 +108,7 @@ impl MapperHandle {
             go_async: asynchronous,
             ready: Vec::new(),
             window_len: 0,
+            last_submitted: None,
         })
     }
 
@@ -118,6 +121,7 @@ impl MapperHandle {
             go_async: asynchronous,
             ready: Vec::new(),
             window_len,
+            last_submitted: None,
         };
         if asynchronous {
             handle.start_thread()?;
@@ -196,6 +200,7 @@ impl MapperHandle {
 
     /// Maps `kf` now (inline) or hands it to the mapper thread.
     pub fn submit(&mut self, kf: NewKeyframe) -> Result<()> {
+        self.last_submitted = Some(kf.frame_id);
         match &mut self.mode {
             Mode::Inline(mapper) => {
                 let r = mapper.add_keyframe(kf).map(|rep| done_of(mapper, rep));
@@ -279,6 +284,16 @@ impl MapperHandle {
     /// Whether a keyframe is being mapped now.
     pub fn busy(&self) -> bool {
         matches!(self.mode, Mode::Async { in_flight, .. } if in_flight > 0)
+    }
+
+    /// Whether keyframes are mapped in the caller's thread.
+    pub fn is_inline(&self) -> bool {
+        matches!(self.mode, Mode::Inline(_))
+    }
+
+    /// The frame of the keyframe being mapped now (asynchronous mode), if any.
+    pub fn mapping_frame(&self) -> Option<u64> {
+        self.last_submitted.filter(|_| self.busy())
     }
 
     /// Keyframes in the window after the last finished step.

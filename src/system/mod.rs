@@ -23,4 +23,7 @@ pub use config::{
 };
 pub use pair_scale::PointmapScaleMode;
 pub use slam::Slam;
-pub use types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageTimings};
+pub use types::{
+    FrameResult, FrameState, KeyframeInfo, MapperActivity, RenderedView, SlamStatus, Stage,
+    StageBreakdown, StageTimings,
+};

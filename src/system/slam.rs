@@ -16,11 +16,13 @@ use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
-use crate::render::Camera;
+use crate::render::{Camera, RenderCounters};
 
 use super::config::SlamConfig;
 use super::pipeline::{FrameInput, Pipeline, PoseUpdate};
-use super::types::{FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus};
+use super::types::{
+    FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageBreakdown,
+};
 
 /// One RGB-only Gaussian-splatting SLAM instance for one camera.
 pub struct Slam {
@@ -244,6 +246,7 @@ impl Slam {
         };
         self.prepare_ms = start.elapsed().as_secs_f64() * 1e3;
         Ok(FrameInput {
+            received: start,
             frame_id: self.trajectory.len() as u64,
             timestamp,
             tracking,
@@ -273,6 +276,7 @@ impl Slam {
         let updates = match updates {
             Ok(u) => u,
             Err(e) => {
+                self.pipeline.end_frame();
                 // The pipeline refuses atomically: drop the provisional record.
                 self.trajectory.pop();
                 self.rejected_frames += 1;
@@ -280,6 +284,7 @@ impl Slam {
             }
         };
         self.apply(&updates);
+        self.pipeline.end_frame();
         self.trajectory
             .last()
             .copied()
@@ -378,6 +383,31 @@ impl Slam {
     pub fn observed_at_mapping_resolution(&self, image: &ImageView<'_>) -> Result<ImageF32> {
         let rgb = image.to_rgb_f32()?;
         Ok(self.map_preparer.prepare_image(rgb)?.color().clone())
+    }
+
+    /// Where the last frame's time went (from the start of its preparation to the end of
+    /// the pipeline).
+    pub(crate) fn last_frame_stages(&self) -> StageBreakdown {
+        self.pipeline.last_stages()
+    }
+
+    /// Mapper steps collected after the last frame (by [`Slam::finish`]), taken.
+    pub(crate) fn take_late_stages(&mut self) -> StageBreakdown {
+        self.pipeline.take_late_stages()
+    }
+
+    /// What the tracking and the mapping rasterizers have rendered (`None` when either does
+    /// not count), and the tracking backend's name and kernel.
+    pub(crate) fn render_counters(&self) -> (Option<RenderCounters>, (&'static str, &'static str)) {
+        (
+            self.pipeline.render_counters(),
+            self.pipeline.backend_name(),
+        )
+    }
+
+    /// BA iterations and the forward renders of the BA calls over the run.
+    pub(crate) fn mapping_counts(&self) -> (u64, u64) {
+        self.pipeline.mapping_counts()
     }
 
     /// Counters, latencies and the mapper's state.

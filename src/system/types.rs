@@ -137,4 +137,172 @@ pub struct SlamStatus {
     pub metric: bool,
     /// The tracking rasterizer and why it was chosen.
     pub backend: String,
+    /// The last frame's tracking time (front end, prior, refinement, the keyframe policy's
+    /// render and decision), milliseconds; 0 before the first frame.
+    pub tracking_ms: f64,
+    /// What the mapper is doing now.
+    pub mapper: MapperActivity,
+}
+
+/// The stages a run's wall time is attributed to (`metrics.json` `stage_seconds`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stage {
+    /// Reading the frame, conversion, undistortion, resizing, pyramids.
+    Prepare,
+    /// The pointmap source (pairs, dense points of keyframes).
+    FrontEnd,
+    /// The pose prior: the render at frame `k-1`, lifting, RANSAC-PnP (and the two-view
+    /// initialiser's geometry).
+    Prior,
+    /// Photometric refinement and the tracker's bookkeeping around it.
+    Refine,
+    /// The keyframe policy: its renders and its decision.
+    KeyframeDecision,
+    /// The mapper before its bundle adjustment: window update, triangulation, insertion.
+    Insertion,
+    /// The local-window bundle adjustment (without densification) and the visibility refresh
+    /// after it.
+    BundleAdjustment,
+    /// Densification and pruning inside the bundle adjustment.
+    DensifyPrune,
+    /// Scoring the run: evaluation renders and image metrics.
+    Evaluation,
+}
+
+impl Stage {
+    /// Every stage, in a frame's order.
+    pub const ALL: [Stage; 9] = [
+        Stage::Prepare,
+        Stage::FrontEnd,
+        Stage::Prior,
+        Stage::Refine,
+        Stage::KeyframeDecision,
+        Stage::Insertion,
+        Stage::BundleAdjustment,
+        Stage::DensifyPrune,
+        Stage::Evaluation,
+    ];
+
+    /// The key in `metrics.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Prepare => "prepare",
+            Stage::FrontEnd => "front_end",
+            Stage::Prior => "prior",
+            Stage::Refine => "refine",
+            Stage::KeyframeDecision => "keyframe_decision",
+            Stage::Insertion => "insertion",
+            Stage::BundleAdjustment => "bundle_adjustment",
+            Stage::DensifyPrune => "densify_prune",
+            Stage::Evaluation => "evaluation",
+        }
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Seconds and rasterizer calls per [`Stage`] (of one frame, or summed over a run).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageBreakdown {
+    seconds: [f64; 9],
+    forward: [u64; 9],
+    backward: [u64; 9],
+}
+
+impl StageBreakdown {
+    /// Seconds spent in `stage`.
+    pub fn seconds(&self, stage: Stage) -> f64 {
+        self.seconds[stage.index()]
+    }
+
+    /// Forward renders made in `stage`.
+    pub fn forward_renders(&self, stage: Stage) -> u64 {
+        self.forward[stage.index()]
+    }
+
+    /// Backward passes made in `stage`.
+    pub fn backward_renders(&self, stage: Stage) -> u64 {
+        self.backward[stage.index()]
+    }
+
+    /// The seconds of every stage together.
+    pub fn total_seconds(&self) -> f64 {
+        self.seconds.iter().sum()
+    }
+
+    /// Adds `seconds` and the renders `(forward, backward)` to `stage`.
+    pub fn add(&mut self, stage: Stage, seconds: f64, forward: u64, backward: u64) {
+        let i = stage.index();
+        self.seconds[i] += seconds;
+        self.forward[i] += forward;
+        self.backward[i] += backward;
+    }
+
+    /// Moves up to `seconds` of `from`'s time to `to` (a span measured inside `from` that
+    /// belongs to `to`); returns the seconds moved.
+    pub(crate) fn move_seconds(&mut self, from: Stage, to: Stage, seconds: f64) -> f64 {
+        let moved = seconds.clamp(0.0, self.seconds[from.index()]);
+        self.seconds[from.index()] -= moved;
+        self.seconds[to.index()] += moved;
+        moved
+    }
+
+    /// Moves up to `(forward, backward)` renders of `from` to `to`.
+    pub(crate) fn move_renders(&mut self, from: Stage, to: Stage, forward: u64, backward: u64) {
+        let (f, b) = (from.index(), to.index());
+        let forward = forward.min(self.forward[f]);
+        let backward = backward.min(self.backward[f]);
+        self.forward[f] -= forward;
+        self.backward[f] -= backward;
+        self.forward[b] += forward;
+        self.backward[b] += backward;
+    }
+
+    /// Adds every stage of `other`.
+    pub fn accumulate(&mut self, other: &StageBreakdown) {
+        for stage in Stage::ALL {
+            let i = stage.index();
+            self.add(stage, other.seconds[i], other.forward[i], other.backward[i]);
+        }
+    }
+}
+
+/// What the mapper is doing, as [`SlamStatus::mapper`] reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MapperActivity {
+    /// No map yet (initialising) or no mapper (localisation only before a session).
+    #[default]
+    NotStarted,
+    /// Waiting for a keyframe.
+    Idle,
+    /// Mapping the keyframe made from this frame.
+    Mapping {
+        /// The frame the keyframe was made from.
+        frame_id: u64,
+    },
+    /// The last keyframe failed to map ([`SlamStatus::mapper_error`]); the mapper waits for
+    /// the next one with the map unchanged.
+    Failed,
+}
+
+impl MapperActivity {
+    /// The C API's / IPC's numeric code (stable: append only).
+    pub fn code(self) -> u32 {
+        match self {
+            MapperActivity::NotStarted => 0,
+            MapperActivity::Idle => 1,
+            MapperActivity::Mapping { .. } => 2,
+            MapperActivity::Failed => 3,
+        }
+    }
+
+    /// The frame being mapped, if any.
+    pub fn frame_id(self) -> Option<u64> {
+        match self {
+            MapperActivity::Mapping { frame_id } => Some(frame_id),
+            _ => None,
+        }
+    }
 }

@@ -1,7 +1,7 @@
 //! The results directory of a run: trajectories (TUM and KITTI, all frames and keyframes), the
 //! map, evaluation renders beside the input, `metrics.json`, and `report.md` with PNG plots
 //! (trajectory against ground truth from above, in the plane [`PlotPlane`] picks; ATE over time;
-//! map size over time).
+//! map size over time; each frame's time per stage as stacked bars).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -11,6 +11,7 @@ use opengs_slam::dataset::Sequence;
 use opengs_slam::eval::{AlignMode, AteOptions, Trajectory, ate, write_kitti, write_tum};
 use opengs_slam::experiment::{RunMetrics, RunOutcome};
 use opengs_slam::imgproc::ImageF32;
+use opengs_slam::system::Stage;
 use plotters::prelude::*;
 
 use crate::plot_plane::PlotPlane;
@@ -52,6 +53,8 @@ pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetric
         .collect();
     plot_series(&out.join("map_size.png"), "Gaussians", &sizes, fonts)?;
     plots.push(("Map size over time", "map_size.png"));
+    plot_stages(&out.join("stage_times.png"), run, fonts)?;
+    plots.push(("Time per stage over the run", "stage_times.png"));
     std::fs::write(out.join("report.md"), report_md(seq, run, m, &plots))?;
     Ok(())
 }
@@ -233,6 +236,75 @@ fn plot_series(path: &Path, what: &str, points: &[(f64, f64)], fonts: bool) -> R
     Ok(())
 }
 
+/// One colour per stage, in [`Stage::ALL`]'s order.
+const STAGE_COLOURS: [RGBColor; 9] = [
+    RGBColor(148, 148, 148),
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+/// Each frame's wall time as a bar stacked by stage (x = frame index, y = milliseconds).
+fn plot_stages(path: &Path, run: &RunOutcome, fonts: bool) -> Res {
+    let root = BitMapBackend::new(path, (900, 450)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let top = run
+        .frames
+        .iter()
+        .map(|f| f.stages.total_seconds() * 1e3)
+        .fold(0.0f64, f64::max);
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20);
+    if fonts {
+        builder
+            .caption("time per stage, ms", ("sans-serif", 22))
+            .x_label_area_size(40)
+            .y_label_area_size(70);
+    }
+    let n = run.frames.len().max(1) as f64;
+    let mut chart = builder.build_cartesian_2d(-0.5..n - 0.5, 0.0..(top * 1.25).max(1e-6))?;
+    if fonts {
+        chart.configure_mesh().x_desc("frame").draw()?;
+    }
+    let mut base = vec![0.0f64; run.frames.len()];
+    for (stage, colour) in Stage::ALL.into_iter().zip(STAGE_COLOURS) {
+        let bars: Vec<Rectangle<(f64, f64)>> = run
+            .frames
+            .iter()
+            .zip(base.iter_mut())
+            .filter_map(|(f, b)| {
+                let ms = f.stages.seconds(stage) * 1e3;
+                let x = f.index as f64;
+                let bar = (ms > 0.0)
+                    .then(|| Rectangle::new([(x - 0.4, *b), (x + 0.4, *b + ms)], colour.filled()));
+                *b += ms;
+                bar
+            })
+            .collect();
+        let series = chart.draw_series(bars)?;
+        if fonts {
+            series.label(stage.name()).legend(move |(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled())
+            });
+        }
+    }
+    if fonts {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
 fn bounds(points: &[(f64, f64)]) -> (f64, f64, f64, f64) {
     let mut b = (
         f64::INFINITY,
@@ -332,6 +404,41 @@ fn report_md(
     for (k, v) in rows {
         let _ = writeln!(s, "| {k} | {v} |");
     }
+    let stages = opengs_slam::experiment::run_stages(run);
+    let stage_sum = stages.total_seconds();
+    let _ = writeln!(
+        s,
+        "\n## Where the time goes\n\n{stage_sum:.2} s in the stages of {:.2} s of run \
+         (`stage_seconds` in `metrics.json`).\n\n| stage | seconds | share | forward | backward \
+         |\n|---|---|---|---|---|",
+        m.seconds
+    );
+    for stage in Stage::ALL {
+        let sec = stages.seconds(stage);
+        let _ = writeln!(
+            s,
+            "| {} | {sec:.3} | {:.1}% | {} | {} |",
+            stage.name(),
+            100.0 * sec / stage_sum.max(1e-12),
+            stages.forward_renders(stage),
+            stages.backward_renders(stage)
+        );
+    }
+    let r = &m.rasterizer;
+    let rate = |v: Option<f64>| {
+        v.map(|x| format!("{:.3e}", x))
+            .unwrap_or_else(|| "not measured".into())
+    };
+    let _ = writeln!(
+        s,
+        "\nRasterizer: {} ({}), {} calls; composited pixel-Gaussian pairs per second: forward {}, \
+         backward {}.",
+        r.backend,
+        r.kernel,
+        r.renders.map_or("uncounted".into(), |n| n.to_string()),
+        rate(r.forward_pairs_per_second),
+        rate(r.backward_pairs_per_second)
+    );
     if m.frames_scored < 10 {
         let _ = writeln!(
             s,

@@ -120,7 +120,9 @@ fn backward_row<F: Float>(
 impl<F: Float> Band<F> {
     /// Backward over every pixel of the band. Like the forward it runs Gaussian-major (here back
     /// to front) over each Gaussian's footprint; per pixel the operations are those of a reverse
-    /// per-pixel loop, and each splat's gradient sums its pixels in row-major order.
+    /// per-pixel loop, and each splat's gradient sums its pixels in row-major order. Returns the
+    /// pixel-Gaussian pairs a reverse per-pixel loop visits (the contributor counts of the
+    /// pixels with a non-zero upstream, summed once per pixel outside the row loops).
     pub fn backward(
         &mut self,
         cam: &CameraF<F>,
@@ -129,7 +131,8 @@ impl<F: Float> Band<F> {
         background: [F; 3],
         input: &PixelInputs<'_, F>,
         mode: BandMode,
-    ) {
+    ) -> u64 {
+        let mut pairs = 0u64;
         let rule = Rule::new();
         let zero = F::ZERO;
         let tile = TILE_SIZE as usize;
@@ -177,6 +180,7 @@ impl<F: Float> Band<F> {
                     let live = gc.iter().any(|v| *v != zero) || gd != zero || go != zero;
                     let n = if live { input.n_contrib[i] } else { 0 };
                     max_n = max_n.max(n as usize);
+                    pairs += u64::from(n);
                     pix.n[li] = n;
                     for ch in 0..3 {
                         pix.gc[ch][li] = gc[ch];
@@ -240,5 +244,6 @@ impl<F: Float> Band<F> {
                 }
             }
         }
+        pairs
     }
 }

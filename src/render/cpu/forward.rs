@@ -81,7 +81,9 @@ fn composite_row<F: Float>(
 }
 
 impl<F: Float> Band<F> {
-    /// Composites every pixel of the band and adds its touch counts to `touched`.
+    /// Composites every pixel of the band and adds its touch counts to `touched`; returns the
+    /// pixel-Gaussian pairs a per-pixel loop visits (each pixel's contributor count summed,
+    /// counted where the outputs are written: nothing is added inside the compositing loop).
     pub fn forward(
         &mut self,
         cam: &CameraF<F>,
@@ -89,7 +91,8 @@ impl<F: Float> Band<F> {
         background: [F; 3],
         touched: &[AtomicU32],
         out: BandPixels<'_, F>,
-    ) {
+    ) -> u64 {
+        let mut pairs = 0u64;
         let rule = Rule::new();
         let tile = TILE_SIZE as usize;
         let width = cam.width;
@@ -158,8 +161,10 @@ impl<F: Float> Band<F> {
                     out.opacity[oi] = F::ONE - t;
                     out.final_t[oi] = t;
                     out.n_contrib[oi] = pix.n[li];
+                    pairs += u64::from(pix.n[li]);
                 }
             }
         }
+        pairs
     }
 }

@@ -150,6 +150,10 @@ pub(crate) struct Engine<F> {
     /// Per Gaussian: twist rows for the normal equations.
     pose_rows: Vec<PoseRows<F>>,
     stats: RenderStats,
+    /// Pixel-Gaussian pairs the latest forward's compositing visited (`Band::forward`).
+    forward_pairs: u64,
+    /// Pixel-Gaussian pairs the latest backward visited (`Band::backward`).
+    backward_pairs: u64,
 }
 
 impl<F: Float> Engine<F> {
@@ -161,6 +165,11 @@ impl<F: Float> Engine<F> {
     /// The image size of the latest successful forward.
     pub fn image_size(&self) -> Option<(usize, usize)> {
         self.cam.as_ref().map(|c| (c.width, c.height))
+    }
+
+    /// Pixel-Gaussian pairs visited by the latest forward and the latest backward.
+    pub fn pairs(&self) -> (u64, u64) {
+        (self.forward_pairs, self.backward_pairs)
     }
 
     /// Per-Gaussian screen radii of the latest forward.
@@ -294,7 +303,7 @@ impl<F: Float> Engine<F> {
         let (g, b) = rest.split_at_mut(npix);
         {
             let (raster, touched, background) = (&self.raster, &self.touched, self.background);
-            (
+            self.forward_pairs = (
                 self.bands.par_iter_mut(),
                 r.par_chunks_mut(band_len),
                 g.par_chunks_mut(band_len),
@@ -305,7 +314,7 @@ impl<F: Float> Engine<F> {
                 self.n_contrib.par_chunks_mut(band_len),
             )
                 .into_par_iter()
-                .for_each(|(band, r, g, b, depth, opacity, final_t, n_contrib)| {
+                .map(|(band, r, g, b, depth, opacity, final_t, n_contrib)| {
                     band.forward(
                         &cam,
                         raster,
@@ -318,8 +327,9 @@ impl<F: Float> Engine<F> {
                             final_t,
                             n_contrib,
                         },
-                    );
-                });
+                    )
+                })
+                .sum();
         }
 
         self.visible.clear();
@@ -372,9 +382,11 @@ impl<F: Float> Engine<F> {
         };
         {
             let (raster, geom, background) = (&self.raster, &self.geom, self.background);
-            self.bands
+            self.backward_pairs = self
+                .bands
                 .par_iter_mut()
-                .for_each(|band| band.backward(&cam, raster, geom, background, &input, mode));
+                .map(|band| band.backward(&cam, raster, geom, background, &input, mode))
+                .sum();
         }
         out.pose_hessian = None;
         if let Some(w) = weights {
@@ -522,9 +534,19 @@ fn resize_atomics(v: &mut Vec<AtomicU32>, len: usize) {
 }
 
 /// The CPU rasterizer (`f32`): the reference backend, and the default where no real GPU exists.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct CpuRasterizer {
     engine: Engine<f32>,
+    counters: super::RenderCounters,
+}
+
+impl Default for CpuRasterizer {
+    fn default() -> Self {
+        Self {
+            engine: Engine::default(),
+            counters: super::RenderCounters::with_pairs(),
+        }
+    }
 }
 
 impl CpuRasterizer {
@@ -555,6 +577,7 @@ impl Rasterizer for CpuRasterizer {
         options: &RenderOptions,
         out: &mut RenderOutput,
     ) -> Result<()> {
+        let started = std::time::Instant::now();
         let stats = self.engine.forward(
             map,
             camera,
@@ -569,7 +592,16 @@ impl Rasterizer for CpuRasterizer {
         out.radii.extend_from_slice(self.engine.radii());
         self.engine.touched_into(&mut out.touched);
         out.stats = stats;
+        self.counters.record_forward(
+            started.elapsed().as_secs_f64(),
+            Some(self.engine.pairs().0),
+            Some(stats.intersections as u64),
+        );
         Ok(())
+    }
+
+    fn counters(&self) -> Option<super::RenderCounters> {
+        Some(self.counters)
     }
 
     fn backward_validated(
@@ -589,6 +621,7 @@ impl Rasterizer for CpuRasterizer {
                 })
             }
         };
+        let started = std::time::Instant::now();
         self.engine.backward(
             UpstreamPlanes {
                 color: upstream.color.map(|i| i.data()),
@@ -597,6 +630,9 @@ impl Rasterizer for CpuRasterizer {
             },
             request,
             out,
-        )
+        )?;
+        self.counters
+            .record_backward(started.elapsed().as_secs_f64(), Some(self.engine.pairs().1));
+        Ok(())
     }
 }

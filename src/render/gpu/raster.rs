@@ -140,6 +140,8 @@ pub struct GpuRasterizer {
     pub(super) caches: StageCaches,
     /// Timestamp queries, once profiling was first switched on.
     pub(super) timer: Option<GpuTimer>,
+    /// Calls, seconds and tile intersections (pair counts are not measured on the GPU).
+    counters: crate::render::RenderCounters,
 }
 
 impl std::fmt::Debug for GpuRasterizer {
@@ -187,6 +189,7 @@ impl GpuRasterizer {
             host: HostScratch::default(),
             caches: StageCaches::default(),
             timer: None,
+            counters: crate::render::RenderCounters::calls_only(),
         })
     }
 
@@ -369,7 +372,22 @@ impl Rasterizer for GpuRasterizer {
                 }
             }
         }
-        self.run_forward(camera, options, n as u32, out)
+        let started = std::time::Instant::now();
+        self.run_forward(camera, options, n as u32, out)?;
+        self.counters.record_forward(
+            started.elapsed().as_secs_f64(),
+            None,
+            Some(out.stats.intersections as u64),
+        );
+        Ok(())
+    }
+
+    fn kernel(&self) -> &'static str {
+        "wgsl"
+    }
+
+    fn counters(&self) -> Option<crate::render::RenderCounters> {
+        Some(self.counters)
     }
 
     fn backward_validated(
@@ -381,12 +399,16 @@ impl Rasterizer for GpuRasterizer {
         let Some(st) = self.state else {
             return Err(no_forward_error());
         };
+        let started = std::time::Instant::now();
         match request {
             GradientRequest::Pose => self.run_backward(st, upstream, false, None, out),
             GradientRequest::All => self.run_backward(st, upstream, true, None, out),
             GradientRequest::PoseNormalEquations(weights) => {
                 self.run_backward(st, upstream, false, Some(&weights), out)
             }
-        }
+        }?;
+        self.counters
+            .record_backward(started.elapsed().as_secs_f64(), None);
+        Ok(())
     }
 }

@@ -8,7 +8,7 @@ use crate::exposure::Exposure;
 use crate::geometry::Se3;
 use crate::mapping::DenseCandidates;
 
-use super::super::types::FrameState;
+use super::super::types::{FrameState, Stage};
 use super::{Buffered, FrameInput, Pipeline, PoseUpdate};
 
 impl Pipeline {
@@ -18,12 +18,14 @@ impl Pipeline {
         t_cw: Se3,
     ) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
+        self.enter(Stage::FrontEnd);
         let observations = self
             .tracking
             .observe_external(id, &input.tracking, input.timestamp, t_cw)?
             .map(|pair| self.observations_b(&pair))
             .unwrap_or_default();
         self.frames_since_keyframe += 1;
+        self.enter(Stage::KeyframeDecision);
         let options = self.render_options();
         let view =
             self.tracking
@@ -41,7 +43,9 @@ impl Pipeline {
                 is_keyframe: false,
             }]);
         }
+        self.enter(Stage::Insertion);
         let mut kf = self.keyframe_of(&buffered, t_cw, Exposure::IDENTITY);
+        self.enter(Stage::FrontEnd);
         kf.dense = self
             .tracking
             .external_keyframe_dense(id, &buffered.input.tracking)

@@ -15,7 +15,7 @@ use crate::tracking::Tracker;
 
 use super::super::backend::make_rasterizer;
 use super::super::mapper_thread::MapperHandle;
-use super::super::types::FrameState;
+use super::super::types::{FrameState, Stage};
 use super::{Buffered, FrameInput, LastKeyframe, Pipeline, PoseUpdate, SavedFrame};
 use super::{pointmap_scale, state_of};
 
@@ -45,6 +45,7 @@ impl Pipeline {
             });
             return Ok(vec![provisional]);
         };
+        self.clock.enter(Stage::FrontEnd, self.raster.as_ref());
         let t0 = Instant::now();
         let pair = self.tracking.pair(
             prev.input.frame_id,
@@ -61,6 +62,7 @@ impl Pipeline {
             (Some(cur), Some(reference)) => Some(cur * reference.inverse()),
             _ => None,
         };
+        self.enter(Stage::Prior);
         let start = self
             .initializer
             .observe(&pair, prev_id, id, &self.k_track, known.as_ref())?;
@@ -124,6 +126,7 @@ impl Pipeline {
                     .unwrap_or([0.5; 3])
             })
             .collect();
+        self.enter(Stage::Insertion);
         let mapper_config = self.config.mapper_config(&scale, external)?;
         let (raster, _) = make_rasterizer(self.config.runtime.backend)?;
         let mut mapper = MapperHandle::new(
@@ -138,6 +141,9 @@ impl Pipeline {
         let two_view = TwoViewPoints::new(&start, &t_cw_ref, self.track_id_base);
         let init = mapper.initialise(kf0, kf1, start.points_ref, colors, start.confidences)?;
         self.timings.mapping_ms = t0.elapsed().as_secs_f64() * 1e3;
+        self.enter(Stage::Prior);
+        self.clock
+            .attribute_mapper(&init.report.stages, true, self.raster.as_ref());
         self.snapshot = Arc::clone(&init.snapshot);
         self.background = init.background;
         self.keyframes_mapped += 2;
@@ -226,7 +232,8 @@ impl Pipeline {
                     )?;
                     (t_cw, FrameState::Ok)
                 } else {
-                    match self.tracking.track_with(
+                    self.clock.enter(Stage::Refine, self.raster.as_ref());
+                    let tracked = self.tracking.track_with(
                         &mut tracker,
                         &b.input.tracking,
                         b.input.frame_id,
@@ -234,7 +241,12 @@ impl Pipeline {
                         &self.snapshot,
                         self.raster.as_mut(),
                         pointmap_scale(&self.config, &mut self.pair_scale),
-                    ) {
+                    );
+                    self.clock.enter(Stage::Prior, self.raster.as_ref());
+                    if let Ok(o) = &tracked {
+                        self.clock.split_track(&o.timings);
+                    }
+                    match tracked {
                         Ok(o) => (o.t_cw, state_of(o.state)),
                         Err(e) => {
                             tracing::warn!(error = %e, frame = b.input.frame_id, "tracking an initialisation frame failed");

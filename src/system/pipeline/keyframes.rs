@@ -8,7 +8,7 @@ use crate::geometry::Se3;
 use crate::mapping::mapper::{KeyframePose, NewKeyframe};
 use crate::tracking::keyframe_policy::{KeyframeInputs, centre_distance, decide_keyframe};
 
-use super::super::types::KeyframeInfo;
+use super::super::types::{KeyframeInfo, Stage};
 use super::{Buffered, LastKeyframe, Pipeline, PoseUpdate};
 
 impl Pipeline {
@@ -69,6 +69,7 @@ impl Pipeline {
             .mapper
             .as_mut()
             .ok_or_else(|| Error::InvalidState("mapping before initialisation".into()))?;
+        self.clock.enter(Stage::Insertion, self.raster.as_ref());
         mapper.submit(kf)?;
         self.frames_since_keyframe = 0;
         let updates = self.collect_mapper_results()?;
@@ -92,9 +93,18 @@ impl Pipeline {
             return Ok(Vec::new());
         };
         let mut updates = Vec::new();
+        let inline = mapper.is_inline();
         for done in mapper.poll() {
+            self.mapper_failed = done.is_err();
             match done {
                 Ok(d) => {
+                    if self.clock.in_frame() {
+                        self.clock
+                            .attribute_mapper(&d.report.stages, inline, self.raster.as_ref());
+                    } else {
+                        self.late_stages
+                            .accumulate(&self.clock.attribute_detached(&d.report.stages));
+                    }
                     self.snapshot = d.snapshot;
                     self.background = d.background;
                     self.timings.mapping_ms = d.report.seconds * 1e3;

@@ -42,6 +42,7 @@
 //! ([`Pipeline::restore`], [`session`]). In localisation-only mode (`mapping.localisation_only`)
 //! frames are tracked and never become keyframes, so the map stays as loaded.
 
+mod clock;
 mod external;
 mod init;
 mod keyframes;
@@ -49,6 +50,7 @@ mod session;
 mod track;
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use crate::Timestamp;
 use crate::error::{Error, Result};
@@ -57,7 +59,7 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
 use crate::mapping::initializer::TwoViewInitializer;
 use crate::pointmap::PairPointmap;
-use crate::render::{Camera, Rasterizer, RenderOptions, RenderOutput};
+use crate::render::{Camera, Rasterizer, RenderCounters, RenderOptions, RenderOutput};
 use crate::system::pair_scale::MapPairScale;
 use crate::tracking::TrackingState;
 use crate::tracking::stage::TrackingStage;
@@ -65,12 +67,17 @@ use crate::tracking::stage::TrackingStage;
 use super::backend::{make_rasterizer, make_source};
 use super::config::{PriorMode, SlamConfig};
 use super::mapper_thread::MapperHandle;
-use super::types::{FrameState, KeyframeInfo, SlamStatus, StageTimings};
+use super::types::{
+    FrameState, KeyframeInfo, MapperActivity, SlamStatus, Stage, StageBreakdown, StageTimings,
+};
+use clock::StageClock;
 
 pub(crate) use crate::tracking::external::SavedFrame;
 
 /// A validated, prepared frame.
 pub(crate) struct FrameInput {
+    /// When its preparation began (the start of its [`Stage::Prepare`]).
+    pub received: Instant,
     pub frame_id: u64,
     pub timestamp: Timestamp,
     /// At the tracking resolution, with its pyramid.
@@ -127,6 +134,14 @@ pub(crate) struct Pipeline {
     frames_since_keyframe: u64,
     keyframes: Vec<KeyframeInfo>,
     timings: StageTimings,
+    /// Where the current frame's time goes.
+    clock: StageClock,
+    /// The last finished frame's stages.
+    last_stages: StageBreakdown,
+    /// Mapper steps collected outside a frame ([`Pipeline::finish`]).
+    late_stages: StageBreakdown,
+    /// Whether the mapper's latest step failed.
+    mapper_failed: bool,
     mapper_error: Option<String>,
     keyframes_mapped: u32,
     /// Frames whose refinement the per-frame time budget cut short.
@@ -192,6 +207,10 @@ impl Pipeline {
             frames_since_keyframe: 0,
             keyframes: Vec::new(),
             timings: StageTimings::default(),
+            clock: StageClock::default(),
+            last_stages: StageBreakdown::default(),
+            late_stages: StageBreakdown::default(),
+            mapper_failed: false,
             mapper_error: None,
             keyframes_mapped: 0,
             budget_exhausted_frames: 0,
@@ -208,6 +227,7 @@ impl Pipeline {
     ) -> Result<Vec<PoseUpdate>> {
         // One instance runs in one mode: mixing tracked and external frames would mix units.
         // Localisation-only mode tracks in the map's units, whichever mode made the map.
+        self.clock.begin(input.received, self.raster.as_ref());
         let external = external_t_cw.is_some();
         let localising = self.config.mapping.localisation_only;
         if localising {
@@ -281,9 +301,50 @@ impl Pipeline {
 
     /// Touched counts of the current snapshot seen from `t_cw` (the keyframe policy's reference).
     fn touched_at(&mut self, t_cw: &Se3) -> Result<Vec<u32>> {
+        self.enter(Stage::KeyframeDecision);
         let options = self.render_options();
         self.tracking
             .touched_at(&self.snapshot, t_cw, &options, self.raster.as_mut())
+    }
+
+    /// The current frame enters `stage` ([`StageClock::enter`]).
+    fn enter(&mut self, stage: Stage) {
+        self.clock.enter(stage, self.raster.as_ref());
+    }
+
+    /// Closes the current frame's stage clock (after the caller applied its updates) and
+    /// returns where its time went.
+    pub fn end_frame(&mut self) -> StageBreakdown {
+        self.last_stages = self.clock.finish(self.raster.as_ref());
+        self.last_stages
+    }
+
+    /// The last finished frame's stages.
+    pub fn last_stages(&self) -> StageBreakdown {
+        self.last_stages
+    }
+
+    /// Mapper steps collected after the last frame ([`Pipeline::finish`]), taken.
+    pub fn take_late_stages(&mut self) -> StageBreakdown {
+        std::mem::take(&mut self.late_stages)
+    }
+
+    /// What both rasterizers (tracking and the mapper's) have rendered; `None` when either
+    /// does not count.
+    pub fn render_counters(&self) -> Option<RenderCounters> {
+        let mut total = self.raster.counters()?;
+        total += self.clock.mapper_renders()?;
+        Some(total)
+    }
+
+    /// BA iterations and the BA calls' forward renders over the run.
+    pub fn mapping_counts(&self) -> (u64, u64) {
+        (self.clock.ba_iterations, self.clock.ba_view_renders)
+    }
+
+    /// The tracking rasterizer's name (`"cpu"`, `"wgpu"`) and kernel ([`Rasterizer::kernel`]).
+    pub fn backend_name(&self) -> (&'static str, &'static str) {
+        (self.raster.name(), self.raster.kernel())
     }
 
     pub fn metric(&self) -> bool {
@@ -338,6 +399,24 @@ impl Pipeline {
             mapper_error: self.mapper_error.clone(),
             metric: self.metric,
             backend: format!("{} ({})", self.raster.name(), self.backend_reason),
+            tracking_ms: [
+                Stage::FrontEnd,
+                Stage::Prior,
+                Stage::Refine,
+                Stage::KeyframeDecision,
+            ]
+            .iter()
+            .map(|&s| self.last_stages.seconds(s))
+            .sum::<f64>()
+                * 1e3,
+            mapper: match &self.mapper {
+                None => MapperActivity::NotStarted,
+                Some(m) => match m.mapping_frame() {
+                    Some(frame_id) => MapperActivity::Mapping { frame_id },
+                    None if self.mapper_failed => MapperActivity::Failed,
+                    None => MapperActivity::Idle,
+                },
+            },
             ..SlamStatus::default()
         }
     }

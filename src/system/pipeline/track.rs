@@ -8,13 +8,14 @@ use crate::mapping::DenseCandidates;
 use crate::tracking::PriorSource;
 
 use super::super::config::PriorMode;
-use super::super::types::FrameState;
+use super::super::types::{FrameState, Stage};
 use super::{Buffered, FrameInput, Pipeline, PoseUpdate};
 use super::{pointmap_scale, state_of};
 
 impl Pipeline {
     pub(super) fn track_step(&mut self, input: FrameInput) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
+        self.enter(Stage::Refine);
         let out = self.tracking.track(
             &input.tracking,
             id,
@@ -23,6 +24,8 @@ impl Pipeline {
             self.raster.as_mut(),
             pointmap_scale(&self.config, &mut self.pair_scale),
         )?;
+        self.enter(Stage::KeyframeDecision);
+        self.clock.split_track(&out.timings);
         self.timings.frontend_ms = out.timings.front_end_s * 1e3;
         self.timings.prior_ms = (out.timings.prior_render_s + out.timings.pnp_s) * 1e3;
         self.timings.refine_ms = out.timings.refine_s * 1e3;
@@ -61,7 +64,9 @@ impl Pipeline {
                 is_keyframe: false,
             }]);
         }
+        self.enter(Stage::Insertion);
         let mut kf = self.keyframe_of(&buffered, out.t_cw, out.refine.exposure);
+        self.enter(Stage::FrontEnd);
         kf.dense = self
             .tracking
             .tracked_keyframe_dense(id, &buffered.input.tracking)
