@@ -267,6 +267,9 @@ impl Daemon {
         self.stats.keyframes = u64::from(s.keyframes);
         self.stats.map_gaussians = s.gaussians as u64;
         self.stats.map_bytes = s.map_bytes;
+        self.stats.last_tracking_us = (s.tracking_ms * 1e3).round() as u64;
+        self.stats.mapper_frame_id = s.mapper.frame_id().unwrap_or(0);
+        self.stats.mapper_state = s.mapper.code();
         self.stats.frames_dropped =
             self.sequences.dropped() + self.latest.superseded() + self.released_unprocessed;
         self.stats.publishers_seen = self.sequences.publishers();

@@ -393,6 +393,16 @@ pub struct DaemonStats {
     pub map_gaussians: u64,
     /// Bytes of the map.
     pub map_bytes: u64,
+    /// The last frame's tracking time (front end, prior, refinement, keyframe decision),
+    /// microseconds.
+    pub last_tracking_us: u64,
+    /// The frame whose keyframe the mapper is mapping when `mapper_state` is 2, else 0.
+    pub mapper_frame_id: u64,
+    /// The mapper's state: 0 not started, 1 idle, 2 mapping, 3 the last keyframe failed
+    /// (`opengs_slam::system::MapperActivity::code`).
+    pub mapper_state: u32,
+    /// Explicit padding; 0.
+    pub reserved: u32,
 }
 
 /// The daemon's answer to one [`ControlRequest`].
@@ -472,11 +482,13 @@ mod tests {
         assert_eq!(offset_of!(ControlRequest, use_pose), 264);
         assert_eq!(offset_of!(ControlRequest, t_wc), 280);
 
-        assert_eq!(size_of::<DaemonStats>(), 128);
-        assert_eq!(size_of::<ControlResponse>(), 400);
+        assert_eq!(size_of::<DaemonStats>(), 152);
+        assert_eq!(offset_of!(DaemonStats, last_tracking_us), 128);
+        assert_eq!(offset_of!(DaemonStats, mapper_state), 144);
+        assert_eq!(size_of::<ControlResponse>(), 424);
         assert_eq!(offset_of!(ControlResponse, stats), 8);
-        assert_eq!(offset_of!(ControlResponse, message_len), 136);
-        assert_eq!(offset_of!(ControlResponse, message), 144);
+        assert_eq!(offset_of!(ControlResponse, message_len), 160);
+        assert_eq!(offset_of!(ControlResponse, message), 168);
     }
 
     #[test]

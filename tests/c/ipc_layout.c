@@ -31,11 +31,13 @@ static_assert(offsetof(ControlRequest, path) == 8, "ControlRequest.path");
 static_assert(offsetof(ControlRequest, use_pose) == 264, "ControlRequest.use_pose");
 static_assert(offsetof(ControlRequest, t_wc) == 280, "ControlRequest.t_wc");
 
-static_assert(sizeof(DaemonStats) == 128, "DaemonStats size");
-static_assert(sizeof(ControlResponse) == 400, "ControlResponse size");
+static_assert(sizeof(DaemonStats) == 152, "DaemonStats size");
+static_assert(offsetof(DaemonStats, last_tracking_us) == 128, "DaemonStats.last_tracking_us");
+static_assert(offsetof(DaemonStats, mapper_state) == 144, "DaemonStats.mapper_state");
+static_assert(sizeof(ControlResponse) == 424, "ControlResponse size");
 static_assert(offsetof(ControlResponse, stats) == 8, "ControlResponse.stats");
-static_assert(offsetof(ControlResponse, message_len) == 136, "ControlResponse.message_len");
-static_assert(offsetof(ControlResponse, message) == 144, "ControlResponse.message");
+static_assert(offsetof(ControlResponse, message_len) == 160, "ControlResponse.message_len");
+static_assert(offsetof(ControlResponse, message) == 168, "ControlResponse.message");
 
 static_assert(PIXEL_FORMAT_GRAY8 == 1 && PIXEL_FORMAT_RGB8 == 2, "pixel format codes");
 static_assert(PIXEL_FORMAT_BGR8 == 3 && PIXEL_FORMAT_RGBA8 == 4, "pixel format codes");

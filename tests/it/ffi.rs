@@ -518,6 +518,41 @@ fn status_maps_and_sessions() {
     assert!(last_error().contains("OgsSlamStatus.struct_size"));
     assert_eq!(slam.status().frames, 1);
     assert_eq!(slam.status().mapper_error[0], 0);
+    // The appended fields: the last frame's tracking time and the mapper's state (no map yet
+    // after one frame).
+    let full = slam.status();
+    assert!(full.tracking_ms >= 0.0);
+    assert_eq!(
+        full.mapper_state,
+        opengs_slam::ffi::OgsMapperState::NotStarted as u32
+    );
+    assert_eq!(full.reserved, 0);
+    // A program built against the first header passes its smaller struct: it gets exactly its
+    // own bytes, and not one byte beyond them is written.
+    let v1 = opengs_slam::ffi::OGS_SLAM_STATUS_V1_SIZE as usize;
+    let mut old = vec![0xA5u8; std::mem::size_of::<OgsSlamStatus>() + 16];
+    old[..4].copy_from_slice(&(v1 as u32).to_ne_bytes());
+    assert_eq!(
+        unsafe { ogs_poll_status(slam.0, old.as_mut_ptr().cast::<OgsSlamStatus>()) },
+        OgsStatus::Ok,
+        "{}",
+        last_error()
+    );
+    assert!(
+        old[v1..].iter().all(|&b| b == 0xA5),
+        "bytes beyond the old struct written"
+    );
+    // SAFETY: the buffer holds a whole OgsSlamStatus (unaligned read).
+    let read = unsafe { old.as_ptr().cast::<OgsSlamStatus>().read_unaligned() };
+    assert_eq!(read.struct_size as usize, v1);
+    assert_eq!(read.frames, 1);
+    assert_eq!(read.budget_exhausted_frames, full.budget_exhausted_frames);
+    // One byte below the first version is refused.
+    old[..4].copy_from_slice(&(v1 as u32 - 8).to_ne_bytes());
+    assert_eq!(
+        unsafe { ogs_poll_status(slam.0, old.as_mut_ptr().cast::<OgsSlamStatus>()) },
+        OgsStatus::InvalidInput
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let map = CString::new(dir.path().join("map.ply").to_str().unwrap()).unwrap();

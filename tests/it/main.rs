@@ -11,6 +11,7 @@ mod lpips;
 mod pointmap;
 mod prereq;
 mod public_api;
+mod stage_timing;
 mod system;
 mod system_session;
 mod tracking;

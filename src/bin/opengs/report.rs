@@ -463,3 +463,36 @@ fn report_md(
     );
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+    use opengs_slam::experiment::{RunOptions, compute_metrics, run_sequence};
+    use opengs_slam::system::{CameraSection, SlamConfig};
+
+    #[test]
+    fn the_report_has_the_stage_plot() {
+        let seq = SyntheticStreet::new(SyntheticConfig {
+            width: 96,
+            height: 64,
+            frames: 8,
+            ..SyntheticConfig::default()
+        })
+        .unwrap();
+        let cal = opengs_slam::dataset::Sequence::calibration(&seq);
+        let config =
+            SlamConfig::preset("ci", CameraSection::new(cal.intrinsics, cal.distortion)).unwrap();
+        let run = run_sequence(&seq, &config, &RunOptions::default(), None, &mut |_| {}).unwrap();
+        let m = compute_metrics(&run, None).unwrap();
+        let out = std::env::temp_dir().join(format!("opengs-report-{}", std::process::id()));
+        super::write_all(&out, &seq, &run, &m).unwrap();
+        let plot = std::fs::metadata(out.join("stage_times.png")).expect("stage plot");
+        assert!(plot.len() > 0);
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        assert!(md.contains("](stage_times.png)"), "{md}");
+        assert!(md.contains("| bundle_adjustment |"), "{md}");
+        let json = std::fs::read_to_string(out.join("metrics.json")).unwrap();
+        assert!(json.contains("\"stage_seconds\""));
+        let _ = std::fs::remove_dir_all(&out);
+    }
+}

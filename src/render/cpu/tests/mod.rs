@@ -7,6 +7,7 @@
 
 mod bad_input;
 mod closed_form;
+mod counters;
 mod gradcheck;
 mod optimise;
 mod parity;

@@ -97,6 +97,9 @@ fn check<F: Float, S: GaussianSource<F>>(src: &S, cam: &Camera, opts: &RenderOpt
     assert_eq!(bits(&o), bits(&r.2), "opacity");
     assert_eq!(bits(&engine.final_t), bits(&r.3), "final transmittance");
     assert_eq!(engine.n_contrib, r.4, "contributors");
+    // The pair count is the per-pixel loop's work: its contributor counts summed.
+    let pairs: u64 = r.4.iter().map(|&n| u64::from(n)).sum();
+    assert_eq!(engine.pairs().0, pairs, "pixel-Gaussian pairs");
     let mut touched = Vec::new();
     engine.touched_into(&mut touched);
     assert_eq!(touched, r.5, "touch counts");
