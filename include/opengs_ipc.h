@@ -147,6 +147,16 @@ typedef struct {
   uint64_t map_gaussians;
   // Bytes of the map.
   uint64_t map_bytes;
+  // The last frame's tracking time (front end, prior, refinement, keyframe decision),
+  // microseconds.
+  uint64_t last_tracking_us;
+  // The frame whose keyframe the mapper is mapping when `mapper_state` is 2, else 0.
+  uint64_t mapper_frame_id;
+  // The mapper's state: 0 not started, 1 idle, 2 mapping, 3 the last keyframe failed
+  // (`opengs_slam::system::MapperActivity::code`).
+  uint32_t mapper_state;
+  // Explicit padding; 0.
+  uint32_t reserved;
 } DaemonStats;
 
 // The daemon's answer to one [`ControlRequest`].
