@@ -547,7 +547,7 @@ fn status_maps_and_sessions() {
     assert_eq!(read.struct_size as usize, v1);
     assert_eq!(read.frames, 1);
     assert_eq!(read.budget_exhausted_frames, full.budget_exhausted_frames);
-    // One byte below the first version is refused.
+    // A size below the first version's is refused.
     old[..4].copy_from_slice(&(v1 as u32 - 8).to_ne_bytes());
     assert_eq!(
         unsafe { ogs_poll_status(slam.0, old.as_mut_ptr().cast::<OgsSlamStatus>()) },

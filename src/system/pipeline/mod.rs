@@ -34,6 +34,9 @@
 //!    to the mapper ([`keyframes`]), whose refined keyframe poses flow back into the trajectory
 //!    and the tracker.
 //!
+//! Where a frame's time goes is the stage clock's ([`clock`]): each phase names the stage it
+//! enters, and the calls that span several stages are split by what they report.
+//!
 //! External poses (`push_frame_with_pose`, [`external`]) replace tracking: the same
 //! initialisation with the known relative pose (metric units), then keyframes by the same policy,
 //! mapped with their poses fixed.
