@@ -47,7 +47,9 @@ fn main() {
 fn generate_ipc_header() {
     println!("cargo:rerun-if-changed=src/ipc/messages.rs");
     println!("cargo:rerun-if-changed=cbindgen_ipc.toml");
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    // Read at run time: the compiled build script is shared by every checkout that uses one
+    // target dir, so a path fixed at its compile time would write into another checkout.
+    let root = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_default());
     let config = match cbindgen::Config::from_file(root.join("cbindgen_ipc.toml")) {
         Ok(c) => c,
         Err(e) => panic!("cbindgen_ipc.toml: {e}"),
