@@ -32,6 +32,29 @@ fn clamp_tiles(v: f32, max_tiles: u32) -> u32 {
     return u32(min(max(floor(v), 0.0), f32(max_tiles)));
 }
 
+// The tiles [t.x, t.y) of the 3-sigma range along one axis that hold an integer pixel of
+// [m - ext, m + ext] inside the image of `pixels` pixels (cpu/binning.rs `footprint_tiles`):
+// a Gaussian composites nowhere else, so it is binned nowhere else. Empty: (0, 0).
+fn footprint_axis(t: vec2<u32>, m: f32, ext: f32, pixels: u32) -> vec2<u32> {
+    let lo = m - ext;
+    let hi = m + ext;
+    let n = f32(pixels);
+    if (!(lo < n) || !(hi >= 0.0) || hi < lo) {
+        return vec2<u32>(0u, 0u);
+    }
+    let p0 = u32(max(ceil(lo), 0.0));
+    let p1 = u32(min(floor(hi), n - 1.0));
+    if (p0 > p1) {
+        return vec2<u32>(0u, 0u);
+    }
+    let a = max(t.x, p0 / TILE_SIDE);
+    let b = min(t.y, p1 / TILE_SIDE + 1u);
+    if (a >= b) {
+        return vec2<u32>(0u, 0u);
+    }
+    return vec2<u32>(a, b);
+}
+
 @compute @workgroup_size(WORKGROUP_SIZE)
 fn project(
     @builtin(local_invocation_index) t: u32,
@@ -121,8 +144,9 @@ fn project(
     let opacity = 1.0 / (1.0 + exp(-p0.w));
     // Footprint (cpu/composite.rs `footprint`): the half-extents of the ellipse outside which
     // alpha < 1/255, from Sigma_xx = a and Sigma_yy = c, widened for the f32 rounding of the
-    // exponent (which grows with the condition number kappa); only the backward uses it, to skip
-    // a tile's entry uniformly, so it must never be too small: its margins are 4x the CPU's.
+    // exponent (which grows with the condition number kappa); the binning below and the backward's
+    // uniform skip of a tile's entry rely on it, so it must never be too small: its margins are 4x
+    // the CPU's.
     var ext = vec2<f32>(-1.0, -1.0);
     let skip_below = log(ALPHA_MIN) - log(opacity) - 1e-3;
     if (skip_below < 0.0) {
@@ -140,8 +164,17 @@ fn project(
     splats[3u * i] = vec4<f32>(u, v, p_c.z, opacity);
     splats[3u * i + 1u] = vec4<f32>(conic, ext.x);
     splats[3u * i + 2u] = vec4<f32>(max(rgb, vec3<f32>(0.0)), ext.y);
-    rects[i] = vec2<u32>(x0 | (x1 << 16u), y0 | (y1 << 16u));
-    counts[i] = (x1 - x0) * (y1 - y0);
+    // Binned to the tiles of the rectangle where the footprint box holds a pixel; visibility and
+    // the radius stay the 3-sigma rectangle's. No tile: visible, composited nowhere.
+    let bx = footprint_axis(vec2<u32>(x0, x1), u, ext.x, frame.size.x);
+    let by = footprint_axis(vec2<u32>(y0, y1), v, ext.y, frame.size.y);
+    if (bx.x < bx.y && by.x < by.y) {
+        rects[i] = vec2<u32>(bx.x | (bx.y << 16u), by.x | (by.y << 16u));
+        counts[i] = (bx.y - bx.x) * (by.y - by.x);
+    } else {
+        rects[i] = vec2<u32>(0u, 0u);
+        counts[i] = 0u;
+    }
     radii[i] = u32(min(radius, 4294967040.0));
     atomicAdd(&stats[0], 1u);
 }

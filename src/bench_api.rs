@@ -33,3 +33,8 @@ pub mod imgproc {
 pub mod geometry {
     pub use crate::geometry::essential::sampson_distance;
 }
+
+/// The CPU rasterizer's binning rule (benches/rasterizer.rs compares the rules).
+pub mod render {
+    pub use crate::render::cpu::BinningRule;
+}

@@ -11,6 +11,14 @@
 //! the tile id as the most significant part this is the order (tile, depth, index) the GPU
 //! backend reproduces with its depth-then-stable-tile sort.
 //!
+//! Which tiles: those of the 3-sigma rectangle ([`BinningRule::ThreeSigma`], 3DGS's `getRect`)
+//! in which the opacity-aware footprint holds a pixel ([`BinningRule::Footprint`], the
+//! default). Compositing visits only the footprint's pixels ([`TileEntry::window`]), so a
+//! Gaussian binned to a tile where that window is empty does nothing there: the forward
+//! multiplies by exactly 1 and adds exact zeros, the backward's splat gradient for that tile is
+//! exactly zero (a sum from +0 of +-0 terms), and dropping such tiles changes no output bit
+//! (only the list positions, consistently in the forward and the backward).
+//!
 //! Slots: Gaussian `i` touches `rect.count()` tiles; its `k`-th tile in row-major order within
 //! its rectangle is slot `offsets[i] + k`, and `pos_of_slot[slot]` is its position in that tile
 //! band's key list. The backward sums a Gaussian's per-tile gradients in slot order, a fixed order
@@ -21,6 +29,56 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use super::composite::{RasterParams, TileEntry};
 use super::float::Float;
 use super::projection::{Rect, SplatGrad};
+use crate::render::TILE_SIZE;
+
+/// Which tiles a Gaussian is binned to (see the module documentation).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum BinningRule {
+    /// The tiles of the 3-sigma rectangle where the footprint window holds a pixel.
+    #[default]
+    Footprint,
+    /// Every tile of the 3-sigma rectangle (3DGS's `getRect`): the reference the tests and the
+    /// benchmark compare against.
+    ThreeSigma,
+}
+
+/// The tiles of `rect` (3-sigma) in which [`TileEntry::window`] of a splat at `mean` with
+/// footprint half-extents `extent` is not empty, for an image of `size = [width, height]`
+/// pixels; an empty rectangle when there is none. Per axis these are the tiles holding an
+/// integer pixel of `[mean - extent, mean + extent]` inside the image, from the same `F`
+/// operations as `window`, so the decision is the one compositing takes, bit for bit.
+pub(crate) fn footprint_tiles<F: Float>(
+    rect: Rect,
+    mean: [F; 2],
+    extent: [F; 2],
+    size: [usize; 2],
+) -> Rect {
+    let tile = TILE_SIZE as usize;
+    let axis = |t0: u16, t1: u16, m: F, ext: F, pixels: usize| -> Option<(u16, u16)> {
+        let (lo, hi) = (m - ext, m + ext);
+        let n = F::from_f64(pixels as f64);
+        // `window`'s emptiness tests (`!(lo < n)` also catches NaN).
+        if !(lo < n) || !(hi >= F::ZERO) || hi < lo {
+            return None;
+        }
+        // First and last pixel in range: `ceil(lo)` may be `n` (then there is none).
+        let p0 = lo.ceil().max(F::ZERO).to_f64() as usize;
+        let p1 = hi.floor().min(n - F::ONE).to_f64() as usize;
+        if p0 > p1 {
+            return None;
+        }
+        let a = t0.max((p0 / tile) as u16);
+        let b = t1.min((p1 / tile + 1) as u16);
+        (a < b).then_some((a, b))
+    };
+    match (
+        axis(rect.x0, rect.x1, mean[0], extent[0], size[0]),
+        axis(rect.y0, rect.y1, mean[1], extent[1], size[1]),
+    ) {
+        (Some((x0, x1)), Some((y0, y1))) => Rect { x0, x1, y0, y1 },
+        _ => Rect::default(),
+    }
+}
 
 /// Rows `d(u, v, A, B, C, z) / d tau` of one Gaussian (the normal equations' per-Gaussian
 /// twist rows, kept per tile in [`Band::ne_rows`]).

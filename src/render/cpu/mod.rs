@@ -45,6 +45,7 @@ use rayon::prelude::*;
 
 use self::backward::{BandMode, PixelInputs};
 use self::binning::Band;
+pub use self::binning::BinningRule;
 use self::binning::PoseRows;
 use self::composite::RasterParams;
 use self::float::Float;
@@ -150,6 +151,8 @@ pub(crate) struct Engine<F> {
     /// Per Gaussian: twist rows for the normal equations.
     pose_rows: Vec<PoseRows<F>>,
     stats: RenderStats,
+    /// Which tiles a Gaussian is binned to (outputs are the same bits either way).
+    binning: BinningRule,
 }
 
 impl<F: Float> Engine<F> {
@@ -185,7 +188,7 @@ impl<F: Float> Engine<F> {
     ) -> Result<RenderStats> {
         // Whatever happens below, the previous forward's state is gone.
         self.cam = None;
-        let cam = CameraF::<F>::new(camera, options);
+        let cam = CameraF::<F>::new(camera, options).with_binning(self.binning);
         let (width, height) = (cam.width, cam.height);
         let npix = width * height;
         for (name, len, want) in [
@@ -531,6 +534,12 @@ impl CpuRasterizer {
     /// A rasterizer with empty buffers (they grow on the first frame).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Selects the binning rule (the benchmark compares them; outputs are identical).
+    #[doc(hidden)]
+    pub fn set_binning_rule(&mut self, rule: BinningRule) {
+        self.engine.binning = rule;
     }
 }
 

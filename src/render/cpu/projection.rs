@@ -10,6 +10,7 @@
 //! the chain rule back to the map's parameters and to the camera twist (paths: 2D mean and depth
 //! through `p_c`; covariance through `J(p_c)` and through `W`).
 
+use super::binning::{BinningRule, footprint_tiles};
 use super::composite::{RasterParams, footprint};
 use super::float::Float;
 use super::source::GaussianParams;
@@ -35,6 +36,8 @@ pub(crate) struct CameraF<F> {
     pub height: usize,
     pub tiles_x: usize,
     pub tiles_y: usize,
+    /// Which tiles a Gaussian is binned to.
+    pub binning: BinningRule,
 }
 
 impl<F: Float> CameraF<F> {
@@ -87,7 +90,13 @@ impl<F: Float> CameraF<F> {
             height,
             tiles_x: width.div_ceil(tile),
             tiles_y: height.div_ceil(tile),
+            binning: BinningRule::default(),
         }
+    }
+
+    /// The same camera with another binning rule.
+    pub fn with_binning(self, binning: BinningRule) -> Self {
+        Self { binning, ..self }
     }
 
     /// `W p + t`.
@@ -151,6 +160,7 @@ pub(crate) enum Projected<F> {
     Visible {
         raster: RasterParams<F>,
         geom: GeomParams<F>,
+        /// The tiles it is binned to (see [`BinningRule`]).
         rect: Rect,
         radius: u32,
     },
@@ -346,6 +356,12 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
 
     let opacity = F::ONE / (F::ONE + (-g.opacity_logit).exp());
     let extent = footprint(conic, opacity);
+    // Visibility and the radius stay the 3-sigma rectangle's; only the binned tiles shrink
+    // (possibly to none: then the Gaussian is visible but composited nowhere, as before).
+    let rect = match cam.binning {
+        BinningRule::Footprint => footprint_tiles(rect, [u, v], extent, [cam.width, cam.height]),
+        BinningRule::ThreeSigma => rect,
+    };
     let mut color = [F::ZERO; 3];
     for (ch_i, (dst, src)) in color.iter_mut().zip(g.color).enumerate() {
         if src < F::ZERO {

@@ -6,6 +6,7 @@
 //! discontinuity.
 
 mod bad_input;
+mod binning;
 mod closed_form;
 mod gradcheck;
 mod optimise;
