@@ -6,11 +6,13 @@
 //! `RASTER_BENCH_REPS`, default 3; the median is printed). The scenes are synthetic: Gaussians
 //! spread over the view frustum at depths 2-40 with screen sizes log-uniform in 0.7-8 px (sigma),
 //! a rough stand-in for a street map; "ns/isect" divides the time by the Gaussian-tile
-//! intersections.
+//! intersections. Each case runs twice on the same scene, with 3DGS's 3-sigma binning ("3sig")
+//! and with the footprint binning the rasterizer uses ("foot"); their outputs are the same bits.
 
 use std::time::Instant;
 
 use nalgebra::Vector3;
+use opengs_slam::bench_api::render::BinningRule;
 use opengs_slam::gaussians::GaussianMap;
 use opengs_slam::geometry::{Intrinsics, Se3, So3};
 use opengs_slam::imgproc::ImageF32;
@@ -86,9 +88,10 @@ fn main() {
     let threads = rayon::current_num_threads();
     println!("CPU rasterizer, {threads} rayon threads, median of {reps} runs, times in ms");
     println!(
-        "{:>7} {:>9} {:>9} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8} {:>8}",
+        "{:>7} {:>9} {:>5} {:>9} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8} {:>8}",
         "N",
         "image",
+        "bins",
         "isects",
         "fwd",
         "fwd+pose",
@@ -106,62 +109,69 @@ fn main() {
             }
             let (map, cam) = scene(n, w, h, 42 + n as u64);
             let (wu, hu) = (w as usize, h as usize);
-            let mut r = CpuRasterizer::new();
-            let mut out = RenderOutput::new(wu, hu).expect("output");
-            let mut g = Gradients::default();
-            let mut rng = Rng(7);
-            let mk = |c: usize, rng: &mut Rng| {
-                let data = (0..wu * hu * c)
-                    .map(|_| rng.range(-1e-4, 1e-4) as f32)
-                    .collect();
-                ImageF32::from_planar(wu, hu, c, data).expect("image")
-            };
-            let (gc, gd, go) = (mk(3, &mut rng), mk(1, &mut rng), mk(1, &mut rng));
-            let up = OutputGradients {
-                color: Some(&gc),
-                depth: Some(&gd),
-                opacity: Some(&go),
-            };
-            // Warm-up: grows every buffer.
-            r.forward(&map, &cam, &opts, &mut out).expect("forward");
-            r.backward(&up, GradientRequest::All, &mut g)
-                .expect("backward");
-            let mut time = |request: Option<GradientRequest>| {
-                median(
-                    (0..reps)
-                        .map(|_| {
-                            let t0 = Instant::now();
-                            r.forward(&map, &cam, &opts, &mut out).expect("forward");
-                            if let Some(req) = request {
-                                r.backward(&up, req, &mut g).expect("backward");
-                            }
-                            t0.elapsed().as_secs_f64() * 1e3
-                        })
-                        .collect(),
-                )
-            };
-            let fwd = time(None);
-            let pose = time(Some(GradientRequest::Pose));
-            let ones = ImageF32::filled(wu, hu, 3, 1.0).expect("weights");
-            let ne = time(Some(GradientRequest::PoseNormalEquations(OutputWeights {
-                color: Some(&ones),
-                ..Default::default()
-            })));
-            let full = time(Some(GradientRequest::All));
-            let isects = out.stats.intersections as f64;
-            println!(
-                "{:>7} {:>9} {:>9} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>8.1} {:>8.1}",
-                n,
-                format!("{w}x{h}"),
-                out.stats.intersections,
-                fwd,
-                pose,
-                ne,
-                full,
-                fwd * 1e6 / isects,
-                pose * 1e6 / isects,
-                full * 1e6 / isects
-            );
+            for (rule, rule_name) in [
+                (BinningRule::ThreeSigma, "3sig"),
+                (BinningRule::Footprint, "foot"),
+            ] {
+                let mut r = CpuRasterizer::new();
+                r.set_binning_rule(rule);
+                let mut out = RenderOutput::new(wu, hu).expect("output");
+                let mut g = Gradients::default();
+                let mut rng = Rng(7);
+                let mk = |c: usize, rng: &mut Rng| {
+                    let data = (0..wu * hu * c)
+                        .map(|_| rng.range(-1e-4, 1e-4) as f32)
+                        .collect();
+                    ImageF32::from_planar(wu, hu, c, data).expect("image")
+                };
+                let (gc, gd, go) = (mk(3, &mut rng), mk(1, &mut rng), mk(1, &mut rng));
+                let up = OutputGradients {
+                    color: Some(&gc),
+                    depth: Some(&gd),
+                    opacity: Some(&go),
+                };
+                // Warm-up: grows every buffer.
+                r.forward(&map, &cam, &opts, &mut out).expect("forward");
+                r.backward(&up, GradientRequest::All, &mut g)
+                    .expect("backward");
+                let mut time = |request: Option<GradientRequest>| {
+                    median(
+                        (0..reps)
+                            .map(|_| {
+                                let t0 = Instant::now();
+                                r.forward(&map, &cam, &opts, &mut out).expect("forward");
+                                if let Some(req) = request {
+                                    r.backward(&up, req, &mut g).expect("backward");
+                                }
+                                t0.elapsed().as_secs_f64() * 1e3
+                            })
+                            .collect(),
+                    )
+                };
+                let fwd = time(None);
+                let pose = time(Some(GradientRequest::Pose));
+                let ones = ImageF32::filled(wu, hu, 3, 1.0).expect("weights");
+                let ne = time(Some(GradientRequest::PoseNormalEquations(OutputWeights {
+                    color: Some(&ones),
+                    ..Default::default()
+                })));
+                let full = time(Some(GradientRequest::All));
+                let isects = out.stats.intersections as f64;
+                println!(
+                    "{:>7} {:>9} {:>5} {:>9} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>8.1} {:>8.1}",
+                    n,
+                    format!("{w}x{h}"),
+                    rule_name,
+                    out.stats.intersections,
+                    fwd,
+                    pose,
+                    ne,
+                    full,
+                    fwd * 1e6 / isects,
+                    pose * 1e6 / isects,
+                    full * 1e6 / isects
+                );
+            }
         }
     }
 }

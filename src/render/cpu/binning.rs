@@ -12,9 +12,10 @@
 //! backend reproduces with its depth-then-stable-tile sort.
 //!
 //! Which tiles: those of the 3-sigma rectangle ([`BinningRule::ThreeSigma`], 3DGS's `getRect`)
-//! in which the opacity-aware footprint holds a pixel ([`BinningRule::Footprint`], the
-//! default). Compositing visits only the footprint's pixels ([`TileEntry::window`]), so a
-//! Gaussian binned to a tile where that window is empty does nothing there: the forward
+//! in which the opacity-aware footprint, widened to the GPU backend's margins, holds a pixel
+//! ([`BinningRule::Footprint`], the default). Compositing visits only the footprint's pixels
+//! ([`TileEntry::window`]), so a Gaussian binned to a tile where that window is empty does
+//! nothing there: the forward
 //! multiplies by exactly 1 and adds exact zeros, the backward's splat gradient for that tile is
 //! exactly zero (a sum from +0 of +-0 terms), and dropping such tiles changes no output bit
 //! (only the list positions, consistently in the forward and the backward).
@@ -42,11 +43,11 @@ pub enum BinningRule {
     ThreeSigma,
 }
 
-/// The tiles of `rect` (3-sigma) in which [`TileEntry::window`] of a splat at `mean` with
-/// footprint half-extents `extent` is not empty, for an image of `size = [width, height]`
-/// pixels; an empty rectangle when there is none. Per axis these are the tiles holding an
-/// integer pixel of `[mean - extent, mean + extent]` inside the image, from the same `F`
-/// operations as `window`, so the decision is the one compositing takes, bit for bit.
+/// The tiles of `rect` (3-sigma) holding an integer pixel of `[mean - extent, mean + extent]`
+/// per axis inside an image of `size = [width, height]` pixels; an empty rectangle when there
+/// is none. Computed with the operations of [`TileEntry::window`] (monotone in the extent), so
+/// with `extent` at least the footprint's (`composite::binning_extent`) it keeps every tile in
+/// which `window` is not empty.
 pub(crate) fn footprint_tiles<F: Float>(
     rect: Rect,
     mean: [F; 2],

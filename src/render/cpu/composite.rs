@@ -51,6 +51,41 @@ pub(crate) fn footprint<F: Float>(conic: [F; 3], opacity: F) -> [F; 2] {
     [F::from_f64(ext_x), F::from_f64(ext_y)]
 }
 
+/// The half-extents a Gaussian is binned by: per axis the larger of [`footprint`]'s `extent` and
+/// the GPU backend's footprint (shaders/project.wgsl, 4x the margins, from the covariance
+/// `(a, b, c)`, its determinant and larger eigenvalue `lmax`), mirrored operation for operation
+/// in the working type. Being at least `extent`, it keeps every tile where compositing visits a
+/// pixel; being the GPU's, both backends bin a Gaussian to the same tiles (up to the rounding
+/// of `f32` transcendentals on the GPU).
+pub(crate) fn binning_extent<F: Float>(
+    cov: [F; 3],
+    det: F,
+    lmax: F,
+    opacity: F,
+    extent: [F; 2],
+) -> [F; 2] {
+    let f = F::from_f64;
+    let skip_below = F::from_f32(ALPHA_MIN).ln() - opacity.ln() - f(1e-3);
+    let gpu = if skip_below < F::ZERO {
+        let kappa = lmax * lmax / det;
+        let slack = f(64.0 * 1.1920929e-7) * kappa;
+        if slack < f(0.25) && kappa.is_finite() {
+            let grow = f(1.0 + 4e-3) + slack;
+            let r2 = f(-2.0) * skip_below;
+            [
+                (r2 * cov[0]).sqrt() * grow + f(4e-3),
+                (r2 * cov[2]).sqrt() * grow + f(4e-3),
+            ]
+        } else {
+            [f(f64::INFINITY); 2]
+        }
+    } else {
+        [-F::ONE; 2]
+    };
+    // `max` keeps `extent` where the other is NaN (it cannot be: all inputs are finite).
+    [extent[0].max(gpu[0]), extent[1].max(gpu[1])]
+}
+
 /// What compositing needs of a visible Gaussian (gathered per tile).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub(crate) struct RasterParams<F> {

@@ -11,7 +11,7 @@
 //! through `p_c`; covariance through `J(p_c)` and through `W`).
 
 use super::binning::{BinningRule, footprint_tiles};
-use super::composite::{RasterParams, footprint};
+use super::composite::{RasterParams, binning_extent, footprint};
 use super::float::Float;
 use super::source::GaussianParams;
 use crate::render::{COV2D_DILATION, Camera, MIN_QUATERNION_NORM2, RenderOptions, TILE_SIZE};
@@ -329,7 +329,8 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
     let half = F::from_f64(0.5);
     let mid = half * (a + c);
     let hd = half * (a - c);
-    let disc = (hd * hd + b * b).max(F::from_f64(0.1));
+    let disc_raw = hd * hd + b * b;
+    let disc = disc_raw.max(F::from_f64(0.1));
     let lambda = mid + disc.sqrt();
     let radius = (F::from_f64(3.0) * lambda.sqrt()).ceil();
 
@@ -359,7 +360,11 @@ pub(crate) fn project<F: Float>(cam: &CameraF<F>, g: &GaussianParams<F>) -> Proj
     // Visibility and the radius stay the 3-sigma rectangle's; only the binned tiles shrink
     // (possibly to none: then the Gaussian is visible but composited nowhere, as before).
     let rect = match cam.binning {
-        BinningRule::Footprint => footprint_tiles(rect, [u, v], extent, [cam.width, cam.height]),
+        BinningRule::Footprint => {
+            let lmax = mid + disc_raw.sqrt();
+            let bins = binning_extent([a, b, c], det, lmax, opacity, extent);
+            footprint_tiles(rect, [u, v], bins, [cam.width, cam.height])
+        }
         BinningRule::ThreeSigma => rect,
     };
     let mut color = [F::ZERO; 3];
