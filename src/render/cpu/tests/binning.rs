@@ -73,8 +73,10 @@ fn run<F: Float, S: GaussianSource<F>>(
     rule: BinningRule,
 ) -> (Vec<Vec<u64>>, usize) {
     let npix = cam.width() * cam.height();
-    let mut engine = Engine::<F>::default();
-    engine.binning = rule;
+    let mut engine = Engine::<F> {
+        binning: rule,
+        ..Default::default()
+    };
     let (mut color, mut depth, mut opacity) = (
         vec![F::ZERO; 3 * npix],
         vec![F::ZERO; npix],
