@@ -123,6 +123,7 @@ impl<F: Float> Band<F> {
     /// per-pixel loop, and each splat's gradient sums its pixels in row-major order. Returns the
     /// pixel-Gaussian pairs a reverse per-pixel loop visits (the contributor counts of the
     /// pixels with a non-zero upstream, summed once per pixel outside the row loops).
+    #[inline(always)]
     pub fn backward(
         &mut self,
         cam: &CameraF<F>,

@@ -84,6 +84,7 @@ impl<F: Float> Band<F> {
     /// Composites every pixel of the band and adds its touch counts to `touched`; returns the
     /// pixel-Gaussian pairs a per-pixel loop visits (each pixel's contributor count summed,
     /// counted where the outputs are written: nothing is added inside the compositing loop).
+    #[inline(always)]
     pub fn forward(
         &mut self,
         cam: &CameraF<F>,

@@ -32,6 +32,7 @@ mod binning;
 mod composite;
 mod float;
 mod forward;
+mod kernel;
 mod normal_equations;
 mod projection;
 mod source;
@@ -46,6 +47,7 @@ use rayon::prelude::*;
 use self::backward::{BandMode, PixelInputs};
 use self::binning::Band;
 pub use self::binning::BinningRule;
+pub use self::kernel::CpuKernel;
 use self::binning::PoseRows;
 use self::composite::RasterParams;
 use self::float::Float;
@@ -157,6 +159,8 @@ pub(crate) struct Engine<F> {
     backward_pairs: u64,
     /// Which tiles a Gaussian is binned to (outputs are the same bits either way).
     binning: BinningRule,
+    /// Which compiled form of the compositing loops runs (outputs are the same bits either way).
+    kernel: CpuKernel,
 }
 
 impl<F: Float> Engine<F> {
@@ -306,6 +310,7 @@ impl<F: Float> Engine<F> {
         let (g, b) = rest.split_at_mut(npix);
         {
             let (raster, touched, background) = (&self.raster, &self.touched, self.background);
+            let kernel = self.kernel;
             self.forward_pairs = (
                 self.bands.par_iter_mut(),
                 r.par_chunks_mut(band_len),
@@ -318,7 +323,8 @@ impl<F: Float> Engine<F> {
             )
                 .into_par_iter()
                 .map(|(band, r, g, b, depth, opacity, final_t, n_contrib)| {
-                    band.forward(
+                    kernel.forward(
+                        band,
                         &cam,
                         raster,
                         background,
@@ -385,10 +391,11 @@ impl<F: Float> Engine<F> {
         };
         {
             let (raster, geom, background) = (&self.raster, &self.geom, self.background);
+            let kernel = self.kernel;
             self.backward_pairs = self
                 .bands
                 .par_iter_mut()
-                .map(|band| band.backward(&cam, raster, geom, background, &input, mode))
+                .map(|band| kernel.backward(band, &cam, raster, geom, background, &input, mode))
                 .sum();
         }
         out.pose_hessian = None;
@@ -563,11 +570,23 @@ impl CpuRasterizer {
     pub fn set_binning_rule(&mut self, rule: BinningRule) {
         self.engine.binning = rule;
     }
+
+    /// Selects the compositing kernel (the default is [`CpuKernel::detect`]'s); an error, and
+    /// no change, when this CPU cannot run it.
+    #[doc(hidden)]
+    pub fn set_kernel(&mut self, kernel: CpuKernel) -> Result<()> {
+        self.engine.kernel = kernel.checked()?;
+        Ok(())
+    }
 }
 
 impl Rasterizer for CpuRasterizer {
     fn name(&self) -> &'static str {
         "cpu"
+    }
+
+    fn kernel(&self) -> &'static str {
+        self.engine.kernel.name()
     }
 
     fn discard_forward(&mut self) {

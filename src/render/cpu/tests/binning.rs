@@ -10,11 +10,11 @@ use super::{MapF64, Rng, camera, gaussian_at, random_pose, random_quaternion};
 use crate::render::cpu::binning::BinningRule;
 use crate::render::cpu::float::Float;
 use crate::render::cpu::source::GaussianSource;
-use crate::render::cpu::{Engine, Planes, Request, UpstreamPlanes};
+use crate::render::cpu::{CpuKernel, Engine, Planes, Request, UpstreamPlanes};
 use crate::render::{Camera, Gradients, RenderOptions};
 
 /// A stress scene of `100 x 72` pixels (7 x 5 tiles, partial edge tiles).
-fn stress_scene(seed: u64) -> (MapF64, Camera, RenderOptions) {
+pub(super) fn stress_scene(seed: u64) -> (MapF64, Camera, RenderOptions) {
     let mut rng = Rng::new(seed);
     let (w, h) = (100u32, 72u32);
     let f = rng.range(60.0, 90.0);
@@ -65,16 +65,18 @@ fn bits_n<F: Float, const N: usize>(v: &[[F; N]]) -> Vec<u64> {
 }
 
 /// Everything one rule produces for a scene, as bits, and its intersection count.
-fn run<F: Float, S: GaussianSource<F>>(
+pub(super) fn run<F: Float, S: GaussianSource<F>>(
     src: &S,
     cam: &Camera,
     opts: &RenderOptions,
     upstream: &[Vec<F>; 3],
     rule: BinningRule,
+    kernel: CpuKernel,
 ) -> (Vec<Vec<u64>>, usize) {
     let npix = cam.width() * cam.height();
     let mut engine = Engine::<F> {
         binning: rule,
+        kernel: kernel.checked().expect("kernel"),
         ..Default::default()
     };
     let (mut color, mut depth, mut opacity) = (
@@ -142,7 +144,7 @@ fn run<F: Float, S: GaussianSource<F>>(
     (out, stats.intersections)
 }
 
-fn upstream<F: Float>(rng: &mut Rng, npix: usize) -> [Vec<F>; 3] {
+pub(super) fn upstream<F: Float>(rng: &mut Rng, npix: usize) -> [Vec<F>; 3] {
     // Squared so that some weights of the normal equations are positive and none negative.
     let mut v = |n: usize, s: f64, sq: bool| -> Vec<F> {
         (0..n)
@@ -169,8 +171,8 @@ fn footprint_binning_changes_no_bit_of_any_output() {
         let mut rng = Rng::new(seed + 1000);
         let up32 = upstream::<f32>(&mut rng, npix);
         let up64 = upstream::<f64>(&mut rng, npix);
-        let (old, n_old) = run(&map32, &cam, &opts, &up32, BinningRule::ThreeSigma);
-        let (new, n_new) = run(&map32, &cam, &opts, &up32, BinningRule::Footprint);
+        let (old, n_old) = run(&map32, &cam, &opts, &up32, BinningRule::ThreeSigma, CpuKernel::Portable);
+        let (new, n_new) = run(&map32, &cam, &opts, &up32, BinningRule::Footprint, CpuKernel::Portable);
         for (k, (a, b)) in old.iter().zip(&new).enumerate() {
             assert!(a == b, "seed {seed}, f32: output {k} differs");
         }
@@ -180,8 +182,8 @@ fn footprint_binning_changes_no_bit_of_any_output() {
         );
         old_total += n_old;
         new_total += n_new;
-        let (old, n_old) = run(&map64, &cam, &opts, &up64, BinningRule::ThreeSigma);
-        let (new, n_new) = run(&map64, &cam, &opts, &up64, BinningRule::Footprint);
+        let (old, n_old) = run(&map64, &cam, &opts, &up64, BinningRule::ThreeSigma, CpuKernel::Portable);
+        let (new, n_new) = run(&map64, &cam, &opts, &up64, BinningRule::Footprint, CpuKernel::Portable);
         for (k, (a, b)) in old.iter().zip(&new).enumerate() {
             assert!(a == b, "seed {seed}, f64: output {k} differs");
         }

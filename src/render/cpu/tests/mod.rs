@@ -10,6 +10,7 @@ mod binning;
 mod closed_form;
 mod counters;
 mod gradcheck;
+mod kernel;
 mod optimise;
 mod parity;
 mod reference;
