@@ -40,11 +40,16 @@
 //! iterations, the covisibility prune (a forward over the window, counting the keyframes whose
 //! render touched each Gaussian) runs when the window is full.
 //!
+//! Beyond the paper, an iteration may render a sample of the window, the counter then advancing
+//! by the fraction of the views rendered, and a call may stop once its loss is flat
+//! ([`schedule`]); both are off in the paper's schedule.
+//!
 //! # Deviations from the reference (bugs fixed)
 //! - Gradient leak: the reference's prune pass runs a backward and never clears the gradients, which
 //!   leak into the next mapping step; here the covisibility pass is forward-only.
 //! - The covisibility counts are written to `GaussianMap::observation_count`.
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use crate::error::{Error, Result};
@@ -70,6 +75,8 @@ use super::densify::{
     prune_by_covisibility,
 };
 use super::iso::add_isotropic_loss;
+pub use schedule::EarlyStopConfig;
+use schedule::{EarlyStop, ScheduleClock, sample_window_views};
 
 /// One keyframe as the bundle adjustment sees it (read-only inputs).
 #[derive(Debug, Clone, Copy)]
@@ -200,7 +207,9 @@ impl BaRun {
     }
 }
 
-/// Settings of the bundle adjustment (reference values in [`BaConfig::reference`]).
+/// Settings of the bundle adjustment (reference values in [`BaConfig::reference`]; the paper's
+/// schedule renders every view in every iteration and runs every iteration: `views_per_iteration
+/// = 0`, `early_stop = None`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaConfig {
     /// Iterations per keyframe (150; MonoGS: 10).
@@ -240,6 +249,12 @@ pub struct BaConfig {
     pub render: RenderOptions,
     /// Seed of the random older views and of the split positions.
     pub seed: u64,
+    /// Window views rendered per iteration, the newest keyframe included; 0 renders all (the
+    /// paper). The random older views come on top ([`schedule`], "View sampling").
+    pub views_per_iteration: usize,
+    /// Stop a call once its loss stops falling ([`schedule`], "Convergence stop"); `None` runs
+    /// every iteration (the paper).
+    pub early_stop: Option<EarlyStopConfig>,
 }
 
 impl BaConfig {
@@ -267,6 +282,8 @@ impl BaConfig {
                 ..RenderOptions::default()
             },
             seed: 0,
+            views_per_iteration: 0,
+            early_stop: None,
         }
     }
 
@@ -297,6 +314,9 @@ impl BaConfig {
         }
         if self.covisibility_newest == 0 {
             return Err(Error::invalid("ba.covisibility_newest", "must be > 0"));
+        }
+        if let Some(e) = &self.early_stop {
+            e.validate()?;
         }
         Ok(())
     }
@@ -331,8 +351,16 @@ impl StageTimes {
 pub struct BaReport {
     /// Iterations run.
     pub iterations: usize,
-    /// Views rendered per iteration (window plus random older views).
+    /// Views rendered per iteration (window plus random older views; with view sampling the
+    /// mean over the call's iterations, rounded).
     pub views_per_iteration: usize,
+    /// Forward renders of the call's iterations (the covisibility pass not included).
+    pub view_renders: usize,
+    /// How far the call advanced the iteration counter (= `iterations` for the paper's
+    /// schedule; fewer with view sampling, [`schedule`], "View-iteration counting").
+    pub schedule_steps: u64,
+    /// Whether the convergence stop ended the call before `iterations` of the run.
+    pub stopped_early: bool,
     /// Free poses.
     pub free_poses: usize,
     /// Total loss of the first iteration (before its step).
@@ -411,6 +439,12 @@ pub struct LocalBundleAdjuster {
     iteration: u64,
     rng: Pcg32,
     scratch: Scratch,
+    /// The view sampler's generator (apart from `rng`, so the older views' draws do not depend
+    /// on the sampling).
+    view_rng: Pcg32,
+    clock: ScheduleClock,
+    /// View-iterations per window keyframe id (the sampler's weights).
+    view_iterations: BTreeMap<u32, u64>,
 }
 
 impl LocalBundleAdjuster {
@@ -427,6 +461,9 @@ impl LocalBundleAdjuster {
             iteration: 0,
             rng: Pcg32::new(config.seed),
             scratch: Scratch::new()?,
+            view_rng: Pcg32::new(config.seed ^ 0x5ba3_71e5_0f7e_a5d1),
+            clock: ScheduleClock::default(),
+            view_iterations: BTreeMap::new(),
             config,
         })
     }
@@ -556,9 +593,27 @@ impl LocalBundleAdjuster {
         let mut random = vec![0usize; n_random];
         let mut pose_grads = vec![[0.0f64; 8]; window.len()];
         let mut times = StageTimes::default();
+        // The sampler's weights: only the window's keyframes are sampled (module `schedule`).
+        self.view_iterations
+            .retain(|id, _| window.iter().any(|v| v.keyframe_id == *id));
+        let mut view_counts: Vec<u64> = window
+            .iter()
+            .map(|v| {
+                self.view_iterations
+                    .get(&v.keyframe_id)
+                    .copied()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let mut sampled: Vec<usize> = Vec::with_capacity(window.len());
+        let mut early_stop = self.config.early_stop.map(EarlyStop::new);
+        let full_views = window.len() + n_random;
         let mut report = BaReport {
             iterations: 0,
-            views_per_iteration: window.len() + n_random,
+            views_per_iteration: full_views,
+            view_renders: 0,
+            schedule_steps: 0,
+            stopped_early: false,
             free_poses: free.iter().filter(|&&f| f).count(),
             initial_loss: 0.0,
             final_loss: 0.0,
@@ -570,7 +625,18 @@ impl LocalBundleAdjuster {
         };
 
         for it in 0..run.iterations {
-            self.iteration += 1;
+            sample_window_views(
+                &view_counts,
+                self.config.views_per_iteration,
+                &mut self.view_rng,
+                &mut sampled,
+            );
+            let rendered = sampled.len() + n_random;
+            let counted = self.clock.tick(rendered, full_views);
+            if counted {
+                self.iteration += 1;
+                report.schedule_steps += 1;
+            }
             self.rng.sample_distinct(older.len(), &mut random);
             let n = map.len();
             self.scratch.reset_sums(n);
@@ -581,7 +647,11 @@ impl LocalBundleAdjuster {
                 background: self.background.color(),
                 ..self.config.render
             };
-            for slot in 0..window.len() + n_random {
+            let slots = sampled
+                .iter()
+                .copied()
+                .chain(window.len()..window.len() + n_random);
+            for slot in slots {
                 let (view, state) = if slot < window.len() {
                     (&window[slot], &states[slot])
                 } else {
@@ -635,7 +705,7 @@ impl LocalBundleAdjuster {
             }
             report.final_loss = loss;
 
-            let densify_now = self.config.densify.is_due(self.iteration);
+            let densify_now = counted && self.config.densify.is_due(self.iteration);
             if densify_now {
                 let t = Instant::now();
                 let seed = self.config.seed ^ self.iteration.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -665,8 +735,13 @@ impl LocalBundleAdjuster {
                 };
                 self.adam.step(map, &grads, &self.scratch.visible)?;
             }
+            // A window view not rendered this iteration was not observed: its pose and exposure
+            // Adam neither steps nor counts the iteration (a zero gradient would still move the
+            // pose by the momentum and decay the moments as if the view had agreed with the map).
+            let mut next_sampled = sampled.iter().peekable();
             for (k, state) in states.iter_mut().enumerate() {
-                if !optimised[k] {
+                let rendered_now = next_sampled.next_if_eq(&&k).is_some();
+                if !optimised[k] || !rendered_now {
                     continue;
                 }
                 let delta = pose_adams[k].step(&pose_grads[k])?;
@@ -680,6 +755,24 @@ impl LocalBundleAdjuster {
             self.background.step(&bg_grad)?;
             times.step += t.elapsed().as_secs_f64();
             report.iterations += 1;
+            report.view_renders += rendered;
+            for &s in &sampled {
+                view_counts[s] += 1;
+            }
+            if let Some(stop) = early_stop.as_mut() {
+                let photometric = loss - iso;
+                if stop.converged_after(photometric / rendered as f64 + iso) {
+                    report.stopped_early = it + 1 < run.iterations;
+                    break;
+                }
+            }
+        }
+        for (v, &c) in window.iter().zip(&view_counts) {
+            self.view_iterations.insert(v.keyframe_id, c);
+        }
+        if report.iterations > 0 {
+            report.views_per_iteration =
+                (report.view_renders as f64 / report.iterations as f64).round() as usize;
         }
 
         if run.covisibility_prune != CovisibilityPrune::Off
@@ -753,6 +846,7 @@ impl LocalBundleAdjuster {
     }
 }
 
+pub mod schedule;
 mod view_loss;
 
 #[cfg(test)]

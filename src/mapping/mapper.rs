@@ -717,7 +717,8 @@ impl Mapper {
             self.store.set_exposure(*id, s.exposure)?;
         }
         if let Some(lr) = self.lr.as_mut() {
-            for _ in 0..report.iterations {
+            // The counter's advance, not the loop turns: a sampled BA counts view-iterations.
+            for _ in 0..report.schedule_steps {
                 lr.step();
             }
         }

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::gaussians::{MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, RadialTangential};
+use crate::mapping::ba::EarlyStopConfig;
 use crate::mapping::initializer::InitializerConfig;
 use crate::mapping::mapper::MapperConfig;
 use crate::tracking::keyframe_policy::KeyframePolicyConfig;
@@ -209,6 +210,20 @@ pub struct MappingSection {
     pub init_iterations: usize,
     /// Random older keyframes added to every iteration.
     pub random_older_keyframes: usize,
+    /// Window keyframes rendered per bundle-adjustment iteration, the newest included (the
+    /// others drawn favouring the least optimised; the random older keyframes come on top);
+    /// 0 renders the whole window, the paper's schedule. The densify and learning-rate
+    /// schedules count rendered views, so sampling does not thin densification
+    /// (`crate::mapping::ba::schedule`).
+    pub views_per_iteration: usize,
+    /// Convergence stop of each bundle adjustment: iterations per compared window; 0 is off
+    /// (the paper runs every iteration).
+    pub early_stop_window: usize,
+    /// The stop's threshold: a relative decrease of the windowed mean loss below this ends the
+    /// call.
+    pub early_stop_min_decrease: f64,
+    /// No bundle adjustment stops before this many iterations.
+    pub early_stop_min_iterations: usize,
     /// Weight of the isotropic regulariser (eq. 11-12).
     pub lambda_iso: f64,
     /// Adaptive learning rate from keyframe rotation (eq. 13).
@@ -244,6 +259,10 @@ impl Default for MappingSection {
             initial_ba_iterations: 300,
             init_iterations: 1050,
             random_older_keyframes: 2,
+            views_per_iteration: 0,
+            early_stop_window: 0,
+            early_stop_min_decrease: 0.002,
+            early_stop_min_iterations: 20,
             lambda_iso: 10.0,
             adaptive_lr: true,
             max_stored_keyframes: 256,
@@ -560,6 +579,24 @@ impl SlamConfig {
         if m.init_iterations == 0 {
             return Err(bad("mapping.init_iterations", "must be > 0".into()));
         }
+        if m.views_per_iteration > 64 {
+            return Err(bad(
+                "mapping.views_per_iteration",
+                format!("{} exceeds 64", m.views_per_iteration),
+            ));
+        }
+        if m.early_stop_window > 10_000 {
+            return Err(bad(
+                "mapping.early_stop_window",
+                format!("{} exceeds 10000", m.early_stop_window),
+            ));
+        }
+        if !(m.early_stop_min_decrease.is_finite() && m.early_stop_min_decrease >= 0.0) {
+            return Err(bad(
+                "mapping.early_stop_min_decrease",
+                format!("{} is not finite and >= 0", m.early_stop_min_decrease),
+            ));
+        }
         if m.random_older_keyframes > 16 {
             return Err(bad(
                 "mapping.random_older_keyframes",
@@ -677,6 +714,12 @@ impl SlamConfig {
         c.ba.iterations_per_keyframe = m.iterations_per_keyframe;
         c.ba.initial_iterations = m.initial_ba_iterations;
         c.ba.random_older_views = m.random_older_keyframes;
+        c.ba.views_per_iteration = m.views_per_iteration;
+        c.ba.early_stop = (m.early_stop_window > 0).then_some(EarlyStopConfig {
+            window: m.early_stop_window,
+            min_relative_decrease: m.early_stop_min_decrease,
+            min_iterations: m.early_stop_min_iterations,
+        });
         c.ba.isotropic_weight = m.lambda_iso as f32;
         c.ba.seed = self.runtime.seed;
         c.ba.background.learnable = m.learn_background;

@@ -464,3 +464,115 @@ fn densification_inside_the_ba_never_exceeds_the_budget() {
     assert!(gate.bytes_used(&map) <= bytes);
     assert_eq!(ba.optimiser().len(), map.len());
 }
+
+/// One-iteration calls over a 4-view window (no older views): the cumulative view renders at
+/// which the map densified, the renders in all, and the counter at the end.
+fn densify_points(views_per_iteration: usize, calls: usize) -> (Vec<usize>, usize, u64) {
+    let sc = scene(4);
+    let mut map = GaussianMap::new();
+    sc.add_gaussians(&mut map, 0);
+    let frames = [3usize, 2, 1, 0];
+    let window: Vec<BaView> = frames.iter().map(|&i| sc.view(i, false)).collect();
+    let mut states: Vec<ViewState> = frames.iter().map(|&i| ViewState::new(sc.t_cw(i))).collect();
+    let config = BaConfig {
+        views_per_iteration,
+        ..BaConfig::reference(&SceneScale::monocular())
+    };
+    let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+    let gate = BudgetGate::new(MapBudget::new(usize::MAX, u64::MAX));
+    let run = BaRun {
+        iterations: 1,
+        pose_window: 0,
+        fixed_keyframe: Some(0),
+        covisibility_prune: CovisibilityPrune::Off,
+    };
+    let mut raster = CpuRasterizer::new();
+    let (mut renders, mut points) = (0, Vec::new());
+    for _ in 0..calls {
+        let r = ba
+            .run(
+                &mut raster,
+                &mut map,
+                &gate,
+                &window,
+                &mut states,
+                &[],
+                &[],
+                &run,
+            )
+            .expect("ba");
+        renders += r.view_renders;
+        if r.densify != DensifyReport::default() {
+            points.push(renders);
+        }
+    }
+    (points, renders, ba.iteration_count())
+}
+
+/// Sampling 2 of 4 views advances the densify counter by half an iteration per iteration, so
+/// twice the iterations densify at the same rendered-view count as the full schedule.
+#[test]
+fn sampled_and_full_schedules_densify_at_the_same_view_counts() {
+    let (full, full_renders, full_count) = densify_points(0, 60);
+    let (sampled, sampled_renders, sampled_count) = densify_points(2, 120);
+    eprintln!("densified after {full:?} (full) and {sampled:?} (sampled) view renders");
+    // Counter 50 (% 150 == 50): 50 iterations x 4 views.
+    assert_eq!(full, vec![200]);
+    assert_eq!(sampled, full);
+    assert_eq!((full_renders, full_count), (240, 60));
+    assert_eq!((sampled_renders, sampled_count), (240, 60));
+}
+
+/// With one view per iteration only the newest keyframe is rendered: the other free poses and
+/// exposures have no observation, so their optimiser never steps and they stay exactly put.
+#[test]
+fn unsampled_window_views_do_not_step() {
+    let sc = scene(4);
+    let mut map = GaussianMap::new();
+    for i in 0..4 {
+        sc.add_gaussians(&mut map, i);
+    }
+    let frames = [3usize, 2, 1, 0];
+    let window: Vec<BaView> = frames.iter().map(|&i| sc.view(i, false)).collect();
+    let perturb = Se3::exp(&nalgebra::Vector6::new(
+        0.01, -0.01, 0.005, 0.002, 0.0, -0.002,
+    ));
+    let mut states: Vec<ViewState> = frames
+        .iter()
+        .map(|&i| ViewState::new(perturb * sc.t_cw(i)))
+        .collect();
+    let before = states.clone();
+    let config = BaConfig {
+        views_per_iteration: 1,
+        ..BaConfig::reference(&SceneScale::monocular())
+    };
+    let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+    let gate = BudgetGate::new(MapBudget::new(usize::MAX, u64::MAX));
+    let run = BaRun {
+        iterations: 10,
+        pose_window: 3,
+        fixed_keyframe: Some(0),
+        covisibility_prune: CovisibilityPrune::Off,
+    };
+    let mut raster = CpuRasterizer::new();
+    let r = ba
+        .run(
+            &mut raster,
+            &mut map,
+            &gate,
+            &window,
+            &mut states,
+            &[],
+            &[],
+            &run,
+        )
+        .expect("ba");
+    assert_eq!(
+        (r.iterations, r.view_renders, r.views_per_iteration),
+        (10, 10, 1)
+    );
+    // 1 of 4 views per iteration: the counter advances 2 in 10 iterations (0.25 each).
+    assert_eq!(r.schedule_steps, 2);
+    assert_ne!(states[0], before[0], "the newest keyframe moves");
+    assert_eq!(&states[1..], &before[1..], "the unrendered views stay");
+}

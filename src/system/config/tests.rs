@@ -85,3 +85,37 @@ fn prior_modes_keep_their_toml_spelling() {
     }
     assert!(SlamConfig::from_toml_str("[tracking]\nprior = \"motion_only\"\n").is_err());
 }
+
+/// The paper's and the reference's bundle-adjustment schedule: every window view in every
+/// iteration and no convergence stop, down to the mapper's config.
+#[test]
+fn paper_presets_keep_the_full_ba_schedule() {
+    let scale = crate::gaussians::SceneScale::monocular();
+    for name in ["paper", "reference"] {
+        let c = SlamConfig::preset(name, CameraSection::default()).unwrap();
+        assert_eq!(c.mapping.views_per_iteration, 0, "{name}");
+        assert_eq!(c.mapping.early_stop_window, 0, "{name}");
+        let m = c.mapper_config(&scale, false).unwrap();
+        assert_eq!(m.ba.views_per_iteration, 0, "{name}");
+        assert_eq!(m.ba.early_stop, None, "{name}");
+        assert_eq!(m.ba.iterations_per_keyframe, 150, "{name}");
+        assert_eq!(m.ba.random_older_views, 2, "{name}");
+    }
+    // The knobs reach the mapper and are checked.
+    let c = SlamConfig::from_toml_str(
+        "[mapping]\nviews_per_iteration = 3\nearly_stop_window = 5\n\
+         early_stop_min_decrease = 0.01\nearly_stop_min_iterations = 12\n",
+    )
+    .unwrap();
+    let m = c.mapper_config(&scale, false).unwrap();
+    assert_eq!(m.ba.views_per_iteration, 3);
+    let e = m.ba.early_stop.unwrap();
+    assert_eq!(
+        (e.window, e.min_relative_decrease, e.min_iterations),
+        (5, 0.01, 12)
+    );
+    let err = SlamConfig::from_toml_str("[mapping]\nearly_stop_min_decrease = -1.0\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("mapping.early_stop_min_decrease"), "{err}");
+}
