@@ -5,9 +5,11 @@
 //! With [`BaConfig::views_per_iteration`](super::BaConfig::views_per_iteration) `k > 0` and a
 //! window of more than `k` keyframes, an iteration renders `k` window views: the newest keyframe
 //! always (it is the one the call maps), the other `k - 1` drawn without replacement from the
-//! rest of the window with weights `1 / (1 + n_v)`, `n_v` the view-iterations keyframe `v` has
-//! had so far (renders that went into a step, over every call), so the least optimised views are
-//! favoured and the counts even out. The random older views are drawn as before and come on top:
+//! rest of the window with weights `1 / (1 + n_v / n_mean)`, `n_v` the view-iterations keyframe
+//! `v` has had so far (renders that went into a step, over every call) and `n_mean` their mean
+//! over the candidates (plus one): the least optimised views are favoured, but by a ratio that
+//! does not grow with the counts, so the window's oldest keyframes, which anchor the map, keep
+//! their share. The random older views are drawn as before and come on top:
 //! they guard the map outside the window against forgetting, which the sampling does not touch.
 //!
 //! # View-iteration counting
@@ -122,7 +124,8 @@ fn unit(rng: &mut Pcg32) -> f64 {
 
 /// The window slots one iteration renders (module docs, "View sampling"), ascending: slot 0 (the
 /// newest keyframe) always, then `k - 1` of the others drawn without replacement with weights
-/// `1 / (1 + counts[slot])`. `k = 0` or `k >= counts.len()` takes every slot and draws nothing.
+/// `1 / (1 + counts[slot] / mean)`, `mean` = 1 + the mean count of slots `1..`. `k = 0` or
+/// `k >= counts.len()` takes every slot and draws nothing.
 pub(crate) fn sample_window_views(counts: &[u64], k: usize, rng: &mut Pcg32, out: &mut Vec<usize>) {
     out.clear();
     let n = counts.len();
@@ -131,8 +134,9 @@ pub(crate) fn sample_window_views(counts: &[u64], k: usize, rng: &mut Pcg32, out
         return;
     }
     out.push(0);
+    let mean = 1.0 + counts[1..].iter().map(|&c| c as f64).sum::<f64>() / (n - 1) as f64;
     let mut pool: Vec<(usize, f64)> = (1..n)
-        .map(|s| (s, 1.0 / (1.0 + counts[s] as f64)))
+        .map(|s| (s, 1.0 / (1.0 + counts[s] as f64 / mean)))
         .collect();
     for _ in 1..k {
         let total: f64 = pool.iter().map(|p| p.1).sum();
@@ -192,12 +196,13 @@ mod tests {
             }
         }
         assert_eq!(hits[0], 6000);
-        // Weights 1, 1/11, 1/101: about 90%, 8% and 1% of the draws.
-        assert!(hits[1] > 5 * hits[2], "{hits:?}");
-        assert!(hits[2] > 3 * hits[3], "{hits:?}");
+        // Mean count 1 + 110/3 = 37.7: weights 1, 0.79 and 0.27, i.e. about 49%, 38% and 13%
+        // of the draws.
+        assert!(hits[1] as f64 > 1.15 * hits[2] as f64, "{hits:?}");
+        assert!(hits[2] > 2 * hits[3], "{hits:?}");
         assert!(
-            hits[3] > 0,
-            "a well-optimised view is still drawn sometimes: {hits:?}"
+            hits[3] > 400,
+            "a well-optimised view keeps a share: {hits:?}"
         );
     }
 
