@@ -36,5 +36,5 @@ pub mod geometry {
 
 /// The CPU rasterizer's binning rule (benches/rasterizer.rs compares the rules).
 pub mod render {
-    pub use crate::render::cpu::BinningRule;
+    pub use crate::render::cpu::{BinningRule, CpuKernel};
 }

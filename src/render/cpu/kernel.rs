@@ -121,6 +121,7 @@ impl CpuKernel {
     }
 
     /// [`Band::backward`] with this kernel.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward<F: Float>(
         self,
         band: &mut Band<F>,
@@ -162,6 +163,7 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn backward<F: Float>(
         band: &mut Band<F>,
         cam: &CameraF<F>,

@@ -171,8 +171,22 @@ fn footprint_binning_changes_no_bit_of_any_output() {
         let mut rng = Rng::new(seed + 1000);
         let up32 = upstream::<f32>(&mut rng, npix);
         let up64 = upstream::<f64>(&mut rng, npix);
-        let (old, n_old) = run(&map32, &cam, &opts, &up32, BinningRule::ThreeSigma, CpuKernel::Portable);
-        let (new, n_new) = run(&map32, &cam, &opts, &up32, BinningRule::Footprint, CpuKernel::Portable);
+        let (old, n_old) = run(
+            &map32,
+            &cam,
+            &opts,
+            &up32,
+            BinningRule::ThreeSigma,
+            CpuKernel::Portable,
+        );
+        let (new, n_new) = run(
+            &map32,
+            &cam,
+            &opts,
+            &up32,
+            BinningRule::Footprint,
+            CpuKernel::Portable,
+        );
         for (k, (a, b)) in old.iter().zip(&new).enumerate() {
             assert!(a == b, "seed {seed}, f32: output {k} differs");
         }
@@ -182,8 +196,22 @@ fn footprint_binning_changes_no_bit_of_any_output() {
         );
         old_total += n_old;
         new_total += n_new;
-        let (old, n_old) = run(&map64, &cam, &opts, &up64, BinningRule::ThreeSigma, CpuKernel::Portable);
-        let (new, n_new) = run(&map64, &cam, &opts, &up64, BinningRule::Footprint, CpuKernel::Portable);
+        let (old, n_old) = run(
+            &map64,
+            &cam,
+            &opts,
+            &up64,
+            BinningRule::ThreeSigma,
+            CpuKernel::Portable,
+        );
+        let (new, n_new) = run(
+            &map64,
+            &cam,
+            &opts,
+            &up64,
+            BinningRule::Footprint,
+            CpuKernel::Portable,
+        );
         for (k, (a, b)) in old.iter().zip(&new).enumerate() {
             assert!(a == b, "seed {seed}, f64: output {k} differs");
         }

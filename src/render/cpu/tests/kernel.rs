@@ -41,7 +41,8 @@ fn avx2_kernel_changes_no_bit_of_any_output() {
 fn the_rasterizer_names_the_kernel_it_runs() {
     use crate::render::Rasterizer;
     let mut r = CpuRasterizer::new();
-    r.set_kernel(CpuKernel::Portable).expect("portable runs everywhere");
+    r.set_kernel(CpuKernel::Portable)
+        .expect("portable runs everywhere");
     assert_eq!(r.kernel(), "portable");
     if CpuKernel::Avx2Fma.is_supported() {
         r.set_kernel(CpuKernel::Avx2Fma).expect("supported");
