@@ -31,6 +31,11 @@ def workloads(kitti, lists_dir):
                             "--synthetic-size", "320x192"], (), None),
         "kitti06_ci_q": (["run", seq06, "--format", "kitti"] + q, (seq06,), None),
         "kitti06_default": (["run", seq06, "--format", "kitti"], (seq06,), None),
+        # Live use: frames pushed at the camera's 10 Hz, mapping on its thread; compare its ATE
+        # with kitti06_ci_q's and read `live` (push latency, keyframes refused for a busy
+        # mapper). Builds before --rate-hz fail this workload.
+        "kitti06_async10hz_ci_q": (["run", seq06, "--format", "kitti"] + q
+                                   + ["--async", "--rate-hz", "10"], (seq06,), None),
     }
     for s in range(1, 6):
         fl = os.path.join(kitti, "frame_lists", f"06_stride1-3_seed{s}.txt")

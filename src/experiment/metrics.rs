@@ -12,6 +12,7 @@
 //! the full image too (OpenGS-SLAM's `utils/eval_utils.py`: SSIM with an 11x11 Gaussian window,
 //! LPIPS through torchmetrics).
 
+use super::live_metrics::LiveMetrics;
 use serde::Serialize;
 
 use crate::Timestamp;
@@ -127,6 +128,8 @@ pub struct RunMetrics {
     pub rasterizer: RasterizerMetrics,
     /// The mapper's work.
     pub mapping: MappingMetrics,
+    /// Live use: push latency, keyframes refused for a busy mapper, the pacing.
+    pub live: LiveMetrics,
 }
 
 /// Computes the run's metrics. Trajectory metrics need ground truth on at least 3 frames whose
@@ -285,6 +288,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         stage_renders,
         rasterizer: rasterizer_figures(run),
         mapping: mapping_figures(run),
+        live: LiveMetrics::of(run),
     })
 }
 

@@ -2,15 +2,17 @@
 //! `opengs run` / `opengs demo` and the end-to-end tests do. A shell over the system layer (it
 //! uses `dataset` and `eval`; nothing below `system` knows it).
 
+pub(crate) mod live_metrics;
 pub(crate) mod metrics;
 pub(crate) mod run;
 pub(crate) mod stage_metrics;
 
+pub use live_metrics::{Latency, LiveMetrics};
 pub use metrics::{
     AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
 };
 pub use run::{
-    EvalRender, FrameRecord, ImageScore, PerceptualDistance, Progress, RunOptions, RunOutcome,
-    SkyMaskFn, run_sequence,
+    EvalRender, FrameRecord, ImageScore, Pacing, PerceptualDistance, Progress, RunOptions,
+    RunOutcome, SkyMaskFn, run_sequence,
 };
 pub use stage_metrics::{MappingMetrics, PerStage, RasterizerMetrics, RenderCalls, run_stages};

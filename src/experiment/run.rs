@@ -56,6 +56,11 @@ pub struct RunOptions {
     /// LPIPS, scored on the full frame of every evaluation frame (LPIPS has no mask, so the sky
     /// counts; the sky-masked figure is PSNR's). `None`: not scored.
     pub lpips: Option<Arc<dyn PerceptualDistance>>,
+    /// Push frame `k` no earlier than `k / pace_hz` seconds after the first push, as a camera
+    /// at that rate delivers them (live use: pair with asynchronous mapping). A push that runs
+    /// late is not skipped: the next frame follows at once and the run counts it late. `None`:
+    /// as fast as the pipeline goes.
+    pub pace_hz: Option<f64>,
 }
 
 impl Default for RunOptions {
@@ -65,6 +70,7 @@ impl Default for RunOptions {
             eval_stride: 1,
             keep_renders: 6,
             lpips: None,
+            pace_hz: None,
         }
     }
 }
@@ -76,6 +82,7 @@ impl std::fmt::Debug for RunOptions {
             .field("eval_stride", &self.eval_stride)
             .field("keep_renders", &self.keep_renders)
             .field("lpips", &self.lpips.as_ref().map(|m| m.name().to_string()))
+            .field("pace_hz", &self.pace_hz)
             .finish()
     }
 }
@@ -86,6 +93,7 @@ impl PartialEq for RunOptions {
         self.poses_from_ground_truth == other.poses_from_ground_truth
             && self.eval_stride == other.eval_stride
             && self.keep_renders == other.keep_renders
+            && self.pace_hz == other.pace_hz
             && match (&self.lpips, &other.lpips) {
                 (None, None) => true,
                 (Some(a), Some(b)) => Arc::ptr_eq(a, b),
@@ -127,6 +135,17 @@ pub struct EvalRender {
     pub non_sky: Option<Vec<bool>>,
 }
 
+/// How a paced run kept up with the camera's clock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pacing {
+    /// The frame rate the frames were pushed at.
+    pub hz: f64,
+    /// Frames pushed after the next frame was already due (the pipeline fell behind).
+    pub frames_late: usize,
+    /// Seconds spent waiting for frames to be due (in `seconds`, in no stage).
+    pub idle_seconds: f64,
+}
+
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunOutcome {
@@ -154,6 +173,8 @@ pub struct RunOutcome {
     pub mapping_counts: (u64, u64),
     /// The config the run used.
     pub config: SlamConfig,
+    /// How a paced run ([`RunOptions::pace_hz`]) kept up with its clock; `None` unpaced.
+    pub pacing: Option<Pacing>,
     /// The final map.
     pub map: std::sync::Arc<crate::gaussians::GaussianMap>,
 }
@@ -214,6 +235,14 @@ pub fn run_sequence(
     if options.eval_stride == 0 {
         return Err(Error::invalid("run eval_stride", "must be > 0"));
     }
+    if let Some(hz) = options.pace_hz
+        && !(hz.is_finite() && hz > 0.0)
+    {
+        return Err(Error::invalid(
+            "run pace_hz",
+            format!("{hz} is not a positive frame rate"),
+        ));
+    }
     if options.poses_from_ground_truth && !sequence.has_ground_truth() {
         return Err(Error::invalid(
             "run --poses gt",
@@ -241,13 +270,30 @@ pub fn run_sequence(
     }
     let total = sequence.len();
     let mut frames = Vec::with_capacity(total);
+    let mut pacing = options.pace_hz.map(|hz| Pacing {
+        hz,
+        frames_late: 0,
+        idle_seconds: 0.0,
+    });
+    let mut first_push: Option<Instant> = None;
     for index in 0..total {
         let read = Instant::now();
         let frame = sequence.frame(index)?;
         let read_s = read.elapsed().as_secs_f64() + std::mem::take(&mut startup_s);
         let (w, h) = frame.image.dimensions();
         let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
+        if let (Some(p), Some(t_first)) = (pacing.as_mut(), first_push) {
+            let due = t_first + std::time::Duration::from_secs_f64(index as f64 / p.hz);
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+                p.idle_seconds += (due - now).as_secs_f64();
+            } else if now - due > std::time::Duration::from_secs_f64(1.0 / p.hz) {
+                p.frames_late += 1;
+            }
+        }
         let t0 = Instant::now();
+        first_push.get_or_insert(t0);
         let result = if options.poses_from_ground_truth {
             let t_cw = frame.ground_truth_t_cw.ok_or_else(|| {
                 Error::invalid(
@@ -307,6 +353,7 @@ pub fn run_sequence(
         renders,
         seconds,
         config: config.clone(),
+        pacing,
         map: slam.map(),
     })
 }

@@ -129,6 +129,9 @@ pub struct SlamStatus {
     /// Frames of that mode for which the scale estimator had no trustworthy scale (their prior
     /// fell back; `crate::system::pair_scale`).
     pub pointmap_scale_missing: u64,
+    /// Frames the keyframe policy refused only because the mapper was still busy with the
+    /// previous keyframe (asynchronous mode; always 0 inline): each would have been a keyframe.
+    pub keyframes_refused_mapper_busy: u64,
     /// Latest stage timings.
     pub timings: StageTimings,
     /// The last error the mapping thread reported, if any (it keeps running).

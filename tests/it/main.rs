@@ -7,6 +7,7 @@ mod dust3r;
 mod eval;
 mod ffi;
 #[cfg(feature = "onnx")]
+mod live;
 mod lpips;
 mod pointmap;
 mod prereq;

@@ -15,6 +15,9 @@ fn stage_times_add_up_to_the_run_and_every_render_has_a_stage() {
     let run = run_sequence(&seq, &config, &RunOptions::default(), None, &mut |_| {}).unwrap();
     let m = compute_metrics(&run, None).unwrap();
     let stages = run_stages(&run);
+    // Inline mapping is never busy when the policy asks: no keyframe is refused for it.
+    assert_eq!(m.live.keyframes_refused_mapper_busy, 0);
+    assert!(m.live.pace_hz.is_none() && m.live.frames_late.is_none());
     let sum = stages.total_seconds();
     let s = &m.stage_seconds;
     eprintln!(

@@ -43,6 +43,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         poses: None,
         resolution_scale: None,
         async_mapping: false,
+        rate_hz: None,
         synthetic_frames: args.frames,
         synthetic_size: args.size,
         eval_stride: 1,
@@ -51,7 +52,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
     let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;
     let source = run_cmd::open_source(&run_args)?;
     let config = run_cmd::build_config(&run_args, source.sequence())?;
-    let outcome = run_cmd::execute(&source, &config, false, 1, lpips)?;
+    let outcome = run_cmd::execute(&source, &config, false, 1, None, lpips)?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     run_cmd::print_summary(&metrics, &args.out);

@@ -48,6 +48,10 @@ pub struct RunArgs {
     /// Map on a thread of its own, as live use does (results depend on machine load).
     #[arg(long = "async")]
     pub async_mapping: bool,
+    /// Push the frames at this rate (Hz), as a camera delivers them: with `--async`, the live-use
+    /// figures in `metrics.json` `live` (push latency, keyframes refused for a busy mapper).
+    #[arg(long, value_name = "HZ")]
+    pub rate_hz: Option<f64>,
     /// Frames of the synthetic street.
     #[arg(long, default_value_t = 40)]
     pub synthetic_frames: usize,
@@ -199,7 +203,14 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
         Some("gt") => true,
         Some(other) => return Err(format!("--poses {other:?}: only `gt` is known").into()),
     };
-    let outcome = execute(&source, &config, gt_poses, args.eval_stride, lpips)?;
+    let outcome = execute(
+        &source,
+        &config,
+        gt_poses,
+        args.eval_stride,
+        args.rate_hz,
+        lpips,
+    )?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     print_summary(&metrics, &args.out);
@@ -245,6 +256,7 @@ pub fn execute(
     config: &SlamConfig,
     gt_poses: bool,
     eval_stride: usize,
+    pace_hz: Option<f64>,
     lpips: Option<Arc<dyn PerceptualDistance>>,
 ) -> Result<RunOutcome, Box<dyn std::error::Error>> {
     let seq = source.sequence();
@@ -268,6 +280,7 @@ pub fn execute(
         poses_from_ground_truth: gt_poses,
         eval_stride,
         lpips,
+        pace_hz,
         ..RunOptions::default()
     };
     let sky = |i: usize| -> opengs_slam::Result<Option<Vec<bool>>> {

@@ -15,7 +15,7 @@ impl Pipeline {
     /// The keyframe policy's decision for a frame at `t_cw` with the render's `touched` counts
     /// and median depth there; `false` before the map exists.
     pub(super) fn wants_keyframe(
-        &self,
+        &mut self,
         t_cw: &Se3,
         touched: &[u32],
         median_depth: Option<f64>,
@@ -25,20 +25,26 @@ impl Pipeline {
         else {
             return false;
         };
-        let decision = decide_keyframe(
-            &KeyframeInputs {
-                touched_current: touched,
-                touched_last_keyframe: &last.touched,
-                translation: centre_distance(t_cw, &last.t_cw),
-                median_depth,
-                scene: *scale,
-                frames_since_keyframe: self.frames_since_keyframe,
-                window_len: mapper.window_len(),
-                mapper_busy: mapper.busy(),
-            },
-            &self.config.policy_config(),
-        );
+        let busy = mapper.busy();
+        let inputs = |mapper_busy| KeyframeInputs {
+            touched_current: touched,
+            touched_last_keyframe: &last.touched,
+            translation: centre_distance(t_cw, &last.t_cw),
+            median_depth,
+            scene: *scale,
+            frames_since_keyframe: self.frames_since_keyframe,
+            window_len: mapper.window_len(),
+            mapper_busy,
+        };
+        let policy = self.config.policy_config();
+        let decision = decide_keyframe(&inputs(busy), &policy);
         tracing::debug!(?decision, "keyframe policy");
+        // A busy mapper refuses every keyframe; what the policy would have decided with a free
+        // one says whether this refusal cost a keyframe (the live-use figure of merit).
+        let refused = busy && decide_keyframe(&inputs(false), &policy).is_keyframe;
+        if refused {
+            self.keyframes_refused_mapper_busy += 1;
+        }
         decision.is_keyframe
     }
 

@@ -151,6 +151,8 @@ pub(crate) struct Pipeline {
     budget_exhausted_frames: u64,
     pointmap_priors: u64,
     pointmap_scale_missing: u64,
+    /// Frames the keyframe policy would have made keyframes had the mapper not been busy.
+    keyframes_refused_mapper_busy: u64,
     /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
     /// 0 again, and they must not meet the saved keyframes' tracks.
     track_id_base: u64,
@@ -219,6 +221,7 @@ impl Pipeline {
             budget_exhausted_frames: 0,
             pointmap_priors: 0,
             pointmap_scale_missing: 0,
+            keyframes_refused_mapper_busy: 0,
             track_id_base: 0,
         })
     }
@@ -398,6 +401,7 @@ impl Pipeline {
             budget_exhausted_frames: self.budget_exhausted_frames,
             pointmap_priors: self.pointmap_priors,
             pointmap_scale_missing: self.pointmap_scale_missing,
+            keyframes_refused_mapper_busy: self.keyframes_refused_mapper_busy,
             timings: self.timings,
             mapper_error: self.mapper_error.clone(),
             metric: self.metric,
