@@ -37,7 +37,7 @@ pub(crate) enum BandMode {
 const ROW: usize = TILE_SIZE as usize;
 
 /// Backward of entry `e` (list position `k`) over one row segment of `len` pixels (a multiple
-/// of [`LANES`]) starting at scratch index `a` (pixel `(x0, py)`): updates the per-pixel
+/// of [`LANES`], see `composite::SEGMENT`) starting at scratch index `a` (pixel `(x0, py)`): updates the per-pixel
 /// running state and adds each pixel's contribution to the splat gradient into `lanes` (lane
 /// `j % LANES` for the `j`-th pixel). Branch-free so that it vectorises; the decisions are the
 /// forward's ([`splat_at`]); skipped pixels, and pixels at or past their last contributor, take
@@ -71,6 +71,39 @@ fn backward_row<F: Float>(
     let [ca, cb, cc] = e.conic;
     let x0f = F::from_f64(x0 as f64);
     let [r_mx, r_my, r_ca, r_cb, r_cc, r_op, r_c0, r_c1, r_c2, r_z] = rows;
+    // Every slice the loop indexes cut to `len`, so that the compiler can prove `j` in bounds
+    // for all of them: a bounds check it cannot remove keeps the loop scalar (the per-lane
+    // operations, and so the results, are the same either way).
+    let (t, s0, s1, s2, sd, n) = (
+        &mut t[..len],
+        &mut s0[..len],
+        &mut s1[..len],
+        &mut s2[..len],
+        &mut sd[..len],
+        &n[..len],
+    );
+    let (g0, g1, g2, gd, go, tf) = (
+        &g0[..len],
+        &g1[..len],
+        &g2[..len],
+        &gd[..len],
+        &go[..len],
+        &tf[..len],
+    );
+    let (r_mx, r_my, r_ca, r_cb, r_cc) = (
+        &mut r_mx[..len],
+        &mut r_my[..len],
+        &mut r_ca[..len],
+        &mut r_cb[..len],
+        &mut r_cc[..len],
+    );
+    let (r_op, r_c0, r_c1, r_c2, r_z) = (
+        &mut r_op[..len],
+        &mut r_c0[..len],
+        &mut r_c1[..len],
+        &mut r_c2[..len],
+        &mut r_z[..len],
+    );
     for j in 0..len {
         {
             let dx = e.mean[0] - (x0f + F::from_i32(j as i32));

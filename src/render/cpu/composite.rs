@@ -160,19 +160,26 @@ impl<F: Float> TileEntry<F> {
     }
 }
 
-/// Lanes of the row loops: windows are widened to multiples of this within the 16-pixel tile
-/// row, so the vectorised loops run without scalar remainders (the extra pixels lie outside the
-/// footprint, where the alpha test fails, or outside the image, where the scratch is inert).
+/// Lanes of the backward's fixed-order partial sums (pixel `j` of a row segment goes to lane
+/// `j % LANES`).
 pub(crate) const LANES: usize = 4;
 
-/// `[x0, x1)` widened to multiples of [`LANES`] measured from the tile's first column `xb`.
+/// Pixels per row segment: windows are widened to multiples of this within the 16-pixel tile
+/// row (the extra pixels lie outside the footprint, where the alpha test fails, or outside the
+/// image, where the scratch is inert: they change no bit of any result). 8 = one AVX2 vector
+/// of `f32` (two NEON or SSE2 ones): with segments of 4, every other one ran in the scalar
+/// remainder of the vectorised loops. A multiple of [`LANES`].
+pub(crate) const SEGMENT: usize = 8;
+const _: () = assert!(SEGMENT % LANES == 0 && crate::render::TILE_SIZE as usize % SEGMENT == 0);
+
+/// `[x0, x1)` widened to multiples of [`SEGMENT`] measured from the tile's first column `xb`.
 #[inline]
 pub(crate) fn lane_aligned(x0: usize, x1: usize, xb: usize) -> (usize, usize) {
     if x0 >= x1 {
         return (x0, x0);
     }
-    let lo = xb + ((x0 - xb) / LANES) * LANES;
-    let hi = xb + (x1 - xb).div_ceil(LANES) * LANES;
+    let lo = xb + ((x0 - xb) / SEGMENT) * SEGMENT;
+    let hi = xb + (x1 - xb).div_ceil(SEGMENT) * SEGMENT;
     (lo, hi)
 }
 
