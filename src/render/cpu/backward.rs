@@ -8,9 +8,12 @@
 //! `T_k = T_{k+1} / (1 - a_k)` and `S_k` as running sums (3DGS's scheme). Then
 //! `a = o G`, `G = exp(power)`: `da/do = G`, `da/dpower = a` (both zero where `a` is clamped).
 
-use super::binning::{Band, PixelScratch, key_index};
+use rayon::prelude::*;
+
+use super::binning::{Band, PixelScratch, TileWork, key_index, tile_range};
 use super::composite::{LANES, RasterParams, Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
+use super::kernel::CpuKernel;
 use super::projection::{CameraF, GeomParams, SPLAT_GRAD_LEN, project_backward};
 use crate::render::TILE_SIZE;
 
@@ -150,15 +153,118 @@ fn backward_row<F: Float>(
     }
 }
 
+/// Backward of tile `tx` of band `row` (its sorted list `keys`): each entry's splat gradient
+/// from the tile's pixels into `work.acc`, the pairs visited into `work.pairs`. One tile, whole:
+/// the unit the kernels compile and the threads share.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_tile<F: Float>(
+    work: &mut TileWork<F>,
+    keys: &[u64],
+    row: usize,
+    tx: usize,
+    cam: &CameraF<F>,
+    raster: &[RasterParams<F>],
+    background: [F; 3],
+    input: &PixelInputs<'_, F>,
+) {
+    let rule = Rule::new();
+    let zero = F::ZERO;
+    let tile = TILE_SIZE as usize;
+    let width = cam.width;
+    let yb = row * tile;
+    let ye = (yb + tile).min(cam.height);
+    let xb = tx * tile;
+    let xe = (xb + tile).min(width);
+    work.gather(keys, raster);
+    let pick = |img: Option<&[F]>, i: usize| img.map_or(zero, |p| p[i]);
+    let pix = &mut work.pix;
+    pix.ensure();
+    let mut max_n = 0;
+    let mut pairs = 0u64;
+    // Scratch slots outside the image (edge tiles) stay inert: no contributor, zero
+    // upstream, unit transmittance (the padded row loops read them).
+    pix.n.fill(0);
+    pix.t.fill(F::ONE);
+    pix.t_final.fill(F::ONE);
+    for v in pix.gc.iter_mut().chain([&mut pix.gd, &mut pix.go]) {
+        v.fill(zero);
+    }
+    for py in yb..ye {
+        for px in xb..xe {
+            let li = (py - yb) * tile + (px - xb);
+            let i = py * width + px;
+            let gc = [
+                pick(input.color[0], i),
+                pick(input.color[1], i),
+                pick(input.color[2], i),
+            ];
+            let gd = pick(input.depth, i);
+            let go = pick(input.opacity, i);
+            let t_final = input.final_t[i];
+            let live = gc.iter().any(|v| *v != zero) || gd != zero || go != zero;
+            let n = if live { input.n_contrib[i] } else { 0 };
+            max_n = max_n.max(n as usize);
+            pairs += u64::from(n);
+            pix.n[li] = n;
+            for ch in 0..3 {
+                pix.gc[ch][li] = gc[ch];
+                pix.c[ch][li] = zero;
+            }
+            pix.gd[li] = gd;
+            pix.go[li] = go;
+            pix.t_final[li] = t_final;
+            pix.t[li] = t_final;
+            pix.d[li] = zero;
+        }
+    }
+    work.pairs = pairs;
+    work.acc.clear();
+    work.acc.resize(keys.len(), [zero; SPLAT_GRAD_LEN]);
+    for k in (0..max_n).rev() {
+        let e = &work.entries[k];
+        let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
+        let (x0, x1) = lane_aligned(x0, x1, xb);
+        // Per-lane partial sums over the window (row-major within each lane), then
+        // the lanes pairwise: a fixed order.
+        let mut lanes = [[zero; LANES]; SPLAT_GRAD_LEN];
+        let mut rows = [[zero; ROW]; SPLAT_GRAD_LEN];
+        for py in y0..y1 {
+            let a = (py - yb) * tile + (x0 - xb);
+            backward_row(
+                &rule,
+                e,
+                k as u32,
+                x0,
+                F::from_f64(py as f64),
+                background,
+                pix,
+                a,
+                x1 - x0,
+                &mut rows,
+                &mut lanes,
+            );
+        }
+        let mut acc = [zero; SPLAT_GRAD_LEN];
+        for (dst, l) in acc.iter_mut().zip(&lanes) {
+            *dst = (l[0] + l[1]) + (l[2] + l[3]);
+        }
+        work.acc[k] = acc;
+    }
+}
+
 impl<F: Float> Band<F> {
     /// Backward over every pixel of the band. Like the forward it runs Gaussian-major (here back
-    /// to front) over each Gaussian's footprint; per pixel the operations are those of a reverse
-    /// per-pixel loop, and each splat's gradient sums its pixels in row-major order. Returns the
-    /// pixel-Gaussian pairs a reverse per-pixel loop visits (the contributor counts of the
-    /// pixels with a non-zero upstream, summed once per pixel outside the row loops).
-    #[inline(always)]
+    /// to front) over each Gaussian's footprint, the band's tiles in parallel (with `kernel`);
+    /// per pixel the operations are those of a reverse per-pixel loop, and each splat's gradient
+    /// sums its pixels in row-major order. The sums over tiles (the background's, the twist's)
+    /// run afterwards in tile order. Returns the pixel-Gaussian pairs a reverse per-pixel loop
+    /// visits (the contributor counts of the pixels with a non-zero upstream, summed once per
+    /// pixel outside the row loops).
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &mut self,
+        kernel: CpuKernel,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
         geom: &[GeomParams<F>],
@@ -166,13 +272,23 @@ impl<F: Float> Band<F> {
         input: &PixelInputs<'_, F>,
         mode: BandMode,
     ) -> u64 {
-        let mut pairs = 0u64;
-        let rule = Rule::new();
         let zero = F::ZERO;
         let tile = TILE_SIZE as usize;
         let width = cam.width;
         let yb = self.row * tile;
         let ye = (yb + tile).min(cam.height);
+        let tiles = self.tiles();
+        self.ensure_work();
+        {
+            let (keys, tile_start, row) = (&self.keys, &self.tile_start, self.row);
+            self.work[..tiles]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(tx, work)| {
+                    let keys = &keys[tile_range(tile_start, tx)];
+                    kernel.backward_tile(work, keys, row, tx, cam, raster, background, input);
+                });
+        }
         self.pose = [0.0; 6];
         self.background = [0.0; 3];
         if mode == BandMode::Full {
@@ -180,91 +296,29 @@ impl<F: Float> Band<F> {
             self.entry_grads
                 .resize(self.keys.len(), [zero; SPLAT_GRAD_LEN]);
         }
-        self.pix.ensure();
         let pick = |img: Option<&[F]>, i: usize| img.map_or(zero, |p| p[i]);
-        for tx in 0..self.tiles() {
-            let range = self.gather(tx, raster);
+        let mut pairs = 0u64;
+        for tx in 0..tiles {
+            let range = self.tile_range(tx);
+            let work = &self.work[tx];
+            pairs += work.pairs;
             let xb = tx * tile;
             let xe = (xb + tile).min(width);
-            let pix = &mut self.pix;
-            let mut max_n = 0;
-            // Scratch slots outside the image (edge tiles) stay inert: no contributor, zero
-            // upstream, unit transmittance (the padded row loops read them).
-            pix.n.fill(0);
-            pix.t.fill(F::ONE);
-            pix.t_final.fill(F::ONE);
-            for v in pix.gc.iter_mut().chain([&mut pix.gd, &mut pix.go]) {
-                v.fill(zero);
-            }
             for py in yb..ye {
                 for px in xb..xe {
-                    let li = (py - yb) * tile + (px - xb);
                     let i = py * width + px;
-                    let gc = [
-                        pick(input.color[0], i),
-                        pick(input.color[1], i),
-                        pick(input.color[2], i),
-                    ];
-                    let gd = pick(input.depth, i);
-                    let go = pick(input.opacity, i);
                     let t_final = input.final_t[i];
                     for ch in 0..3 {
-                        self.background[ch] += (gc[ch] * t_final).to_f64();
+                        self.background[ch] += (pick(input.color[ch], i) * t_final).to_f64();
                     }
-                    let live = gc.iter().any(|v| *v != zero) || gd != zero || go != zero;
-                    let n = if live { input.n_contrib[i] } else { 0 };
-                    max_n = max_n.max(n as usize);
-                    pairs += u64::from(n);
-                    pix.n[li] = n;
-                    for ch in 0..3 {
-                        pix.gc[ch][li] = gc[ch];
-                        pix.c[ch][li] = zero;
-                    }
-                    pix.gd[li] = gd;
-                    pix.go[li] = go;
-                    pix.t_final[li] = t_final;
-                    pix.t[li] = t_final;
-                    pix.d[li] = zero;
                 }
-            }
-            self.acc.clear();
-            self.acc.resize(range.len(), [zero; SPLAT_GRAD_LEN]);
-            for k in (0..max_n).rev() {
-                let e = &self.entries[k];
-                let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
-                let (x0, x1) = lane_aligned(x0, x1, xb);
-                // Per-lane partial sums over the window (row-major within each lane), then
-                // the lanes pairwise: a fixed order.
-                let mut lanes = [[zero; LANES]; SPLAT_GRAD_LEN];
-                let mut rows = [[zero; ROW]; SPLAT_GRAD_LEN];
-                for py in y0..y1 {
-                    let a = (py - yb) * tile + (x0 - xb);
-                    backward_row(
-                        &rule,
-                        e,
-                        k as u32,
-                        x0,
-                        F::from_f64(py as f64),
-                        background,
-                        pix,
-                        a,
-                        x1 - x0,
-                        &mut rows,
-                        &mut lanes,
-                    );
-                }
-                let mut acc = [zero; SPLAT_GRAD_LEN];
-                for (dst, l) in acc.iter_mut().zip(&lanes) {
-                    *dst = (l[0] + l[1]) + (l[2] + l[3]);
-                }
-                self.acc[k] = acc;
             }
             match mode {
                 BandMode::Full => {
-                    self.entry_grads[range].copy_from_slice(&self.acc);
+                    self.entry_grads[range].copy_from_slice(&work.acc);
                 }
                 BandMode::Pose => {
-                    for (&key, g) in self.keys[range].iter().zip(&self.acc) {
+                    for (&key, g) in self.keys[range].iter().zip(&work.acc) {
                         if g.iter().all(|v| *v == zero) {
                             continue;
                         }

@@ -105,8 +105,8 @@ pub(crate) struct Band<F> {
     pub entries: Vec<TileEntry<F>>,
     /// Compositing scratch: per-pixel state of the current tile.
     pub pix: PixelScratch<F>,
-    /// Backward scratch: per entry of the current tile, the splat gradient.
-    pub acc: Vec<SplatGrad<F>>,
+    /// Forward and backward scratch, one per tile of the band: the tiles composite in parallel.
+    pub work: Vec<TileWork<F>>,
     /// Backward (full request): per key, the splat gradient from this tile's pixels.
     pub entry_grads: Vec<SplatGrad<F>>,
     /// Backward: this band's part of `dL/dtau`.
@@ -121,6 +121,34 @@ pub(crate) struct Band<F> {
     pub ne_w: Vec<[F; 5]>,
     /// Normal equations: this band's part of `J^T W J` (upper triangle).
     pub hessian: Sym6,
+}
+
+/// One tile's compositing scratch. A band keeps one per tile so that its tiles composite in
+/// parallel (bands alone are too few to keep the threads busy: 6 at KITTI's quarter size, of
+/// unequal cost), and every reduction over tiles runs afterwards in tile order, as before, so
+/// the results do not depend on which thread ran which tile.
+#[derive(Debug, Default)]
+pub(crate) struct TileWork<F> {
+    /// The tile's Gaussians, front to back.
+    pub entries: Vec<TileEntry<F>>,
+    /// Per-pixel state: after a forward, the tile's composited result.
+    pub pix: PixelScratch<F>,
+    /// Backward: per entry, the splat gradient from the tile's pixels.
+    pub acc: Vec<SplatGrad<F>>,
+    /// Pixel-Gaussian pairs the tile's last forward or backward visited.
+    pub pairs: u64,
+}
+
+impl<F: Float> TileWork<F> {
+    /// Gathers the Gaussians of the sorted tile list `keys` into `entries`.
+    #[inline]
+    pub fn gather(&mut self, keys: &[u64], raster: &[RasterParams<F>]) {
+        self.entries.clear();
+        self.entries.extend(
+            keys.iter()
+                .map(|&key| TileEntry::new(&raster[key_index(key)])),
+        );
+    }
 }
 
 /// Per-pixel state of one tile while compositing it Gaussian by Gaussian, structure of arrays
@@ -168,6 +196,12 @@ impl<F: Float> PixelScratch<F> {
     }
 }
 
+/// The key range of tile `tx` given the band's `tile_start`.
+#[inline]
+pub(crate) fn tile_range(tile_start: &[u32], tx: usize) -> std::ops::Range<usize> {
+    tile_start[tx] as usize..tile_start[tx + 1] as usize
+}
+
 /// The sort key of Gaussian `index` at camera depth `z > 0`.
 #[inline]
 pub(crate) fn sort_key<F: Float>(z: F, index: usize) -> u64 {
@@ -189,7 +223,15 @@ impl<F: Float> Band<F> {
     /// The key range of tile `tx`.
     #[inline]
     pub fn tile_range(&self, tx: usize) -> std::ops::Range<usize> {
-        self.tile_start[tx] as usize..self.tile_start[tx + 1] as usize
+        tile_range(&self.tile_start, tx)
+    }
+
+    /// One [`TileWork`] per tile (kept, with their buffers, across frames).
+    pub fn ensure_work(&mut self) {
+        let tiles = self.tiles();
+        if self.work.len() < tiles {
+            self.work.resize_with(tiles, TileWork::default);
+        }
     }
 
     /// Builds the band's sorted per-tile lists and records each entry's slot position.

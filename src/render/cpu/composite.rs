@@ -170,7 +170,9 @@ pub(crate) const LANES: usize = 4;
 /// of `f32` (two NEON or SSE2 ones): with segments of 4, every other one ran in the scalar
 /// remainder of the vectorised loops. A multiple of [`LANES`].
 pub(crate) const SEGMENT: usize = 8;
-const _: () = assert!(SEGMENT % LANES == 0 && crate::render::TILE_SIZE as usize % SEGMENT == 0);
+const _: () = assert!(
+    SEGMENT.is_multiple_of(LANES) && (crate::render::TILE_SIZE as usize).is_multiple_of(SEGMENT)
+);
 
 /// `[x0, x1)` widened to multiples of [`SEGMENT`] measured from the tile's first column `xb`.
 #[inline]

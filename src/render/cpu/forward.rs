@@ -1,14 +1,17 @@
-//! Forward compositing of one band, tile by tile: each tile's Gaussians in front-to-back order,
+//! Forward compositing of one band, its tiles in parallel: each tile's Gaussians in front-to-back order,
 //! each over the pixels of its footprint, with per-pixel state (3DGS's rule, see `composite`).
 //! Per pixel this performs exactly the operations, in exactly the order, of a per-pixel loop
 //! over the list; iterating Gaussian-major only lets each visit the pixels it can reach.
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-use super::binning::{Band, key_index};
+use rayon::prelude::*;
+
+use super::binning::{Band, TileWork, key_index, tile_range};
 use super::composite::RasterParams;
 use super::composite::{Rule, TileEntry, lane_aligned, splat_at};
 use super::float::Float;
+use super::kernel::CpuKernel;
 use super::projection::CameraF;
 use crate::render::TILE_SIZE;
 
@@ -80,76 +83,106 @@ fn composite_row<F: Float>(
     (touches, stops)
 }
 
+/// Composites tile `tx` of band `row` (its sorted list `keys`) into `work.pix` and adds its
+/// touch counts to `touched`. One tile, whole: the unit the kernels compile and the threads share.
+#[inline(always)]
+pub(crate) fn composite_tile<F: Float>(
+    work: &mut TileWork<F>,
+    keys: &[u64],
+    row: usize,
+    tx: usize,
+    cam: &CameraF<F>,
+    raster: &[RasterParams<F>],
+    touched: &[AtomicU32],
+) {
+    let rule = Rule::new();
+    let tile = TILE_SIZE as usize;
+    let yb = row * tile;
+    let ye = (yb + tile).min(cam.height);
+    let xb = tx * tile;
+    let xe = (xb + tile).min(cam.width);
+    work.gather(keys, raster);
+    let npix = ((xe - xb) * (ye - yb)) as u32;
+    let pix = &mut work.pix;
+    pix.ensure();
+    pix.t.fill(F::ONE);
+    for c in &mut pix.c {
+        c.fill(F::ZERO);
+    }
+    pix.d.fill(F::ZERO);
+    pix.n.fill(0);
+    // Scratch slots outside the image (edge tiles) never composite.
+    pix.done.fill(1);
+    for py in yb..ye {
+        let a = (py - yb) * tile;
+        pix.done[a..a + (xe - xb)].fill(0);
+    }
+    let mut n_done = 0u32;
+    for (k, e) in work.entries.iter().enumerate() {
+        if n_done == npix {
+            break;
+        }
+        let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
+        let (x0, x1) = lane_aligned(x0, x1, xb);
+        let mut touches = 0u32;
+        for py in y0..y1 {
+            let a = (py - yb) * tile + (x0 - xb);
+            let b = a + (x1 - x0);
+            let [c0, c1, c2] = &mut pix.c;
+            let (tc, sc) = composite_row(
+                &rule,
+                e,
+                k as u32 + 1,
+                x0,
+                F::from_f64(py as f64),
+                &mut pix.t[a..b],
+                [&mut c0[a..b], &mut c1[a..b], &mut c2[a..b]],
+                &mut pix.d[a..b],
+                &mut pix.n[a..b],
+                &mut pix.done[a..b],
+            );
+            touches += tc;
+            n_done += sc;
+        }
+        if touches > 0 {
+            touched[key_index(keys[k])].fetch_add(touches, Ordering::Relaxed);
+        }
+    }
+}
+
 impl<F: Float> Band<F> {
-    /// Composites every pixel of the band and adds its touch counts to `touched`; returns the
-    /// pixel-Gaussian pairs a per-pixel loop visits (each pixel's contributor count summed,
-    /// counted where the outputs are written: nothing is added inside the compositing loop).
-    #[inline(always)]
+    /// Composites every pixel of the band (its tiles in parallel, with `kernel`) and adds its
+    /// touch counts to `touched`; returns the pixel-Gaussian pairs a per-pixel loop visits (each
+    /// pixel's contributor count summed, counted where the outputs are written: nothing is added
+    /// inside the compositing loop).
     pub fn forward(
         &mut self,
+        kernel: CpuKernel,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
         background: [F; 3],
         touched: &[AtomicU32],
         out: BandPixels<'_, F>,
     ) -> u64 {
-        let mut pairs = 0u64;
-        let rule = Rule::new();
         let tile = TILE_SIZE as usize;
         let width = cam.width;
         let yb = self.row * tile;
         let ye = (yb + tile).min(cam.height);
-        self.pix.ensure();
-        for tx in 0..self.tiles() {
-            let range = self.gather(tx, raster);
+        let tiles = self.tiles();
+        self.ensure_work();
+        let (keys, tile_start, row) = (&self.keys, &self.tile_start, self.row);
+        self.work[..tiles]
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(tx, work)| {
+                let keys = &keys[tile_range(tile_start, tx)];
+                kernel.composite_tile(work, keys, row, tx, cam, raster, touched);
+            });
+        let mut pairs = 0u64;
+        for (tx, work) in self.work[..tiles].iter().enumerate() {
+            let pix = &work.pix;
             let xb = tx * tile;
             let xe = (xb + tile).min(width);
-            let npix = ((xe - xb) * (ye - yb)) as u32;
-            let pix = &mut self.pix;
-            pix.t.fill(F::ONE);
-            for c in &mut pix.c {
-                c.fill(F::ZERO);
-            }
-            pix.d.fill(F::ZERO);
-            pix.n.fill(0);
-            // Scratch slots outside the image (edge tiles) never composite.
-            pix.done.fill(1);
-            for py in yb..ye {
-                let a = (py - yb) * tile;
-                pix.done[a..a + (xe - xb)].fill(0);
-            }
-            let mut n_done = 0u32;
-            for (k, e) in self.entries.iter().enumerate() {
-                if n_done == npix {
-                    break;
-                }
-                let [x0, x1, y0, y1] = e.window(xb, xe, yb, ye);
-                let (x0, x1) = lane_aligned(x0, x1, xb);
-                let mut touches = 0u32;
-                for py in y0..y1 {
-                    let a = (py - yb) * tile + (x0 - xb);
-                    let b = a + (x1 - x0);
-                    let [c0, c1, c2] = &mut pix.c;
-                    let (tc, sc) = composite_row(
-                        &rule,
-                        e,
-                        k as u32 + 1,
-                        x0,
-                        F::from_f64(py as f64),
-                        &mut pix.t[a..b],
-                        [&mut c0[a..b], &mut c1[a..b], &mut c2[a..b]],
-                        &mut pix.d[a..b],
-                        &mut pix.n[a..b],
-                        &mut pix.done[a..b],
-                    );
-                    touches += tc;
-                    n_done += sc;
-                }
-                if touches > 0 {
-                    touched[key_index(self.keys[range.start + k])]
-                        .fetch_add(touches, Ordering::Relaxed);
-                }
-            }
             for py in yb..ye {
                 for px in xb..xe {
                     let li = (py - yb) * tile + (px - xb);

@@ -1,4 +1,5 @@
-//! Which compiled form of the compositing loops (`Band::forward`, `Band::backward`) runs.
+//! Which compiled form of the compositing loops (one tile's forward and backward,
+//! `forward::composite_tile` and `backward::backward_tile`) runs.
 //!
 //! The loops are written branch-free so that the compiler vectorises them (see `forward`,
 //! `backward`). Built for the x86-64 baseline they get SSE2 only, 4 `f32` lanes; compiled a
@@ -18,12 +19,12 @@
 use std::sync::OnceLock;
 use std::sync::atomic::AtomicU32;
 
-use super::backward::{BandMode, PixelInputs};
-use super::binning::Band;
+use super::backward::{PixelInputs, backward_tile};
+use super::binning::TileWork;
 use super::composite::RasterParams;
 use super::float::Float;
-use super::forward::BandPixels;
-use super::projection::{CameraF, GeomParams};
+use super::forward::composite_tile;
+use super::projection::CameraF;
 use crate::error::{Error, Result};
 
 /// The environment variable that forces the portable kernel.
@@ -101,49 +102,56 @@ impl CpuKernel {
         }
     }
 
-    /// [`Band::forward`] with this kernel.
-    pub(crate) fn forward<F: Float>(
+    /// [`composite_tile`] with this kernel.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    pub(crate) fn composite_tile<F: Float>(
         self,
-        band: &mut Band<F>,
+        work: &mut TileWork<F>,
+        keys: &[u64],
+        row: usize,
+        tx: usize,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
-        background: [F; 3],
         touched: &[AtomicU32],
-        out: BandPixels<'_, F>,
-    ) -> u64 {
+    ) {
         match self {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: an `Avx2Fma` value only reaches here after `is_supported` saw AVX2 and FMA
             // on this CPU (`detect` and `checked` are the only ways to choose it for an engine).
-            Self::Avx2Fma => unsafe { avx2::forward(band, cam, raster, background, touched, out) },
-            _ => band.forward(cam, raster, background, touched, out),
+            Self::Avx2Fma => unsafe {
+                avx2::composite_tile(work, keys, row, tx, cam, raster, touched)
+            },
+            _ => composite_tile(work, keys, row, tx, cam, raster, touched),
         }
     }
 
-    /// [`Band::backward`] with this kernel.
+    /// [`backward_tile`] with this kernel.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn backward<F: Float>(
+    #[inline]
+    pub(crate) fn backward_tile<F: Float>(
         self,
-        band: &mut Band<F>,
+        work: &mut TileWork<F>,
+        keys: &[u64],
+        row: usize,
+        tx: usize,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
-        geom: &[GeomParams<F>],
         background: [F; 3],
         input: &PixelInputs<'_, F>,
-        mode: BandMode,
-    ) -> u64 {
+    ) {
         match self {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: as in `forward`: the CPU has AVX2 and FMA.
+            // SAFETY: as in `composite_tile`: the CPU has AVX2 and FMA.
             Self::Avx2Fma => unsafe {
-                avx2::backward(band, cam, raster, geom, background, input, mode)
+                avx2::backward_tile(work, keys, row, tx, cam, raster, background, input)
             },
-            _ => band.backward(cam, raster, geom, background, input, mode),
+            _ => backward_tile(work, keys, row, tx, cam, raster, background, input),
         }
     }
 }
 
-/// The loops compiled with AVX2 and FMA: `Band::forward` and `Band::backward` are
+/// The loops compiled with AVX2 and FMA: `composite_tile` and `backward_tile` are
 /// `#[inline(always)]`, so their bodies (and the row loops they inline) are generated here
 /// under these features.
 #[cfg(target_arch = "x86_64")]
@@ -151,28 +159,31 @@ mod avx2 {
     use super::*;
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn forward<F: Float>(
-        band: &mut Band<F>,
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn composite_tile<F: Float>(
+        work: &mut TileWork<F>,
+        keys: &[u64],
+        row: usize,
+        tx: usize,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
-        background: [F; 3],
         touched: &[AtomicU32],
-        out: BandPixels<'_, F>,
-    ) -> u64 {
-        band.forward(cam, raster, background, touched, out)
+    ) {
+        super::composite_tile(work, keys, row, tx, cam, raster, touched)
     }
 
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn backward<F: Float>(
-        band: &mut Band<F>,
+    pub(super) fn backward_tile<F: Float>(
+        work: &mut TileWork<F>,
+        keys: &[u64],
+        row: usize,
+        tx: usize,
         cam: &CameraF<F>,
         raster: &[RasterParams<F>],
-        geom: &[GeomParams<F>],
         background: [F; 3],
         input: &PixelInputs<'_, F>,
-        mode: BandMode,
-    ) -> u64 {
-        band.backward(cam, raster, geom, background, input, mode)
+    ) {
+        super::backward_tile(work, keys, row, tx, cam, raster, background, input)
     }
 }

@@ -3,7 +3,8 @@
 //!
 //! A forward runs: projection (parallel over Gaussians) -> slot offsets (a prefix sum) ->
 //! binning and per-tile sort (parallel over bands of 16-pixel rows) -> compositing (parallel
-//! over bands). A backward runs the bands in reverse compositing order, then either chains each
+//! over the tiles of every band). A backward runs the tiles in reverse compositing order, then
+//! (per band, tile by tile) either chains each
 //! tile's splat gradients to the twist and sums those per band ([`GradientRequest::Pose`]; the
 //! normal-equations request adds a forward-mode pass for `J^T W J`) or sums each Gaussian's
 //! per-tile splat gradients in slot order and chains them to its parameters
@@ -323,8 +324,8 @@ impl<F: Float> Engine<F> {
             )
                 .into_par_iter()
                 .map(|(band, r, g, b, depth, opacity, final_t, n_contrib)| {
-                    kernel.forward(
-                        band,
+                    band.forward(
+                        kernel,
                         &cam,
                         raster,
                         background,
@@ -395,7 +396,7 @@ impl<F: Float> Engine<F> {
             self.backward_pairs = self
                 .bands
                 .par_iter_mut()
-                .map(|band| kernel.backward(band, &cam, raster, geom, background, &input, mode))
+                .map(|band| band.backward(kernel, &cam, raster, geom, background, &input, mode))
                 .sum();
         }
         out.pose_hessian = None;
