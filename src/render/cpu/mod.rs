@@ -3,10 +3,10 @@
 //!
 //! A forward runs: projection (parallel over Gaussians) -> slot offsets (a prefix sum) ->
 //! binning and per-tile sort (parallel over bands of 16-pixel rows) -> compositing (parallel
-//! over the tiles of every band). A backward runs the tiles in reverse compositing order, then
-//! (per band, tile by tile) either chains each
-//! tile's splat gradients to the twist and sums those per band ([`GradientRequest::Pose`]; the
-//! normal-equations request adds a forward-mode pass for `J^T W J`) or sums each Gaussian's
+//! over the tiles of every band). A backward runs the tiles in reverse compositing order, then,
+//! per band and tile by tile, either chains each tile's splat gradients to the twist and sums
+//! those per band ([`GradientRequest::Pose`]; the normal-equations request adds a forward-mode
+//! pass for `J^T W J`) or sums each Gaussian's
 //! per-tile splat gradients in slot order and chains them to its parameters
 //! ([`GradientRequest::All`]). Every floating-point reduction has a fixed order, so results are
 //! bit-identical for any thread count.
