@@ -67,7 +67,8 @@ enum OgsStatus
     OGS_STATUS_ONNX = -10,
     // An IPC error.
     OGS_STATUS_IPC = -11,
-    // The instance cannot honour the call in its state (no frame yet, poisoned by a panic).
+    // The instance cannot honour the call in its state (no frame yet, no map yet, poisoned by
+    // a panic).
     OGS_STATUS_INVALID_STATE = -12,
     // A required pointer argument was NULL.
     OGS_STATUS_NULL_POINTER = -100,
@@ -266,7 +267,8 @@ typedef struct OgsConfig {
     uint32_t struct_size;
     // An `OgsPreset` value.
     uint32_t preset;
-    // The camera at native resolution (every pushed frame has this size).
+    // The camera at native resolution (every pushed frame has this size): at most 32768
+    // pixels a side and 2^26 pixels in all.
     struct OgsIntrinsics camera;
     // OpenCV radial-tangential `k1 k2 p1 p2 k3`; all zero for an undistorted camera.
     double distortion[5];
@@ -289,8 +291,10 @@ typedef struct OgsConfig {
     uint64_t max_gaussians;
     // Most bytes the map may take; 0 the preset's.
     uint64_t max_map_bytes;
-    // NULL, or a TOML file (UTF-8 path) whose keys override every other field (same layout as
-    // `opengs run --config`).
+    // NULL, or a TOML file (the path's bytes as they are on Unix, UTF-8 elsewhere) whose keys
+    // override every other field (same layout as `opengs run --config`). A file that is not
+    // TOML, has an unknown key or a value of the wrong type fails with `OGS_STATUS_PARSE` (the
+    // message names the file and line); a value out of range with `OGS_STATUS_INVALID_INPUT`.
     const char *config_toml_path;
     // 1: localisation-only mode (`[mapping] localisation_only`): frames are tracked against a
     // map loaded with `ogs_load_session` and never change it (no insertion, no bundle
@@ -499,7 +503,9 @@ void ogs_destroy(struct OgsSlam *slam);
 // `slam` must be NULL or a live instance.
 OgsStatus ogs_finish(struct OgsSlam *slam);
 
-// Writes the latest map snapshot to `path` as a 3DGS PLY (UTF-8 path).
+// Writes the latest map snapshot to `path` as a 3DGS PLY (the path's bytes as they are on
+// Unix, UTF-8 elsewhere). `OGS_STATUS_INVALID_STATE` before the map exists (no frame has
+// initialised it and no session was loaded): nothing is written.
 //
 // Threading: one call per instance at a time.
 //
@@ -537,7 +543,12 @@ OgsStatus ogs_load_session(const char *dir, const struct OgsConfig *config, stru
 //
 // A frame of the wrong size or format, a timestamp that does not increase, an all-black or
 // saturated image is refused with an error and leaves the instance unchanged: the next good
-// frame tracks as if the refused one never came.
+// frame tracks as if the refused one never came. Every refusal, this layer's (a NULL `data`,
+// an unknown format) included, counts in the status's `rejected_frames`.
+//
+// A frame whose mask (with its black areas) leaves under 1% of the pixels usable is accepted
+// but not tracked: it comes back `OGS_FRAME_STATE_LOST` at the motion model's prediction, is
+// never a keyframe, and the next frame is tracked from the last one that had pixels.
 //
 // Threading: one call per instance at a time; tracking runs in the calling thread.
 //
@@ -602,9 +613,11 @@ OgsStatus ogs_get_trajectory(struct OgsSlam *slam,
 OgsStatus ogs_set_initial_pose(struct OgsSlam *slam, const double *t_wc);
 
 // Renders the latest map snapshot from `t_wc` (16 doubles, row-major 4x4 world-from-camera)
-// through `camera` (which sets the render's size) into `buffers`. Sizes are checked before
-// anything is rendered: a short buffer fails with `OGS_STATUS_BUFFER_TOO_SMALL` and a message
-// giving the needed length.
+// through `camera` (which sets the render's size, within the camera limits of `OgsConfig`)
+// into `buffers`. Sizes are checked before anything is rendered: a short buffer fails with
+// `OGS_STATUS_BUFFER_TOO_SMALL` and a message giving the needed length.
+// `OGS_STATUS_INVALID_STATE` before the map exists (no frame has initialised it and no
+// session was loaded): nothing is written.
 //
 // Threading: one call per instance at a time; runs in the calling thread (it reads a map
 // snapshot, so asynchronous mapping continues meanwhile).

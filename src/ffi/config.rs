@@ -68,7 +68,8 @@ pub struct OgsConfig {
     pub struct_size: u32,
     /// An `OgsPreset` value.
     pub preset: u32,
-    /// The camera at native resolution (every pushed frame has this size).
+    /// The camera at native resolution (every pushed frame has this size): at most 32768
+    /// pixels a side and 2^26 pixels in all.
     pub camera: OgsIntrinsics,
     /// OpenCV radial-tangential `k1 k2 p1 p2 k3`; all zero for an undistorted camera.
     pub distortion: [f64; 5],
@@ -91,8 +92,10 @@ pub struct OgsConfig {
     pub max_gaussians: u64,
     /// Most bytes the map may take; 0 the preset's.
     pub max_map_bytes: u64,
-    /// NULL, or a TOML file (UTF-8 path) whose keys override every other field (same layout as
-    /// `opengs run --config`).
+    /// NULL, or a TOML file (the path's bytes as they are on Unix, UTF-8 elsewhere) whose keys
+    /// override every other field (same layout as `opengs run --config`). A file that is not
+    /// TOML, has an unknown key or a value of the wrong type fails with `OGS_STATUS_PARSE` (the
+    /// message names the file and line); a value out of range with `OGS_STATUS_INVALID_INPUT`.
     pub config_toml_path: *const c_char,
     /// 1: localisation-only mode (`[mapping] localisation_only`): frames are tracked against a
     /// map loaded with `ogs_load_session` and never change it (no insertion, no bundle
@@ -254,39 +257,10 @@ impl OgsConfig {
         if !self.config_toml_path.is_null() {
             // SAFETY: non-null, and NUL-terminated per this function's contract.
             let path = unsafe { super::path_from_c(self.config_toml_path) };
-            c = overlay_toml(&c, &path)?;
+            c = c.overlaid_with_toml_file(&path)?;
         }
         c.validate()?;
         Ok(c)
-    }
-}
-
-/// `base` with the keys of the TOML file at `path` laid over it (tables merge key by key).
-fn overlay_toml(base: &SlamConfig, path: &std::path::Path) -> Result<SlamConfig> {
-    let what = || format!("config file {}", path.display());
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let file: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| Error::invalid(what(), e.to_string()))?;
-    let mut merged: toml::Table = base
-        .to_toml_string()?
-        .parse()
-        .map_err(|e: toml::de::Error| Error::invalid("config", e.to_string()))?;
-    merge(&mut merged, file);
-    SlamConfig::from_toml_str(
-        &toml::to_string(&merged).map_err(|e| Error::invalid(what(), e.to_string()))?,
-    )
-    .map_err(|e| Error::invalid(what(), e.to_string()))
-}
-
-fn merge(into: &mut toml::Table, from: toml::Table) {
-    for (k, v) in from {
-        match (into.get_mut(&k), v) {
-            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
-            (_, v) => {
-                into.insert(k, v);
-            }
-        }
     }
 }
 

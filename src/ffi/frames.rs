@@ -7,7 +7,7 @@ use crate::imgproc::{ImageView, PixelFormat};
 
 use super::poses::{OgsFrameResult, read_pose};
 use super::status::{FfiError, FfiResult, OgsStatus, guard};
-use super::{OgsSlam, with_slam, write_opt};
+use super::{OgsSlam, with_instance, write_opt};
 
 /// Byte layout of one pixel of an `OgsImage`.
 #[repr(u32)]
@@ -61,7 +61,11 @@ unsafe fn view<'a>(image: &OgsImage, what: &'static str) -> FfiResult<ImageView<
         }
     };
     if image.data.is_null() {
-        return Err(FfiError::Null(what));
+        return Err(FfiError::Null(if what == "mask" {
+            "mask.data"
+        } else {
+            "image.data"
+        }));
     }
     if image.data_len > isize::MAX as usize {
         return Err(Error::invalid(format!("{what}.data_len"), "exceeds isize::MAX").into());
@@ -106,7 +110,12 @@ unsafe fn frame_views<'a>(
 ///
 /// A frame of the wrong size or format, a timestamp that does not increase, an all-black or
 /// saturated image is refused with an error and leaves the instance unchanged: the next good
-/// frame tracks as if the refused one never came.
+/// frame tracks as if the refused one never came. Every refusal, this layer's (a NULL `data`,
+/// an unknown format) included, counts in the status's `rejected_frames`.
+///
+/// A frame whose mask (with its black areas) leaves under 1% of the pixels usable is accepted
+/// but not tracked: it comes back `OGS_FRAME_STATE_LOST` at the motion model's prediction, is
+/// never a keyframe, and the next frame is tracked from the last one that had pixels.
 ///
 /// Threading: one call per instance at a time; tracking runs in the calling thread.
 ///
@@ -122,14 +131,14 @@ pub unsafe extern "C" fn ogs_push_frame(
     out: *mut OgsFrameResult,
 ) -> OgsStatus {
     guard("ogs_push_frame", || {
+        let body = |h: &mut OgsSlam| {
+            // SAFETY: per the contract.
+            let (img, mask) = h.refused_here(unsafe { frame_views(image, mask) })?;
+            Ok(h.slam
+                .push_frame(&img, Timestamp::from_nanos(timestamp_ns), mask.as_ref())?)
+        };
         // SAFETY: per the contract.
-        let (img, mask) = unsafe { frame_views(image, mask) }?;
-        // SAFETY: per the contract.
-        let r = unsafe {
-            with_slam(slam, |s| {
-                Ok(s.push_frame(&img, Timestamp::from_nanos(timestamp_ns), mask.as_ref())?)
-            })
-        }?;
+        let r = unsafe { with_instance(slam, body) }?;
         // SAFETY: per the contract.
         unsafe { write_opt(out, OgsFrameResult::from(&r)) };
         Ok(())
@@ -155,23 +164,32 @@ pub unsafe extern "C" fn ogs_push_frame_with_pose(
     out: *mut OgsFrameResult,
 ) -> OgsStatus {
     guard("ogs_push_frame_with_pose", || {
+        let body = |h: &mut OgsSlam| {
+            // SAFETY: per the contract.
+            let pose = h.refused_here(unsafe { read_pose(t_w_vehicle, "t_w_vehicle") })?;
+            // SAFETY: per the contract.
+            let (img, mask) = h.refused_here(unsafe { frame_views(image, mask) })?;
+            Ok(h.slam.push_frame_with_pose(
+                &img,
+                Timestamp::from_nanos(timestamp_ns),
+                &pose,
+                mask.as_ref(),
+            )?)
+        };
         // SAFETY: per the contract.
-        let pose = unsafe { read_pose(t_w_vehicle, "t_w_vehicle") }?;
-        // SAFETY: per the contract.
-        let (img, mask) = unsafe { frame_views(image, mask) }?;
-        // SAFETY: per the contract.
-        let r = unsafe {
-            with_slam(slam, |s| {
-                Ok(s.push_frame_with_pose(
-                    &img,
-                    Timestamp::from_nanos(timestamp_ns),
-                    &pose,
-                    mask.as_ref(),
-                )?)
-            })
-        }?;
+        let r = unsafe { with_instance(slam, body) }?;
         // SAFETY: per the contract.
         unsafe { write_opt(out, OgsFrameResult::from(&r)) };
         Ok(())
     })
+}
+
+impl OgsSlam {
+    /// `checked`, counting a refusal as a frame refused in this layer.
+    fn refused_here<T>(&mut self, checked: FfiResult<T>) -> FfiResult<T> {
+        if checked.is_err() {
+            self.frames_refused_here += 1;
+        }
+        checked
+    }
 }

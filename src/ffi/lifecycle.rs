@@ -74,7 +74,9 @@ pub unsafe extern "C" fn ogs_finish(slam: *mut OgsSlam) -> OgsStatus {
     })
 }
 
-/// Writes the latest map snapshot to `path` as a 3DGS PLY (UTF-8 path).
+/// Writes the latest map snapshot to `path` as a 3DGS PLY (the path's bytes as they are on
+/// Unix, UTF-8 elsewhere). `OGS_STATUS_INVALID_STATE` before the map exists (no frame has
+/// initialised it and no session was loaded): nothing is written.
 ///
 /// Threading: one call per instance at a time.
 ///

@@ -61,6 +61,9 @@ pub struct OgsSlam {
     slam: Slam,
     /// Set when a call panicked: the instance's invariants may be broken.
     poisoned: bool,
+    /// Frames this layer refused before the library saw them (a NULL `data`, an unknown pixel
+    /// format, an unreadable pose): the status counts them with the library's refusals.
+    frames_refused_here: u64,
 }
 
 impl OgsSlam {
@@ -68,19 +71,20 @@ impl OgsSlam {
         Box::into_raw(Box::new(OgsSlam {
             slam,
             poisoned: false,
+            frames_refused_here: 0,
         }))
     }
 }
 
-/// Runs `body` on the instance behind `handle` (NULL and poisoned instances refused); a panic
+/// Runs `body` on the handle `handle` points to (NULL and poisoned instances refused); a panic
 /// inside poisons the instance before the guard reports it.
 ///
 /// # Safety
 /// `handle` must be NULL or a live pointer from `ogs_create`/`ogs_load_session` that no other
 /// thread uses during the call.
-pub(crate) unsafe fn with_slam<T>(
+pub(crate) unsafe fn with_instance<T>(
     handle: *mut OgsSlam,
-    body: impl FnOnce(&mut Slam) -> FfiResult<T>,
+    body: impl FnOnce(&mut OgsSlam) -> FfiResult<T>,
 ) -> FfiResult<T> {
     // SAFETY: per this function's contract, `handle` is NULL or valid and unaliased.
     let h = unsafe { handle.as_mut() }.ok_or(FfiError::Null("slam"))?;
@@ -90,13 +94,25 @@ pub(crate) unsafe fn with_slam<T>(
         )
         .into());
     }
-    match panic::catch_unwind(AssertUnwindSafe(|| body(&mut h.slam))) {
+    match panic::catch_unwind(AssertUnwindSafe(|| body(&mut *h))) {
         Ok(r) => r,
         Err(payload) => {
             h.poisoned = true;
             panic::resume_unwind(payload)
         }
     }
+}
+
+/// [`with_instance`] for a body that needs only the library's instance.
+///
+/// # Safety
+/// As [`with_instance`].
+pub(crate) unsafe fn with_slam<T>(
+    handle: *mut OgsSlam,
+    body: impl FnOnce(&mut Slam) -> FfiResult<T>,
+) -> FfiResult<T> {
+    // SAFETY: per this function's contract.
+    unsafe { with_instance(handle, |h| body(&mut h.slam)) }
 }
 
 /// A caller's NUL-terminated path (bytes taken as they are on Unix, UTF-8 elsewhere).

@@ -135,6 +135,11 @@ pub unsafe extern "C" fn ogs_get_pose(
                 let r = if frame_id == OGS_LATEST_FRAME {
                     s.latest()
                         .ok_or_else(|| Error::InvalidState("no frame has been pushed".into()))?
+                } else if s.trajectory().is_empty() {
+                    return Err(Error::InvalidState(format!(
+                        "no frame has been pushed (frame_id {frame_id})"
+                    ))
+                    .into());
                 } else {
                     s.pose(frame_id).ok_or_else(|| {
                         Error::invalid(

@@ -62,9 +62,11 @@ fn plane<'a>(data: &'a [f32], pixels: usize, what: &str) -> FfiResult<&'a [f32]>
 }
 
 /// Renders the latest map snapshot from `t_wc` (16 doubles, row-major 4x4 world-from-camera)
-/// through `camera` (which sets the render's size) into `buffers`. Sizes are checked before
-/// anything is rendered: a short buffer fails with `OGS_STATUS_BUFFER_TOO_SMALL` and a message
-/// giving the needed length.
+/// through `camera` (which sets the render's size, within the camera limits of `OgsConfig`)
+/// into `buffers`. Sizes are checked before anything is rendered: a short buffer fails with
+/// `OGS_STATUS_BUFFER_TOO_SMALL` and a message giving the needed length.
+/// `OGS_STATUS_INVALID_STATE` before the map exists (no frame has initialised it and no
+/// session was loaded): nothing is written.
 ///
 /// Threading: one call per instance at a time; runs in the calling thread (it reads a map
 /// snapshot, so asynchronous mapping continues meanwhile).

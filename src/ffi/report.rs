@@ -8,7 +8,7 @@
 
 use super::config::check_struct_size;
 use super::status::{FfiError, OgsStatus, guard};
-use super::{OgsSlam, with_slam};
+use super::{OgsSlam, with_instance};
 use crate::system::MapperActivity;
 
 /// Bytes of `OgsSlamStatus.mapper_error` (NUL included).
@@ -101,7 +101,8 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
         let size = unsafe { std::ptr::addr_of!((*out).struct_size).read_unaligned() };
         let size = check_struct_size("OgsSlamStatus", size, OGS_SLAM_STATUS_V1_SIZE as usize)?;
         // SAFETY: per the contract.
-        let s = unsafe { with_slam(slam, |s| Ok(s.status())) }?;
+        let (s, refused_here) =
+            unsafe { with_instance(slam, |h| Ok((h.slam.status(), h.frames_refused_here))) }?;
         let mut mapper_error = [0u8; OGS_MAPPER_ERROR_LEN];
         if let Some(e) = &s.mapper_error {
             // Truncate on a character boundary so the C string stays valid UTF-8.
@@ -116,7 +117,7 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
             struct_size: size as u32,
             initialized: u32::from(s.initialized),
             frames: s.frames,
-            rejected_frames: s.rejected_frames,
+            rejected_frames: s.rejected_frames + refused_here,
             keyframes: s.keyframes,
             keyframes_mapped: s.keyframes_mapped,
             gaussians: s.gaussians as u64,

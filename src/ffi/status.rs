@@ -37,7 +37,8 @@ pub enum OgsStatus {
     Onnx = -10,
     /// An IPC error.
     Ipc = -11,
-    /// The instance cannot honour the call in its state (no frame yet, poisoned by a panic).
+    /// The instance cannot honour the call in its state (no frame yet, no map yet, poisoned by
+    /// a panic).
     InvalidState = -12,
     /// A required pointer argument was NULL.
     NullPointer = -100,

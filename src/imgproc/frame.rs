@@ -195,6 +195,16 @@ impl PreparedFrame {
         &self.rgb_mask
     }
 
+    /// The fraction of the working image's pixels that tracking may use (those of
+    /// [`PreparedFrame::rgb_mask`]: not black, not masked out).
+    pub fn usable_fraction(&self) -> f64 {
+        let m = self.rgb_mask.data();
+        if m.is_empty() {
+            return 0.0;
+        }
+        m.iter().filter(|&&v| v > 0.5).count() as f64 / m.len() as f64
+    }
+
     /// The Scharr edge mask (1-channel, 0/1) at the working resolution.
     pub fn edge_mask(&self) -> &ImageF32 {
         &self.edge_mask

@@ -357,6 +357,50 @@ impl Default for SlamConfig {
     }
 }
 
+/// A TOML error as [`Error::Parse`] at its line in `text` (0 when the error has no position).
+/// The reason quotes the line, which names the key (toml's message alone does not).
+fn toml_error(source: &Path, text: &str, e: &toml::de::Error) -> Error {
+    let line = e
+        .span()
+        .and_then(|s| text.get(..s.start))
+        .map_or(0, |before| before.matches('\n').count() + 1);
+    let message = e.message().trim_end();
+    match text.lines().nth(line.wrapping_sub(1)).map(str::trim) {
+        Some(quoted) if line > 0 && !quoted.is_empty() => {
+            Error::parse(source, line, format!("{message} (`{quoted}`)"))
+        }
+        _ => Error::parse(source, line, message),
+    }
+}
+
+/// A validation error of the file at `path`, naming it (parse errors name it already).
+fn in_file(path: &Path, e: Error) -> Error {
+    match e {
+        Error::Parse { .. } => e,
+        e => Error::invalid(format!("config file {}", path.display()), e.to_string()),
+    }
+}
+
+/// `from` laid over `into`: tables merge key by key, any other value replaces.
+fn merge_tables(into: &mut toml::Table, from: toml::Table) {
+    for (k, v) in from {
+        match (into.get_mut(&k), v) {
+            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge_tables(a, b),
+            (_, v) => {
+                into.insert(k, v);
+            }
+        }
+    }
+}
+
+/// The widest and tallest camera accepted (the working images' limit, which scales <= 1 keep).
+pub const MAX_CAMERA_SIDE: u32 = crate::imgproc::frame::MAX_WORKING_SIDE;
+
+/// The most pixels a camera may have: every frame is held as RGB `f32` (12 bytes a pixel) at
+/// its native size while it is prepared, so 2^26 pixels (e.g. 8192x8192) take 768 MiB; the
+/// largest automotive sensors have an eighth of that.
+pub const MAX_CAMERA_PIXELS: u64 = 1 << 26;
+
 /// Named presets (module docs).
 pub const PRESETS: [&str; 4] = ["reference", "paper", "cpu", "ci"];
 
@@ -415,18 +459,46 @@ impl SlamConfig {
     }
 
     /// Parses TOML text (unknown keys are errors; absent keys take their defaults) and validates.
+    /// Text that is not TOML, an unknown key or a value of the wrong type is [`Error::Parse`]
+    /// (with the line); a value out of range is [`Error::InvalidInput`] naming the field.
     pub fn from_toml_str(text: &str) -> Result<Self> {
-        let c: SlamConfig =
-            toml::from_str(text).map_err(|e| Error::invalid("config", e.to_string()))?;
-        c.validate()?;
-        Ok(c)
+        Self::parse_toml(text, Path::new("<config text>"))?.validated()
     }
 
-    /// Reads and parses a TOML file.
+    /// Reads, parses and validates a TOML file (errors as [`SlamConfig::from_toml_str`]'s, each
+    /// naming the file).
     pub fn from_toml_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        Self::from_toml_str(&text)
-            .map_err(|e| Error::invalid(format!("config file {}", path.display()), e.to_string()))
+        Self::parse_toml(&text, path)?
+            .validated()
+            .map_err(|e| in_file(path, e))
+    }
+
+    /// This configuration with the keys of the TOML file at `path` laid over it (tables merge
+    /// key by key, so a file that sets `[mapping] window_size` keeps every other key of this
+    /// one), validated. Errors as [`SlamConfig::from_toml_file`]'s.
+    pub fn overlaid_with_toml_file(&self, path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let file: toml::Table = toml::from_str(&text).map_err(|e| toml_error(path, &text, &e))?;
+        // The file alone, for its unknown keys and wrong types at their line (absent keys take
+        // defaults, so any fragment deserialises).
+        Self::parse_toml(&text, path)?;
+        let mut merged: toml::Table = toml::from_str(&self.to_toml_string()?)
+            .map_err(|e| Error::invalid("config", e.to_string()))?;
+        merge_tables(&mut merged, file);
+        let text = toml::to_string(&merged).map_err(|e| Error::invalid("config", e.to_string()))?;
+        Self::parse_toml(&text, path)?
+            .validated()
+            .map_err(|e| in_file(path, e))
+    }
+
+    fn parse_toml(text: &str, source: &Path) -> Result<Self> {
+        toml::from_str(text).map_err(|e| toml_error(source, text, &e))
+    }
+
+    fn validated(self) -> Result<Self> {
+        self.validate()?;
+        Ok(self)
     }
 
     /// The TOML text of this config (what [`SlamConfig::from_toml_str`] reads back).
@@ -477,6 +549,27 @@ impl SlamConfig {
     pub fn validate(&self) -> Result<()> {
         fn bad(field: &str, why: String) -> Error {
             Error::invalid(format!("config {field}"), why)
+        }
+        for (name, side) in [
+            ("camera.width", self.camera.width),
+            ("camera.height", self.camera.height),
+        ] {
+            if !(1..=MAX_CAMERA_SIDE).contains(&side) {
+                return Err(bad(
+                    name,
+                    format!("{side} pixels is not within 1..={MAX_CAMERA_SIDE}"),
+                ));
+            }
+        }
+        let pixels = u64::from(self.camera.width) * u64::from(self.camera.height);
+        if pixels > MAX_CAMERA_PIXELS {
+            return Err(bad(
+                "camera.width x camera.height",
+                format!(
+                    "{}x{} = {pixels} pixels exceeds the largest frame accepted, {MAX_CAMERA_PIXELS} pixels",
+                    self.camera.width, self.camera.height
+                ),
+            ));
         }
         self.intrinsics()?;
         if let Some(d) = self.camera.distortion

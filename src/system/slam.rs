@@ -18,7 +18,7 @@ use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
 use crate::render::{Camera, RenderCounters};
 
-use super::config::SlamConfig;
+use super::config::{MAX_CAMERA_PIXELS, MAX_CAMERA_SIDE, SlamConfig};
 use super::pipeline::{FrameInput, Pipeline, PoseUpdate};
 use super::types::{
     FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageBreakdown,
@@ -335,6 +335,8 @@ impl Slam {
     pub fn render(&mut self, t_wc: &Se3, intrinsics: &Intrinsics) -> Result<RenderedView> {
         let camera = Camera::new(t_wc.inverse(), *intrinsics);
         camera.validate()?;
+        check_render_size(intrinsics)?;
+        self.require_map("render")?;
         let map = self.pipeline.map_snapshot();
         let options = self.pipeline.render_options();
         let out = self.in_pool(|p| p.render(&map, &camera, &options))?;
@@ -357,7 +359,21 @@ impl Slam {
 
     /// Writes the latest map snapshot as a 3DGS PLY.
     pub fn export_map(&self, path: &Path) -> Result<()> {
+        self.require_map("export the map")?;
         crate::gaussians::ply::save_ply(&self.pipeline.map_snapshot(), path)
+    }
+
+    /// [`Error::InvalidState`] before the map exists: no frame has initialised it yet (the first
+    /// frames are buffered until two views start the map) and no session was loaded.
+    fn require_map(&self, what: &str) -> Result<()> {
+        if self.pipeline.has_map() {
+            return Ok(());
+        }
+        Err(Error::InvalidState(format!(
+            "cannot {what}: there is no map yet ({} frames pushed, initialisation not done, no \
+             session loaded)",
+            self.trajectory.len()
+        )))
     }
 
     /// Waits until the mapper has processed every keyframe handed to it (a no-op when mapping
@@ -426,6 +442,23 @@ fn install<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Se
         Some(pool) => pool.install(f),
         None => f(),
     }
+}
+
+/// A render's size within the camera limits ([`MAX_CAMERA_SIDE`], [`MAX_CAMERA_PIXELS`]): a
+/// caller's huge size would otherwise end in an allocation failure, which aborts the process.
+fn check_render_size(k: &Intrinsics) -> Result<()> {
+    let pixels = u64::from(k.width) * u64::from(k.height);
+    if k.width > MAX_CAMERA_SIDE || k.height > MAX_CAMERA_SIDE || pixels > MAX_CAMERA_PIXELS {
+        return Err(Error::invalid(
+            "render size",
+            format!(
+                "{}x{} exceeds the largest accepted ({MAX_CAMERA_SIDE} per side, \
+                 {MAX_CAMERA_PIXELS} pixels)",
+                k.width, k.height
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// Refuses frames that carry no image: all black, or saturated (nothing to track or map).

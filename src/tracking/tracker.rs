@@ -278,6 +278,14 @@ impl Tracker {
         self.previous.as_ref().map(|p| p.t_cw)
     }
 
+    /// Where the motion model puts a frame taken at `timestamp` (constant velocity, or frame
+    /// `k-1`'s pose with one pose seen), for a frame that has nothing to be tracked on;
+    /// `None` before the first frame. Changes nothing.
+    pub fn predicted_pose(&self, timestamp: Timestamp) -> Result<Option<Se3>> {
+        let predicted = self.motion.predict(timestamp)?.map(|p| p.t_cw);
+        Ok(predicted.or_else(|| self.previous.as_ref().map(|p| p.t_cw)))
+    }
+
     /// Frame `k-1`: what [`Tracker::restore_previous`] needs to continue after it.
     pub fn previous_frame(&self) -> Option<PreviousFrame<'_>> {
         self.previous.as_ref().map(|p| PreviousFrame {

@@ -272,7 +272,7 @@ fn refused_frames_leave_the_instance_unchanged() {
             },
             2_000,
             OgsStatus::NullPointer,
-            "image is NULL",
+            "image.data is NULL",
         ),
         (
             OgsImage {
@@ -330,7 +330,8 @@ fn refused_frames_leave_the_instance_unchanged() {
     );
     assert_eq!(r.frame_id, 1);
     let st = slam.status();
-    assert_eq!((st.frames, st.rejected_frames), (2, 7));
+    // Every refusal counts, the C layer's (format, NULL data, NULL image) included.
+    assert_eq!((st.frames, st.rejected_frames), (2, 10));
 }
 
 #[test]
@@ -480,10 +481,11 @@ fn renders_check_every_buffer_before_rendering() {
         depth_len: depth.len(),
         ..empty
     };
-    assert_eq!(render(&ok), OgsStatus::Ok, "{}", last_error());
+    // Buffers and camera are checked first; then there is no map to render yet.
+    assert_eq!(render(&ok), OgsStatus::InvalidState, "{}", last_error());
     assert!(
-        depth.iter().all(|d| *d == 0.0),
-        "an empty map renders no depth"
+        depth.iter().all(|d| *d == -1.0),
+        "a refused render wrote depth"
     );
     let mut bad_k = k;
     bad_k.fx = -1.0;
@@ -564,13 +566,14 @@ fn status_maps_and_sessions() {
         unsafe { ogs_export_map(slam.0, c"".as_ptr()) },
         OgsStatus::InvalidInput
     );
+    // One frame makes no map: nothing to export.
     assert_eq!(
         unsafe { ogs_export_map(slam.0, map.as_ptr()) },
-        OgsStatus::Ok,
+        OgsStatus::InvalidState,
         "{}",
         last_error()
     );
-    assert!(dir.path().join("map.ply").is_file());
+    assert!(!dir.path().join("map.ply").exists());
 
     // One frame makes no map: there is nothing to resume yet.
     let session = dir.path().join("session");

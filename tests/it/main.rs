@@ -6,6 +6,7 @@ mod dataset;
 mod dust3r;
 mod eval;
 mod ffi;
+mod ffi_promises;
 #[cfg(feature = "onnx")]
 mod live;
 mod lpips;

@@ -127,16 +127,7 @@ pub fn build_config(
     let camera = CameraSection::new(cal.intrinsics, cal.distortion);
     let mut config = SlamConfig::preset(&args.preset, camera.clone())?;
     if let Some(path) = &args.config {
-        let text =
-            std::fs::read_to_string(path).map_err(|e| format!("config {}: {e}", path.display()))?;
-        // The file is layered over the preset: parse it as a table and merge.
-        let preset_text = config.to_toml_string()?;
-        let mut base: toml::Table = toml::from_str(&preset_text)?;
-        let over: toml::Table =
-            toml::from_str(&text).map_err(|e| format!("config {}: {e}", path.display()))?;
-        merge(&mut base, over);
-        config = SlamConfig::from_toml_str(&toml::to_string(&base)?)
-            .map_err(|e| format!("config {}: {e}", path.display()))?;
+        config = config.overlaid_with_toml_file(path)?;
         if args.dataset != "synthetic" && config.camera != camera {
             tracing::warn!(
                 "the config's [camera] differs from the dataset's calibration; using the config's"
@@ -180,17 +171,6 @@ pub fn build_config(
     }
     config.validate()?;
     Ok(config)
-}
-
-fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (k, v) in over {
-        match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, v) => {
-                base.insert(k, v);
-            }
-        }
-    }
 }
 
 /// Runs the subcommand.

@@ -45,6 +45,7 @@
 //! ([`Pipeline::restore`], [`session`]). In localisation-only mode (`mapping.localisation_only`)
 //! frames are tracked and never become keyframes, so the map stays as loaded.
 
+mod blind;
 mod clock;
 mod external;
 mod init;
@@ -261,7 +262,9 @@ impl Pipeline {
             )));
         }
         let mut updates = self.collect_mapper_results()?;
-        let mut new = if self.scale.is_none() {
+        let mut new = if external_t_cw.is_none() && Self::is_blind(&input) {
+            self.blind_step(&input)?
+        } else if self.scale.is_none() {
             self.initialise_step(input, external_t_cw)?
         } else if let Some(t_cw) = external_t_cw {
             self.external_step(input, t_cw)?
@@ -359,6 +362,11 @@ impl Pipeline {
 
     pub fn keyframes(&self) -> Vec<KeyframeInfo> {
         self.keyframes.clone()
+    }
+
+    /// Whether the map exists: initialisation made it, or a session restored it.
+    pub fn has_map(&self) -> bool {
+        self.scale.is_some()
     }
 
     pub fn map_snapshot(&self) -> Arc<GaussianMap> {
