@@ -2,7 +2,7 @@
 //! them, publishes poses, and answers control requests; stops on SIGINT/SIGTERM or `shutdown`.
 //!
 //! ```text
-//! opengs-slamd --camera front --config slam.toml [--session-dir DIR]
+//! opengs-slamd --camera front --config slam.toml [--session-dir DIR [--resume]]
 //! opengs-slamd --camera front --preset cpu --size 1920x1280 --intrinsics 1000,1000,959.5,639.5
 //! ```
 
@@ -47,6 +47,15 @@ struct Args {
     /// Save the session to this directory when the daemon stops.
     #[arg(long)]
     session_dir: Option<PathBuf>,
+    /// At start, continue the session in --session-dir when there is one (a save that a crash
+    /// interrupted is finished or undone first); with none there, start a new map. A session
+    /// that does not load is an error, never overwritten.
+    #[arg(long, requires = "session_dir")]
+    resume: bool,
+    /// On SIGINT/SIGTERM, seconds to wait for the keyframe being mapped before its bundle
+    /// adjustment is cut short; the final save follows.
+    #[arg(long, default_value_t = 5.0)]
+    stop_patience_s: f64,
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32)> {
@@ -108,10 +117,37 @@ fn config(args: &Args) -> Result<SlamConfig> {
 }
 
 fn run(args: Args) -> Result<()> {
-    let slam = Slam::new(config(&args)?)?;
+    let config = config(&args)?;
+    let resumed = match (&args.session_dir, args.resume) {
+        (Some(dir), true) => Slam::load_session_if_present(dir, config.clone())?,
+        _ => None,
+    };
+    let slam = match resumed {
+        Some(slam) => {
+            tracing::info!(
+                dir = %args.session_dir.as_deref().unwrap_or_else(|| std::path::Path::new("")).display(),
+                frames = slam.trajectory().len(),
+                "resumed the saved session"
+            );
+            slam
+        }
+        None => {
+            if args.resume {
+                tracing::info!("no session to resume: starting a new map");
+            }
+            Slam::new(config)?
+        }
+    };
+    if !(args.stop_patience_s.is_finite() && args.stop_patience_s >= 0.0) {
+        return Err(Error::invalid(
+            "--stop-patience-s",
+            format!("{} is not finite and >= 0", args.stop_patience_s),
+        ));
+    }
     let mut options = DaemonOptions::new(&args.ipc.camera);
     options.ipc = args.ipc.settings();
     options.final_session_dir = args.session_dir.clone();
+    options.stop_patience = std::time::Duration::from_secs_f64(args.stop_patience_s);
     let mut daemon = Daemon::new(slam, options)?;
     let reason = daemon.run()?;
     tracing::info!(?reason, "exit");

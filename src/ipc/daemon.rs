@@ -44,11 +44,15 @@ pub struct DaemonOptions {
     pub idle_wake: Duration,
     /// Period of the stale-resource cleanup of dead processes.
     pub cleanup_interval: Duration,
+    /// On stopping, how long to wait for the keyframe being mapped before its bundle
+    /// adjustment is cut short ([`Slam::finish_within`]); the final save comes after.
+    pub stop_patience: Duration,
 }
 
 impl DaemonOptions {
     /// Defaults for `camera`: default iceoryx2 settings, no final save, 200 ms idle wake-ups,
-    /// cleanup every 2 s.
+    /// cleanup every 2 s, 5 s of patience with mapping on stopping (a service manager's stop
+    /// timeout is typically 10 s or more: the save needs the rest).
     pub fn new(camera: &str) -> Self {
         Self {
             ipc: IpcSettings::default(),
@@ -56,6 +60,7 @@ impl DaemonOptions {
             final_session_dir: None,
             idle_wake: Duration::from_millis(200),
             cleanup_interval: Duration::from_secs(2),
+            stop_patience: Duration::from_secs(5),
         }
     }
 }
@@ -240,7 +245,7 @@ impl Daemon {
         };
         tracing::info!(?reason, "daemon stopping");
         self.latest.clear();
-        if let Err(e) = self.slam.finish() {
+        if let Err(e) = self.slam.finish_within(self.options.stop_patience) {
             tracing::error!(error = %e, "finishing mapping failed");
         }
         if let Some(dir) = self.options.final_session_dir.clone() {

@@ -50,6 +50,8 @@
 //! - The covisibility counts are written to `GaussianMap::observation_count`.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use crate::error::{Error, Result};
@@ -445,6 +447,8 @@ pub struct LocalBundleAdjuster {
     clock: ScheduleClock,
     /// View-iterations per window keyframe id (the sampler's weights).
     view_iterations: BTreeMap<u32, u64>,
+    /// Set by another thread to end a call at its next iteration ([`Self::cut_short_flag`]).
+    cut_short: Arc<AtomicBool>,
 }
 
 impl LocalBundleAdjuster {
@@ -464,8 +468,16 @@ impl LocalBundleAdjuster {
             view_rng: Pcg32::new(config.seed ^ 0x5ba3_71e5_0f7e_a5d1),
             clock: ScheduleClock::default(),
             view_iterations: BTreeMap::new(),
+            cut_short: Arc::new(AtomicBool::new(false)),
             config,
         })
+    }
+
+    /// A flag that, while set, ends [`Self::run`] before its next iteration (the map and poses
+    /// as the iterations so far left them, `stopped_early` in the report): how a stopping
+    /// process bounds the wait for the keyframe being mapped. Never set in normal runs.
+    pub fn cut_short_flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.cut_short)
     }
 
     /// The configuration.
@@ -625,6 +637,15 @@ impl LocalBundleAdjuster {
         };
 
         for it in 0..run.iterations {
+            if self.cut_short.load(Ordering::Relaxed) {
+                report.stopped_early = true;
+                tracing::warn!(
+                    iterations = it,
+                    of = run.iterations,
+                    "bundle adjustment cut short (the process is stopping)"
+                );
+                break;
+            }
             sample_window_views(
                 &view_counts,
                 self.config.views_per_iteration,

@@ -383,6 +383,11 @@ impl Mapper {
     }
 
     /// A snapshot of the map for the tracker and the API.
+    /// The bundle adjustment's cut-short flag ([`LocalBundleAdjuster::cut_short_flag`]).
+    pub fn cut_short_flag(&self) -> Arc<std::sync::atomic::AtomicBool> {
+        self.ba.cut_short_flag()
+    }
+
     pub fn snapshot(&self) -> Arc<GaussianMap> {
         Arc::new(self.map.clone())
     }

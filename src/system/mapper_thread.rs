@@ -12,8 +12,10 @@
 //! mapper's own keyframes, without copying their images across threads.
 
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, SceneScale};
@@ -75,6 +77,8 @@ pub(crate) struct MapperHandle {
     window_len: usize,
     /// The frame of the keyframe submitted last.
     last_submitted: Option<u64>,
+    /// The mapper's bundle-adjustment cut-short flag ([`Self::wait_idle_within`]).
+    cut_short: Arc<AtomicBool>,
 }
 
 /// The initial map (always built synchronously: nothing can be tracked before it exists).
@@ -103,8 +107,10 @@ impl MapperHandle {
         raster: Box<dyn Rasterizer>,
         asynchronous: bool,
     ) -> Result<Self> {
+        let mapper = Mapper::new(config, scale, raster)?;
         Ok(Self {
-            mode: Mode::Inline(Box::new(Mapper::new(config, scale, raster)?)),
+            cut_short: mapper.cut_short_flag(),
+            mode: Mode::Inline(Box::new(mapper)),
             go_async: asynchronous,
             ready: Vec::new(),
             window_len: 0,
@@ -117,6 +123,7 @@ impl MapperHandle {
     pub fn restored(mapper: Mapper, asynchronous: bool) -> Result<Self> {
         let window_len = mapper.window_len();
         let mut handle = Self {
+            cut_short: mapper.cut_short_flag(),
             mode: Mode::Inline(Box::new(mapper)),
             go_async: asynchronous,
             ready: Vec::new(),
@@ -279,6 +286,40 @@ impl MapperHandle {
             }
         }
         Ok(())
+    }
+
+    /// [`Self::wait_idle`] with patience: once `patience` has passed, the keyframe in flight has
+    /// its bundle adjustment cut short before its next iteration (the keyframe stays, with the
+    /// pose and map the iterations so far gave it). Returns whether it had to.
+    pub fn wait_idle_within(&mut self, patience: Duration) -> Result<bool> {
+        let Mode::Async {
+            results, in_flight, ..
+        } = &mut self.mode
+        else {
+            return Ok(false);
+        };
+        let deadline = Instant::now() + patience;
+        let mut cut = false;
+        let stopped = || Error::InvalidState("the mapper thread has stopped".into());
+        while *in_flight > 0 {
+            let r = if cut {
+                results.recv().map_err(|_| stopped())?
+            } else {
+                match results.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                    Ok(r) => r,
+                    Err(RecvTimeoutError::Timeout) => {
+                        self.cut_short.store(true, Ordering::Relaxed);
+                        cut = true;
+                        continue;
+                    }
+                    Err(RecvTimeoutError::Disconnected) => return Err(stopped()),
+                }
+            };
+            *in_flight -= 1;
+            self.ready.push(r);
+        }
+        self.cut_short.store(false, Ordering::Relaxed);
+        Ok(cut)
     }
 
     /// Whether a keyframe is being mapped now.

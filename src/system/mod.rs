@@ -22,6 +22,7 @@ pub use config::{
     PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
 };
 pub use pair_scale::PointmapScaleMode;
+pub use session::SAVE_PAUSE_ENV;
 pub use slam::Slam;
 pub use types::{
     FrameResult, FrameState, KeyframeInfo, MapperActivity, RenderedView, SlamStatus, Stage,

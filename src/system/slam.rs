@@ -384,6 +384,21 @@ impl Slam {
         Ok(())
     }
 
+    /// [`Slam::finish`] for a process that must stop in time: after `patience`, the keyframe
+    /// being mapped has its bundle adjustment cut short at its next iteration (kept, with the
+    /// pose and map its iterations so far gave it; logged). Returns whether it was cut.
+    pub fn finish_within(&mut self, patience: std::time::Duration) -> Result<bool> {
+        let (updates, cut) = self.pipeline.finish_within(patience)?;
+        self.apply(&updates);
+        if cut {
+            tracing::warn!(
+                patience_s = patience.as_secs_f64(),
+                "mapping cut short to stop in time: the last keyframe is less refined"
+            );
+        }
+        Ok(cut)
+    }
+
     /// The intrinsics of the mapping resolution (keyframe images, evaluation renders).
     pub fn mapping_intrinsics(&self) -> Intrinsics {
         self.map_preparer.level_intrinsics()[0]

@@ -22,23 +22,23 @@ use opengs_slam::ipc::{
 };
 use opengs_slam::system::{CameraSection, SlamConfig};
 
-const W: u32 = 64;
-const H: u32 = 48;
-const FRAME_BYTES: usize = (W * H * 3) as usize;
+pub(crate) const W: u32 = 64;
+pub(crate) const H: u32 = 48;
+pub(crate) const FRAME_BYTES: usize = (W * H * 3) as usize;
 /// Capture interval of the synthetic street (10 Hz).
-const FRAME_NS: i64 = 100_000_000;
-const LONG: Duration = Duration::from_secs(90);
-const CAMERA: &str = "cam0";
+pub(crate) const FRAME_NS: i64 = 100_000_000;
+pub(crate) const LONG: Duration = Duration::from_secs(90);
+pub(crate) const CAMERA: &str = "cam0";
 
 /// One test's world: a temporary root, a unique prefix, log files, children killed on drop.
-struct World {
-    dir: tempfile::TempDir,
-    ipc: IpcSettings,
+pub(crate) struct World {
+    pub(crate) dir: tempfile::TempDir,
+    pub(crate) ipc: IpcSettings,
     children: Vec<(String, Child)>,
 }
 
 impl World {
-    fn new(name: &str) -> Self {
+    pub(crate) fn new(name: &str) -> Self {
         let dir = tempfile::tempdir().unwrap();
         let ipc = IpcSettings {
             prefix: format!("ogs{}{name}_", std::process::id()),
@@ -71,7 +71,7 @@ impl World {
         }
     }
 
-    fn ipc_args(&self) -> Vec<String> {
+    pub(crate) fn ipc_args(&self) -> Vec<String> {
         vec![
             "--camera".into(),
             CAMERA.into(),
@@ -82,7 +82,7 @@ impl World {
         ]
     }
 
-    fn spawn(&mut self, label: &str, exe: &str, args: Vec<String>, stdout: Stdio) {
+    pub(crate) fn spawn(&mut self, label: &str, exe: &str, args: Vec<String>, stdout: Stdio) {
         let log = std::fs::File::create(self.dir.path().join(format!("{label}.log"))).unwrap();
         let child = Command::new(exe)
             .args(args)
@@ -94,19 +94,34 @@ impl World {
         self.children.push((label.to_string(), child));
     }
 
-    fn spawn_daemon(&mut self, label: &str) {
+    pub(crate) fn spawn_daemon(&mut self, label: &str) {
+        self.spawn_daemon_with(label, &[], &[]);
+    }
+
+    /// The daemon with `extra` arguments and `env` variables.
+    pub(crate) fn spawn_daemon_with(
+        &mut self,
+        label: &str,
+        extra: &[String],
+        env: &[(&str, &str)],
+    ) {
         let mut args = self.ipc_args();
         args.push("--config".into());
         args.push(self.dir.path().join("slam.toml").display().to_string());
-        self.spawn(
-            label,
-            env!("CARGO_BIN_EXE_opengs-slamd"),
-            args,
-            Stdio::null(),
-        );
+        args.extend_from_slice(extra);
+        let log = std::fs::File::create(self.dir.path().join(format!("{label}.log"))).unwrap();
+        let child = Command::new(env!("CARGO_BIN_EXE_opengs-slamd"))
+            .args(args)
+            .env("RUST_LOG", "info")
+            .envs(env.iter().copied())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        self.children.push((label.to_string(), child));
     }
 
-    fn spawn_publisher(&mut self, label: &str, start_frame: usize) {
+    pub(crate) fn spawn_publisher(&mut self, label: &str, start_frame: usize) {
         let mut args = self.ipc_args();
         args.extend(
             [
@@ -125,31 +140,42 @@ impl World {
         self.spawn(label, env!("CARGO_BIN_EXE_opengs-ipc"), args, Stdio::null());
     }
 
-    fn index(&self, label: &str) -> usize {
+    pub(crate) fn index(&self, label: &str) -> usize {
         match self.children.iter().position(|(l, _)| l == label) {
             Some(i) => i,
             None => panic!("no child {label}"),
         }
     }
 
-    fn child(&mut self, label: &str) -> &mut Child {
+    pub(crate) fn child(&mut self, label: &str) -> &mut Child {
         let i = self.index(label);
         &mut self.children[i].1
     }
 
-    fn alive(&mut self, label: &str) -> bool {
+    pub(crate) fn alive(&mut self, label: &str) -> bool {
         self.child(label).try_wait().unwrap().is_none()
     }
 
-    fn sigkill(&mut self, label: &str) {
+    pub(crate) fn sigkill(&mut self, label: &str) {
         let i = self.index(label);
         let (_, mut child) = self.children.remove(i);
         child.kill().unwrap();
         child.wait().unwrap();
     }
 
+    /// Sends `signal` (`"TERM"`, `"INT"`, ...) to the child `label`.
+    pub(crate) fn signal(&mut self, label: &str, signal: &str) {
+        let pid = self.child(label).id().to_string();
+        let ok = Command::new("kill")
+            .args([format!("-{signal}"), pid.clone()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill -{signal} {pid}");
+    }
+
     /// SIGTERM, then the exit status (waited for on a thread, with a deadline).
-    fn sigterm_and_wait(&mut self, label: &str) -> ExitStatus {
+    pub(crate) fn sigterm_and_wait(&mut self, label: &str) -> ExitStatus {
         let pid = self.child(label).id().to_string();
         let ok = Command::new("kill")
             .args(["-TERM", &pid])
@@ -160,7 +186,7 @@ impl World {
         self.wait_exit(label)
     }
 
-    fn wait_exit(&mut self, label: &str) -> ExitStatus {
+    pub(crate) fn wait_exit(&mut self, label: &str) -> ExitStatus {
         let i = self.index(label);
         let (label, mut child) = self.children.remove(i);
         let (tx, rx) = mpsc::channel();
@@ -176,15 +202,15 @@ impl World {
         }
     }
 
-    fn log(&self, label: &str) -> String {
+    pub(crate) fn log(&self, label: &str) -> String {
         std::fs::read_to_string(self.dir.path().join(format!("{label}.log"))).unwrap_or_default()
     }
 
-    fn listener(&self, name: &str) -> PoseListener {
+    pub(crate) fn listener(&self, name: &str) -> PoseListener {
         PoseListener::new(&self.ipc, CAMERA, name).unwrap()
     }
 
-    fn control(&self, command: ControlCommand, path: &str) -> ControlResponse {
+    pub(crate) fn control(&self, command: ControlCommand, path: &str) -> ControlResponse {
         let client = ControlClient::new(&self.ipc, CAMERA, "test-control").unwrap();
         client
             .request(ControlRequest::new(command, path).unwrap(), LONG)
@@ -192,7 +218,7 @@ impl World {
     }
 
     /// After every process has ended: cleans what killed ones left and checks /dev/shm.
-    fn assert_no_leftovers(&mut self) {
+    pub(crate) fn assert_no_leftovers(&mut self) {
         assert!(self.children.is_empty(), "children still running");
         // Creating a node removes the resources of dead nodes.
         let node = self.ipc.node("test-cleanup").unwrap();
@@ -217,7 +243,7 @@ impl World {
         assert!(left.is_empty(), "left in /dev/shm: {left:?}");
     }
 
-    fn shm_entries(&self) -> Vec<String> {
+    pub(crate) fn shm_entries(&self) -> Vec<String> {
         std::fs::read_dir("/dev/shm")
             .unwrap()
             .filter_map(|e| e.ok())
@@ -236,7 +262,12 @@ impl Drop for World {
     }
 }
 
-fn wait_ready(world: &World, listener: &mut PoseListener, label: &str, ready_count: u64) {
+pub(crate) fn wait_ready(
+    world: &World,
+    listener: &mut PoseListener,
+    label: &str,
+    ready_count: u64,
+) {
     assert!(
         listener
             .wait_for_event(EVENT_DAEMON_READY, ready_count, LONG)
@@ -246,7 +277,7 @@ fn wait_ready(world: &World, listener: &mut PoseListener, label: &str, ready_cou
     );
 }
 
-fn wait_pose(
+pub(crate) fn wait_pose(
     world: &World,
     listener: &mut PoseListener,
     label: &str,

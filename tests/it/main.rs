@@ -23,6 +23,8 @@ mod xfeat;
 
 #[cfg(all(feature = "ipc", feature = "cli"))]
 mod daemon;
+#[cfg(all(feature = "ipc", feature = "cli"))]
+mod daemon_save;
 #[cfg(feature = "gpu")]
 mod gpu_raster;
 #[cfg(feature = "gpu")]

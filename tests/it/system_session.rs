@@ -559,3 +559,37 @@ fn asynchronous_mapping_saves_from_the_mapper_thread() {
     assert_eq!(map_bytes(&again), map);
     assert_eq!(again.trajectory().len(), SAVED + 2);
 }
+
+/// A stopping process bounds its wait for the mapper: `finish_within` cuts the keyframe being
+/// mapped short (its bundle adjustment ends at its next iteration), and the instance goes on
+/// mapping normally afterwards.
+#[test]
+fn finish_within_cuts_the_keyframe_in_flight_short() {
+    let f = fixture();
+    let mut config = f.config.clone();
+    config.runtime.deterministic = false;
+    config.runtime.async_mapping = true;
+    let mut slam = Slam::load_session(&f.session(), config).unwrap();
+    let mut cut = false;
+    for i in SAVED..SAVED + MORE {
+        push(&mut slam, &f.seq, i).unwrap();
+        if slam.status().mapper_busy && slam.finish_within(std::time::Duration::ZERO).unwrap() {
+            cut = true;
+            break;
+        }
+    }
+    assert!(cut, "no keyframe was in flight to cut short");
+    assert!(!slam.status().mapper_busy);
+    assert!(
+        !slam.finish_within(std::time::Duration::ZERO).unwrap(),
+        "nothing left to cut"
+    );
+    // The flag is down again: the next keyframes map in full.
+    let before = slam.status().keyframes_mapped;
+    let next = slam.trajectory().len();
+    for i in next..(next + 3).min(SAVED + MORE) {
+        push(&mut slam, &f.seq, i).unwrap();
+    }
+    slam.finish().unwrap();
+    assert!(slam.status().keyframes_mapped >= before);
+}

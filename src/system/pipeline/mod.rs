@@ -54,7 +54,7 @@ mod session;
 mod track;
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::Timestamp;
 use crate::error::{Error, Result};
@@ -394,6 +394,16 @@ impl Pipeline {
             m.wait_idle()?;
         }
         self.collect_mapper_results()
+    }
+
+    /// [`Pipeline::finish`], cutting the keyframe in flight short after `patience`
+    /// ([`MapperHandle::wait_idle_within`]); also says whether it had to.
+    pub fn finish_within(&mut self, patience: Duration) -> Result<(Vec<PoseUpdate>, bool)> {
+        let cut = match self.mapper.as_mut() {
+            Some(m) => m.wait_idle_within(patience)?,
+            None => false,
+        };
+        Ok((self.collect_mapper_results()?, cut))
     }
 
     pub fn status(&self) -> SlamStatus {

@@ -107,6 +107,20 @@ fn line_of(text: &str, offset: usize) -> usize {
         + 1
 }
 
+/// Whether `dir` holds a complete session: its manifest reads and every file it lists has the
+/// listed size and checksum (what a load checks first; nothing is decoded).
+pub(super) fn verify_complete(dir: &Path) -> Result<()> {
+    let manifest = read_manifest(dir)?;
+    let folder = Folder {
+        dir,
+        files: &manifest.files,
+    };
+    for f in &manifest.files {
+        folder.read(&f.name)?;
+    }
+    Ok(())
+}
+
 fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST_FILE);
     let text = match std::fs::read_to_string(&path) {
@@ -237,13 +251,34 @@ fn read_keyframes(
 }
 
 impl Slam {
+    /// [`Slam::load_session`] when `dir` holds a session, `None` when it holds none (absent or
+    /// empty folder), after finishing or undoing a save that a crash interrupted there: what a
+    /// service that resumes across restarts calls.
+    ///
+    /// # Errors
+    /// As [`Slam::load_session`]'s; a folder that holds a session that does not load is an
+    /// error, never `None` (starting afresh would overwrite it at the next save).
+    pub fn load_session_if_present(dir: &Path, config: SlamConfig) -> Result<Option<Slam>> {
+        super::recover::recover_interrupted_save(dir)?;
+        let empty = match std::fs::read_dir(dir) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => true,
+            Err(e) => return Err(Error::io(dir, e)),
+            Ok(mut entries) => entries.next().is_none(),
+        };
+        if empty {
+            return Ok(None);
+        }
+        Self::load_session(dir, config).map(Some)
+    }
+
     /// Reads the session in `dir` (written by [`Slam::save_session`]) and continues it with
     /// `config`: a new instance in the *Tracking* state, with the saved map in the mapper and
     /// the tracker, the keyframe store (window, images, poses, exposures), the tracker at the
     /// last saved frame, and the trajectory. New frames get ids after the last saved one and
     /// need timestamps after its. `config` may differ from the saved configuration except in
     /// the camera and the frame scales (see the module docs, which also list what is
-    /// not restored).
+    /// not restored). A save that a crash interrupted in `dir` is finished or undone first
+    /// (the newest complete session wins; see `session::recover`).
     ///
     /// # Errors
     /// Nothing is returned but the error when any of this fails: [`Error::Io`] for a missing
@@ -252,6 +287,7 @@ impl Slam {
     /// [`Error::InvalidInput`] for an invalid `config` or one incompatible with the session.
     pub fn load_session(dir: &Path, config: SlamConfig) -> Result<Slam> {
         config.validate()?;
+        super::recover::recover_interrupted_save(dir)?;
         let manifest = read_manifest(dir)?;
         let manifest_path = dir.join(MANIFEST_FILE);
         let folder = Folder {

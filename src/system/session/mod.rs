@@ -35,7 +35,9 @@
 //! delete the old one). A crash leaves either the previous session, the new one, or no `NAME`
 //! at all with the previous session in `.NAME.old`; never a folder that loads half written: a
 //! session without its manifest, or with a file whose size or checksum differs from the
-//! manifest's, does not load. `NAME` must be absent, empty or a session folder (a folder holding
+//! manifest's, does not load. The next load or save of `NAME` finishes or undoes what the crash
+//! left (`recover`): a staging folder that checks out completely is moved in, an incomplete one
+//! removed, and a previous session set aside is moved back when there is no `NAME`. `NAME` must be absent, empty or a session folder (a folder holding
 //! other things is not replaced).
 //!
 //! # What is not saved
@@ -57,7 +59,10 @@
 
 mod files;
 mod load;
+mod recover;
 mod save;
+
+pub use save::SAVE_PAUSE_ENV;
 
 use serde::{Deserialize, Serialize};
 

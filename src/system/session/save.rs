@@ -14,6 +14,7 @@ use super::files::{
     KeyframeRecord, encode_image, encode_keyframes, encode_map_extra, encode_tracks,
     encode_trajectory,
 };
+use super::recover::recover_interrupted_save;
 use super::{
     CONFIG_FILE, FORMAT, FileRecord, KEYFRAME_DIR, KEYFRAMES_FILE, LAST_FRAME_FILE, MANIFEST_FILE,
     MAP_EXTRA_FILE, MAP_FILE, Manifest, StateRecord, TRACKS_FILE, TRAJECTORY_FILE, VERSION,
@@ -26,7 +27,24 @@ fn write_file(dir: &Path, name: &str, bytes: &[u8]) -> Result<FileRecord> {
     let mut f = File::create(&path).map_err(|e| Error::io(&path, e))?;
     f.write_all(bytes).map_err(|e| Error::io(&path, e))?;
     f.sync_all().map_err(|e| Error::io(&path, e))?;
+    pause_point(name);
     Ok(FileRecord::of(name, bytes))
+}
+
+/// The environment variable of the save's test hook ([`pause_point`]).
+pub const SAVE_PAUSE_ENV: &str = "OGS_TEST_SAVE_PAUSE";
+
+/// Test hook for crash tests: with `OGS_TEST_SAVE_PAUSE=STEP` set, a save logs that it reached
+/// STEP and then sleeps for an hour, so that a test can kill the process exactly there. The
+/// steps are each file's name once it is written and synced (`config.toml`, `map.ply`,
+/// `keyframes/000000.bin`, ..., `session.toml`), `aside` (the previous session renamed to
+/// `.NAME.old`) and `in` (the new one renamed to `NAME`, the old one not yet removed). Unset,
+/// it costs one environment lookup per file.
+fn pause_point(step: &str) {
+    if std::env::var_os(SAVE_PAUSE_ENV).is_some_and(|v| v == step) {
+        tracing::warn!(step, "session save paused (test hook {SAVE_PAUSE_ENV})");
+        std::thread::sleep(std::time::Duration::from_secs(3600));
+    }
 }
 
 /// What the mapper's files say about it.
@@ -100,7 +118,7 @@ fn write_mapper_files(mapper: &Mapper, dir: &Path) -> Result<MapperFiles> {
 }
 
 /// `dir`'s sibling named `.NAME.suffix`.
-fn sibling(dir: &Path, suffix: &str) -> Result<PathBuf> {
+pub(super) fn sibling(dir: &Path, suffix: &str) -> Result<PathBuf> {
     let name = dir.file_name().ok_or_else(|| {
         Error::invalid(
             "session folder",
@@ -137,7 +155,7 @@ fn check_replaceable(dir: &Path) -> Result<()> {
     }
 }
 
-fn remove_dir_if_present(dir: &Path) -> Result<()> {
+pub(super) fn remove_dir_if_present(dir: &Path) -> Result<()> {
     match std::fs::remove_dir_all(dir) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(dir, e)),
         _ => Ok(()),
@@ -145,12 +163,14 @@ fn remove_dir_if_present(dir: &Path) -> Result<()> {
 }
 
 /// Moves the complete `staging` folder to `dir`, replacing a previous session there.
-fn replace(staging: &Path, dir: &Path) -> Result<()> {
+pub(super) fn replace(staging: &Path, dir: &Path) -> Result<()> {
     if dir.exists() {
         let old = sibling(dir, "old")?;
         remove_dir_if_present(&old)?;
         std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
+        pause_point("aside");
         std::fs::rename(staging, dir).map_err(|e| Error::io(dir, e))?;
+        pause_point("in");
         remove_dir_if_present(&old)
     } else {
         std::fs::rename(staging, dir).map_err(|e| Error::io(dir, e))
@@ -171,6 +191,7 @@ impl Slam {
     pub fn save_session(&mut self, dir: &Path) -> Result<()> {
         self.finish()?;
         let mut pipeline = self.pipeline.session_state()?;
+        recover_interrupted_save(dir)?;
         check_replaceable(dir)?;
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
