@@ -295,6 +295,7 @@ int main(int argc, char **argv) {
         uint8_t *rgb;
         float *depth;
         size_t pixels;
+        OgsStatus s;
         if (check(ogs_get_pose(slam, OGS_LATEST_FRAME, &latest), "ogs_get_pose")) goto done;
         k.width = config.camera.width / 4 ? config.camera.width / 4 : 1;
         k.height = config.camera.height / 4 ? config.camera.height / 4 : 1;
@@ -310,13 +311,22 @@ int main(int argc, char **argv) {
         buffers.color_rgb8_len = 3 * pixels;
         buffers.depth = depth;
         buffers.depth_len = pixels;
-        if (!rgb || !depth ||
-            check(ogs_render_view(slam, latest.t_wc, &k, &buffers), "ogs_render_view")) {
+        if (!rgb || !depth) {
             free(rgb);
             free(depth);
             goto done;
         }
-        printf("rendered %ux%u from frame %" PRIu64 "\n", k.width, k.height, latest.frame_id);
+        s = ogs_render_view(slam, latest.t_wc, &k, &buffers);
+        if (s == OGS_STATUS_INVALID_STATE) {
+            /* Too few frames to have initialised a map: nothing to render yet. */
+            printf("no render: %s\n", ogs_last_error());
+        } else if (check(s, "ogs_render_view")) {
+            free(rgb);
+            free(depth);
+            goto done;
+        } else {
+            printf("rendered %ux%u from frame %" PRIu64 "\n", k.width, k.height, latest.frame_id);
+        }
         free(rgb);
         free(depth);
     }
@@ -328,7 +338,14 @@ int main(int argc, char **argv) {
                " gaussians\n",
                status.frames, status.rejected_frames, status.keyframes, status.gaussians);
     }
-    if (map_path && check(ogs_export_map(slam, map_path), "ogs_export_map")) goto done;
+    if (map_path) {
+        OgsStatus e = ogs_export_map(slam, map_path);
+        if (e == OGS_STATUS_INVALID_STATE) {
+            printf("no map exported: %s\n", ogs_last_error());
+        } else if (check(e, "ogs_export_map")) {
+            goto done;
+        }
+    }
     rc = 0;
 
 done:

@@ -558,18 +558,20 @@ fn malformed_headers_are_rejected_counted_and_survived() {
         assert!(log.contains(reason), "{reason} not logged");
     }
 
-    // The other control commands, over the same channel.
+    // The other control commands, over the same channel. Two frames of 64x48 never
+    // initialise: there is no map to export, render or resume, and the control channel must
+    // carry each refusal back (maps and sessions themselves are tested in system_session.rs,
+    // ffi.rs and daemon_save.rs) and leave nothing behind.
     let map = w.dir.path().join("map.ply");
     let r = w.control(ControlCommand::ExportMap, &map.display().to_string());
-    assert_eq!(r.status, 0, "{}", r.message());
-    assert!(map.is_file());
+    assert_ne!(r.status, 0);
+    assert!(r.message().contains("no map yet"), "{}", r.message());
+    assert!(!map.exists());
     let view = w.dir.path().join("view.png");
     let r = w.control(ControlCommand::RenderView, &view.display().to_string());
-    assert_eq!(r.status, 0, "{}", r.message());
-    assert_eq!(image::image_dimensions(&view).unwrap(), (W, H));
-    // Two frames of 64x48 never initialise, and a session without a map could not be resumed:
-    // the control channel must carry that refusal back (sessions themselves are tested in
-    // system_session.rs and ffi.rs), and leave nothing behind.
+    assert_ne!(r.status, 0);
+    assert!(r.message().contains("no map yet"), "{}", r.message());
+    assert!(!view.exists());
     let session = w.dir.path().join("session");
     let r = w.control(ControlCommand::SaveSession, &session.display().to_string());
     assert_ne!(r.status, 0);
