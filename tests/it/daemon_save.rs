@@ -12,6 +12,7 @@ use opengs_slam::imgproc::{ImageView, PixelFormat};
 use opengs_slam::system::{FrameState, SAVE_PAUSE_ENV, Slam, SlamConfig};
 
 use crate::daemon::{FRAME_NS, H, LONG, W, World, wait_pose, wait_ready};
+use crate::system_session::copy_dir;
 
 fn street() -> SyntheticStreet {
     // The replay tool's `synthetic:64x48:1000`.
@@ -132,19 +133,6 @@ const STEPS: [(&str, bool); 10] = [
     ("aside", true),
     ("in", true),
 ];
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let target = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &target);
-        } else {
-            std::fs::copy(e.path(), target).unwrap();
-        }
-    }
-}
 
 #[test]
 fn a_kill_at_any_step_of_the_save_leaves_the_last_complete_session() {

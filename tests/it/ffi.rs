@@ -20,20 +20,20 @@ use opengs_slam::ffi::{
 use opengs_slam::ffi::{ogs_last_error, ogs_version};
 use opengs_slam::ffi::{ogs_push_frame, ogs_push_frame_with_pose};
 
-const W: u32 = 64;
-const H: u32 = 48;
-const IDENTITY: [f64; 16] = [
+pub(crate) const W: u32 = 64;
+pub(crate) const H: u32 = 48;
+pub(crate) const IDENTITY: [f64; 16] = [
     1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
 ];
 
-fn last_error() -> String {
+pub(crate) fn last_error() -> String {
     // SAFETY: ogs_last_error never returns NULL; the text is read before the next call.
     unsafe { CStr::from_ptr(ogs_last_error()) }
         .to_string_lossy()
         .into_owned()
 }
 
-fn config() -> OgsConfig {
+pub(crate) fn config() -> OgsConfig {
     // SAFETY: an all-zero OgsConfig is a valid bit pattern (null path, zero numbers).
     let mut c: OgsConfig = unsafe { std::mem::zeroed() };
     c.struct_size = std::mem::size_of::<OgsConfig>() as u32;
@@ -49,10 +49,10 @@ fn config() -> OgsConfig {
     c
 }
 
-struct Instance(*mut OgsSlam);
+pub(crate) struct Instance(pub(crate) *mut OgsSlam);
 
 impl Instance {
-    fn new() -> Self {
+    pub(crate) fn new() -> Self {
         let mut slam = ptr::null_mut();
         // SAFETY: valid config and out pointer.
         let s = unsafe { ogs_create(&config(), &mut slam) };
@@ -60,7 +60,7 @@ impl Instance {
         Instance(slam)
     }
 
-    fn status(&self) -> OgsSlamStatus {
+    pub(crate) fn status(&self) -> OgsSlamStatus {
         // SAFETY: all-zero is a valid OgsSlamStatus.
         let mut st: OgsSlamStatus = unsafe { std::mem::zeroed() };
         st.struct_size = std::mem::size_of::<OgsSlamStatus>() as u32;
@@ -78,7 +78,7 @@ impl Drop for Instance {
 }
 
 /// A textured RGB frame (passes the exposure check).
-fn pixels(seed: u32) -> Vec<u8> {
+pub(crate) fn pixels(seed: u32) -> Vec<u8> {
     (0..W * H * 3)
         .map(|i| ((i.wrapping_mul(2_654_435_761) ^ seed) % 200 + 30) as u8)
         .collect()

@@ -5,43 +5,12 @@
 use std::ffi::{CStr, CString};
 use std::ptr;
 
+use crate::ffi::{H, IDENTITY, Instance, W, config, last_error, pixels};
 use opengs_slam::ffi::{
     OGS_LATEST_FRAME, OgsConfig, OgsFrameResult, OgsFrameState, OgsImage, OgsPixelFormat,
-    OgsPreset, OgsRenderBuffers, OgsSlam, OgsSlamStatus, OgsStatus, ogs_config_default, ogs_create,
-    ogs_destroy, ogs_export_map, ogs_get_pose, ogs_get_trajectory, ogs_last_error,
-    ogs_load_session, ogs_poll_status, ogs_push_frame, ogs_push_frame_with_pose, ogs_render_view,
+    OgsRenderBuffers, OgsStatus, ogs_create, ogs_export_map, ogs_get_pose, ogs_get_trajectory,
+    ogs_load_session, ogs_push_frame, ogs_push_frame_with_pose, ogs_render_view,
 };
-
-const W: u32 = 64;
-const H: u32 = 48;
-const IDENTITY: [f64; 16] = [
-    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
-];
-
-fn last_error() -> String {
-    // SAFETY: ogs_last_error never returns NULL; the text is read before the next call.
-    unsafe { CStr::from_ptr(ogs_last_error()) }
-        .to_string_lossy()
-        .into_owned()
-}
-
-fn config() -> OgsConfig {
-    // SAFETY: an all-zero OgsConfig is a valid bit pattern (null path, zero numbers).
-    let mut c: OgsConfig = unsafe { std::mem::zeroed() };
-    c.struct_size = std::mem::size_of::<OgsConfig>() as u32;
-    // SAFETY: `c` is a valid, writable OgsConfig of struct_size bytes.
-    assert_eq!(unsafe { ogs_config_default(&mut c) }, OgsStatus::Ok);
-    c.preset = OgsPreset::Ci as u32;
-    c.camera.width = W;
-    c.camera.height = H;
-    c.camera.fx = 50.0;
-    c.camera.fy = 50.0;
-    c.camera.cx = 31.5;
-    c.camera.cy = 23.5;
-    c
-}
-
-struct Instance(*mut OgsSlam);
 
 impl Instance {
     fn create(c: &OgsConfig) -> Result<Self, (OgsStatus, String)> {
@@ -53,10 +22,6 @@ impl Instance {
         }
     }
 
-    fn new() -> Self {
-        Self::create(&config()).unwrap_or_else(|(s, e)| panic!("{s:?}: {e}"))
-    }
-
     fn load(dir: &std::path::Path, c: &OgsConfig) -> Self {
         let dir = CString::new(dir.to_str().unwrap()).unwrap();
         let mut slam = ptr::null_mut();
@@ -64,15 +29,6 @@ impl Instance {
         let s = unsafe { ogs_load_session(dir.as_ptr(), c, &mut slam) };
         assert_eq!(s, OgsStatus::Ok, "{}", last_error());
         Instance(slam)
-    }
-
-    fn status(&self) -> OgsSlamStatus {
-        // SAFETY: all-zero is a valid OgsSlamStatus.
-        let mut st: OgsSlamStatus = unsafe { std::mem::zeroed() };
-        st.struct_size = std::mem::size_of::<OgsSlamStatus>() as u32;
-        // SAFETY: live instance, writable status.
-        assert_eq!(unsafe { ogs_poll_status(self.0, &mut st) }, OgsStatus::Ok);
-        st
     }
 
     fn push(
@@ -88,20 +44,6 @@ impl Instance {
         let s = unsafe { ogs_push_frame(self.0, img, t_ns, mask, &mut r) };
         (s, r)
     }
-}
-
-impl Drop for Instance {
-    fn drop(&mut self) {
-        // SAFETY: created by ogs_create/ogs_load_session, destroyed once.
-        unsafe { ogs_destroy(self.0) };
-    }
-}
-
-/// A textured RGB frame (passes the exposure check).
-fn pixels(seed: u32) -> Vec<u8> {
-    (0..W * H * 3)
-        .map(|i| ((i.wrapping_mul(2_654_435_761) ^ seed) % 200 + 30) as u8)
-        .collect()
 }
 
 fn rgb(px: &[u8], w: u32, h: u32) -> OgsImage {

@@ -96,7 +96,7 @@ fn run(target: &str, inputs: usize) {
         .find(|(name, _)| *name == target)
         .unwrap_or_else(|| panic!("no target {target}"));
     let seeds = seeds(target);
-    let mut g = Inputs(0x0123_4567 ^ target.len() as u64 * 0x1000_0001);
+    let mut g = Inputs(0x0123_4567 ^ (target.len() as u64 * 0x1000_0001));
     for i in 0..inputs {
         let input = if !seeds.is_empty() && i % 2 == 0 {
             let s = &seeds[g.below(seeds.len())];

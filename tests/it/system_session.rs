@@ -128,7 +128,8 @@ impl Fixture {
     }
 }
 
-fn copy_dir(from: &Path, to: &Path) {
+/// A recursive copy of a folder.
+pub(crate) fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
         let e = e.unwrap();
