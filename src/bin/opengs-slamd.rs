@@ -117,6 +117,12 @@ fn config(args: &Args) -> Result<SlamConfig> {
 }
 
 fn run(args: Args) -> Result<()> {
+    if !(args.stop_patience_s.is_finite() && args.stop_patience_s >= 0.0) {
+        return Err(Error::invalid(
+            "--stop-patience-s",
+            format!("{} is not finite and >= 0", args.stop_patience_s),
+        ));
+    }
     let config = config(&args)?;
     let resumed = match (&args.session_dir, args.resume) {
         (Some(dir), true) => Slam::load_session_if_present(dir, config.clone())?,
@@ -138,16 +144,11 @@ fn run(args: Args) -> Result<()> {
             Slam::new(config)?
         }
     };
-    if !(args.stop_patience_s.is_finite() && args.stop_patience_s >= 0.0) {
-        return Err(Error::invalid(
-            "--stop-patience-s",
-            format!("{} is not finite and >= 0", args.stop_patience_s),
-        ));
-    }
     let mut options = DaemonOptions::new(&args.ipc.camera);
     options.ipc = args.ipc.settings();
     options.final_session_dir = args.session_dir.clone();
-    options.stop_patience = std::time::Duration::from_secs_f64(args.stop_patience_s);
+    options.stop_patience = std::time::Duration::try_from_secs_f64(args.stop_patience_s)
+        .map_err(|e| Error::invalid("--stop-patience-s", e.to_string()))?;
     let mut daemon = Daemon::new(slam, options)?;
     let reason = daemon.run()?;
     tracing::info!(?reason, "exit");
