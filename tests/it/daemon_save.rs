@@ -109,6 +109,7 @@ fn sigterm_and_sigint_stop_in_time_with_a_final_save_that_localises() {
             "SIG{signal}: stopped after {took:?}\n{}",
             w.log("daemon")
         );
+        eprintln!("SIG{signal}: the daemon stopped {took:?} after the signal");
         let log = w.log("daemon");
         assert!(log.contains("final session saved"), "SIG{signal}\n{log}");
         let frames = localise_from(&session, &world_config(&w), &street);
