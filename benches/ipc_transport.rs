@@ -317,6 +317,7 @@ fn e2e_config(size: E2eSize) -> SlamConfig {
         cy: (f64::from(size.height) - 1.0) / 2.0,
         distortion: None,
         t_vehicle_camera: None,
+        height_m: None,
     };
     let mut c = SlamConfig::preset("ci", camera).unwrap();
     c.frame.tracking_scale = 1.0 / f64::from(size.factor);

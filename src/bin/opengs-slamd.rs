@@ -96,6 +96,7 @@ fn config(args: &Args) -> Result<SlamConfig> {
                 cy,
                 distortion: None,
                 t_vehicle_camera: None,
+                height_m: None,
             };
             SlamConfig::preset(preset, camera)?
         }

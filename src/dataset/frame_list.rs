@@ -236,6 +236,10 @@ impl<S: Sequence> Sequence for Replay<S> {
         self.inner.calibration()
     }
 
+    fn camera_height_m(&self) -> Option<f64> {
+        self.inner.camera_height_m()
+    }
+
     fn has_ground_truth(&self) -> bool {
         self.inner.has_ground_truth()
     }

@@ -282,7 +282,12 @@ pub fn open_kitti(sequence_dir: &Path, camera: KittiCamera) -> Result<FileSequen
         times,
         ground_truth,
     )
+    .map(|s| s.with_camera_height_m(KITTI_CAMERA_HEIGHT_M))
 }
+
+/// The height of KITTI's cameras above the road, metres (Geiger et al., "Vision meets robotics:
+/// the KITTI dataset", 2013, fig. 3: the cameras sit 1.65 m above the ground).
+pub const KITTI_CAMERA_HEIGHT_M: f64 = 1.65;
 
 #[cfg(test)]
 mod tests {

@@ -70,6 +70,13 @@ pub trait Sequence: Send + Sync {
         self.calibration().intrinsics
     }
 
+    /// The camera's height above the road in metres when the dataset documents it (KITTI:
+    /// 1.65 m; the synthetic street: 1.5 m). Only a caller that asks for the metric scale uses
+    /// it (`opengs run --camera-height dataset`).
+    fn camera_height_m(&self) -> Option<f64> {
+        None
+    }
+
     /// True when the sequence has a ground-truth source. Single frames may still lack a pose
     /// (e.g. a TUM frame with no ground-truth sample within the association window).
     fn has_ground_truth(&self) -> bool;
@@ -108,6 +115,7 @@ macro_rules! forward_sequence {
             fn len(&self) -> usize { (**self).len() }
             fn calibration(&self) -> Calibration { (**self).calibration() }
             fn has_ground_truth(&self) -> bool { (**self).has_ground_truth() }
+            fn camera_height_m(&self) -> Option<f64> { (**self).camera_height_m() }
             fn info(&self, index: usize) -> Result<FrameInfo> { (**self).info(index) }
             fn image(&self, index: usize) -> Result<RgbImage> { (**self).image(index) }
             fn frame(&self, index: usize) -> Result<DatasetFrame> { (**self).frame(index) }
@@ -144,6 +152,7 @@ pub struct FileSequence {
     calibration: Calibration,
     frames: Vec<FileFrame>,
     has_ground_truth: bool,
+    camera_height_m: Option<f64>,
 }
 
 impl FileSequence {
@@ -232,7 +241,14 @@ impl FileSequence {
             calibration,
             frames,
             has_ground_truth,
+            camera_height_m: None,
         })
+    }
+
+    /// The same sequence, documenting the camera's height above the road (metres).
+    pub fn with_camera_height_m(mut self, height_m: f64) -> Self {
+        self.camera_height_m = Some(height_m);
+        self
     }
 
     /// The frames (paths, timestamps, ground truth).
@@ -262,6 +278,10 @@ impl Sequence for FileSequence {
 
     fn has_ground_truth(&self) -> bool {
         self.has_ground_truth
+    }
+
+    fn camera_height_m(&self) -> Option<f64> {
+        self.camera_height_m
     }
 
     fn info(&self, index: usize) -> Result<FrameInfo> {

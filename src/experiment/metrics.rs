@@ -81,6 +81,9 @@ pub struct RunMetrics {
     pub ok_fraction: f64,
     /// ATE (Sim(3)) over all frames; `None` without ground truth.
     pub ate_all: Option<AteSummary>,
+    /// ATE with a rigid (SE(3)) alignment, no scale, over all frames: what a metric map is
+    /// judged by (`scale` is 1); `None` without ground truth.
+    pub ate_all_se3: Option<AteSummary>,
     /// ATE (Sim(3)) over keyframes.
     pub ate_keyframes: Option<AteSummary>,
     /// ATE (Sim(3)) of the SE(3) constant-velocity baseline from the first two ground-truth
@@ -130,6 +133,27 @@ pub struct RunMetrics {
     pub mapping: MappingMetrics,
     /// Live use: push latency, keyframes refused for a busy mapper, the pacing.
     pub live: LiveMetrics,
+    /// The metric scale from the camera's height; `None` when `camera.height_m` is off.
+    pub metric_scale: Option<MetricScaleMetrics>,
+}
+
+/// The metric scale from the camera's height (`metrics.json` `metric_scale`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MetricScaleMetrics {
+    /// The configured height, metres.
+    pub camera_height_m: f64,
+    /// Whether the map was made metric (the first fix happened).
+    pub metric: bool,
+    /// Metres per map unit by the newest accepted road planes at the end (about 1 when metric).
+    pub estimate: Option<f64>,
+    /// Their robust relative spread.
+    pub spread: Option<f64>,
+    /// Keyframes whose road plane was accepted.
+    pub planes_accepted: u64,
+    /// Keyframes whose road plane was refused, by reason.
+    pub planes_refused: std::collections::BTreeMap<String, u64>,
+    /// Gauge changes applied (the first fix included).
+    pub gauge_changes: u64,
 }
 
 /// Computes the run's metrics. Trajectory metrics need ground truth on at least 3 frames whose
@@ -162,11 +186,15 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
 
     let (mut ate_all, mut ate_kf, mut ate_cv, mut rpe_t, mut rpe_r, mut ratio) =
         (None, None, None, None, None, None);
+    let mut ate_all_se3 = None;
     if with_gt.len() >= 3 {
         let gt = Trajectory::from_t_wc(timestamps.clone(), gt_wc.clone())?;
         let est = Trajectory::from_t_wc(timestamps.clone(), est_wc.clone())?;
         ate_all = summarise_ate(&gt, &est)
             .inspect_err(|e| warn_ate(e, "all frames"))
+            .ok();
+        ate_all_se3 = summarise_ate_with(&gt, &est, AlignMode::Se3)
+            .inspect_err(|e| warn_ate(e, "all frames, SE(3)"))
             .ok();
         if kf.len() >= 3 {
             let pick = |v: &[Se3]| kf.iter().map(|&i| v[i]).collect::<Vec<_>>();
@@ -259,6 +287,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             0.0
         },
         ate_all,
+        ate_all_se3,
         ate_keyframes: ate_kf,
         ate_constant_velocity: ate_cv,
         rpe_translation_rmse: rpe_t,
@@ -289,12 +318,28 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         rasterizer: rasterizer_figures(run),
         mapping: mapping_figures(run),
         live: LiveMetrics::of(run),
+        metric_scale: match (run.config.camera_height_m(), &run.status.metric_scale) {
+            (Some(h), Some(m)) => Some(MetricScaleMetrics {
+                camera_height_m: h,
+                metric: run.status.metric,
+                estimate: m.estimate,
+                spread: m.spread,
+                planes_accepted: m.planes_accepted,
+                planes_refused: m.refusals.iter().cloned().collect(),
+                gauge_changes: m.changes,
+            }),
+            _ => None,
+        },
     })
 }
 
 fn summarise_ate(gt: &Trajectory, est: &Trajectory) -> Result<AteSummary> {
+    summarise_ate_with(gt, est, AlignMode::Sim3)
+}
+
+fn summarise_ate_with(gt: &Trajectory, est: &Trajectory, align: AlignMode) -> Result<AteSummary> {
     let opts = AteOptions {
-        align: AlignMode::Sim3,
+        align,
         ..Default::default()
     };
     let r = ate(gt, est, &opts)?;

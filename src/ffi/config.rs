@@ -105,7 +105,15 @@ pub struct OgsConfig {
     /// refinement stops at its first iteration boundary past it. 0: the preset's (none in every
     /// preset) or the TOML file's. Refused with deterministic mode (results would depend on load).
     pub frame_time_budget_ms: f64,
+    /// The camera's height above the road in metres (`[camera] height_m`): > 0 makes the map
+    /// metric from the road plane the keyframes see (the status's `metric` turns 1 once the
+    /// scale is fixed); 0: the TOML file's, else off. Appended after the first version.
+    pub camera_height_m: f64,
 }
+
+/// `sizeof(OgsConfig)` of the first version (up to `frame_time_budget_ms`): the smallest
+/// `struct_size` the library accepts; the fields after it take their defaults for such a caller.
+pub const OGS_CONFIG_V1_SIZE: u32 = 280;
 
 impl OgsConfig {
     /// The defaults `ogs_config_default` writes.
@@ -134,6 +142,7 @@ impl OgsConfig {
             config_toml_path: std::ptr::null(),
             localisation_only: 0,
             frame_time_budget_ms: 0.0,
+            camera_height_m: 0.0,
         }
     }
 
@@ -172,6 +181,7 @@ impl OgsConfig {
                 .iter()
                 .any(|&v| v != 0.0)
                 .then_some(self.t_vehicle_camera),
+            height_m: None,
         };
         let mut c = SlamConfig::preset(preset, camera)?;
         let rt = &mut c.runtime;
@@ -254,6 +264,15 @@ impl OgsConfig {
             }
             c.tracking.frame_time_budget_ms = self.frame_time_budget_ms;
         }
+        if self.camera_height_m != 0.0 {
+            if !(self.camera_height_m.is_finite() && self.camera_height_m > 0.0) {
+                return Err(Error::invalid(
+                    "OgsConfig.camera_height_m",
+                    format!("{} m is not finite and >= 0", self.camera_height_m),
+                ));
+            }
+            c.camera.height_m = Some(self.camera_height_m);
+        }
         if !self.config_toml_path.is_null() {
             // SAFETY: non-null, and NUL-terminated per this function's contract.
             let path = unsafe { super::path_from_c(self.config_toml_path) };
@@ -296,7 +315,21 @@ pub(crate) unsafe fn read_config(config: *const OgsConfig) -> FfiResult<OgsConfi
     let known = std::mem::size_of::<OgsConfig>();
     // SAFETY: non-null; struct_size is the first field, present in every version.
     let size = unsafe { std::ptr::addr_of!((*config).struct_size).read_unaligned() };
-    let size = check_struct_size("OgsConfig", size, known)?;
+    let size = check_struct_size("OgsConfig", size, OGS_CONFIG_V1_SIZE as usize)?;
+    if size < known {
+        // An older header: its fields over the defaults of the ones it does not have.
+        let mut value = OgsConfig::defaults();
+        // SAFETY: the caller promises `size` readable bytes at `config`, and `size < known`
+        // bytes fit in `value`; OgsConfig is plain old data with no invalid bit patterns.
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                config.cast::<u8>(),
+                std::ptr::addr_of_mut!(value).cast::<u8>(),
+                size,
+            );
+        }
+        return Ok(value);
+    }
     if size > known {
         // SAFETY: the caller promises `size` readable bytes at `config`.
         let tail =
@@ -334,13 +367,20 @@ pub unsafe extern "C" fn ogs_config_default(config: *mut OgsConfig) -> OgsStatus
         let known = std::mem::size_of::<OgsConfig>();
         // SAFETY: non-null; struct_size is the first field.
         let size = unsafe { std::ptr::addr_of!((*config).struct_size).read_unaligned() };
-        let size = check_struct_size("OgsConfig", size, known)?;
+        let size = check_struct_size("OgsConfig", size, OGS_CONFIG_V1_SIZE as usize)?;
         let mut value = OgsConfig::defaults();
         value.struct_size = size as u32;
-        // SAFETY: the caller promises `size >= known` writable bytes at `config`.
+        // SAFETY: the caller promises `size` writable bytes at `config`: an older header's
+        // smaller struct gets its own bytes of the defaults, a newer one's tail is zeroed.
         unsafe {
-            config.write_unaligned(value);
-            std::ptr::write_bytes(config.cast::<u8>().add(known), 0, size - known);
+            std::ptr::copy_nonoverlapping(
+                std::ptr::addr_of!(value).cast::<u8>(),
+                config.cast::<u8>(),
+                size.min(known),
+            );
+            if size > known {
+                std::ptr::write_bytes(config.cast::<u8>().add(known), 0, size - known);
+            }
         }
         Ok(())
     })
@@ -361,6 +401,56 @@ mod tests {
         // SAFETY: a valid OgsConfig.
         assert_eq!(unsafe { ogs_config_default(&mut c) }, OgsStatus::Ok);
         c
+    }
+
+    #[test]
+    fn the_first_version_ends_where_the_appended_fields_begin() {
+        assert_eq!(
+            std::mem::offset_of!(OgsConfig, camera_height_m),
+            OGS_CONFIG_V1_SIZE as usize
+        );
+        assert_eq!(
+            std::mem::size_of::<OgsConfig>(),
+            OGS_CONFIG_V1_SIZE as usize + 8
+        );
+    }
+
+    #[test]
+    fn a_first_version_caller_gets_the_new_fields_defaults() {
+        // A caller built against the first header: its struct ends before `camera_height_m`,
+        // and the byte after it (here poisoned) is not its to read.
+        let mut c = filled();
+        c.struct_size = OGS_CONFIG_V1_SIZE;
+        c.camera_height_m = 7.0;
+        // SAFETY: `c` is a whole OgsConfig, so struct_size bytes are readable.
+        let read = unsafe { read_config(&c) }.unwrap();
+        assert_eq!(read.camera_height_m, 0.0);
+        let s = convert(read).unwrap();
+        assert_eq!(s.camera_height_m(), None);
+        let mut old = OgsConfig::defaults();
+        old.struct_size = OGS_CONFIG_V1_SIZE;
+        old.camera_height_m = 9.0;
+        // SAFETY: `old` is writable for its whole size.
+        assert_eq!(unsafe { ogs_config_default(&mut old) }, OgsStatus::Ok);
+        assert_eq!(
+            old.camera_height_m, 9.0,
+            "the defaults wrote past the caller's struct"
+        );
+        let mut small = filled();
+        small.struct_size = OGS_CONFIG_V1_SIZE - 8;
+        // SAFETY: as above.
+        assert!(unsafe { read_config(&small) }.is_err());
+    }
+
+    #[test]
+    fn camera_height_is_passed_and_checked() {
+        let mut c = filled();
+        c.camera_height_m = 1.65;
+        assert_eq!(convert(c).unwrap().camera_height_m(), Some(1.65));
+        c.camera_height_m = -1.0;
+        assert!(convert(c).is_err());
+        c.camera_height_m = f64::NAN;
+        assert!(convert(c).is_err());
     }
 
     #[test]

@@ -185,6 +185,7 @@ mod tests {
             cy: 11.5,
             distortion: None,
             t_vehicle_camera: None,
+            height_m: None,
         };
         let slam = Slam::new(SlamConfig::preset("ci", camera).unwrap()).unwrap();
         let handle = OgsSlam::boxed(slam);

@@ -81,6 +81,17 @@ pub struct OgsSlamStatus {
     pub mapper_state: u32,
     /// Zero (keeps the struct free of padding).
     pub reserved: u32,
+    /// Metres per map unit by the newest accepted road planes (about 1 once `metric`); 0 when
+    /// `camera_height_m` is off or no plane was accepted yet. Appended after the second version.
+    pub metric_scale: f64,
+    /// Its robust relative spread; 0 with fewer than two planes.
+    pub metric_scale_spread: f64,
+    /// Keyframes whose road plane was accepted.
+    pub road_planes_accepted: u64,
+    /// Keyframes whose road plane was refused (a hidden road, a wall, a crest: the scale holds).
+    pub road_planes_refused: u64,
+    /// Gauge changes applied to the map (the first metric fix included).
+    pub metric_scale_changes: u64,
 }
 
 /// Fills `*out` with the instance's status. Cheap; never waits for the mapper.
@@ -113,6 +124,7 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
             mapper_error[..n].copy_from_slice(&e.as_bytes()[..n]);
         }
         let t = s.timings;
+        let m = s.metric_scale.as_ref();
         let value = OgsSlamStatus {
             struct_size: size as u32,
             initialized: u32::from(s.initialized),
@@ -135,6 +147,11 @@ pub unsafe extern "C" fn ogs_poll_status(slam: *mut OgsSlam, out: *mut OgsSlamSt
             mapper_frame_id: s.mapper.frame_id().unwrap_or(0),
             mapper_state: mapper_state(s.mapper) as u32,
             reserved: 0,
+            metric_scale: m.and_then(|m| m.estimate).unwrap_or(0.0),
+            metric_scale_spread: m.and_then(|m| m.spread).unwrap_or(0.0),
+            road_planes_accepted: m.map_or(0, |m| m.planes_accepted),
+            road_planes_refused: m.map_or(0, |m| m.planes_refused),
+            metric_scale_changes: m.map_or(0, |m| m.changes),
         };
         // SAFETY: the caller promises `size` writable bytes at `out`: an older header's
         // smaller struct gets its own bytes only, a newer one's tail is zeroed. `value` is
@@ -173,7 +190,9 @@ mod tests {
         // No padding: every field's bytes are the struct's bytes.
         // Six u32, five u64 and five f64 of the first version, then the appended f64, u64, u32, u32.
         let fields = 4 * 6 + 8 * 5 + 8 * 5 + OGS_MAPPER_ERROR_LEN + 8 + 8 + 4 * 2;
-        assert_eq!(std::mem::size_of::<OgsSlamStatus>(), fields);
+        assert_eq!(std::mem::offset_of!(OgsSlamStatus, metric_scale), fields);
+        // Then the metric scale's two f64 and three u64.
+        assert_eq!(std::mem::size_of::<OgsSlamStatus>(), fields + 8 * 5);
     }
 
     #[test]

@@ -168,6 +168,21 @@ pub struct GaussianMap {
 }
 
 impl GaussianMap {
+    /// Moves every Gaussian into a new gauge: means by `gauge`, sizes by its factor (the
+    /// log-scales shift by `ln s`); rotations, opacities and colours are unchanged, so every
+    /// render from a camera moved the same way is the same image.
+    pub fn change_gauge(&mut self, gauge: &crate::geometry::gauge::GaugeChange) {
+        let ln_s = gauge.scale.ln() as f32;
+        for m in &mut self.means {
+            *m = gauge.point_f32(m);
+        }
+        for s in &mut self.log_scales {
+            for v in s.iter_mut() {
+                *v += ln_s;
+            }
+        }
+    }
+
     /// Bytes of one Gaussian's storage in this struct: its 14 f32 parameters plus the two u32
     /// bookkeeping fields (64 bytes). Optimiser state, gradients and GPU mirrors live elsewhere and
     /// are stated by their owners (see [`GaussianMap::size_in_bytes`]).

@@ -13,6 +13,7 @@
 
 pub(crate) mod distortion;
 pub(crate) mod essential;
+pub(crate) mod gauge;
 pub(crate) mod intrinsics;
 pub(crate) mod levenberg_marquardt;
 pub(crate) mod pnp;

@@ -490,6 +490,22 @@ impl LocalBundleAdjuster {
         &self.background
     }
 
+    /// The map moved into a gauge `scale` times larger: `config` is the configuration for the
+    /// new units (its lengths and length rates scaled), and the means' Adam moments follow
+    /// ([`GaussianAdam::rescale_moments`]). The counters, the background, the densification
+    /// statistics (screen-space) and the generators are unchanged.
+    ///
+    /// # Errors
+    /// The config's validation errors; nothing changes then.
+    pub fn change_gauge(&mut self, scale: f64, config: BaConfig) -> Result<()> {
+        config.validate()?;
+        self.adam.set_lrs(config.gaussian_adam.lrs)?;
+        self.adam
+            .rescale_moments(crate::gaussians::ParamGroup::Means, scale as f32);
+        self.config = config;
+        Ok(())
+    }
+
     /// Mutable access to the background (e.g. [`Background::initialise_from_sky`]).
     pub fn background_mut(&mut self) -> &mut Background {
         &mut self.background

@@ -703,6 +703,15 @@ impl KeyframeStore {
         Ok(())
     }
 
+    /// Moves every stored keyframe into a new gauge: poses by `gauge`, median depths by its
+    /// factor (visibility sets, images and observations do not change).
+    pub fn change_gauge(&mut self, gauge: &crate::geometry::gauge::GaugeChange) {
+        for e in self.entries.values_mut() {
+            e.keyframe.t_cw = gauge.t_cw(&e.keyframe.t_cw);
+            e.keyframe.median_depth *= gauge.scale;
+        }
+    }
+
     /// Sets keyframe `id`'s exposure `(a, b)`.
     ///
     /// # Errors

@@ -119,6 +119,11 @@ pub struct AdaptiveLr {
 }
 
 impl AdaptiveLr {
+    /// Replaces the schedule (a new gauge's position rates), keeping both counters.
+    pub fn set_schedule(&mut self, schedule: ExponLr) {
+        self.schedule = schedule;
+    }
+
     /// Starts both counters at 0.
     ///
     /// # Errors

@@ -40,13 +40,16 @@ use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{InsertionConfig, MapView};
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
 use super::lr::{AdaptiveLr, AdaptiveLrConfig};
+use super::road_plane::{
+    RoadPlane, RoadPlaneConfig, RoadPlaneRefusal, fit_road_plane, road_candidates_from_points,
+};
 use super::scale::ScaleEstimate;
 use super::sky::{SkyConfig, heuristic_sky_mask};
 use super::triangulate::{TrackObservation, TriangulationConfig};
 use super::window::Visibility;
 
 /// Everything the mapper is configured with.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct MapperConfig {
     /// Bundle adjustment (iterations, pose window, lrs, densify/prune, background).
     pub ba: BaConfig,
@@ -71,7 +74,22 @@ pub struct MapperConfig {
     /// [`super::sky::heuristic_sky_mask`] on each keyframe after its insertion; `None`: no sky
     /// masks (the background colour still learns where the map is transparent).
     pub sky_mask: Option<SkyConfig>,
+    /// The road plane fitted at each keyframe after its BA (for the metric scale from the
+    /// camera's height, [`super::metric_scale`]); `None`: not fitted.
+    pub road_plane: Option<RoadPlaneSetup>,
 }
+
+/// How the mapper fits each keyframe's road plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoadPlaneSetup {
+    /// The fit's thresholds.
+    pub fit: RoadPlaneConfig,
+    /// The camera's up direction in its own axes.
+    pub up_c: [f64; 3],
+}
+
+/// One keyframe's road plane, or why there is none.
+pub type RoadPlaneOutcome = std::result::Result<RoadPlane, RoadPlaneRefusal>;
 
 impl MapperConfig {
     /// Reference values in `scale`'s units.
@@ -94,6 +112,7 @@ impl MapperConfig {
             dense: DenseInsertionConfig::default(),
             // Off: measured on the synthetic street it cost accuracy (README, "Sky masks").
             sky_mask: None,
+            road_plane: None,
         }
     }
 
@@ -106,6 +125,9 @@ impl MapperConfig {
         self.dense.validate()?;
         if let Some(sky) = &self.sky_mask {
             sky.validate()?;
+        }
+        if let Some(r) = &self.road_plane {
+            r.fit.validate()?;
         }
         if let Some(lr) = &self.adaptive_lr {
             lr.validate()?;
@@ -160,6 +182,8 @@ pub struct MapperReport {
     pub dense_inserted: usize,
     /// Pixels of the keyframe's sky mask (`None` without sky masks).
     pub sky_pixels: Option<usize>,
+    /// (frame id, road plane) of the keyframes this step made, when road planes are fitted.
+    pub road_planes: Vec<(u64, RoadPlaneOutcome)>,
     /// BA iterations run.
     pub iterations: usize,
     /// BA loss at start and end.
@@ -498,6 +522,11 @@ impl Mapper {
             _ => None,
         };
         self.refresh_window_visibility()?;
+        let road_planes = [id0, id1]
+            .into_iter()
+            .map(|id| self.fit_road_plane(id))
+            .filter_map(Result::transpose)
+            .collect::<Result<Vec<_>>>()?;
         let mark2 = stages::Mark::now(self.raster.as_ref());
         let report = MapperReport {
             keyframe_id: id1,
@@ -507,6 +536,7 @@ impl Mapper {
             dense_scale: None,
             dense_inserted: 0,
             sky_pixels,
+            road_planes,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -564,6 +594,7 @@ impl Mapper {
         // insertion has not covered yet (the next BAs use the mask).
         let sky_pixels = self.make_sky_mask(id)?;
         self.refresh_window_visibility()?;
+        let road_planes = self.fit_road_plane(id)?.into_iter().collect();
         let mark2 = stages::Mark::now(self.raster.as_ref());
         let report = MapperReport {
             keyframe_id: id,
@@ -573,6 +604,7 @@ impl Mapper {
             dense_scale,
             dense_inserted,
             sky_pixels,
+            road_planes,
             iterations,
             loss,
             gaussians: self.map.len(),
@@ -675,6 +707,95 @@ impl Mapper {
         self.render = Some(render);
         self.store.set_sky(id, plane)?;
         Ok(Some(count))
+    }
+
+    /// Fits keyframe `id`'s road plane to the map as it is now, rendered at its pose (when road
+    /// planes are on): (its frame id, the plane or the refusal).
+    fn fit_road_plane(&mut self, id: KeyframeId) -> Result<Option<(u64, RoadPlaneOutcome)>> {
+        let Some(setup) = self.config.road_plane else {
+            return Ok(None);
+        };
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: keyframe missing".into()));
+        };
+        let (frame_id, t_cw, k) = (kf.frame_id(), *kf.t_cw(), *kf.intrinsics());
+        // The map's points: the window's tracks triangulated with the poses the BA just
+        // refined, in this keyframe's camera. (The rendered depth is the other candidate
+        // source, `road_candidates`; at the road's grazing angles it blends the blobs along each
+        // ray and was tens of percent off on the synthetic street where these are not.)
+        let window: BTreeSet<u64> = self
+            .store
+            .window_ids()
+            .iter()
+            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
+            .collect();
+        let obs: Vec<TrackObservation> = self
+            .observations
+            .iter()
+            .filter(|o| window.contains(&o.frame_id))
+            .copied()
+            .collect();
+        let (tracks, _) = super::triangulate::triangulate_tracks(
+            &obs,
+            &self.pose_table(),
+            &k,
+            &self.config.triangulation,
+        )?;
+        let points_c: Vec<[f64; 3]> = tracks
+            .iter()
+            .map(|p| {
+                let c = t_cw.transform_point(&nalgebra::Vector3::from(p.point_w));
+                [c.x, c.y, c.z]
+            })
+            .collect();
+        let Some(kf) = self.store.get(id) else {
+            return Err(Error::InvalidState("mapper: keyframe missing".into()));
+        };
+        let points = road_candidates_from_points(&points_c, kf.mask(), &k, setup.up_c, &setup.fit);
+        let outcome = fit_road_plane(&points?, setup.up_c, &setup.fit);
+        match &outcome {
+            Ok(p) => tracing::info!(
+                frame = frame_id,
+                height = p.height,
+                support = p.support,
+                spread = p.spread,
+                tilt_deg = p.tilt_deg,
+                "road plane accepted"
+            ),
+            Err(why) => tracing::info!(frame = frame_id, reason = %why, "road plane refused"),
+        }
+        Ok(Some((frame_id, outcome)))
+    }
+
+    /// Moves the whole mapper into a new gauge (`gauge`, [`crate::geometry::gauge`]): the map,
+    /// the keyframes' poses and median depths, the optimiser's moments of the means; `config`
+    /// and `scale` are the configuration and scene scale of the new units (the caller derives
+    /// them as for a map made at that scale). Renders from the moved poses are the renders of
+    /// before, so nothing else changes.
+    ///
+    /// # Errors
+    /// The config's validation errors; nothing changes then.
+    pub fn change_gauge(
+        &mut self,
+        gauge: &crate::geometry::gauge::GaugeChange,
+        config: MapperConfig,
+        scale: SceneScale,
+    ) -> Result<()> {
+        config.validate()?;
+        self.ba.change_gauge(gauge.scale, config.ba)?;
+        if let Some(lr) = self.lr.as_mut() {
+            lr.set_schedule(config.ba.position_schedule);
+        }
+        self.map.change_gauge(gauge);
+        self.store.change_gauge(gauge);
+        self.config = config;
+        self.scale = scale;
+        tracing::info!(
+            factor = gauge.scale,
+            pivot = ?gauge.pivot_w.as_slice(),
+            "mapper moved into a new gauge"
+        );
+        Ok(())
     }
 
     /// Runs the BA over the window (newest first) plus random older keyframes.

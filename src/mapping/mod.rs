@@ -61,6 +61,8 @@ pub mod keyframes;
 mod knn;
 pub mod lr;
 pub mod mapper;
+pub mod metric_scale;
+pub(crate) mod road_plane;
 pub mod scale;
 pub mod sky;
 pub mod triangulate;

@@ -213,6 +213,32 @@ impl GaussianAdam {
         Ok(())
     }
 
+    /// The parameters of `group` were multiplied by `factor` (a gauge change: the means by its
+    /// scale): a gradient with respect to them is divided by it, so the first moments are
+    /// divided by `factor` and the second by `factor^2`, and Adam's next steps are those of the
+    /// old state, scaled (with the learning rate scaled alongside).
+    pub fn rescale_moments(&mut self, group: ParamGroup, factor: f32) {
+        let k = group.index();
+        let inv = 1.0 / factor;
+        for m in &mut self.exp_avg[k] {
+            *m *= inv;
+        }
+        let inv2 = inv * inv;
+        for v in &mut self.exp_avg_sq[k] {
+            *v *= inv2;
+        }
+    }
+
+    /// Replaces every group's learning rate (a new gauge's configuration).
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for an invalid rate; nothing changes then.
+    pub fn set_lrs(&mut self, lrs: GaussianLrs) -> Result<()> {
+        lrs.validate()?;
+        self.config.lrs = lrs;
+        Ok(())
+    }
+
     /// Number of Gaussians with state.
     pub fn len(&self) -> usize {
         self.steps.len()

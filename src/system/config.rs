@@ -24,7 +24,8 @@ use crate::gaussians::{MapBudget, SceneScale};
 use crate::geometry::{Intrinsics, RadialTangential};
 use crate::mapping::ba::EarlyStopConfig;
 use crate::mapping::initializer::InitializerConfig;
-use crate::mapping::mapper::MapperConfig;
+use crate::mapping::mapper::{MapperConfig, RoadPlaneSetup};
+use crate::mapping::road_plane::RoadPlaneConfig;
 use crate::tracking::keyframe_policy::KeyframePolicyConfig;
 use crate::tracking::{PhotometricConfig, TrackerConfig};
 
@@ -95,6 +96,11 @@ pub struct CameraSection {
     /// (identity when absent).
     #[serde(default)]
     pub t_vehicle_camera: Option<[f64; 16]>,
+    /// The camera's height above the road, metres: when given (> 0), the road plane seen by
+    /// the keyframes fixes the monocular map's scale in metres (`mapping::metric_scale`). Absent
+    /// or 0: off, the map's unit stays the first keyframe's median depth.
+    #[serde(default)]
+    pub height_m: Option<f64>,
 }
 
 impl CameraSection {
@@ -111,6 +117,7 @@ impl CameraSection {
             cy: k.cy,
             distortion: lens.map(|d| [d.k1, d.k2, d.p1, d.p2, d.k3]),
             t_vehicle_camera: None,
+            height_m: None,
         }
     }
 }
@@ -127,6 +134,7 @@ impl Default for CameraSection {
             cy: 183.1104,
             distortion: None,
             t_vehicle_camera: None,
+            height_m: None,
         }
     }
 }
@@ -393,6 +401,9 @@ fn merge_tables(into: &mut toml::Table, from: toml::Table) {
     }
 }
 
+/// The highest camera mount accepted, metres (a mast; anything above is a unit mistake).
+pub const MAX_CAMERA_HEIGHT_M: f64 = 100.0;
+
 /// The widest and tallest camera accepted (the working images' limit, which scales <= 1 keep).
 pub const MAX_CAMERA_SIDE: u32 = crate::imgproc::frame::MAX_WORKING_SIDE;
 
@@ -545,6 +556,29 @@ impl SlamConfig {
         })
     }
 
+    /// The camera's height above the road in metres when the metric scale from it is on.
+    pub fn camera_height_m(&self) -> Option<f64> {
+        self.camera.height_m.filter(|&h| h > 0.0)
+    }
+
+    /// The camera's up direction in its own (OpenCV) axes: the vehicle's +z (up) through the
+    /// extrinsic when one is given, else -y (a camera mounted level, looking ahead).
+    pub fn camera_up(&self) -> nalgebra::Vector3<f64> {
+        let up = nalgebra::Vector3::new(0.0, -1.0, 0.0);
+        let Some(t) = self.camera.t_vehicle_camera else {
+            return up;
+        };
+        match crate::geometry::Se3::from_matrix(&nalgebra::Matrix4::from_row_slice(&t)) {
+            // T_vc maps camera points to the vehicle: the vehicle's z axis in camera axes is
+            // R_vc^T z.
+            Ok(t_vc) => t_vc
+                .rotation
+                .inverse()
+                .act(&nalgebra::Vector3::new(0.0, 0.0, 1.0)),
+            Err(_) => up,
+        }
+    }
+
     /// Checks every field; errors name it as `section.field`.
     pub fn validate(&self) -> Result<()> {
         fn bad(field: &str, why: String) -> Error {
@@ -580,6 +614,14 @@ impl SlamConfig {
         if let Some(t) = self.camera.t_vehicle_camera {
             crate::geometry::Se3::from_matrix(&nalgebra::Matrix4::from_row_slice(&t))
                 .map_err(|e| bad("camera.t_vehicle_camera", e.to_string()))?;
+        }
+        if let Some(h) = self.camera.height_m
+            && !(h.is_finite() && (0.0..=MAX_CAMERA_HEIGHT_M).contains(&h))
+        {
+            return Err(bad(
+                "camera.height_m",
+                format!("{h} m is not within 0..={MAX_CAMERA_HEIGHT_M} (0 switches it off)"),
+            ));
         }
         let f = &self.frame;
         for (name, s) in [
@@ -813,7 +855,9 @@ impl SlamConfig {
             min_relative_decrease: m.early_stop_min_decrease,
             min_iterations: m.early_stop_min_iterations,
         });
-        c.ba.isotropic_weight = m.lambda_iso as f32;
+        // `lambda_iso` is in the reference's units (a map whose first median depth is 1): the
+        // regulariser is a length, so its weight follows the map's unit.
+        c.ba.isotropic_weight = (m.lambda_iso * f64::from(scale.isotropic_weight()) / 10.0) as f32;
         c.ba.seed = self.runtime.seed;
         c.ba.background.learnable = m.learn_background;
         if !m.sky_mask {
@@ -827,6 +871,17 @@ impl SlamConfig {
         }
         c.budget = MapBudget::new(self.budget.max_gaussians, self.budget.max_bytes);
         c.init_iterations = m.init_iterations;
+        // External poses already give metres; the road plane would only restate them.
+        if self.camera_height_m().is_some() && !fixed_poses {
+            let up = self.camera_up();
+            c.road_plane = Some(RoadPlaneSetup {
+                fit: RoadPlaneConfig {
+                    seed: self.runtime.seed,
+                    ..RoadPlaneConfig::for_track_points()
+                },
+                up_c: [up.x, up.y, up.z],
+            });
+        }
         c.validate()?;
         Ok(c)
     }

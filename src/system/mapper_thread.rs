@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::Se3;
+use crate::geometry::gauge::GaugeChange;
 use crate::mapping::mapper::{KeyframePose, Mapper, MapperConfig, MapperReport, NewKeyframe};
 use crate::render::Rasterizer;
 
@@ -52,10 +53,21 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
 /// A read-only function run on the mapper (it sends its own result back).
 type MapperJob = Box<dyn FnOnce(&Mapper) + Send>;
 
+/// A function that changes the mapper (it sends its own result back).
+type MapperChange = Box<dyn FnOnce(&mut Mapper) + Send>;
+
 /// What the mapper thread is asked to do, in order.
 enum Job {
     Keyframe(Box<NewKeyframe>),
     Run(MapperJob),
+    Change(MapperChange),
+}
+
+/// The mapper after a gauge change ([`MapperHandle::change_gauge`]).
+pub(crate) struct GaugeDone {
+    pub snapshot: Arc<GaussianMap>,
+    /// Every stored keyframe, in the new gauge.
+    pub keyframe_poses_full: Vec<KeyframePose>,
 }
 
 enum Mode {
@@ -181,6 +193,14 @@ impl MapperHandle {
                             }));
                             continue;
                         }
+                        Job::Change(f) => {
+                            // A panic drops the reply channel: the caller sees an error (the
+                            // changes validate before they write, so none is expected).
+                            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                                f(&mut mapper)
+                            }));
+                            continue;
+                        }
                     };
                     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                         mapper.add_keyframe(kf).map(|rep| done_of(&mapper, rep))
@@ -248,6 +268,49 @@ impl MapperHandle {
                 rx.recv().map_err(|_| {
                     Error::InvalidState("the mapper thread failed while reading the map".into())
                 })
+            }
+            Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),
+        }
+    }
+
+    /// Moves the mapper into a new gauge ([`Mapper::change_gauge`]) and returns its new
+    /// snapshot and keyframes. Only while no keyframe is in flight and no result waits to be
+    /// polled: those would be in the old gauge.
+    ///
+    /// # Errors
+    /// [`Error::InvalidState`] while busy or with results pending, or when the mapper thread has
+    /// stopped; the mapper's own errors (nothing changed then).
+    pub fn change_gauge(
+        &mut self,
+        gauge: GaugeChange,
+        config: MapperConfig,
+        scale: SceneScale,
+    ) -> Result<GaugeDone> {
+        if self.busy() || !self.ready.is_empty() {
+            return Err(Error::InvalidState(
+                "mapper: a gauge change waits until no keyframe is in flight".into(),
+            ));
+        }
+        let change = move |m: &mut Mapper| -> Result<GaugeDone> {
+            m.change_gauge(&gauge, config, scale)?;
+            Ok(GaugeDone {
+                snapshot: m.snapshot(),
+                keyframe_poses_full: m.keyframes(),
+            })
+        };
+        match &mut self.mode {
+            Mode::Inline(mapper) => change(mapper),
+            Mode::Async { jobs, .. } => {
+                let (tx, rx) = channel::<Result<GaugeDone>>();
+                let job: MapperChange = Box::new(move |m: &mut Mapper| {
+                    let _ = tx.send(change(m));
+                });
+                jobs.as_ref()
+                    .and_then(|j| j.send(Job::Change(job)).ok())
+                    .ok_or_else(|| Error::InvalidState("the mapper thread has stopped".into()))?;
+                rx.recv().map_err(|_| {
+                    Error::InvalidState("the mapper thread failed while changing gauge".into())
+                })?
             }
             Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),
         }

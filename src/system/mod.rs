@@ -25,6 +25,6 @@ pub use pair_scale::PointmapScaleMode;
 pub use session::SAVE_PAUSE_ENV;
 pub use slam::Slam;
 pub use types::{
-    FrameResult, FrameState, KeyframeInfo, MapperActivity, RenderedView, SlamStatus, Stage,
-    StageBreakdown, StageTimings,
+    FrameResult, FrameState, KeyframeInfo, MapperActivity, MetricScaleInfo, RenderedView,
+    SlamStatus, Stage, StageBreakdown, StageTimings,
 };

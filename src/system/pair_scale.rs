@@ -41,6 +41,11 @@ impl MapPairScale {
         self.estimator.last()
     }
 
+    /// The map's lengths were multiplied by `factor` ([`PairScaleEstimator::change_gauge`]).
+    pub fn change_gauge(&mut self, factor: f64) {
+        self.estimator.change_gauge(factor);
+    }
+
     /// Breaks the chain: the next pair does not follow the previous one (the tracker was
     /// re-seeded, restored or placed).
     pub fn reset(&mut self) {

@@ -279,16 +279,30 @@ impl Slam {
                 self.pipeline.end_frame();
                 // The pipeline refuses atomically: drop the provisional record.
                 self.trajectory.pop();
+                self.follow_gauge();
                 self.rejected_frames += 1;
                 return Err(e);
             }
         };
+        self.follow_gauge();
         self.apply(&updates);
         self.pipeline.end_frame();
         self.trajectory
             .last()
             .copied()
             .ok_or_else(|| Error::InvalidState("trajectory empty after a frame".into()))
+    }
+
+    /// Moves every recorded pose into the gauge the pipeline moved the map to (the metric scale
+    /// from the camera height): the updates that follow are in it.
+    fn follow_gauge(&mut self) {
+        let Some(gauge) = self.pipeline.take_gauge() else {
+            return;
+        };
+        for r in &mut self.trajectory {
+            r.t_wc = gauge.t_wc(&r.t_wc);
+            r.metric = true;
+        }
     }
 
     fn apply(&mut self, updates: &[PoseUpdate]) {
@@ -380,6 +394,7 @@ impl Slam {
     /// runs inline). Call before reading final results of an asynchronous run.
     pub fn finish(&mut self) -> Result<()> {
         let updates = self.pipeline.finish()?;
+        self.follow_gauge();
         self.apply(&updates);
         Ok(())
     }
@@ -389,6 +404,7 @@ impl Slam {
     /// pose and map its iterations so far gave it; logged). Returns whether it was cut.
     pub fn finish_within(&mut self, patience: std::time::Duration) -> Result<bool> {
         let (updates, cut) = self.pipeline.finish_within(patience)?;
+        self.follow_gauge();
         self.apply(&updates);
         if cut {
             tracing::warn!(

@@ -145,6 +145,27 @@ pub struct SlamStatus {
     pub tracking_ms: f64,
     /// What the mapper is doing now.
     pub mapper: MapperActivity,
+    /// The metric scale from the camera's height (`camera.height_m`); `None` when it is off.
+    pub metric_scale: Option<MetricScaleInfo>,
+}
+
+/// Where the metric scale from the camera's height stands ([`SlamStatus::metric_scale`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MetricScaleInfo {
+    /// Metres per map unit by the newest accepted road planes (their median; about 1 once
+    /// [`SlamStatus::metric`]); `None` before the first plane.
+    pub estimate: Option<f64>,
+    /// Their robust relative spread (1.4826 x MAD of the log ratios); `None` with fewer than two.
+    pub spread: Option<f64>,
+    /// Keyframes whose road plane was accepted.
+    pub planes_accepted: u64,
+    /// Keyframes whose road plane was refused.
+    pub planes_refused: u64,
+    /// The refusals by reason (`too_few_candidates`, `no_hypothesis`, `tilted`,
+    /// `weak_support`, `spread`).
+    pub refusals: Vec<(String, u64)>,
+    /// Gauge changes applied (the first fix included).
+    pub changes: u64,
 }
 
 /// The stages a run's wall time is attributed to (`metrics.json` `stage_seconds`).

@@ -48,6 +48,13 @@ impl MotionModel {
         Self::default()
     }
 
+    /// Moves the history into a new gauge (the velocity's translation scales with it).
+    pub fn change_gauge(&mut self, gauge: &crate::geometry::gauge::GaugeChange) {
+        for (_, t_cw) in self.before.iter_mut().chain(self.last.iter_mut()) {
+            *t_cw = gauge.t_cw(t_cw);
+        }
+    }
+
     /// The last observed pose and its time.
     #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn last(&self) -> Option<(Timestamp, Se3)> {

@@ -444,6 +444,30 @@ impl Tracker {
         self.final_render_pose = None;
     }
 
+    /// Moves the tracker into a new gauge: the previous and paired frames' poses and the motion
+    /// history follow `gauge`, `config` is the configuration for the new units, and the last
+    /// render is forgotten (its depths are in the old units).
+    ///
+    /// # Errors
+    /// The config's validation errors; nothing changes then.
+    pub fn change_gauge(
+        &mut self,
+        gauge: &crate::geometry::gauge::GaugeChange,
+        config: TrackerConfig,
+    ) -> Result<()> {
+        config.validate()?;
+        let mut config = config;
+        // The learnt background is the mapper's, set after construction; it has no unit.
+        config.photometric.render.background = self.config.photometric.render.background;
+        for p in self.previous.iter_mut().chain(self.paired.iter_mut()) {
+            p.t_cw = gauge.t_cw(&p.t_cw);
+        }
+        self.motion.change_gauge(gauge);
+        self.final_render_pose = None;
+        self.config = config;
+        Ok(())
+    }
+
     /// Forgets everything: the next frame must be seeded.
     pub fn reset(&mut self) {
         self.previous = None;

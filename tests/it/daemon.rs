@@ -56,6 +56,7 @@ impl World {
                 cy: 23.5,
                 distortion: None,
                 t_vehicle_camera: None,
+                height_m: None,
             },
         )
         .unwrap();

@@ -44,6 +44,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         resolution_scale: None,
         async_mapping: false,
         rate_hz: None,
+        camera_height: None,
         synthetic_frames: args.frames,
         synthetic_size: args.size,
         eval_stride: 1,

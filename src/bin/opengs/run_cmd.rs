@@ -52,6 +52,11 @@ pub struct RunArgs {
     /// figures in `metrics.json` `live` (push latency, keyframes refused for a busy mapper).
     #[arg(long, value_name = "HZ")]
     pub rate_hz: Option<f64>,
+    /// The camera's height above the road in metres, or `dataset` for the height the dataset
+    /// documents (KITTI 1.65, the synthetic street 1.5): the road plane then makes the map
+    /// metric (`camera.height_m`). Absent: the config's (off by default).
+    #[arg(long, value_name = "M|dataset")]
+    pub camera_height: Option<String>,
     /// Frames of the synthetic street.
     #[arg(long, default_value_t = 40)]
     pub synthetic_frames: usize,
@@ -161,6 +166,16 @@ pub fn build_config(
     if let Some(s) = args.resolution_scale {
         config.frame.tracking_scale *= s;
         config.frame.mapping_scale *= s;
+    }
+    if let Some(h) = &args.camera_height {
+        config.camera.height_m = Some(if h == "dataset" {
+            sequence
+                .camera_height_m()
+                .ok_or("--camera-height dataset: this dataset documents no camera height")?
+        } else {
+            h.parse::<f64>()
+                .map_err(|e| format!("--camera-height {h:?}: {e}"))?
+        });
     }
     if args.async_mapping {
         config.runtime.async_mapping = true;

@@ -31,6 +31,10 @@ impl Sequence for SyntheticStreet {
         true
     }
 
+    fn camera_height_m(&self) -> Option<f64> {
+        Some(super::trajectory::CAMERA_HEIGHT_M)
+    }
+
     fn info(&self, index: usize) -> Result<FrameInfo> {
         Ok(FrameInfo {
             source_index: index,

@@ -31,7 +31,7 @@ mod raycast;
 mod render;
 mod scene;
 mod texture;
-mod trajectory;
+pub(crate) mod trajectory;
 pub(crate) mod writer;
 
 use crate::error::{Error, Result};

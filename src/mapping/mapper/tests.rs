@@ -312,3 +312,94 @@ fn keyframe_sky_masks_mark_the_sky_and_not_the_street() {
         mapper.background()
     );
 }
+
+/// The road-plane setup the system derives for a level camera.
+fn road_setup() -> RoadPlaneSetup {
+    RoadPlaneSetup {
+        fit: RoadPlaneConfig::default(),
+        up_c: [0.0, -1.0, 0.0],
+    }
+}
+
+#[test]
+fn every_keyframe_reports_its_road_plane_when_asked_and_none_otherwise() {
+    let s = Street::new(6);
+    let scale = SceneScale::monocular();
+    let mut c = config(&scale);
+    let mut off = Mapper::new(c.clone(), scale, Box::new(CpuRasterizer::new())).unwrap();
+    assert!(s.initialise(&mut off).road_planes.is_empty());
+    c.road_plane = Some(road_setup());
+    let mut on = Mapper::new(c, scale, Box::new(CpuRasterizer::new())).unwrap();
+    let init = s.initialise(&mut on).road_planes;
+    let next = on.add_keyframe(s.keyframe(4)).unwrap().road_planes;
+    let frames: Vec<u64> = init.iter().chain(&next).map(|(f, _)| *f).collect();
+    assert_eq!(frames, vec![0, 2, 4]);
+    // These keyframes bring no tracks, so there are no map points to fit: a refusal with its
+    // reason, never a guess.
+    for (f, outcome) in init.iter().chain(&next) {
+        assert!(
+            matches!(outcome, Err(RoadPlaneRefusal::TooFewCandidates { .. })),
+            "frame {f}: {outcome:?}"
+        );
+    }
+}
+
+#[test]
+fn a_mapper_moved_into_a_new_gauge_maps_the_next_keyframe_as_before_scaled() {
+    let s = Street::new(6);
+    let scale = SceneScale::monocular();
+    // Twenty BA iterations after the change: Adam's moments and the position schedule matter.
+    let config = |scale: &SceneScale| {
+        let mut c = config(scale);
+        c.ba.iterations_per_keyframe = 20;
+        c
+    };
+    let make = || {
+        let mut m = Mapper::new(config(&scale), scale, Box::new(CpuRasterizer::new())).unwrap();
+        s.initialise(&mut m);
+        m
+    };
+    let (mut a, mut b) = (make(), make());
+    // A factor that is not a power of two and a pivot away from the origin: nothing exact.
+    let gauge =
+        crate::geometry::gauge::GaugeChange::new(3.7, Vector3::new(0.3, -0.1, 0.8)).unwrap();
+    let scaled = scale.rescaled(3.7).unwrap();
+    b.change_gauge(&gauge, config(&scaled), scaled).unwrap();
+    a.add_keyframe(s.keyframe(4)).unwrap();
+    let mut kf = s.keyframe(4);
+    kf.t_cw = gauge.t_cw(&kf.t_cw);
+    b.add_keyframe(kf).unwrap();
+    assert_eq!(a.map().len(), b.map().len());
+    let mut worst_mean = 0.0f64;
+    for (ma, mb) in a.map().means.iter().zip(&b.map().means) {
+        let expect = gauge.point_f32(ma);
+        let d = (0..3)
+            .map(|k| f64::from(expect[k] - mb[k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        worst_mean = worst_mean.max(d / 3.7);
+    }
+    let mut worst_log_scale = 0.0f32;
+    for (sa, sb) in a.map().log_scales.iter().zip(&b.map().log_scales) {
+        for k in 0..3 {
+            worst_log_scale = worst_log_scale.max((sa[k] + 3.7f32.ln() - sb[k]).abs());
+        }
+    }
+    let mut worst_pose = 0.0f64;
+    for (ka, kb) in a.keyframes().iter().zip(b.keyframes()) {
+        let expect = gauge.t_cw(&ka.t_cw);
+        worst_pose = worst_pose.max((expect.translation - kb.t_cw.translation).norm() / 3.7);
+    }
+    eprintln!(
+        "after one keyframe: means {worst_mean:.2e}, log-scales {worst_log_scale:.2e}, \
+         poses {worst_pose:.2e} (old units; the scene is ~1 deep)"
+    );
+    // A length the change forgot (a threshold, a learning rate, a moment) shows at the
+    // percent level; float rounding through the BA stays far below it.
+    assert!(worst_mean < 1e-3, "means differ by {worst_mean}");
+    assert!(
+        worst_log_scale < 1e-3,
+        "log-scales differ by {worst_log_scale}"
+    );
+    assert!(worst_pose < 1e-4, "poses differ by {worst_pose}");
+}

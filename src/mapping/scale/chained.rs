@@ -170,6 +170,11 @@ fn unique_ids(points: &[ScalePoint]) -> Vec<(u64, usize)> {
 }
 
 impl ChainedScaleMapper {
+    /// The map's lengths were multiplied by `factor`: so is the running scale.
+    pub fn rescale(&mut self, factor: f64) {
+        self.scale *= factor;
+    }
+
     /// Starts at `initial_scale` map units per unit of the first pair (the initialiser's
     /// normalisation).
     ///

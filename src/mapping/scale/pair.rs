@@ -80,6 +80,17 @@ pub struct PairScaleEstimator {
 }
 
 impl PairScaleEstimator {
+    /// The map's lengths were multiplied by `factor`: the chain's and the fixed scale (map units
+    /// per source unit) follow; source-unit points do not change.
+    pub fn change_gauge(&mut self, factor: f64) {
+        if let Some(c) = self.chain.as_mut() {
+            c.rescale(factor);
+        }
+        if let Some(f) = self.fixed.as_mut() {
+            *f *= factor;
+        }
+    }
+
     /// An estimator in `mode`; `seed` seeds the chained mapper's pair sampling.
     ///
     /// # Errors

@@ -149,6 +149,8 @@ impl Pipeline {
         self.keyframes_mapped += 2;
         self.scale = Some(scale);
         self.metric = external;
+        self.start_metric_scale(external, false)?;
+        self.observe_road_planes(&init.report.road_planes);
         tracing::info!(
             reference = start.reference_id,
             frame = start.frame_id,

@@ -124,6 +124,7 @@ impl Pipeline {
                         });
                     }
                     self.refresh_keyframes(&d.keyframe_poses_full);
+                    self.observe_road_planes(&d.report.road_planes);
                     if let Some(t) = self.tracking.tracker_mut() {
                         t.set_background(d.background)?;
                         t.invalidate_render();

@@ -50,6 +50,7 @@ mod clock;
 mod external;
 mod init;
 mod keyframes;
+mod metric;
 mod session;
 mod track;
 
@@ -72,7 +73,8 @@ use super::backend::{make_rasterizer, make_source};
 use super::config::{PriorMode, SlamConfig};
 use super::mapper_thread::MapperHandle;
 use super::types::{
-    FrameState, KeyframeInfo, MapperActivity, SlamStatus, Stage, StageBreakdown, StageTimings,
+    FrameState, KeyframeInfo, MapperActivity, MetricScaleInfo, SlamStatus, Stage, StageBreakdown,
+    StageTimings,
 };
 use clock::StageClock;
 
@@ -157,6 +159,12 @@ pub(crate) struct Pipeline {
     /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
     /// 0 again, and they must not meet the saved keyframes' tracks.
     track_id_base: u64,
+    /// The metric scale from the camera's height (`None` when off; [`metric`]).
+    metric_scale: Option<crate::mapping::metric_scale::MetricScaleEstimator>,
+    /// A gauge change decided and not yet applied (the factor on every length).
+    pending_factor: Option<f64>,
+    /// The gauge changes applied that the caller's trajectory has not followed yet.
+    gauge_for_caller: Option<crate::geometry::gauge::GaugeChange>,
 }
 
 /// What a session saves of the pipeline besides the mapper ([`super::session`]).
@@ -224,6 +232,9 @@ impl Pipeline {
             pointmap_scale_missing: 0,
             keyframes_refused_mapper_busy: 0,
             track_id_base: 0,
+            metric_scale: None,
+            pending_factor: None,
+            gauge_for_caller: None,
         })
     }
 
@@ -262,6 +273,7 @@ impl Pipeline {
             )));
         }
         let mut updates = self.collect_mapper_results()?;
+        self.apply_pending_gauge(&mut updates)?;
         let mut new = if external_t_cw.is_none() && Self::is_blind(&input) {
             self.blind_step(&input)?
         } else if self.scale.is_none() {
@@ -393,7 +405,9 @@ impl Pipeline {
         if let Some(m) = self.mapper.as_mut() {
             m.wait_idle()?;
         }
-        self.collect_mapper_results()
+        let mut updates = self.collect_mapper_results()?;
+        self.apply_pending_gauge(&mut updates)?;
+        Ok(updates)
     }
 
     /// [`Pipeline::finish`], cutting the keyframe in flight short after `patience`
@@ -403,7 +417,9 @@ impl Pipeline {
             Some(m) => m.wait_idle_within(patience)?,
             None => false,
         };
-        Ok((self.collect_mapper_results()?, cut))
+        let mut updates = self.collect_mapper_results()?;
+        self.apply_pending_gauge(&mut updates)?;
+        Ok((updates, cut))
     }
 
     pub fn status(&self) -> SlamStatus {
@@ -442,6 +458,18 @@ impl Pipeline {
                     None => MapperActivity::Idle,
                 },
             },
+            metric_scale: self.metric_scale_status().map(|s| MetricScaleInfo {
+                estimate: s.estimate,
+                spread: s.spread,
+                planes_accepted: s.planes_accepted,
+                planes_refused: s.planes_refused.values().sum(),
+                refusals: s
+                    .planes_refused
+                    .iter()
+                    .map(|(k, v)| ((*k).to_string(), *v))
+                    .collect(),
+                changes: s.changes,
+            }),
             ..SlamStatus::default()
         }
     }

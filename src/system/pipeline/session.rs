@@ -119,6 +119,7 @@ impl Pipeline {
         self.background = background;
         self.scale = Some(scale);
         self.metric = state.metric;
+        self.start_metric_scale(state.external, state.metric)?;
         self.external_mode = Some(state.external);
         self.frames_since_keyframe = state.frames_since_keyframe;
         self.keyframes_mapped = state.keyframes_mapped;

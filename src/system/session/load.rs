@@ -561,6 +561,7 @@ mod tests {
             cy: 23.5,
             distortion: None,
             t_vehicle_camera: None,
+            height_m: None,
         };
         let saved = SlamConfig::preset("ci", camera).unwrap();
         let dir = Path::new("s");
