@@ -26,6 +26,10 @@
 // The version of this C ABI (the shared library's soname is `libopengs_slam.so.<ABI>`).
 #define OGS_ABI_VERSION 0
 
+// `sizeof(OgsConfig)` of the first version (up to `frame_time_budget_ms`): the smallest
+// `struct_size` the library accepts; the fields after it take their defaults for such a caller.
+#define OGS_CONFIG_V1_SIZE 280
+
 // `ogs_get_pose`'s frame id for "the latest frame".
 #define OGS_LATEST_FRAME 18446744073709551615ull
 
@@ -304,6 +308,10 @@ typedef struct OgsConfig {
     // refinement stops at its first iteration boundary past it. 0: the preset's (none in every
     // preset) or the TOML file's. Refused with deterministic mode (results would depend on load).
     double frame_time_budget_ms;
+    // The camera's height above the road in metres (`[camera] height_m`): > 0 makes the map
+    // metric from the road plane the keyframes see (the status's `metric` turns 1 once the
+    // scale is fixed); 0: the TOML file's, else off. Appended after the first version.
+    double camera_height_m;
 } OgsConfig;
 
 // A borrowed 8-bit image: `height` rows of `width` pixels, `stride_bytes` apart, in a buffer of
@@ -429,6 +437,17 @@ typedef struct OgsSlamStatus {
     uint32_t mapper_state;
     // Zero (keeps the struct free of padding).
     uint32_t reserved;
+    // Metres per map unit by the newest accepted road planes (about 1 once `metric`); 0 when
+    // `camera_height_m` is off or no plane was accepted yet. Appended after the second version.
+    double metric_scale;
+    // Its robust relative spread; 0 with fewer than two planes.
+    double metric_scale_spread;
+    // Keyframes whose road plane was accepted.
+    uint64_t road_planes_accepted;
+    // Keyframes whose road plane was refused (a hidden road, a wall, a crest: the scale holds).
+    uint64_t road_planes_refused;
+    // Gauge changes applied to the map (the first metric fix included).
+    uint64_t metric_scale_changes;
 } OgsSlamStatus;
 
 #ifdef __cplusplus

@@ -60,4 +60,20 @@ export LSAN_OPTIONS="suppressions=$root/examples/c/lsan.supp:print_suppressions=
   --preset ci --frames "$frames" --map "$scratch/map.ply"
 poses=$(grep -vc '^#' "$scratch/trajectory.txt")
 [ "$poses" -eq "$frames" ] || { echo "FAIL: $poses poses written, want $frames" >&2; exit 1; }
-echo "c_api_check: OK ($poses poses, no sanitizer reports)"
+
+# The ABI promise: a program built against the previous release's header (smaller OgsConfig and
+# OgsSlamStatus, examples/c/compat/) keeps working with this library.
+echo "== the example built against the previous header, run on this library"
+mkdir -p "$scratch/previous/include"
+cp examples/c/compat/opengs_slam_previous.h "$scratch/previous/include/opengs_slam.h"
+${CC:-cc} -std=c11 -Wall -Wextra -Werror -O1 -g -fsanitize=address -fno-omit-frame-pointer \
+  -I"$scratch/previous/include" examples/c/run_sequence.c -o "$scratch/build/run_sequence_previous" \
+  $(pkg-config --libs opengs_slam) -lm
+"$scratch/build/run_sequence_previous" "$scratch/synth/sequences/00" "$scratch/trajectory_previous.txt" \
+  --preset ci --frames "$frames"
+poses_previous=$(grep -vc '^#' "$scratch/trajectory_previous.txt")
+[ "$poses_previous" -eq "$frames" ] ||
+  { echo "FAIL: the previous header's build wrote $poses_previous poses, want $frames" >&2; exit 1; }
+cmp -s "$scratch/trajectory.txt" "$scratch/trajectory_previous.txt" ||
+  { echo "FAIL: the previous header's build tracked differently" >&2; exit 1; }
+echo "c_api_check: OK ($poses poses, no sanitizer reports; the previous header's build agrees)"

@@ -9,7 +9,8 @@ pub(crate) mod stage_metrics;
 
 pub use live_metrics::{Latency, LiveMetrics};
 pub use metrics::{
-    AteSummary, RunMetrics, Spread, StateCounts, compute_metrics, constant_velocity,
+    AteSummary, MetricScaleMetrics, RunMetrics, Spread, StateCounts, compute_metrics,
+    constant_velocity,
 };
 pub use run::{
     EvalRender, FrameRecord, ImageScore, Pacing, PerceptualDistance, Progress, RunOptions,

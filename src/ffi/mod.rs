@@ -35,7 +35,9 @@ use std::path::PathBuf;
 use crate::error::Error;
 use crate::system::Slam;
 
-pub use config::{OgsBackend, OgsConfig, OgsIntrinsics, OgsPreset, ogs_config_default};
+pub use config::{
+    OGS_CONFIG_V1_SIZE, OgsBackend, OgsConfig, OgsIntrinsics, OgsPreset, ogs_config_default,
+};
 pub use frames::{OgsImage, OgsPixelFormat, ogs_push_frame, ogs_push_frame_with_pose};
 pub use lifecycle::{
     ogs_create, ogs_destroy, ogs_export_map, ogs_finish, ogs_load_session, ogs_save_session,

@@ -26,6 +26,7 @@ pub(crate) mod triangulation;
 pub(crate) mod umeyama;
 
 pub use distortion::RadialTangential;
+pub use gauge::GaugeChange;
 pub use intrinsics::Intrinsics;
 pub use se3::Se3;
 pub use sim3::Sim3;

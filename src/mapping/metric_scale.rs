@@ -6,13 +6,17 @@
 //! `window` ratios (in the map's current units) and decides when the map's gauge changes:
 //!
 //! 1. **The first fix.** Nothing happens until `min_planes` keyframes have an accepted plane and
-//!    the ratios agree (robust spread `1.4826 MAD(ln r) <= max_spread`). Then the whole state is
-//!    scaled by their median at once: the map becomes metric (a consumer sees one jump, flagged
-//!    by the status's `metric` turning on).
+//!    their median is known well enough: its relative standard error, `1.2533 s / sqrt(n)` with
+//!    `s = 1.4826 MAD(ln r)` the robust spread of one plane's ratio, is at most
+//!    `max_standard_error`. (Single planes scatter by 15-20 % on the maps the `ci` preset makes
+//!    of KITTI at quarter resolution while their median lands within a few percent, so the gate
+//!    is on the median's error, not on each plane's.) Then the whole state is scaled by the
+//!    median at once: the map becomes metric (a consumer sees one jump, flagged by the status's
+//!    `metric` turning on).
 //! 2. **Following.** A monocular map's scale drifts. After the fix, each accepted plane may move
 //!    the gauge by at most `max_step` (relative; 1 % by default, about the frame-to-frame speed
 //!    noise of a car, so it does not read as motion) towards the median of the window, and only
-//!    when the window agrees as above and the correction exceeds `deadband`.
+//!    when the median is known as above and the correction exceeds `deadband`.
 //!
 //! A keyframe without an accepted plane (road hidden by a truck, a wall, a crest) adds nothing:
 //! the scale holds, and the refusal is counted by its reason.
@@ -30,8 +34,8 @@ pub struct MetricScaleConfig {
     pub min_planes: usize,
     /// The newest ratios kept.
     pub window: usize,
-    /// Largest robust spread of `ln r` over the window for any change.
-    pub max_spread: f64,
+    /// Largest relative standard error of the window's median for any change.
+    pub max_standard_error: f64,
     /// Largest relative change per accepted plane after the first fix.
     pub max_step: f64,
     /// Smaller corrections than this (relative) are not applied.
@@ -43,9 +47,9 @@ impl MetricScaleConfig {
     pub fn new(camera_height_m: f64) -> Self {
         Self {
             camera_height_m,
-            min_planes: 3,
-            window: 12,
-            max_spread: 0.06,
+            min_planes: 6,
+            window: 40,
+            max_standard_error: 0.05,
             max_step: 0.01,
             deadband: 0.002,
         }
@@ -69,7 +73,7 @@ impl MetricScaleConfig {
             ));
         }
         for (name, v) in [
-            ("metric_scale.max_spread", self.max_spread),
+            ("metric_scale.max_standard_error", self.max_standard_error),
             ("metric_scale.max_step", self.max_step),
             ("metric_scale.deadband", self.deadband),
         ] {
@@ -179,12 +183,13 @@ impl MetricScaleEstimator {
         if self.log_ratios.len() < c.min_planes {
             return None;
         }
-        let spread = self.spread()?;
-        if spread > c.max_spread {
+        let se = self.standard_error()?;
+        if se > c.max_standard_error {
             tracing::debug!(
-                spread,
-                max = c.max_spread,
-                "road-plane scales disagree; no change"
+                standard_error = se,
+                max = c.max_standard_error,
+                planes = self.log_ratios.len(),
+                "the road planes' median is not known well enough yet; no change"
             );
             return None;
         }
@@ -201,6 +206,12 @@ impl MetricScaleEstimator {
 
     fn median(&self) -> Option<f64> {
         median(self.log_ratios.iter().copied().collect())
+    }
+
+    /// The median's relative standard error (asymptotic, `sqrt(pi / 2) s / sqrt(n)`).
+    fn standard_error(&self) -> Option<f64> {
+        let n = self.log_ratios.len() as f64;
+        self.spread().map(|s| 1.2533 * s / n.sqrt())
     }
 
     fn spread(&self) -> Option<f64> {
@@ -233,48 +244,69 @@ mod tests {
         MetricScaleEstimator::new(MetricScaleConfig::new(1.65)).unwrap()
     }
 
-    #[test]
-    fn first_fix_waits_for_agreeing_planes_then_jumps_to_their_median() {
+    /// Six planes at 0.2 map units: the first fix.
+    fn fixed() -> MetricScaleEstimator {
         let mut e = estimator();
-        // The map's unit is 8.25 m: the camera sits 0.2 units above the road.
-        assert_eq!(e.observe_plane(0.2), None);
-        assert_eq!(e.observe_plane(0.202), None);
-        let f = e
-            .observe_plane(0.199)
-            .expect("three agreeing planes fix the scale");
-        assert!((f - 1.65 / 0.2).abs() < 1e-9, "{f}");
-        assert!(!e.is_metric());
-        e.applied(f);
-        assert!(e.is_metric());
-        let s = e.status();
-        assert!((s.estimate.unwrap() - 1.0).abs() < 1e-9);
-        assert_eq!(s.planes_accepted, 3);
-        assert_eq!(s.changes, 1);
-    }
-
-    #[test]
-    fn disagreeing_planes_change_nothing() {
-        let mut e = estimator();
-        for h in [0.2, 0.3, 0.15, 0.25] {
-            assert_eq!(e.observe_plane(h), None, "h {h}");
-        }
-        assert!(e.status().spread.unwrap() > 0.06);
-    }
-
-    #[test]
-    fn after_the_fix_corrections_are_rate_limited() {
-        let mut e = estimator();
-        for _ in 0..3 {
+        for _ in 0..6 {
             if let Some(f) = e.observe_plane(0.2) {
                 e.applied(f);
             }
         }
         assert!(e.is_metric());
-        // The map's scale has drifted 5 %: heights now read 1.65 x 1.05 m.
+        e
+    }
+
+    #[test]
+    fn first_fix_waits_for_agreeing_planes_then_jumps_to_their_median() {
+        let mut e = estimator();
+        // The map's unit is 8.25 m: the camera sits 0.2 units above the road.
+        for h in [0.2, 0.202, 0.199, 0.201, 0.2] {
+            assert_eq!(e.observe_plane(h), None, "fewer than six planes");
+        }
+        let f = e
+            .observe_plane(0.198)
+            .expect("six agreeing planes fix the scale");
+        assert!((f / (1.65 / 0.2) - 1.0).abs() < 0.005, "{f}");
+        assert!(!e.is_metric());
+        e.applied(f);
+        assert!(e.is_metric());
+        let s = e.status();
+        assert!((s.estimate.unwrap() - 1.0).abs() < 1e-9);
+        assert_eq!(s.planes_accepted, 6);
+        assert_eq!(s.changes, 1);
+    }
+
+    #[test]
+    fn scattered_planes_wait_until_their_median_is_known() {
+        let mut e = estimator();
+        // Planes scattered by up to 20 % around 0.2 (deterministic).
+        let h = |i: usize| {
+            let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+            0.2 * (1.0 + 0.2 * sign * ((i % 5) as f64 / 4.0))
+        };
+        let mut fixed_at = None;
+        for i in 0..40 {
+            if let Some(f) = e.observe_plane(h(i)) {
+                fixed_at = Some((i + 1, f));
+                break;
+            }
+        }
+        let (n, f) = fixed_at.expect("enough planes pin the median down");
+        let s = e.status().spread.unwrap();
+        assert!(n > 6, "fixed after {n} planes with a spread of {s}");
+        assert!(1.2533 * s / (n as f64).sqrt() <= 0.05);
+        assert!((f / (1.65 / 0.2) - 1.0).abs() < 0.05, "factor {f}");
+    }
+
+    #[test]
+    fn after_the_fix_corrections_are_rate_limited() {
+        let mut e = fixed();
+        // The map's scale has drifted 5 %: heights now read 1.05 x 1.65 map units (after a
+        // change by f, every height reads f times longer).
         let mut total = 1.0;
-        for _ in 0..12 {
+        for _ in 0..60 {
             if let Some(f) = e.observe_plane(1.65 * 1.05 * total) {
-                assert!((f.ln().abs() - 0.01f64.ln_1p()).abs() < 1e-12 || f.ln().abs() < 0.0101);
+                assert!(f.ln().abs() <= 0.01f64.ln_1p() + 1e-12, "step {f}");
                 e.applied(f);
                 total *= f;
             }
@@ -285,12 +317,7 @@ mod tests {
 
     #[test]
     fn refusals_hold_the_scale_and_are_counted() {
-        let mut e = estimator();
-        for _ in 0..3 {
-            if let Some(f) = e.observe_plane(0.2) {
-                e.applied(f);
-            }
-        }
+        let mut e = fixed();
         let before = e.status();
         for _ in 0..20 {
             e.observe_refusal("tilted");
@@ -307,7 +334,7 @@ mod tests {
     fn bad_configs_are_refused() {
         assert!(MetricScaleEstimator::new(MetricScaleConfig::new(0.0)).is_err());
         let mut c = MetricScaleConfig::new(1.5);
-        c.window = 2;
+        c.window = 5;
         assert!(MetricScaleEstimator::new(c).is_err());
         c = MetricScaleConfig::new(1.5);
         c.max_step = 0.0;

@@ -355,6 +355,30 @@ fn report_md(
             f(m.ate_constant_velocity.map(|a| a.rmse)),
         ),
         (
+            "ATE SE(3) (no scale), all frames; its Sim(3) scale",
+            format!(
+                "{}; {}",
+                f(m.ate_all_se3.map(|a| a.rmse)),
+                f(m.ate_all.map(|a| a.scale))
+            ),
+        ),
+        (
+            "metric scale: camera height m, metric, planes accepted / refused, changes",
+            m.metric_scale
+                .as_ref()
+                .map(|s| {
+                    format!(
+                        "{} m, {}, {} / {}, {}",
+                        s.camera_height_m,
+                        s.metric,
+                        s.planes_accepted,
+                        s.planes_refused.values().sum::<u64>(),
+                        s.gauge_changes
+                    )
+                })
+                .unwrap_or_else(|| "off".into()),
+        ),
+        (
             "RPE translation RMSE (consecutive)",
             f(m.rpe_translation_rmse),
         ),

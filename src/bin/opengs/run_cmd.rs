@@ -311,6 +311,18 @@ pub fn print_summary(m: &RunMetrics, out: &Path) {
         f(m.ate_keyframes.map(|a| a.rmse), ""),
         f(m.ate_constant_velocity.map(|a| a.rmse), "")
     );
+    if let Some(s) = &m.metric_scale {
+        println!(
+            "metric scale ({} m camera): {}, {} road planes accepted, {} refused; ATE (SE3, no \
+             scale) {}, Sim3 scale {}",
+            s.camera_height_m,
+            if s.metric { "metric" } else { "not fixed" },
+            s.planes_accepted,
+            s.planes_refused.values().sum::<u64>(),
+            f(m.ate_all_se3.map(|a| a.rmse), ""),
+            f(m.ate_all.map(|a| a.scale), "")
+        );
+    }
     println!(
         "PSNR {} (no sky {})  SSIM {}  on {} non-keyframes",
         f(m.psnr_db, " dB"),
