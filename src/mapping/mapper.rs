@@ -16,7 +16,11 @@
 //!    mask from the map as the BA left it ([`super::sky::heuristic_sky_mask`]), which the
 //!    following BAs' sky term uses;
 //! 5. the refined poses and exposures go back to the keyframe store; the map snapshot is what
-//!    the tracker renders next.
+//!    the tracker renders next;
+//! 6. with a known camera height (`road_plane` set), the keyframe's road plane is fitted to the
+//!    window's tracks triangulated with the refined poses ([`super::road_plane`]) and reported;
+//!    the system's metric-scale estimator decides from it ([`super::metric_scale`]), and a gauge
+//!    change comes back as [`Mapper::change_gauge`].
 //!
 //! Initialisation ([`Mapper::initialise`]) takes two keyframes and the points triangulated
 //! between them (already normalised so that the first keyframe's median depth is 1) and fits the
@@ -723,20 +727,8 @@ impl Mapper {
         // refined, in this keyframe's camera. (The rendered depth is the other candidate
         // source, `road_candidates`; at the road's grazing angles it blends the blobs along each
         // ray and was tens of percent off on the synthetic street where these are not.)
-        let window: BTreeSet<u64> = self
-            .store
-            .window_ids()
-            .iter()
-            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
-            .collect();
-        let obs: Vec<TrackObservation> = self
-            .observations
-            .iter()
-            .filter(|o| window.contains(&o.frame_id))
-            .copied()
-            .collect();
         let (tracks, _) = super::triangulate::triangulate_tracks(
-            &obs,
+            &self.window_observations(),
             &self.pose_table(),
             &k,
             &self.config.triangulation,

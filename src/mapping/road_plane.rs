@@ -291,12 +291,10 @@ fn unit_up(up_c: [f64; 3]) -> Option<Vector3<f64>> {
     (norm.is_finite() && norm > 0.0).then(|| up / norm)
 }
 
-/// The candidates among the map's own points (Gaussian means) in the keyframe's camera frame:
-/// those in front of the camera that project inside the image, on a usable mask pixel, at least
-/// `min_below_horizon_deg` below the horizon. A map's means sit on the surfaces it learnt, while
-/// its rendered depth at the road's grazing angles mixes the blobs along each ray; measured on
-/// the synthetic street, the means give the height where the rendered depth is tens of percent
-/// off. At most `max_points` are kept, by a regular stride over the list.
+/// The candidates among the map's points (the mapper passes the window's triangulated tracks) in
+/// the keyframe's camera frame: those in front of the camera that project inside the image, on a
+/// usable mask pixel, at least `min_below_horizon_deg` below the horizon. At most `max_points` are
+/// kept, by a regular stride over the list.
 pub(crate) fn road_candidates_from_points(
     points_c: &[[f64; 3]],
     mask: Option<&ImageF32>,
@@ -304,25 +302,7 @@ pub(crate) fn road_candidates_from_points(
     up_c: [f64; 3],
     config: &RoadPlaneConfig,
 ) -> Result<Vec<[f64; 3]>> {
-    config.validate()?;
-    intrinsics.validate()?;
-    let up = unit_up(up_c).ok_or_else(|| {
-        Error::invalid("road_plane.up_c", format!("{up_c:?} is zero or not finite"))
-    })?;
-    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
-    if let Some(m) = mask
-        && (m.width() != w || m.height() != h || m.channels() != 1)
-    {
-        return Err(Error::invalid(
-            "road_plane mask",
-            format!(
-                "is {}x{}x{}, expected {w}x{h}x1 (the intrinsics' size, one plane)",
-                m.width(),
-                m.height(),
-                m.channels()
-            ),
-        ));
-    }
+    let (up, w, h) = checked_inputs(config, intrinsics, up_c, &[("mask", mask)])?;
     let mask = mask.map(|m| m.plane(0));
     let sin_min_below = config.min_below_horizon_deg.to_radians().sin();
     let eligible: Vec<[f64; 3]> = points_c
@@ -376,32 +356,16 @@ pub(crate) fn road_candidates(
     up_c: [f64; 3],
     config: &RoadPlaneConfig,
 ) -> Result<Vec<[f64; 3]>> {
-    config.validate()?;
-    intrinsics.validate()?;
-    let up = unit_up(up_c).ok_or_else(|| {
-        Error::invalid("road_plane.up_c", format!("{up_c:?} is zero or not finite"))
-    })?;
-    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
-    let images = [
-        ("depth", Some(depth)),
-        ("opacity", Some(opacity)),
-        ("mask", mask),
-    ];
-    for (name, img) in images {
-        if let Some(img) = img
-            && (img.width() != w || img.height() != h || img.channels() != 1)
-        {
-            return Err(Error::invalid(
-                format!("road_plane {name}"),
-                format!(
-                    "is {}x{}x{}, expected {w}x{h}x1 (the intrinsics' size, one plane)",
-                    img.width(),
-                    img.height(),
-                    img.channels()
-                ),
-            ));
-        }
-    }
+    let (up, w, h) = checked_inputs(
+        config,
+        intrinsics,
+        up_c,
+        &[
+            ("depth", Some(depth)),
+            ("opacity", Some(opacity)),
+            ("mask", mask),
+        ],
+    )?;
     let (depth, opacity, mask) = (depth.plane(0), opacity.plane(0), mask.map(|m| m.plane(0)));
     let sin_min_below = config.min_below_horizon_deg.to_radians().sin();
     // The camera-frame point of pixel (x, y), when it is a candidate.
@@ -670,3 +634,35 @@ pub(crate) fn fit_road_plane(
 
 #[cfg(test)]
 mod tests;
+
+/// Validates the config, the intrinsics and `up_c` (normalised), and that every given image is
+/// one plane of the intrinsics' size; returns the unit up and the size.
+fn checked_inputs(
+    config: &RoadPlaneConfig,
+    intrinsics: &Intrinsics,
+    up_c: [f64; 3],
+    images: &[(&str, Option<&ImageF32>)],
+) -> Result<(Vector3<f64>, usize, usize)> {
+    config.validate()?;
+    intrinsics.validate()?;
+    let up = unit_up(up_c).ok_or_else(|| {
+        Error::invalid("road_plane.up_c", format!("{up_c:?} is zero or not finite"))
+    })?;
+    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
+    for (name, img) in images {
+        if let Some(img) = img
+            && (img.width() != w || img.height() != h || img.channels() != 1)
+        {
+            return Err(Error::invalid(
+                format!("road_plane {name}"),
+                format!(
+                    "is {}x{}x{}, expected {w}x{h}x1 (the intrinsics' size, one plane)",
+                    img.width(),
+                    img.height(),
+                    img.channels()
+                ),
+            ));
+        }
+    }
+    Ok((up, w, h))
+}

@@ -28,18 +28,7 @@ impl Mapper {
         render: &RenderOutput,
         fill: bool,
     ) -> Result<(usize, usize, usize)> {
-        let window: BTreeSet<u64> = self
-            .store
-            .window_ids()
-            .iter()
-            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
-            .collect();
-        let obs: Vec<TrackObservation> = self
-            .observations
-            .iter()
-            .filter(|o| window.contains(&o.frame_id))
-            .copied()
-            .collect();
+        let obs = self.window_observations();
         let poses = self.pose_table();
         let Some(kf) = self.store.get(id) else {
             return Err(Error::InvalidState("mapper: new keyframe missing".into()));
@@ -125,6 +114,21 @@ impl Mapper {
         )?;
         self.render = Some(render);
         Ok((estimate, inserted, coarsened))
+    }
+
+    /// The track observations of the window's keyframes.
+    pub(super) fn window_observations(&self) -> Vec<TrackObservation> {
+        let window: BTreeSet<u64> = self
+            .store
+            .window_ids()
+            .iter()
+            .filter_map(|k| self.store.get(*k).map(|k| k.frame_id()))
+            .collect();
+        self.observations
+            .iter()
+            .filter(|o| window.contains(&o.frame_id))
+            .copied()
+            .collect()
     }
 
     pub(super) fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {

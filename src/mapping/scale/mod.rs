@@ -4,7 +4,8 @@
 //! Scale belongs to the map. A monocular map has no metric scale, so its unit is fixed once, at
 //! initialisation: the first keyframe's median depth is 1 map unit (`gaussians::SceneScale`; with
 //! external poses the map stays metric instead). Every length the map, the tracker and the mapper
-//! hold is in that unit, and nothing here changes it. A pointmap source's lengths have an
+//! hold is in that unit, and nothing here changes it; only a known camera height does, by moving
+//! the whole state into metres at once (`mapping::metric_scale`, `geometry::gauge`). A pointmap source's lengths have an
 //! arbitrary scale, different for every pair (`crate::pointmap` module docs). Before its points
 //! become Gaussians, or the 3D points of the tracker's pointmap prior, they are multiplied by a
 //! factor `m` (map units per source unit) measured against the map. Two estimators:

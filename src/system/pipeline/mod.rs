@@ -34,6 +34,9 @@
 //!    to the mapper ([`keyframes`]), whose refined keyframe poses flow back into the trajectory
 //!    and the tracker.
 //!
+//! With `camera.height_m`, each mapped keyframe's road plane goes to the metric-scale estimator
+//! and a decided gauge change moves the whole state at the next frame's start ([`metric`]).
+//!
 //! Where a frame's time goes is the stage clock's ([`clock`]): each phase names the stage it
 //! enters, and the calls that span several stages are split by what they report.
 //!
