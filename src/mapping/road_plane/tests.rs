@@ -601,3 +601,48 @@ fn config_validation_names_the_field() {
         }
     }
 }
+
+#[test]
+fn point_candidates_keep_what_is_seen_below_the_horizon_and_unmasked() {
+    let k = Intrinsics::new(140.0, 140.0, 79.5, 59.5, 160, 120).expect("intrinsics");
+    let config = RoadPlaneConfig::for_track_points();
+    let mut points = scene(11, 1.65, 0.003, 400, 0);
+    let road = points.len();
+    // Not candidates: behind the camera, above the horizon, outside the image, not finite.
+    points.push([0.0, 0.5, -3.0]);
+    points.push([0.0, -1.0, 10.0]);
+    points.push([50.0, 1.0, 5.0]);
+    points.push([f64::NAN, 1.0, 5.0]);
+    let kept = road_candidates_from_points(&points, None, &k, UP_C, &config).unwrap();
+    // Every road point in view and far enough below the horizon, none of the others.
+    let sin_min = config.min_below_horizon_deg.to_radians().sin();
+    let expected = points[..road]
+        .iter()
+        .filter(|p| {
+            let v = Vector3::from(**p);
+            k.project(&v).is_some_and(|uv| {
+                uv.x.round() >= 0.0
+                    && uv.y.round() >= 0.0
+                    && uv.x.round() < 160.0
+                    && uv.y.round() < 120.0
+            }) && v.y >= sin_min * v.norm()
+        })
+        .count();
+    assert!(expected > 100, "{expected} road points in view");
+    assert_eq!(kept.len(), expected);
+    let plane = fit_road_plane(&kept, UP_C, &config).unwrap();
+    assert!((plane.height / 1.65 - 1.0).abs() < 0.01, "{plane:?}");
+    // A mask over the left half removes the points that project there.
+    let mut mask = ImageF32::filled(160, 120, 1, 1.0).unwrap();
+    for y in 0..120 {
+        for x in 0..80 {
+            mask.set(x, y, 0, 0.0);
+        }
+    }
+    let masked = road_candidates_from_points(&points, Some(&mask), &k, UP_C, &config).unwrap();
+    assert!(masked.iter().all(|p| pixel_of(&k, p).0 >= 80));
+    assert!(!masked.is_empty() && masked.len() < kept.len());
+    // A mask of another size is refused.
+    let small = ImageF32::filled(80, 60, 1, 1.0).unwrap();
+    assert!(road_candidates_from_points(&points, Some(&small), &k, UP_C, &config).is_err());
+}

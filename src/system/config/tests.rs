@@ -119,3 +119,45 @@ fn paper_presets_keep_the_full_ba_schedule() {
         .to_string();
     assert!(err.contains("mapping.early_stop_min_decrease"), "{err}");
 }
+
+#[test]
+fn camera_height_is_optional_checked_and_derives_the_road_plane_setup() {
+    let base =
+        "[camera]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 239.5\n";
+    let off = SlamConfig::from_toml_str(base).unwrap();
+    assert_eq!(off.camera_height_m(), None);
+    // Absent, the TOML (and so the config hash) is as before the field existed.
+    assert!(!off.to_toml_string().unwrap().contains("height_m"));
+    let scale = SceneScale::monocular();
+    assert!(
+        off.mapper_config(&scale, false)
+            .unwrap()
+            .road_plane
+            .is_none()
+    );
+    let zero = SlamConfig::from_toml_str(&format!("{base}height_m = 0.0\n")).unwrap();
+    assert_eq!(zero.camera_height_m(), None, "0 switches it off");
+    let on = SlamConfig::from_toml_str(&format!("{base}height_m = 1.65\n")).unwrap();
+    assert_eq!(on.camera_height_m(), Some(1.65));
+    let setup = on.mapper_config(&scale, false).unwrap().road_plane.unwrap();
+    assert_eq!(setup.up_c, [0.0, -1.0, 0.0]);
+    // External poses are metric already: no road plane then.
+    assert!(on.mapper_config(&scale, true).unwrap().road_plane.is_none());
+    for bad in ["-1.0", "nan", "1000.0"] {
+        let err = SlamConfig::from_toml_str(&format!("{base}height_m = {bad}\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("camera.height_m"), "{bad}: {err}");
+    }
+    // With a vehicle extrinsic, up is the vehicle's +z in camera axes: a camera looking along
+    // the vehicle's x (forward) with OpenCV axes has R_vc = [[0,0,1],[-1,0,0],[0,-1,0]].
+    let mut c = on.clone();
+    c.camera.t_vehicle_camera = Some([
+        0.0, 0.0, 1.0, 1.5, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.4, 0.0, 0.0, 0.0, 1.0,
+    ]);
+    let up = c.camera_up();
+    assert!(
+        (up - nalgebra::Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12,
+        "{up}"
+    );
+}
