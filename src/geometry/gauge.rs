@@ -41,14 +41,6 @@ impl GaugeChange {
         Ok(Self { scale, pivot_w })
     }
 
-    /// No change.
-    pub fn identity() -> Self {
-        Self {
-            scale: 1.0,
-            pivot_w: Vector3::zeros(),
-        }
-    }
-
     /// The world point `x_w` in the new gauge.
     pub fn point(&self, x_w: &Vector3<f64>) -> Vector3<f64> {
         (x_w - self.pivot_w) * self.scale + self.pivot_w
