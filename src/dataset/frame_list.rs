@@ -20,6 +20,7 @@ use super::calibration::Calibration;
 use super::sequence::{FrameInfo, Sequence, index_error};
 use super::text::{data_lines, expect_fields, read_text};
 use crate::error::{Error, Result};
+use crate::rng::Pcg32;
 use crate::time::Timestamp;
 
 /// A list of frame indices to replay.
@@ -92,6 +93,51 @@ impl FrameList {
             indices,
             origin: Some((path.to_path_buf(), lines)),
         })
+    }
+
+    /// A variable-stride replay of a `len`-frame sequence: starts at frame 0, and each next
+    /// index is `1 ..= max_step` frames later, drawn uniformly from a PCG32 seeded with `seed`;
+    /// stops before passing `len`. Replayed (re-timestamped uniformly, see the module docs), the
+    /// distance per frame varies by up to `max_step`x, so neither a motion model nor a step-length
+    /// prior can predict it. The same `(len, max_step, seed)` always gives the same list.
+    pub fn variable_stride(len: usize, max_step: usize, seed: u64) -> Result<Self> {
+        if !(1..=1000).contains(&max_step) {
+            return Err(Error::invalid(
+                "frame list max_step",
+                format!("{max_step} is outside 1..=1000"),
+            ));
+        }
+        if len < 2 {
+            return Err(Error::invalid(
+                "frame list len",
+                format!("{len} frames: a replay needs at least 2"),
+            ));
+        }
+        let mut rng = Pcg32::new(seed);
+        let mut indices = vec![0usize];
+        loop {
+            let next = indices[indices.len() - 1] + 1 + rng.below(max_step as u32) as usize;
+            if next >= len {
+                break;
+            }
+            indices.push(next);
+        }
+        Self::from_indices(indices)
+    }
+
+    /// The list in the file format (one index per line after a comment saying what made it).
+    pub fn to_text(&self, comment: &str) -> String {
+        let mut text = String::new();
+        for line in comment.lines() {
+            text.push_str("# ");
+            text.push_str(line);
+            text.push('\n');
+        }
+        for i in &self.indices {
+            text.push_str(&i.to_string());
+            text.push('\n');
+        }
+        text
     }
 
     /// The frame indices, increasing.
@@ -262,6 +308,33 @@ mod tests {
     use super::*;
     use crate::geometry::{Intrinsics, Se3};
     use nalgebra::Vector3;
+
+    /// Steps lie in 1..=max_step, every step length occurs, the list stays inside the sequence,
+    /// is reproducible from the seed and round-trips through the file format.
+    #[test]
+    fn variable_stride_lists_are_seeded_bounded_and_round_trip() {
+        let a = FrameList::variable_stride(200, 5, 7).unwrap();
+        assert_eq!(a, FrameList::variable_stride(200, 5, 7).unwrap());
+        assert_ne!(
+            a.indices(),
+            FrameList::variable_stride(200, 5, 8).unwrap().indices()
+        );
+        assert_eq!(a.indices()[0], 0);
+        assert!(*a.indices().last().unwrap() < 200);
+        let steps: Vec<usize> = a.indices().windows(2).map(|w| w[1] - w[0]).collect();
+        for step in 1..=5 {
+            assert!(steps.contains(&step), "step {step} never drawn: {steps:?}");
+        }
+        assert!(steps.iter().all(|s| (1..=5).contains(s)));
+        // Mean step near 3 (uniform 1..5): 200 frames give about 66 entries.
+        assert!((50..=85).contains(&a.len()), "{} entries", a.len());
+        let text = a.to_text("made by a test\nsecond line");
+        let back = FrameList::parse(&text, Path::new("x.txt")).unwrap();
+        assert_eq!(back.indices(), a.indices());
+        assert_eq!(FrameList::variable_stride(10, 1, 0).unwrap().len(), 10);
+        assert!(FrameList::variable_stride(1, 3, 0).is_err());
+        assert!(FrameList::variable_stride(10, 0, 0).is_err());
+    }
 
     /// An in-memory sequence with given timestamps; frame i has ground truth translated by i.
     #[derive(Debug)]

@@ -11,6 +11,7 @@ mod fuzz_props;
 #[cfg(feature = "onnx")]
 mod live;
 mod lpips;
+mod plane_drive;
 mod pointmap;
 mod prereq;
 mod public_api;

@@ -10,6 +10,7 @@ mod plot_plane;
 mod render_cmd;
 mod report;
 mod run_cmd;
+mod stride_cmd;
 mod synth_cmd;
 
 #[derive(Parser)]
@@ -37,6 +38,8 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Write the synthetic street sequence (images, depth, ground truth) to a directory.
     Synth(synth_cmd::SynthArgs),
+    /// Write a variable-stride frame list (seeded steps of 1..=N frames) for `run --frames`.
+    StrideList(stride_cmd::StrideListArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -54,6 +57,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => render_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::Synth(args) => synth_cmd::run(args),
+        Command::StrideList(args) => stride_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
