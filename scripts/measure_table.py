@@ -13,19 +13,27 @@ def fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
+def step_band(spread):
+    # Estimated / true step length per frame (after the Sim(3) scale): the band the unseen-road
+    # targets ask for is 0.85-1.15.
+    if not spread:
+        return "-"
+    return f"{spread['p10']:.2f}-{spread['p90']:.2f}"
+
+
 def main(out_dir):
     names = sorted(
         d for d in os.listdir(out_dir) if os.path.isdir(os.path.join(out_dir, d))
     )
     rows = [
         "| run | frames | ok / weak / lost / init | ATE all [m or units] | CV baseline ATE | "
-        "ATE / CV | RPE t | PSNR | PSNR no sky | SSIM | LPIPS | scored | Gaussians | frames/s | peak RSS MiB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "ATE / CV | RPE t | step ratio p10-p90 | PSNR | PSNR no sky | SSIM | LPIPS | scored | Gaussians | frames/s | peak RSS MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names:
         path = os.path.join(out_dir, name, "metrics.json")
         if not os.path.exists(path):
-            rows.append(f"| {name} | FAILED (no metrics.json; see {name}.log) |" + " |" * 13)
+            rows.append(f"| {name} | FAILED (no metrics.json; see {name}.log) |" + " |" * 14)
             continue
         with open(path) as f:
             m = json.load(f)
@@ -51,6 +59,7 @@ def main(out_dir):
                     fmt(cv, ".3f"),
                     fmt(ratio, ".2f"),
                     fmt(m.get("rpe_translation_rmse"), ".3f"),
+                    step_band(m.get("step_scale_ratio")),
                     fmt(m.get("psnr_db"), ".1f"),
                     fmt(m.get("psnr_no_sky_db"), ".1f"),
                     fmt(m.get("ssim"), ".3f"),
