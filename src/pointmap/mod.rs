@@ -25,6 +25,7 @@
 #[cfg(feature = "onnx")]
 pub mod dust3r;
 pub(crate) mod geometric;
+pub(crate) mod landmarks;
 pub(crate) mod tracks;
 #[cfg(feature = "onnx")]
 pub mod xfeat;
@@ -34,6 +35,7 @@ pub mod xfeat;
 #[cfg(feature = "onnx")]
 pub use crate::onnx::{ExecutionProvider, OnnxConfig};
 pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
+pub use landmarks::Landmarks;
 
 use crate::error::{Error, Result};
 use crate::geometry::{Intrinsics, So3};

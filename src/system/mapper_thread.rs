@@ -22,12 +22,15 @@ use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::Se3;
 use crate::geometry::gauge::GaugeChange;
 use crate::mapping::mapper::{KeyframePose, Mapper, MapperConfig, MapperReport, NewKeyframe};
+use crate::pointmap::Landmarks;
 use crate::render::Rasterizer;
 
 /// What the mapper hands back after a keyframe.
 pub(crate) struct MapperDone {
     pub report: MapperReport,
     pub snapshot: Arc<GaussianMap>,
+    /// The window's tracks triangulated after the bundle adjustment.
+    pub landmarks: Arc<Landmarks>,
     pub background: [f32; 3],
     /// (frame id, refined T_cw) of the window's keyframes.
     pub keyframe_poses: Vec<(u64, Se3)>,
@@ -35,11 +38,12 @@ pub(crate) struct MapperDone {
     pub keyframe_poses_full: Vec<KeyframePose>,
 }
 
-fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
+fn done_of(mapper: &Mapper, report: MapperReport) -> Result<MapperDone> {
     let full = mapper.keyframes();
-    MapperDone {
+    Ok(MapperDone {
         report,
         snapshot: mapper.snapshot(),
+        landmarks: Arc::new(mapper.landmarks()?),
         background: mapper.background(),
         keyframe_poses: full
             .iter()
@@ -47,7 +51,7 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> MapperDone {
             .map(|k| (k.frame_id, k.t_cw))
             .collect(),
         keyframe_poses_full: full,
-    }
+    })
 }
 
 /// A read-only function run on the mapper (it sends its own result back).
@@ -66,6 +70,8 @@ enum Job {
 /// The mapper after a gauge change ([`MapperHandle::change_gauge`]).
 pub(crate) struct GaugeDone {
     pub snapshot: Arc<GaussianMap>,
+    /// The landmarks in the new gauge.
+    pub landmarks: Arc<Landmarks>,
     /// Every stored keyframe, in the new gauge.
     pub keyframe_poses_full: Vec<KeyframePose>,
 }
@@ -97,6 +103,7 @@ pub(crate) struct MapperHandle {
 pub(crate) struct InitDone {
     pub report: MapperReport,
     pub snapshot: Arc<GaussianMap>,
+    pub landmarks: Arc<Landmarks>,
     pub background: [f32; 3],
     pub keyframe_poses_full: Vec<KeyframePose>,
 }
@@ -160,7 +167,7 @@ impl MapperHandle {
             return Err(Error::InvalidState("mapper: already running".into()));
         };
         let report = mapper.initialise(first, second, &points, &colors, &confidences)?;
-        let d = done_of(mapper, report);
+        let d = done_of(mapper, report)?;
         self.window_len = mapper.window_len();
         if self.go_async {
             self.start_thread()?;
@@ -168,6 +175,7 @@ impl MapperHandle {
         Ok(InitDone {
             report: d.report,
             snapshot: d.snapshot,
+            landmarks: d.landmarks,
             background: d.background,
             keyframe_poses_full: d.keyframe_poses_full,
         })
@@ -203,7 +211,9 @@ impl MapperHandle {
                         }
                     };
                     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        mapper.add_keyframe(kf).map(|rep| done_of(&mapper, rep))
+                        mapper
+                            .add_keyframe(kf)
+                            .and_then(|rep| done_of(&mapper, rep))
                     }))
                     .unwrap_or_else(|_| {
                         Err(Error::InvalidState(
@@ -230,7 +240,7 @@ impl MapperHandle {
         self.last_submitted = Some(kf.frame_id);
         match &mut self.mode {
             Mode::Inline(mapper) => {
-                let r = mapper.add_keyframe(kf).map(|rep| done_of(mapper, rep));
+                let r = mapper.add_keyframe(kf).and_then(|rep| done_of(mapper, rep));
                 self.window_len = mapper.window_len();
                 self.ready.push(r);
                 Ok(())
@@ -295,6 +305,7 @@ impl MapperHandle {
             m.change_gauge(&gauge, config, scale)?;
             Ok(GaugeDone {
                 snapshot: m.snapshot(),
+                landmarks: Arc::new(m.landmarks()?),
                 keyframe_poses_full: m.keyframes(),
             })
         };

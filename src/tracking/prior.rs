@@ -36,7 +36,7 @@ use nalgebra::{Vector2, Vector3};
 use crate::error::{Error, Result};
 use crate::geometry::pnp::{PNP_MIN_POINTS, PnpConfig, solve_pnp_ransac};
 use crate::geometry::{Intrinsics, Se3};
-use crate::pointmap::Correspondence;
+use crate::pointmap::{Correspondence, Landmarks};
 use crate::render::RenderOutput;
 
 /// How the rendered depth is read at a sub-pixel position (module docs).
@@ -73,6 +73,10 @@ pub struct PriorConfig {
     /// inliers' count (1.0: the better-supported hypothesis wins, the motion model on ties; 0:
     /// the motion model always wins, the behaviour before). See `motion_consensus`.
     pub motion_min_consensus: f64,
+    /// Map mode: a correspondence the render cannot lift (too little opacity, a depth
+    /// discontinuity, outside) takes its track's landmark when the mapper has one
+    /// ([`fill_from_landmarks`]).
+    pub landmark_fill: bool,
 }
 
 impl Default for PriorConfig {
@@ -87,6 +91,7 @@ impl Default for PriorConfig {
             good_min_inliers: 30,
             good_min_inlier_ratio: 0.5,
             motion_min_consensus: 1.0,
+            landmark_fill: false,
         }
     }
 }
@@ -229,6 +234,8 @@ pub struct LiftedPoints {
     pub rejected_opacity: usize,
     /// Dropped: a depth discontinuity across the support (map mode).
     pub rejected_discontinuity: usize,
+    /// Of the points, those that came from a track's landmark instead of the render.
+    pub from_landmarks: usize,
 }
 
 impl LiftedPoints {
@@ -321,6 +328,41 @@ pub fn lift_from_render(
         out.push(i, t_wc_a.transform_point(&p_c), c.pixel_b);
     }
     Ok(out)
+}
+
+/// Map mode, second source (module docs): every usable correspondence that `lifted` does not
+/// hold yet and whose track has a landmark gets that landmark's world point, when the point lies
+/// in front of frame `k-1`'s camera `t_cw_a` (a landmark behind it belongs to a wrong track).
+/// Returns how many were added (also counted in [`LiftedPoints::from_landmarks`]).
+pub fn fill_from_landmarks(
+    lifted: &mut LiftedPoints,
+    correspondences: &[Correspondence],
+    landmarks: &Landmarks,
+    t_cw_a: &Se3,
+    config: &PriorConfig,
+) -> Result<usize> {
+    let mut have = vec![false; correspondences.len()];
+    for &i in &lifted.correspondence_index {
+        if let Some(h) = have.get_mut(i) {
+            *h = true;
+        }
+    }
+    let mut added = 0;
+    for (i, c) in correspondences.iter().enumerate() {
+        if have[i] || !usable(c, config)? {
+            continue;
+        }
+        let Some(p_w) = c.track_id.and_then(|id| landmarks.get(id)) else {
+            continue;
+        };
+        if t_cw_a.transform_point(p_w).z <= 0.0 {
+            continue;
+        }
+        lifted.push(i, *p_w, c.pixel_b);
+        added += 1;
+    }
+    lifted.from_landmarks += added;
+    Ok(added)
 }
 
 /// Pointmap mode (module docs): lifts the correspondences that have a `point_a`, scaled by

@@ -49,8 +49,8 @@ use super::motion::{MotionKind, MotionModel};
 use super::pair_scale::PairScale;
 use super::photometric::{PhotometricConfig, refine_until};
 use super::prior::{
-    LiftedPoints, PriorConfig, PriorQuality, estimate_prior, lift_from_pointmap, lift_from_render,
-    motion_consensus,
+    LiftedPoints, PriorConfig, PriorQuality, estimate_prior, fill_from_landmarks,
+    lift_from_pointmap, lift_from_render, motion_consensus,
 };
 
 mod output;
@@ -198,6 +198,8 @@ pub struct Tracker {
     /// The frame the last tracked frame was paired with (its `k-1`), kept after tracking so
     /// that a keyframe's dense points can be asked for with it ([`Tracker::keyframe_partner`]).
     paired: Option<Previous>,
+    /// The mapper's latest landmarks (map mode's second source of 3D points).
+    landmarks: Option<std::sync::Arc<crate::pointmap::Landmarks>>,
 }
 
 /// The tracker's two render slots, borrowed apart from its previous frame.
@@ -265,6 +267,7 @@ impl Tracker {
             final_render_pose: None,
             depth_scratch: Vec::new(),
             paired: None,
+            landmarks: None,
         })
     }
 
@@ -422,6 +425,12 @@ impl Tracker {
         prev.t_cw = t_cw;
         self.final_render_pose = None;
         Ok(())
+    }
+
+    /// Sets the landmarks the map prior may fill its lift with (the mapper's, after each
+    /// keyframe and gauge change; [`PriorConfig::landmark_fill`]).
+    pub fn set_landmarks(&mut self, landmarks: std::sync::Arc<crate::pointmap::Landmarks>) {
+        self.landmarks = Some(landmarks);
     }
 
     /// Sets the background colour the map is rendered over (the mapper learns it): tracking
@@ -593,13 +602,25 @@ impl Tracker {
             match (config.prior_mode, render) {
                 (PriorMode::Map, Some(render)) => {
                     let t = Instant::now();
-                    lifted = Some(lift_from_render(
+                    let mut l = lift_from_render(
                         render,
                         &prev.intrinsics,
                         &t_wc_prev,
                         &pair.correspondences,
                         &config.prior,
-                    )?);
+                    )?;
+                    if config.prior.landmark_fill
+                        && let Some(landmarks) = &self.landmarks
+                    {
+                        fill_from_landmarks(
+                            &mut l,
+                            &pair.correspondences,
+                            landmarks,
+                            &prev.t_cw,
+                            &config.prior,
+                        )?;
+                    }
+                    lifted = Some(l);
                     timings.pnp_s += t.elapsed().as_secs_f64();
                 }
                 (PriorMode::Pointmap, render) => {

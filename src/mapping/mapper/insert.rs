@@ -131,6 +131,24 @@ impl Mapper {
             .collect()
     }
 
+    /// The window's tracks triangulated with the keyframe poses as they are now (after the
+    /// bundle adjustment), for the tracker's PnP prior ([`Landmarks`](crate::pointmap::Landmarks)).
+    pub fn landmarks(&self) -> Result<crate::pointmap::Landmarks> {
+        let k = match self.store.iter().next() {
+            Some(kf) => *kf.intrinsics(),
+            None => return Ok(crate::pointmap::Landmarks::default()),
+        };
+        let (tracks, _) = triangulate_tracks(
+            &self.window_observations(),
+            &self.pose_table(),
+            &k,
+            &self.config.triangulation,
+        )?;
+        Ok(crate::pointmap::Landmarks::from_points(
+            tracks.iter().map(|t| (t.track_id, t.point_w)),
+        ))
+    }
+
     pub(super) fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {
         self.store
             .iter()

@@ -201,6 +201,7 @@ impl Pipeline {
         } else {
             let mut tracker = Tracker::new(self.config.tracker_config(&scale)?)?;
             tracker.set_background(self.background)?;
+            tracker.set_landmarks(Arc::clone(&init.landmarks));
             tracker.seed(
                 &first.input.tracking,
                 first.input.frame_id,

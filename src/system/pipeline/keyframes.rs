@@ -127,6 +127,7 @@ impl Pipeline {
                     self.observe_road_planes(&d.report.road_planes);
                     if let Some(t) = self.tracking.tracker_mut() {
                         t.set_background(d.background)?;
+                        t.set_landmarks(d.landmarks);
                         t.invalidate_render();
                     }
                 }

@@ -95,6 +95,7 @@ impl Pipeline {
         self.refresh_keyframes(&done.keyframe_poses_full);
         if let Some(t) = self.tracking.tracker_mut() {
             t.change_gauge(&gauge, tracker_config)?;
+            t.set_landmarks(done.landmarks);
         }
         self.pair_scale.change_gauge(factor);
         if let Some(last) = self.last_keyframe.as_mut() {

@@ -340,3 +340,89 @@ fn too_few_points_outliers_and_bad_input() {
         assert!(cfg.validate().is_err());
     }
 }
+
+/// The landmark fill adds exactly the correspondences the render left out whose tracks have a
+/// landmark in front of frame k-1, keeps what was lifted, and a PnP on the union finds frame
+/// b's pose (the landmarks are the true surface points).
+#[test]
+fn landmarks_fill_what_the_render_left_out() {
+    let k = k();
+    let t_cw_b = t_cw_b();
+    let t_wc_a = t_wc_a();
+    let mut correspondences = Vec::new();
+    let mut landmark_points = Vec::new();
+    for j in 0..6 {
+        for i in 0..8 {
+            let uv = Vector2::new(8.0 + 11.0 * i as f64, 6.0 + 10.0 * j as f64);
+            let p_w = t_wc_a.transform_point(&surface_a(&uv));
+            let b = k
+                .project(&t_cw_b.transform_point(&p_w))
+                .expect("in front of b");
+            let id = (j * 8 + i) as u64;
+            correspondences.push(Correspondence {
+                pixel_a: [uv.x, uv.y],
+                pixel_b: [b.x, b.y],
+                point_a: None,
+                confidence: if id == 5 { 0.0 } else { 1.0 },
+                track_id: Some(id),
+            });
+            landmark_points.push((id, [p_w.x, p_w.y, p_w.z]));
+        }
+    }
+    // Track 7's landmark lies behind camera a: a wrong association, never used.
+    let behind = t_wc_a.transform_point(&Vector3::new(0.0, 0.0, -3.0));
+    landmark_points[7].1 = [behind.x, behind.y, behind.z];
+    // Track 9 has no landmark.
+    landmark_points.remove(9);
+    let landmarks = Landmarks::from_points(landmark_points);
+    // The render lifted the first ten correspondences (indices 0..10).
+    let mut lifted = LiftedPoints::default();
+    for (i, c) in correspondences.iter().enumerate().take(10) {
+        let uv = Vector2::new(c.pixel_a[0], c.pixel_a[1]);
+        lifted.push(i, t_wc_a.transform_point(&surface_a(&uv)), c.pixel_b);
+    }
+    let config = PriorConfig {
+        min_confidence: 0.5,
+        ..PriorConfig::default()
+    };
+    let added = fill_from_landmarks(
+        &mut lifted,
+        &correspondences,
+        &landmarks,
+        &t_wc_a.inverse(),
+        &config,
+    )
+    .unwrap();
+    // 48 correspondences: 10 lifted; of the other 38 none is 5, 7 or 9 (all below 10), so all
+    // 38 are added.
+    assert_eq!(added, 38);
+    assert_eq!(lifted.from_landmarks, 38);
+    assert_eq!(lifted.points_w.len(), 48);
+    let mut indices = lifted.correspondence_index.clone();
+    indices.sort_unstable();
+    indices.dedup();
+    assert_eq!(indices.len(), 48, "a correspondence was lifted twice");
+    // Now with nothing lifted by the render: 5 (confidence), 7 (behind) and 9 (no landmark)
+    // are the ones left out.
+    let mut only = LiftedPoints::default();
+    let added = fill_from_landmarks(
+        &mut only,
+        &correspondences,
+        &landmarks,
+        &t_wc_a.inverse(),
+        &config,
+    )
+    .unwrap();
+    assert_eq!(added, 45);
+    assert!(
+        !only
+            .correspondence_index
+            .iter()
+            .any(|i| [5, 7, 9].contains(i)),
+        "{:?}",
+        only.correspondence_index
+    );
+    let prior = estimate_prior(&only, &k, &config).unwrap();
+    let d = (prior.t_cw.matrix() - t_cw_b.matrix()).abs().max();
+    assert!(d < 1e-6, "PnP on landmarks is off by {d}");
+}
