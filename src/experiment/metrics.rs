@@ -21,7 +21,7 @@ use crate::eval::{AlignMode, AteOptions, RpeDelta, RpeOptions, RpeScale, Traject
 use crate::geometry::Se3;
 use crate::system::FrameState;
 
-use super::run::RunOutcome;
+use super::run::{FrameRecord, RunOutcome};
 use super::stage_metrics::{
     MappingMetrics, PerStage, RasterizerMetrics, RenderCalls, mapping_figures, rasterizer_figures,
     stage_figures,
@@ -95,6 +95,14 @@ pub struct RunMetrics {
     pub rpe_rotation_rmse_deg: Option<f64>,
     /// Per step: estimated step length (Sim(3)-scaled) over the true step length.
     pub step_scale_ratio: Option<Spread>,
+    /// The ground truth's path length: the sum of its camera-centre steps between consecutive
+    /// frames with ground truth, metres (`None` without ground truth).
+    pub path_length_m: Option<f64>,
+    /// The estimate's path length over all frames (final poses), map units.
+    pub path_length_estimated: f64,
+    /// The estimate's path length over the ground-truth steps times the Sim(3) scale of
+    /// `step_scale_ratio`, metres: against `path_length_m`, the scale drift in one number.
+    pub path_length_estimated_sim3_m: Option<f64>,
     /// Non-keyframes scored.
     pub frames_scored: usize,
     /// Mean PSNR over the scored frames, dB.
@@ -187,6 +195,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
     let (mut ate_all, mut ate_kf, mut ate_cv, mut rpe_t, mut rpe_r, mut ratio) =
         (None, None, None, None, None, None);
     let mut ate_all_se3 = None;
+    let mut step_scale = None;
     if with_gt.len() >= 3 {
         let gt = Trajectory::from_t_wc(timestamps.clone(), gt_wc.clone())?;
         let est = Trajectory::from_t_wc(timestamps.clone(), est_wc.clone())?;
@@ -235,12 +244,10 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             Ok(r) => {
                 rpe_t = Some(r.translation.rmse);
                 rpe_r = Some(r.rotation_deg.rmse);
-                let mut ratios: Vec<f64> = (1..gt_wc.len())
-                    .filter_map(|i| {
-                        let g = (gt_wc[i].translation - gt_wc[i - 1].translation).norm();
-                        let e = (est_wc[i].translation - est_wc[i - 1].translation).norm();
-                        (g > 1e-9).then_some(e * r.scale / g)
-                    })
+                step_scale = Some(r.scale);
+                let mut ratios: Vec<f64> = steps_with_scale(&run.frames, Some(r.scale))
+                    .iter()
+                    .filter_map(|s| s.step_ratio)
                     .collect();
                 ratio = spread(&mut ratios);
             }
@@ -277,6 +284,16 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
     let frames = run.frames.len();
     let mean_push_ms = mean(run.frames.iter().map(|f| f.push_ms).collect()).unwrap_or(0.0);
     let (stage_seconds, stage_renders) = stage_figures(run);
+    let steps = steps_with_scale(&run.frames, step_scale);
+    let path_length_m =
+        (!with_gt.is_empty()).then(|| steps.iter().filter_map(|s| s.true_step_m).sum::<f64>());
+    let path_length_estimated = steps.iter().filter_map(|s| s.final_step).sum::<f64>();
+    let path_length_estimated_sim3_m = step_scale.map(|scale| {
+        steps
+            .iter()
+            .filter_map(|s| s.estimated_gt_step.map(|e| e * scale))
+            .sum::<f64>()
+    });
     Ok(RunMetrics {
         frames,
         keyframes: run.keyframes.len(),
@@ -293,6 +310,9 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         rpe_translation_rmse: rpe_t,
         rpe_rotation_rmse_deg: rpe_r,
         step_scale_ratio: ratio,
+        path_length_m,
+        path_length_estimated,
+        path_length_estimated_sim3_m,
         frames_scored: n_scored,
         psnr_db: psnr,
         psnr_no_sky_db: psnr_ns,
@@ -331,6 +351,84 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             _ => None,
         },
     })
+}
+
+/// One frame's step from the frame before it (`frames.csv`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FrameStep {
+    /// Camera-centre distance of the frame's final pose from the previous frame's, map units
+    /// (`None` for the first frame).
+    pub final_step: Option<f64>,
+    /// Camera-centre distance of the ground truth from the previous frame with ground truth,
+    /// metres (`None` without ground truth on both).
+    pub true_step_m: Option<f64>,
+    /// The estimate's step over the same pair of frames as `true_step_m`, map units (the same
+    /// as `final_step` where every frame has ground truth).
+    pub estimated_gt_step: Option<f64>,
+    /// `estimated_gt_step` times the Sim(3) scale over `true_step_m`: the per-step value that
+    /// `metrics.json` `step_scale_ratio` summarises (`None` without the scale or where the true
+    /// step is below 1e-9).
+    pub step_ratio: Option<f64>,
+}
+
+/// Each frame's step (one per frame of `run`, in order), with the Sim(3) scale of the run's
+/// consecutive-frame RPE, as `metrics.json` `step_scale_ratio` uses it.
+pub fn frame_steps(run: &RunOutcome) -> Vec<FrameStep> {
+    let with_gt: Vec<_> = run
+        .frames
+        .iter()
+        .filter_map(|f| f.ground_truth_t_cw.map(|g| (f, g)))
+        .collect();
+    let scale = (with_gt.len() >= 3)
+        .then(|| {
+            let ts: Vec<Timestamp> = with_gt.iter().map(|(f, _)| f.result.timestamp).collect();
+            let gt = Trajectory::from_t_wc(
+                ts.clone(),
+                with_gt.iter().map(|(_, g)| g.inverse()).collect(),
+            )
+            .ok()?;
+            let est =
+                Trajectory::from_t_wc(ts, with_gt.iter().map(|(f, _)| f.result.t_wc).collect())
+                    .ok()?;
+            let opts = RpeOptions {
+                association: Default::default(),
+                delta: RpeDelta::Frames(1),
+                scale: RpeScale::Sim3Aligned,
+            };
+            rpe(&gt, &est, &opts).ok().map(|r| r.scale)
+        })
+        .flatten();
+    steps_with_scale(&run.frames, scale)
+}
+
+/// [`frame_steps`] with the Sim(3) scale given (`None`: no ratios). The ratio's arithmetic is
+/// the one `step_scale_ratio` has always had (`e * scale / g`), so both stay bit-identical.
+fn steps_with_scale(frames: &[FrameRecord], scale: Option<f64>) -> Vec<FrameStep> {
+    let mut previous_gt: Option<(Se3, Se3)> = None;
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let est_wc = f.result.t_wc;
+            let mut step = FrameStep {
+                final_step: (i > 0)
+                    .then(|| (est_wc.translation - frames[i - 1].result.t_wc.translation).norm()),
+                ..FrameStep::default()
+            };
+            if let Some(gt_cw) = f.ground_truth_t_cw {
+                let gt_wc = gt_cw.inverse();
+                if let Some((g0, e0)) = previous_gt {
+                    let g = (gt_wc.translation - g0.translation).norm();
+                    let e = (est_wc.translation - e0.translation).norm();
+                    step.true_step_m = Some(g);
+                    step.estimated_gt_step = Some(e);
+                    step.step_ratio = scale.and_then(|s| (g > 1e-9).then_some(e * s / g));
+                }
+                previous_gt = Some((gt_wc, est_wc));
+            }
+            step
+        })
+        .collect()
 }
 
 fn summarise_ate(gt: &Trajectory, est: &Trajectory) -> Result<AteSummary> {

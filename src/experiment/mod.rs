@@ -2,15 +2,17 @@
 //! `opengs run` / `opengs demo` and the end-to-end tests do. A shell over the system layer (it
 //! uses `dataset` and `eval`; nothing below `system` knows it).
 
+pub(crate) mod frames_csv;
 pub(crate) mod live_metrics;
 pub(crate) mod metrics;
 pub(crate) mod run;
 pub(crate) mod stage_metrics;
 
+pub use frames_csv::{FRAMES_CSV_HEADER, frames_csv};
 pub use live_metrics::{Latency, LiveMetrics};
 pub use metrics::{
-    AteSummary, MetricScaleMetrics, RunMetrics, Spread, StateCounts, compute_metrics,
-    constant_velocity,
+    AteSummary, FrameStep, MetricScaleMetrics, RunMetrics, Spread, StateCounts, compute_metrics,
+    constant_velocity, frame_steps,
 };
 pub use run::{
     EvalRender, FrameRecord, ImageScore, Pacing, PerceptualDistance, Progress, RunOptions,

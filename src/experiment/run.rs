@@ -15,6 +15,7 @@ use crate::render::RenderCounters;
 use crate::system::{
     FrameResult, KeyframeInfo, Slam, SlamConfig, SlamStatus, Stage, StageBreakdown,
 };
+use crate::tracking::{FrameDiagnostics, FramePath};
 
 /// A perceptual image distance scored beside PSNR and SSIM on every evaluation frame: LPIPS
 /// ([`crate::eval::lpips::Lpips`], feature `onnx`, implements it). Lower = more similar.
@@ -120,6 +121,9 @@ pub struct FrameRecord {
     /// Where the frame's time went: reading it from the sequence (as [`Stage::Prepare`]),
     /// its push, and its evaluation after the run.
     pub stages: StageBreakdown,
+    /// What its final pose rests on (the prior, PnP's support, the gate): from its own push,
+    /// or for a frame buffered during initialisation from the push that started the map.
+    pub diagnostics: FrameDiagnostics,
 }
 
 /// An evaluation render of a non-keyframe from the final map at its tracked pose.
@@ -309,6 +313,18 @@ pub fn run_sequence(
         let mut stages = slam.last_frame_stages();
         stages.add(Stage::Prepare, read_s, 0, 0);
         let gaussians = slam.status().gaussians;
+        let mut diagnostics = FrameDiagnostics::untracked(result.frame_id, FramePath::Tracked);
+        for d in slam.last_frame_diagnostics() {
+            if d.frame_id == result.frame_id {
+                diagnostics = d.clone();
+            } else if let Some(rec) = frames
+                .iter_mut()
+                .rev()
+                .find(|r: &&mut FrameRecord| r.result.frame_id == d.frame_id)
+            {
+                rec.diagnostics = d.clone();
+            }
+        }
         progress(&Progress {
             done: index + 1,
             total,
@@ -323,6 +339,7 @@ pub fn run_sequence(
             push_ms,
             gaussians,
             stages,
+            diagnostics,
         });
     }
     slam.finish()?;

@@ -438,6 +438,13 @@ impl Slam {
         self.pipeline.last_stages()
     }
 
+    /// What the poses of the last push rest on: the pushed frame's diagnostics, and at the
+    /// map's start those of the buffered frames it posed (the tracking layer's
+    /// [`FrameDiagnostics`](crate::tracking::FrameDiagnostics)).
+    pub(crate) fn last_frame_diagnostics(&self) -> &[crate::tracking::FrameDiagnostics] {
+        self.pipeline.last_diagnostics()
+    }
+
     /// Mapper steps collected after the last frame (by [`Slam::finish`]), taken.
     pub(crate) fn take_late_stages(&mut self) -> StageBreakdown {
         self.pipeline.take_late_stages()

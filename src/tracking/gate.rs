@@ -64,6 +64,20 @@ pub enum GateReason {
     LowCoverage,
 }
 
+impl GateReason {
+    /// Its name in the per-frame diagnostics (`accepted`, `no_improvement`,
+    /// `translation_outside_trust_region`, `rotation_outside_trust_region`, `low_coverage`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Accepted => "accepted",
+            Self::NoImprovement => "no_improvement",
+            Self::TranslationOutsideTrustRegion => "translation_outside_trust_region",
+            Self::RotationOutsideTrustRegion => "rotation_outside_trust_region",
+            Self::LowCoverage => "low_coverage",
+        }
+    }
+}
+
 /// The decision of [`gate`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateDecision {

@@ -10,6 +10,8 @@
 //! - [`photometric`]: refinement of a pose prior by minimising the masked photometric error of
 //!   the map's render (Adam, as the paper, or Levenberg-Marquardt on the rasterizer's normal
 //!   equations), coarse to fine.
+//! - [`diagnostics`]: what each frame's pose rests on (prior, PnP support, gate), copied for
+//!   the per-frame diagnostics of a run.
 //! - [`gate`]: the "do no harm" gate that accepts a refined pose only when it lowers the cost
 //!   and stays in a trust region around its prior, and the per-frame [`TrackingState`].
 //! - [`keyframe_policy`]: whether the frame becomes a keyframe (covisibility and translation
@@ -19,6 +21,7 @@
 //! - `external`: frames whose pose the caller gives: their pairs for track observations, the
 //!   keyframe policy's inputs at the given pose, the partner of a keyframe's dense points.
 
+pub mod diagnostics;
 pub(crate) mod external;
 pub mod gate;
 pub mod keyframe_policy;
@@ -29,6 +32,7 @@ pub mod prior;
 pub(crate) mod stage;
 pub mod tracker;
 
+pub use diagnostics::{FrameDiagnostics, FramePath};
 pub use gate::TrackingState;
 #[cfg(test)]
 use gate::{GateConfig, GateReason, gate};

@@ -39,6 +39,10 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::pointmap::Correspondence;
 use crate::render::RenderOutput;
 
+mod coverage;
+
+pub use coverage::{COVERAGE_GRID, inlier_coverage};
+
 /// How the rendered depth is read at a sub-pixel position (module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DepthSampling {
@@ -385,6 +389,9 @@ pub struct PnpPrior {
     pub inlier_ratio: f64,
     /// RMS reprojection error over the inliers, pixels.
     pub rms_px: f64,
+    /// Fraction of the [`COVERAGE_GRID`] cells over frame `k` holding an inlier
+    /// ([`inlier_coverage`]; a diagnostic, no decision uses it).
+    pub inlier_coverage: f64,
     /// The verdict (module docs).
     pub quality: PriorQuality,
 }
@@ -429,6 +436,13 @@ pub fn estimate_prior(
         num_inliers: sol.num_inliers,
         inlier_ratio,
         rms_px: sol.rms_px,
+        inlier_coverage: inlier_coverage(
+            &lifted.pixels_b,
+            &sol.inliers,
+            k_b.width,
+            k_b.height,
+            COVERAGE_GRID,
+        ),
         quality,
     })
 }

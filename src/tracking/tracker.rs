@@ -722,6 +722,7 @@ impl Tracker {
         timings.final_render_s = t.elapsed().as_secs_f64();
 
         let prev_centre = centre(&prev.t_cw);
+        let prev_t_cw = prev.t_cw;
         // State update (infallible from here: the timestamp was checked against the motion
         // model's last one, which is the previous frame's).
         self.motion.observe(timestamp, decision.t_cw)?;
@@ -758,6 +759,8 @@ impl Tracker {
             state: decision.state,
             prior_source,
             prior_t_cw,
+            previous_t_cw: prev_t_cw,
+            predicted_t_cw: velocity.map(|v| v.t_cw),
             pnp,
             pnp_failure,
             pointmap_scale: pointmap_scale_used,

@@ -7,6 +7,7 @@ mod dust3r;
 mod eval;
 mod ffi;
 mod ffi_promises;
+mod frames_csv;
 mod fuzz_props;
 #[cfg(feature = "onnx")]
 mod live;

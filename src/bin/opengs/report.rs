@@ -1,7 +1,9 @@
 //! The results directory of a run: trajectories (TUM and KITTI, all frames and keyframes), the
-//! map, evaluation renders beside the input, `metrics.json`, and `report.md` with PNG plots
+//! map, evaluation renders beside the input, `metrics.json`, the per-frame diagnostics
+//! `frames.csv` ([`opengs_slam::experiment::frames_csv`]), and `report.md` with PNG plots
 //! (trajectory against ground truth from above, in the plane [`PlotPlane`] picks; ATE over time;
-//! map size over time; each frame's time per stage as stacked bars).
+//! each step's estimated over true length with the PnP support per frame; map size over time;
+//! each frame's time per stage as stacked bars).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -9,7 +11,7 @@ use std::path::Path;
 use nalgebra::Vector3;
 use opengs_slam::dataset::Sequence;
 use opengs_slam::eval::{AlignMode, AteOptions, Trajectory, ate, write_kitti, write_tum};
-use opengs_slam::experiment::{RunMetrics, RunOutcome};
+use opengs_slam::experiment::{FrameStep, RunMetrics, RunOutcome, frame_steps, frames_csv};
 use opengs_slam::imgproc::ImageF32;
 use opengs_slam::system::Stage;
 use plotters::prelude::*;
@@ -27,6 +29,7 @@ pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetric
     opengs_slam::gaussians::save_ply(&run.map, &out.join("map.ply"))?;
     std::fs::write(out.join("config.toml"), run.config.to_toml_string()?)?;
     std::fs::write(out.join("metrics.json"), serde_json::to_string_pretty(m)?)?;
+    std::fs::write(out.join("frames.csv"), frames_csv(run))?;
     for r in &run.renders {
         side_by_side(&r.observed, &r.rendered)
             .save(out.join(format!("renders/frame_{:06}.png", r.index)))?;
@@ -46,6 +49,17 @@ pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetric
         )?;
         plots.push(("ATE over time", "ate_over_time.png"));
     }
+    let steps = frame_steps(run);
+    let has_ratio = steps.iter().any(|s| s.step_ratio.is_some());
+    plot_tracking(&out.join("tracking_steps.png"), run, &steps, fonts)?;
+    plots.push((
+        if has_ratio {
+            "Step length (estimated over true) and PnP support per frame"
+        } else {
+            "PnP support per frame"
+        },
+        "tracking_steps.png",
+    ));
     let sizes: Vec<(f64, f64)> = run
         .frames
         .iter()
@@ -236,6 +250,131 @@ fn plot_series(path: &Path, what: &str, points: &[(f64, f64)], fonts: bool) -> R
     Ok(())
 }
 
+/// The band a step's estimated over true length should stay in (within 15 %).
+const STEP_RATIO_BAND: (f64, f64) = (0.85, 1.15);
+
+/// The per-frame tracking plot: above, when the run has ground truth, each step's estimated
+/// over true length (Sim(3)-scaled, `frames.csv` `step_ratio`) with the 0.85-1.15 band; below,
+/// the PnP inliers (left axis) and their image coverage (right axis). Keyframes are grey
+/// vertical lines in both.
+fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool) -> Res {
+    let ratios: Vec<(f64, f64)> = run
+        .frames
+        .iter()
+        .zip(steps)
+        .filter_map(|(f, s)| s.step_ratio.map(|r| (f.index as f64, r)))
+        .collect();
+    let height = if ratios.is_empty() { 300 } else { 650 };
+    let root = BitMapBackend::new(path, (900, height)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let n = run.frames.len().max(1) as f64;
+    let keyframes: Vec<f64> = run
+        .frames
+        .iter()
+        .filter(|f| f.result.is_keyframe)
+        .map(|f| f.index as f64)
+        .collect();
+    let keyframe_style = RGBColor(160, 160, 160).stroke_width(1);
+    let inlier_area = if ratios.is_empty() {
+        root
+    } else {
+        let (upper, lower) = root.split_vertically(400);
+        // Off-scale ratios are drawn at the top edge.
+        let top = ratios.iter().map(|p| p.1).fold(1.5f64, f64::max).min(3.0) * 1.05;
+        let mut builder = ChartBuilder::on(&upper);
+        builder.margin(20);
+        if fonts {
+            builder
+                .caption(
+                    "step length, estimated (Sim(3)-scaled) / true",
+                    ("sans-serif", 22),
+                )
+                .x_label_area_size(30)
+                .y_label_area_size(70);
+        }
+        let mut chart = builder.build_cartesian_2d(-0.5..n - 0.5, 0.0..top)?;
+        if fonts {
+            chart.configure_mesh().disable_x_mesh().draw()?;
+        }
+        let (lo, hi) = STEP_RATIO_BAND;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(-0.5, lo), (n - 0.5, hi)],
+            GREEN.mix(0.15).filled(),
+        )))?;
+        for y in [lo, 1.0, hi] {
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(-0.5, y), (n - 0.5, y)],
+                GREEN.mix(if y == 1.0 { 0.8 } else { 0.4 }).stroke_width(1),
+            )))?;
+        }
+        chart.draw_series(
+            keyframes
+                .iter()
+                .map(|&x| PathElement::new(vec![(x, 0.0), (x, top)], keyframe_style)),
+        )?;
+        let clamped: Vec<(f64, f64)> = ratios.iter().map(|&(x, r)| (x, r.min(top))).collect();
+        chart.draw_series(LineSeries::new(clamped.clone(), BLUE.stroke_width(2)))?;
+        chart.draw_series(clamped.iter().map(|&p| Circle::new(p, 3, BLUE.filled())))?;
+        lower
+    };
+    let inliers: Vec<(f64, f64)> = run
+        .frames
+        .iter()
+        .filter_map(|f| {
+            f.diagnostics
+                .pnp_inliers
+                .map(|i| (f.index as f64, i as f64))
+        })
+        .collect();
+    let coverage: Vec<(f64, f64)> = run
+        .frames
+        .iter()
+        .filter_map(|f| {
+            f.diagnostics
+                .pnp_inlier_coverage
+                .map(|c| (f.index as f64, c))
+        })
+        .collect();
+    let top = inliers.iter().map(|p| p.1).fold(1.0f64, f64::max) * 1.1;
+    let mut builder = ChartBuilder::on(&inlier_area);
+    builder.margin(20);
+    if fonts {
+        builder
+            .caption(
+                "PnP inliers (blue, left) and their image coverage (orange, right)",
+                ("sans-serif", 18),
+            )
+            .x_label_area_size(30)
+            .y_label_area_size(70)
+            .right_y_label_area_size(50);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(-0.5..n - 0.5, 0.0..top)?
+        .set_secondary_coord(-0.5..n - 0.5, 0.0..1.05);
+    if fonts {
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_desc("frame")
+            .draw()?;
+        chart.configure_secondary_axes().draw()?;
+    }
+    chart.draw_series(
+        keyframes
+            .iter()
+            .map(|&x| PathElement::new(vec![(x, 0.0), (x, top)], keyframe_style)),
+    )?;
+    chart.draw_series(
+        inliers.iter().map(|&(x, y)| {
+            Rectangle::new([(x - 0.35, 0.0), (x + 0.35, y)], BLUE.mix(0.6).filled())
+        }),
+    )?;
+    let orange = RGBColor(255, 127, 14);
+    chart.draw_secondary_series(coverage.iter().map(|&p| Circle::new(p, 3, orange.filled())))?;
+    inlier_area.present()?;
+    Ok(())
+}
+
 /// One colour per stage, in [`Stage::ALL`]'s order.
 const STAGE_COLOURS: [RGBColor; 9] = [
     RGBColor(148, 148, 148),
@@ -390,6 +529,15 @@ fn report_md(
                 .unwrap_or_else(|| "n/a".into()),
         ),
         (
+            "path length: true m; estimated map units; estimated after Sim(3) m",
+            format!(
+                "{}; {:.4}; {}",
+                f(m.path_length_m),
+                m.path_length_estimated,
+                f(m.path_length_estimated_sim3_m)
+            ),
+        ),
+        (
             "frames ok / weak / lost / initializing / external",
             format!(
                 "{} / {} / {} / {} / {}",
@@ -483,7 +631,9 @@ fn report_md(
     let _ = writeln!(
         s,
         "\nConfig: `config.toml`; trajectories: `trajectory_tum.txt`, `trajectory_kitti.txt` \
-         (one line per pushed frame), `keyframes_*.txt`; map: `map.ply`."
+         (one line per pushed frame), `keyframes_*.txt`; map: `map.ply`; per-frame diagnostics \
+         (prior, PnP inliers and coverage, gate, step lengths against the ground truth): \
+         `frames.csv`."
     );
     s
 }

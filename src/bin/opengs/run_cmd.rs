@@ -323,6 +323,15 @@ pub fn print_summary(m: &RunMetrics, out: &Path) {
             f(m.ate_all.map(|a| a.scale), "")
         );
     }
+    if let Some(true_m) = m.path_length_m {
+        println!(
+            "path length {true_m:.3} m true, {} m estimated after Sim3 ({:.4} map units); step \
+             ratio median {}; per frame: frames.csv",
+            f(m.path_length_estimated_sim3_m, ""),
+            m.path_length_estimated,
+            f(m.step_scale_ratio.map(|r| r.median), "")
+        );
+    }
     println!(
         "PSNR {} (no sky {})  SSIM {}  on {} non-keyframes",
         f(m.psnr_db, " dB"),

@@ -4,6 +4,7 @@
 
 use crate::error::Result;
 use crate::geometry::Se3;
+use crate::tracking::{FrameDiagnostics, FramePath};
 
 use super::super::types::FrameState;
 use super::{FrameInput, Pipeline, PoseUpdate};
@@ -31,6 +32,10 @@ impl Pipeline {
             usable_fraction = input.tracking.usable_fraction(),
             "frame has too few usable pixels (mask, black areas): lost, not tracked"
         );
+        self.last_diagnostics.push(FrameDiagnostics::untracked(
+            input.frame_id,
+            FramePath::Blind,
+        ));
         Ok(vec![PoseUpdate {
             frame_id: input.frame_id,
             t_cw: predicted.unwrap_or_else(Se3::identity),

@@ -7,6 +7,7 @@ use crate::error::Result;
 use crate::exposure::Exposure;
 use crate::geometry::Se3;
 use crate::mapping::DenseCandidates;
+use crate::tracking::{FrameDiagnostics, FramePath};
 
 use super::super::types::{FrameState, Stage};
 use super::{Buffered, FrameInput, Pipeline, PoseUpdate};
@@ -18,6 +19,8 @@ impl Pipeline {
         t_cw: Se3,
     ) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
+        self.last_diagnostics
+            .push(FrameDiagnostics::untracked(id, FramePath::External));
         self.enter(Stage::FrontEnd);
         let observations = self
             .tracking

@@ -11,7 +11,7 @@ use crate::exposure::Exposure;
 use crate::gaussians::SceneScale;
 use crate::geometry::Se3;
 use crate::mapping::initializer::{TwoViewPoints, TwoViewStart};
-use crate::tracking::Tracker;
+use crate::tracking::{FrameDiagnostics, FramePath, Tracker};
 
 use super::super::backend::make_rasterizer;
 use super::super::mapper_thread::MapperHandle;
@@ -36,7 +36,15 @@ impl Pipeline {
             }),
             is_keyframe: false,
         };
+        // The provisional pose's path; a start of the map below replaces it by the frame's own.
+        let provisional_path = if external_t_cw.is_some() {
+            FramePath::External
+        } else {
+            FramePath::Initialising
+        };
         let Some(prev) = self.buffer.last() else {
+            self.last_diagnostics
+                .push(FrameDiagnostics::untracked(id, provisional_path));
             self.initializer.restart(id);
             self.buffer.push(Buffered {
                 input,
@@ -94,6 +102,8 @@ impl Pipeline {
             }
             tracing::info!("initialisation: reference moved to frame {id}");
         }
+        self.last_diagnostics
+            .push(FrameDiagnostics::untracked(id, provisional_path));
         Ok(vec![provisional])
     }
 
@@ -161,6 +171,15 @@ impl Pipeline {
         let refined = |frame_id: u64| init.pose_of(frame_id);
         let ref_pose = refined(first.input.frame_id).unwrap_or(t_cw_ref);
         let k_pose = refined(last.input.frame_id).unwrap_or(t_cw_k);
+        let two_view_path = if external {
+            FramePath::External
+        } else {
+            FramePath::TwoView
+        };
+        self.last_diagnostics.push(FrameDiagnostics::untracked(
+            first.input.frame_id,
+            two_view_path,
+        ));
         let mut updates = vec![PoseUpdate {
             frame_id: first.input.frame_id,
             t_cw: ref_pose,
@@ -179,6 +198,10 @@ impl Pipeline {
                 } else {
                     b.external_t_cw.unwrap_or(ref_pose)
                 };
+                self.last_diagnostics.push(FrameDiagnostics::untracked(
+                    b.input.frame_id,
+                    FramePath::External,
+                ));
                 updates.push(PoseUpdate {
                     frame_id: b.input.frame_id,
                     t_cw: t,
@@ -232,6 +255,10 @@ impl Pipeline {
                         t_cw,
                         Some(last_pose),
                     )?;
+                    self.last_diagnostics.push(FrameDiagnostics::untracked(
+                        b.input.frame_id,
+                        FramePath::TwoView,
+                    ));
                     (t_cw, FrameState::Ok)
                 } else {
                     self.clock.enter(Stage::Refine, self.raster.as_ref());
@@ -248,6 +275,10 @@ impl Pipeline {
                     if let Ok(o) = &tracked {
                         self.clock.split_track(&o.timings);
                     }
+                    self.last_diagnostics.push(match &tracked {
+                        Ok(o) => FrameDiagnostics::tracked(o),
+                        Err(_) => FrameDiagnostics::untracked(b.input.frame_id, FramePath::Tracked),
+                    });
                     match tracked {
                         Ok(o) => (o.t_cw, state_of(o.state)),
                         Err(e) => {

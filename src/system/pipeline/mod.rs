@@ -69,8 +69,8 @@ use crate::mapping::initializer::TwoViewInitializer;
 use crate::pointmap::PairPointmap;
 use crate::render::{Camera, Rasterizer, RenderCounters, RenderOptions, RenderOutput};
 use crate::system::pair_scale::MapPairScale;
-use crate::tracking::TrackingState;
 use crate::tracking::stage::TrackingStage;
+use crate::tracking::{FrameDiagnostics, TrackingState};
 
 use super::backend::{make_rasterizer, make_source};
 use super::config::{PriorMode, SlamConfig};
@@ -147,6 +147,9 @@ pub(crate) struct Pipeline {
     clock: StageClock,
     /// The last finished frame's stages.
     last_stages: StageBreakdown,
+    /// What the poses of the current (after it, the last) frame's updates rest on: the frame's
+    /// own, and at the map's start those of the buffered frames it posed.
+    last_diagnostics: Vec<FrameDiagnostics>,
     /// Mapper steps collected outside a frame ([`Pipeline::finish`]).
     late_stages: StageBreakdown,
     /// Whether the mapper's latest step failed.
@@ -226,6 +229,7 @@ impl Pipeline {
             timings: StageTimings::default(),
             clock: StageClock::default(),
             last_stages: StageBreakdown::default(),
+            last_diagnostics: Vec::new(),
             late_stages: StageBreakdown::default(),
             mapper_failed: false,
             mapper_error: None,
@@ -249,6 +253,7 @@ impl Pipeline {
         // One instance runs in one mode: mixing tracked and external frames would mix units.
         // Localisation-only mode tracks in the map's units, whichever mode made the map.
         self.clock.begin(input.received, self.raster.as_ref());
+        self.last_diagnostics.clear();
         let external = external_t_cw.is_some();
         let localising = self.config.mapping.localisation_only;
         if localising {
@@ -346,6 +351,12 @@ impl Pipeline {
     /// The last finished frame's stages.
     pub fn last_stages(&self) -> StageBreakdown {
         self.last_stages
+    }
+
+    /// The diagnostics of the last pushed frame and of the buffered frames it posed (one per
+    /// frame id, in no promised order).
+    pub fn last_diagnostics(&self) -> &[FrameDiagnostics] {
+        &self.last_diagnostics
     }
 
     /// Mapper steps collected after the last frame ([`Pipeline::finish`]), taken.

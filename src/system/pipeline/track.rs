@@ -5,7 +5,7 @@
 
 use crate::error::Result;
 use crate::mapping::DenseCandidates;
-use crate::tracking::PriorSource;
+use crate::tracking::{FrameDiagnostics, PriorSource};
 
 use super::super::config::PriorMode;
 use super::super::types::{FrameState, Stage};
@@ -25,6 +25,7 @@ impl Pipeline {
             pointmap_scale(&self.config, &mut self.pair_scale),
         )?;
         self.enter(Stage::KeyframeDecision);
+        self.last_diagnostics.push(FrameDiagnostics::tracked(&out));
         self.clock.split_track(&out.timings);
         self.timings.frontend_ms = out.timings.front_end_s * 1e3;
         self.timings.prior_ms = (out.timings.prior_render_s + out.timings.pnp_s) * 1e3;

@@ -22,6 +22,19 @@ pub enum PriorSource {
     ConstantPosition,
 }
 
+impl PriorSource {
+    /// Its name in the per-frame diagnostics (`map_pnp`, `pointmap_pnp`, `constant_velocity`,
+    /// `constant_position`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::MapPnp => "map_pnp",
+            Self::PointmapPnp => "pointmap_pnp",
+            Self::ConstantVelocity => "constant_velocity",
+            Self::ConstantPosition => "constant_position",
+        }
+    }
+}
+
 /// Wall time of each stage of one frame, seconds.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StageTimings {
@@ -56,6 +69,12 @@ pub struct TrackOutput {
     pub prior_source: PriorSource,
     /// That prior's pose.
     pub prior_t_cw: Se3,
+    /// Frame `k-1`'s pose as the tracker held it for this frame: the origin of every step the
+    /// diagnostics measure (before mapping revises it).
+    pub previous_t_cw: Se3,
+    /// The constant-velocity model's prediction for this frame, whether or not it became the
+    /// prior (`None` before the model has two poses).
+    pub predicted_t_cw: Option<Se3>,
     /// The PnP result when PnP ran and produced a pose (also when the motion model was preferred
     /// over a weak one).
     pub pnp: Option<PnpPrior>,
