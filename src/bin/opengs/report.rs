@@ -274,7 +274,8 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
         .filter(|f| f.result.is_keyframe)
         .map(|f| f.index as f64)
         .collect();
-    let keyframe_style = RGBColor(160, 160, 160).stroke_width(1);
+    let keyframe_style = RGBColor(148, 103, 189).mix(0.7).stroke_width(2);
+    let frame_label = |x: &f64| format!("{x:.0}");
     let inlier_area = if ratios.is_empty() {
         root
     } else {
@@ -286,15 +287,22 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
         if fonts {
             builder
                 .caption(
-                    "step length, estimated (Sim(3)-scaled) / true",
-                    ("sans-serif", 22),
+                    "step length, estimated (Sim(3)-scaled) / true; band 0.85-1.15; purple: \
+                     keyframes",
+                    ("sans-serif", 20),
                 )
                 .x_label_area_size(30)
-                .y_label_area_size(70);
+                .y_label_area_size(70)
+                // As wide as the panel below (its coverage axis), so that frames line up.
+                .right_y_label_area_size(50);
         }
         let mut chart = builder.build_cartesian_2d(-0.5..n - 0.5, 0.0..top)?;
         if fonts {
-            chart.configure_mesh().disable_x_mesh().draw()?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_label_formatter(&frame_label)
+                .draw()?;
         }
         let (lo, hi) = STEP_RATIO_BAND;
         chart.draw_series(std::iter::once(Rectangle::new(
@@ -341,7 +349,7 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
     if fonts {
         builder
             .caption(
-                "PnP inliers (blue, left) and their image coverage (orange, right)",
+                "PnP inliers (blue, left), their image coverage (orange, right), PnP failed (red)",
                 ("sans-serif", 18),
             )
             .x_label_area_size(30)
@@ -355,6 +363,7 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
         chart
             .configure_mesh()
             .disable_x_mesh()
+            .x_label_formatter(&frame_label)
             .x_desc("frame")
             .draw()?;
         chart.configure_secondary_axes().draw()?;
@@ -368,6 +377,12 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
         inliers.iter().map(|&(x, y)| {
             Rectangle::new([(x - 0.35, 0.0), (x + 0.35, y)], BLUE.mix(0.6).filled())
         }),
+    )?;
+    chart.draw_series(
+        run.frames
+            .iter()
+            .filter(|f| f.diagnostics.pnp_failure.is_some())
+            .map(|f| Cross::new((f.index as f64, 0.0), 5, RED.stroke_width(2))),
     )?;
     let orange = RGBColor(255, 127, 14);
     chart.draw_secondary_series(coverage.iter().map(|&p| Circle::new(p, 3, orange.filled())))?;
