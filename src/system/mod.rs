@@ -17,6 +17,10 @@ pub(crate) mod session;
 pub(crate) mod slam;
 pub(crate) mod types;
 
+/// What each frame's pose rests on (`experiment::FrameRecord::diagnostics`, `frames.csv`): the
+/// tracking layer's types, read-only for callers.
+pub use crate::tracking::gate::GateReason;
+pub use crate::tracking::{FrameDiagnostics, FramePath, PriorSource};
 pub use config::{
     BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection, PRESETS,
     PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,

@@ -9,7 +9,7 @@
 
 use crate::geometry::Se3;
 
-use super::gate::{GateReason, TrackingState, centre};
+use super::gate::{GateReason, centre};
 use super::tracker::{PriorSource, TrackOutput};
 
 /// How a frame got its pose.
@@ -69,9 +69,7 @@ pub struct FrameDiagnostics {
     /// Centre distance of the gate's chosen pose from that pose (before mapping revises
     /// either).
     pub tracked_step: Option<f64>,
-    /// The gate's state for the frame.
-    pub gate_state: Option<TrackingState>,
-    /// Why the gate decided so.
+    /// The gate's decision (its state follows: [`FrameDiagnostics::gate_verdict`]).
     pub gate_reason: Option<GateReason>,
     /// Centre distance between the refined pose and the prior.
     pub gate_translation_deviation: Option<f64>,
@@ -87,7 +85,7 @@ pub struct FrameDiagnostics {
 
 impl FrameDiagnostics {
     /// A frame that the tracker did not see: only its id and path.
-    pub fn untracked(frame_id: u64, path: FramePath) -> Self {
+    pub(crate) fn untracked(frame_id: u64, path: FramePath) -> Self {
         Self {
             frame_id,
             path,
@@ -99,7 +97,6 @@ impl FrameDiagnostics {
             pnp_step: None,
             predicted_step: None,
             tracked_step: None,
-            gate_state: None,
             gate_reason: None,
             gate_translation_deviation: None,
             gate_translation_limit: None,
@@ -110,7 +107,7 @@ impl FrameDiagnostics {
     }
 
     /// What the tracker reported about a frame it tracked.
-    pub fn tracked(out: &TrackOutput) -> Self {
+    pub(crate) fn tracked(out: &TrackOutput) -> Self {
         let origin = centre(&out.previous_t_cw);
         let step = |t_cw: &Se3| (centre(t_cw) - origin).norm();
         Self {
@@ -124,7 +121,6 @@ impl FrameDiagnostics {
             pnp_step: out.pnp.as_ref().map(|p| step(&p.t_cw)),
             predicted_step: out.predicted_t_cw.as_ref().map(step),
             tracked_step: Some(step(&out.t_cw)),
-            gate_state: Some(out.gate.state),
             gate_reason: Some(out.gate.reason),
             gate_translation_deviation: Some(out.gate.translation_deviation),
             gate_translation_limit: Some(out.gate.translation_limit),
@@ -142,12 +138,16 @@ impl FrameDiagnostics {
         }
     }
 
-    /// The gate's verdict: `accepted` (the refined pose), `prior_kept` or `lost`.
+    /// The gate's verdict: `accepted` (the refined pose, state ok), `prior_kept` (weak) or
+    /// `lost` (too little of the frame covered), as [`crate::tracking::gate::gate`] maps its
+    /// reasons to states.
     pub fn gate_verdict(&self) -> Option<&'static str> {
-        self.gate_state.map(|s| match s {
-            TrackingState::Ok => "accepted",
-            TrackingState::Weak => "prior_kept",
-            TrackingState::Lost => "lost",
+        self.gate_reason.map(|r| match r {
+            GateReason::Accepted => "accepted",
+            GateReason::LowCoverage => "lost",
+            GateReason::NoImprovement
+            | GateReason::TranslationOutsideTrustRegion
+            | GateReason::RotationOutsideTrustRegion => "prior_kept",
         })
     }
 }
