@@ -14,8 +14,10 @@
 //! centres: `pnp_step`, `predicted_step` (the constant-velocity prediction), `tracked_step` (the
 //! gate's pose) - all three from frame `k-1`'s pose as the tracker held it - and `final_step`
 //! (between the final poses of this frame and the previous one, as the trajectory files have
-//! them); `true_step_m` (the ground truth's, metres), `step_ratio` (`final_step` over the true
-//! step after the run's Sim(3) scale, the value `metrics.json` `step_scale_ratio` summarises),
+//! them); `true_step_m` (the ground truth's from the previous frame with ground truth, metres),
+//! `step_ratio` (the estimate's step over the same frames, times the run's Sim(3) scale, over
+//! `true_step_m`: `final_step` scaled over the true step wherever every frame has ground truth;
+//! the per-step value `metrics.json` `step_scale_ratio` summarises),
 //! `gate_verdict` (`accepted`, `prior_kept`, `lost`), `gate_reason`,
 //! `gate_translation_deviation` and `gate_translation_limit` (map units), `refine_iterations`,
 //! `cost_before` and `cost_after` (the photometric cost at the prior and at the refined pose),
