@@ -46,6 +46,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         rate_hz: None,
         camera_height: None,
         synthetic_frames: args.frames,
+        scene: None,
         synthetic_size: args.size,
         eval_stride: 1,
         lpips: args.lpips,

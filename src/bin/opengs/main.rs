@@ -35,7 +35,8 @@ enum Command {
     Render(render_cmd::RenderArgs),
     /// Evaluate results against ground truth (trajectory error).
     Eval(eval_cmd::EvalArgs),
-    /// Write the synthetic street sequence (images, depth, ground truth) to a directory.
+    /// Write a synthetic sequence (the street or, with `--scene highway`, the highway: images,
+    /// depth, ground truth) to a directory.
     Synth(synth_cmd::SynthArgs),
 }
 

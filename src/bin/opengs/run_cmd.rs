@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticStreet};
+use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticScene, SyntheticStreet};
 use opengs_slam::dataset::{DatasetFormat, FrameList, Sequence, open_sequence};
 use opengs_slam::experiment::{
     PerceptualDistance, Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
@@ -16,7 +16,7 @@ use crate::report;
 /// Arguments of `opengs run`.
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
-    /// Dataset directory, or `synthetic` for the embedded synthetic street.
+    /// Dataset directory, or `synthetic` for the embedded synthetic street (or highway, `--scene`).
     pub dataset: String,
     /// Dataset layout (detected when absent).
     #[arg(long)]
@@ -53,10 +53,14 @@ pub struct RunArgs {
     #[arg(long, value_name = "HZ")]
     pub rate_hz: Option<f64>,
     /// The camera's height above the road in metres, or `dataset` for the height the dataset
-    /// documents (KITTI 1.65, the synthetic street 1.5): the road plane then makes the map
+    /// documents (KITTI 1.65, the synthetic street and highway 1.5): the road plane then makes the map
     /// metric (`camera.height_m`). Absent: the config's (off by default).
     #[arg(long, value_name = "M|dataset")]
     pub camera_height: Option<String>,
+    /// The synthetic scene (with `synthetic` as the dataset): `street` (default; town street,
+    /// 5-12 m/s) or `highway` (20-30 m/s, open terrain, traffic); see `opengs synth --help`.
+    #[arg(long, value_enum)]
+    pub scene: Option<crate::synth_cmd::SceneArg>,
     /// Frames of the synthetic street.
     #[arg(long, default_value_t = 40)]
     pub synthetic_frames: usize,
@@ -96,6 +100,7 @@ pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>>
             width: w,
             height: h,
             frames: args.synthetic_frames,
+            scene: args.scene.map_or(SyntheticScene::Street, Into::into),
             ..SyntheticConfig::default()
         })?))
     } else {
@@ -112,6 +117,9 @@ pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>>
     };
     if args.frames.is_some() && matches!(source, Source::Synthetic(_)) {
         return Err("--frames applies to recorded datasets only".into());
+    }
+    if args.scene.is_some() && !matches!(source, Source::Synthetic(_)) {
+        return Err("--scene applies to the synthetic dataset only".into());
     }
     Ok(source)
 }

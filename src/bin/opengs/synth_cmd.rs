@@ -1,10 +1,10 @@
-//! `opengs synth`: writes the synthetic street sequence to disk.
+//! `opengs synth`: writes a synthetic sequence (the street or the highway) to disk.
 
 use std::path::PathBuf;
 
 use opengs_slam::dataset::synthetic::{
-    CameraModel, DepthFormat, ImageFormat, Layout, SyntheticConfig, SyntheticStreet, WriteOptions,
-    write_sequence,
+    CameraModel, DepthFormat, ImageFormat, Layout, SyntheticConfig, SyntheticScene,
+    SyntheticStreet, WriteOptions, write_sequence,
 };
 
 /// Arguments of `opengs synth`.
@@ -13,6 +13,9 @@ pub struct SynthArgs {
     /// Output directory (created if needed).
     #[arg(long)]
     out: PathBuf,
+    /// Which scene to render.
+    #[arg(long, value_enum, default_value_t = SceneArg::Street)]
+    scene: SceneArg,
     /// Number of frames (10 Hz).
     #[arg(long, default_value_t = 200)]
     frames: usize,
@@ -42,6 +45,26 @@ pub struct SynthArgs {
     supersampling: u32,
 }
 
+/// The synthetic scenes, as the command line names them.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum SceneArg {
+    /// A town street at 5-12 m/s: two lanes, facades, parked cars, 90-degree corners, 6 % hills.
+    Street,
+    /// A highway at 20-30 m/s (2-3 m per frame): three lanes, guard rails, sparse trees, far
+    /// hills (about a third of the image is sky), a 250 m radius S-bend with a 2.5 % grade,
+    /// overtaking cars and trucks being passed.
+    Highway,
+}
+
+impl From<SceneArg> for SyntheticScene {
+    fn from(arg: SceneArg) -> Self {
+        match arg {
+            SceneArg::Street => SyntheticScene::Street,
+            SceneArg::Highway => SyntheticScene::Highway,
+        }
+    }
+}
+
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum LayoutArg {
     /// rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt, intrinsics.txt.
@@ -69,6 +92,7 @@ pub fn run(args: SynthArgs) -> crate::anyhow_like::Result {
             degrees: args.hfov_deg,
         },
         supersampling: args.supersampling,
+        scene: args.scene.into(),
         ..SyntheticConfig::default()
     })?;
     let opts = WriteOptions {

@@ -1,4 +1,4 @@
-//! What the street looks like: albedo of every material as a function of its surface
+//! What the street (and, in `highway`, the highway) looks like: albedo of every material as a function of its surface
 //! coordinates, fixed Lambertian sun-and-sky shading, and the sky.
 //!
 //! Nothing here depends on the viewing direction except the band limiting (the footprint), so a
@@ -9,6 +9,8 @@ use nalgebra::Vector3;
 
 use super::scene::{Block, Car, KERB_M, KERB_WIDTH_M, LANES_HALF_M, Material, SurfaceHit};
 use super::texture::{coverage, fbm, hash2, hash3, mix64, unit};
+
+mod highway;
 
 /// Linear-ish RGB in [0, 1] (display values; no tone mapping).
 pub(crate) type Rgb = [f64; 3];
@@ -103,6 +105,14 @@ impl Appearance<'_> {
                 scale([0.42, 0.43, 0.45], 1.0 + 0.12 * n)
             }
             Material::Lamp => [0.25, 0.26, 0.28],
+            Material::Pavement => self.pavement(hit.uv, footprint_m),
+            Material::Grass => self.grass(hit.uv, footprint_m),
+            Material::Hill => self.hill(hit.uv, footprint_m),
+            Material::Rail => self.rail(hit.uv, footprint_m),
+            Material::RailPost => [0.34, 0.35, 0.37],
+            Material::Trunk => self.trunk(hit.uv, footprint_m),
+            Material::Foliage { tree } => self.foliage(tree, hit.uv, footprint_m),
+            Material::TruckBox { car } => self.truck_box(car, hit, footprint_m),
         };
         // Lambert with a sky ambient term; the normal comes from the analytic road frame, so
         // the shading is smooth across tessellation edges.

@@ -1,4 +1,4 @@
-//! The synthetic street as a [`Sequence`], so frame lists, the CLI and the pipeline read it like
+//! The synthetic street (or highway) as a [`Sequence`], so frame lists, the CLI and the pipeline read it like
 //! any recorded dataset (ground truth included).
 
 use image::RgbImage;
@@ -10,8 +10,9 @@ use crate::error::Result;
 impl Sequence for SyntheticStreet {
     fn description(&self) -> String {
         let k = self.intrinsics();
+        let scene = self.config().scene.name();
         format!(
-            "synthetic street ({} frames, {}x{})",
+            "synthetic {scene} ({} frames, {}x{})",
             self.len(),
             k.width,
             k.height
@@ -32,7 +33,7 @@ impl Sequence for SyntheticStreet {
     }
 
     fn camera_height_m(&self) -> Option<f64> {
-        Some(super::trajectory::CAMERA_HEIGHT_M)
+        Some(self.drive.camera_height_m)
     }
 
     fn info(&self, index: usize) -> Result<FrameInfo> {

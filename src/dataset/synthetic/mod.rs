@@ -31,6 +31,7 @@ mod raycast;
 mod render;
 mod scene;
 mod texture;
+mod traffic;
 pub(crate) mod trajectory;
 pub(crate) mod writer;
 
@@ -47,6 +48,31 @@ pub const MAX_FRAMES: usize = 5000;
 pub const MAX_SAMPLES_PER_FRAME: u64 = 1 << 26;
 /// How far the street continues past the last camera, m.
 const LOOKAHEAD_M: f64 = 250.0;
+/// How far the highway continues past the last camera, m (its far end is open terrain).
+const HIGHWAY_LOOKAHEAD_M: f64 = 800.0;
+
+/// Which synthetic scene is rendered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SyntheticScene {
+    /// A town street at 5 .. 12 m/s: two lanes, facades, parked cars, 90-degree corners,
+    /// 6 % hills.
+    #[default]
+    Street,
+    /// A highway at 20 .. 30 m/s: three lanes on an embankment in open terrain, guard rails,
+    /// sparse trees, far hills (about a third of the image is sky), a 250 m radius S-bend
+    /// ramp with a 2.5 % grade, and traffic (cars overtaking, trucks being passed).
+    Highway,
+}
+
+impl SyntheticScene {
+    /// The scene's name as the command line and file headers spell it: `street`, `highway`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SyntheticScene::Street => "street",
+            SyntheticScene::Highway => "highway",
+        }
+    }
+}
 
 /// How the camera's intrinsics are chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -78,6 +104,8 @@ pub struct SyntheticConfig {
     pub supersampling: u32,
     /// Frame rate, Hz, in [1, 100].
     pub frame_rate_hz: f64,
+    /// The scene (the street by default).
+    pub scene: SyntheticScene,
 }
 
 impl Default for SyntheticConfig {
@@ -91,6 +119,7 @@ impl Default for SyntheticConfig {
             camera: CameraModel::HorizontalFov { degrees: 80.0 },
             supersampling: 3,
             frame_rate_hz: 10.0,
+            scene: SyntheticScene::Street,
         }
     }
 }
@@ -212,11 +241,13 @@ impl SyntheticFrame {
     }
 }
 
-/// The synthetic street sequence: poses are computed at creation, images on demand.
+/// The synthetic street (or highway, see [`SyntheticConfig::scene`]) sequence: poses are
+/// computed at creation, images on demand.
 #[derive(Debug, Clone)]
 pub struct SyntheticStreet {
     config: SyntheticConfig,
     intrinsics: Intrinsics,
+    drive: trajectory::Drive,
     scene: scene::Scene,
     /// Arc length of each frame's camera, m.
     arc_m: Vec<f64>,
@@ -225,19 +256,29 @@ pub struct SyntheticStreet {
 }
 
 impl SyntheticStreet {
-    /// Builds the street for `config` (validated).
+    /// Builds the street (or highway) for `config` (validated).
     pub fn new(config: SyntheticConfig) -> Result<Self> {
         let intrinsics = config.intrinsics()?;
+        let drive = trajectory::Drive::for_scene(config.scene);
         let arc_m: Vec<f64> = (0..config.frames)
-            .map(|i| trajectory::distance_at(i as f64 / config.frame_rate_hz))
+            .map(|i| drive.speed.distance_at(i as f64 / config.frame_rate_hz))
             .collect();
         let last = arc_m.last().copied().unwrap_or(0.0);
-        let scene = scene::Scene::new(config.seed, last + LOOKAHEAD_M);
+        let scene = match config.scene {
+            SyntheticScene::Street => scene::Scene::new(config.seed, last + LOOKAHEAD_M),
+            SyntheticScene::Highway => scene::Scene::highway(
+                config.seed,
+                &drive,
+                last + HIGHWAY_LOOKAHEAD_M,
+                (config.frames.max(1) - 1) as f64 / config.frame_rate_hz,
+            ),
+        };
         let t_wc = arc_m
             .iter()
-            .map(|&s| trajectory::camera_t_wc(&scene.line, s))
+            .map(|&s| drive.camera_t_wc(&scene.line, s))
             .collect();
         tracing::info!(
+            scene = ?config.scene,
             frames = config.frames,
             width = config.width,
             height = config.height,
@@ -249,6 +290,7 @@ impl SyntheticStreet {
         Ok(Self {
             config,
             intrinsics,
+            drive,
             scene,
             arc_m,
             t_wc,
@@ -258,6 +300,19 @@ impl SyntheticStreet {
     /// The configuration.
     pub fn config(&self) -> &SyntheticConfig {
         &self.config
+    }
+
+    /// The world of frame `i`: the static scene and, on the highway, the traffic at its time.
+    fn frame_scene(&self, i: usize) -> traffic::FrameScene<'_> {
+        match self.config.scene {
+            SyntheticScene::Street => traffic::FrameScene::still(&self.scene),
+            SyntheticScene::Highway => traffic::FrameScene::at(
+                &self.scene,
+                &self.drive,
+                i as f64 / self.config.frame_rate_hz,
+                scene::SCENE_START_M,
+            ),
+        }
     }
 
     /// Number of frames.
@@ -316,7 +371,7 @@ impl SyntheticStreet {
         };
         let jitter_seed = texture::mix64(self.config.seed ^ 0x5eed_5a3f);
         let buffers = render::render(
-            &self.scene,
+            &self.frame_scene(i),
             &appearance,
             &self.intrinsics,
             &t_wc,
@@ -347,7 +402,10 @@ impl SyntheticStreet {
         let line = &self.scene.line;
         Ok(RoadState {
             arc_length_m: s,
-            speed_mps: trajectory::speed_at(i as f64 / self.config.frame_rate_hz),
+            speed_mps: self
+                .drive
+                .speed
+                .speed_at(i as f64 / self.config.frame_rate_hz),
             heading_rad: line.heading(s),
             curvature_per_m: line.curvature(s),
             pitch_rad: line.pitch(s),
@@ -375,3 +433,5 @@ pub struct RoadState {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_highway;

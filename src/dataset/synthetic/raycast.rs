@@ -1,5 +1,5 @@
 //! Exact ray casting against analytic primitives (triangles, oriented boxes, vertical capped
-//! cylinders) through a bounding-volume hierarchy. Everything is f64: depth is ground truth.
+//! cylinders, spheres) through a bounding-volume hierarchy. Everything is f64: depth is ground truth.
 
 use nalgebra::Vector3;
 
@@ -34,11 +34,13 @@ pub(crate) enum Shape {
         radius: f64,
         height: f64,
     },
+    /// Sphere (seen from outside only).
+    Sphere { centre: Vector3<f64>, radius: f64 },
 }
 
 /// Where a ray met a primitive: distance and primitive-specific parameters (triangle:
-/// barycentrics of v1 and v2; box: the point in box coordinates; cylinder: the point relative
-/// to the base) and which face (box: 2 * axis + (1 if the + side); cylinder: 0 side, 1 top,
+/// barycentrics of v1 and v2; box: the point in box coordinates; cylinder and sphere: the point
+/// relative to the base or centre) and which face (box: 2 * axis + (1 if the + side); cylinder: 0 side, 1 top,
 /// 2 bottom).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct ShapeHit {
@@ -163,6 +165,22 @@ impl Shape {
                 }
                 best
             }
+            Shape::Sphere { centre, radius } => {
+                // |o + t d|^2 = r^2 with |d| = 1; the nearer root (the ray starts outside).
+                let o = ray.origin - centre;
+                let b = o.dot(&ray.dir);
+                let c = o.norm_squared() - radius * radius;
+                let disc = b * b - c;
+                if disc < 0.0 {
+                    return None;
+                }
+                let t = -b - disc.sqrt();
+                (t > t_min && t < t_max).then(|| ShapeHit {
+                    t,
+                    param: o + ray.dir * t,
+                    face: 0,
+                })
+            }
         }
     }
 
@@ -186,6 +204,10 @@ impl Shape {
             } => (
                 base - Vector3::new(radius, radius, 0.0),
                 base + Vector3::new(radius, radius, height),
+            ),
+            Shape::Sphere { centre, radius } => (
+                centre - Vector3::repeat(radius),
+                centre + Vector3::repeat(radius),
             ),
         }
     }
@@ -477,6 +499,36 @@ mod tests {
                 .is_none()
         );
         assert!(tri.intersect(&r, 1e-9, 1.0).is_none(), "t_max respected");
+    }
+
+    #[test]
+    fn sphere_hit_matches_closed_form() {
+        let sp = Shape::Sphere {
+            centre: Vector3::new(0.0, 0.0, 10.0),
+            radius: 2.0,
+        };
+        let h = sp
+            .intersect(&ray([0.0; 3], [0.0, 0.0, 1.0]), 1e-9, 1e9)
+            .expect("hit");
+        assert!(
+            (h.t - 8.0).abs() < 1e-12 && (h.param - Vector3::new(0.0, 0.0, -2.0)).norm() < 1e-12
+        );
+        // Tangent at 2 m off-axis: a ray at 2.01 m misses, at 1.99 m hits.
+        assert!(
+            sp.intersect(&ray([2.01, 0.0, 0.0], [0.0, 0.0, 1.0]), 1e-9, 1e9)
+                .is_none()
+        );
+        assert!(
+            sp.intersect(&ray([1.99, 0.0, 0.0], [0.0, 0.0, 1.0]), 1e-9, 1e9)
+                .is_some()
+        );
+        assert!(
+            sp.intersect(&ray([0.0; 3], [0.0, 0.0, -1.0]), 1e-9, 1e9)
+                .is_none(),
+            "behind"
+        );
+        let (lo, hi) = sp.bounds();
+        assert_eq!((lo.z, hi.z), (8.0, 12.0));
     }
 
     #[test]

@@ -20,8 +20,8 @@ use rayon::prelude::*;
 
 use super::appearance::{Appearance, sky};
 use super::raycast::Ray;
-use super::scene::Scene;
 use super::texture::{hash3, unit};
+use super::traffic::FrameScene;
 use crate::geometry::{Intrinsics, Se3};
 
 /// Incidence cosines below this are clamped when widening the footprint on slanted surfaces.
@@ -35,7 +35,7 @@ pub(crate) struct Buffers {
 
 /// What a frame's rays share.
 struct View<'a> {
-    scene: &'a Scene,
+    world: &'a FrameScene<'a>,
     appearance: &'a Appearance<'a>,
     k: &'a Intrinsics,
     r_wc: Matrix3<f64>,
@@ -58,7 +58,7 @@ fn offset(seed: u64, n: u32, x: usize, y: usize, i: u32, j: u32) -> (f64, f64) {
 
 /// Renders the view of camera `t_wc` (camera-to-world) with `n x n` samples per pixel.
 pub(crate) fn render(
-    scene: &Scene,
+    world: &FrameScene<'_>,
     appearance: &Appearance<'_>,
     k: &Intrinsics,
     t_wc: &Se3,
@@ -68,7 +68,7 @@ pub(crate) fn render(
     let (w, h) = (k.width as usize, k.height as usize);
     let nn = (n * n) as usize;
     let view = View {
-        scene,
+        world,
         appearance,
         k,
         r_wc: *t_wc.rotation.matrix(),
@@ -133,6 +133,29 @@ pub(crate) fn render(
     Buffers { rgb, depth_m }
 }
 
+/// Row-major mask of the pixels whose centre ray ends on a moving vehicle (the test of the
+/// dynamic depth).
+#[cfg(test)]
+pub(crate) fn dynamic_mask(world: &FrameScene<'_>, k: &Intrinsics, t_wc: &Se3) -> Vec<bool> {
+    let r_wc = *t_wc.rotation.matrix();
+    let mut mask = Vec::with_capacity(k.width as usize * k.height as usize);
+    for y in 0..k.height {
+        for x in 0..k.width {
+            let dc = Vector3::new(
+                (f64::from(x) - k.cx) / k.fx,
+                (f64::from(y) - k.cy) / k.fy,
+                1.0,
+            );
+            let ray = Ray {
+                origin: t_wc.translation,
+                dir: r_wc * dc.normalize(),
+            };
+            mask.push(world.trace(&ray).is_some_and(|h| h.dynamic));
+        }
+    }
+    mask
+}
+
 impl View<'_> {
     /// Colour of the ray through pixel coordinates (u, v), and its z-depth (+inf for sky).
     fn sample(&self, u: f64, v: f64) -> ([f32; 3], f32) {
@@ -145,9 +168,10 @@ impl View<'_> {
             origin: self.origin,
             dir,
         };
-        let (c, z) = match self.scene.trace(&ray) {
+        let (c, z) = match self.world.trace(&ray) {
             None => (sky(&dir), f32::INFINITY),
             Some(hit) => {
+                let hit = hit.surface;
                 // One pixel's angular size is about 1 / (f |d|) radians off-axis; on the surface
                 // it stretches by 1 / cos(incidence) in one direction: the geometric mean
                 // (1 / sqrt) keeps far road detail without aliasing it.

@@ -1,5 +1,6 @@
 //! The street's content, laid out in the road's local frame (s, l, h) and turned into analytic
-//! primitives for the ray caster.
+//! primitives for the ray caster (the highway's layout is in `highway`, with the same
+//! primitives).
 //!
 //! Cross-section (l positive to the left, metres from the centreline): two 3.5 m lanes
 //! (|l| < 3.5), parking strips to the kerb at |l| = 5.75, sidewalks to the facades at |l| = 9.75
@@ -20,7 +21,9 @@ use nalgebra::Vector3;
 
 use super::raycast::{Bvh, Ray, Shape, ShapeHit};
 use super::texture::{hash3, unit};
-use super::trajectory::Centreline;
+use super::trajectory::{Centreline, Drive};
+
+pub(crate) mod highway;
 
 /// Half width of the carriageway (two lanes), m.
 pub(crate) const LANES_HALF_M: f64 = 3.5;
@@ -60,6 +63,8 @@ pub(crate) enum Facing {
     Forward,
     /// Along `-t`.
     Backward,
+    /// The triangle's own normal, turned upwards (world-fixed surfaces: terrain, hills).
+    Geometric,
 }
 
 /// What a primitive is made of (and which object's parameters its appearance uses).
@@ -84,6 +89,22 @@ pub(crate) enum Material {
     Pole,
     /// A lamp head (box).
     Lamp,
+    /// Highway pavement: lanes, shoulders, markings and the gravel verge. Coordinates (s, l).
+    Pavement,
+    /// Grass of the embankments and of the terrain plane. Coordinates world (x, y).
+    Grass,
+    /// The far hills. Coordinates world (x, z).
+    Hill,
+    /// A guard-rail beam. Coordinates (s, h).
+    Rail,
+    /// A guard-rail post (box).
+    RailPost,
+    /// A tree trunk (cylinder).
+    Trunk,
+    /// A tree crown (sphere).
+    Foliage { tree: u32 },
+    /// The box body of a truck (box); `car` indexes the scene's vehicles like the cars'.
+    TruckBox { car: u32 },
 }
 
 /// A building block on one side of the street.
@@ -102,7 +123,7 @@ pub(crate) struct Block {
     pub seed: u64,
 }
 
-/// A parked car, axis-aligned in the road frame at `s`.
+/// A parked car, axis-aligned in the road frame at `s` (on the highway: a moving vehicle).
 #[derive(Debug, Clone)]
 pub(crate) struct Car {
     /// Seed of its colour and texture.
@@ -132,12 +153,17 @@ pub(crate) struct SurfaceHit {
     pub normal: Vector3<f64>,
 }
 
-/// The street: its centreline, objects and the acceleration structure.
+/// The scene: its centreline, objects and the acceleration structure.
 #[derive(Debug, Clone)]
 pub(crate) struct Scene {
     pub line: Centreline,
     pub blocks: Vec<Block>,
     pub cars: Vec<Car>,
+    /// The highway's traffic (empty on the street): moving vehicles, posed per frame.
+    pub traffic: Vec<super::traffic::Vehicle>,
+    /// World height of an unbounded horizontal terrain plane (grass) under everything, traced
+    /// analytically beside the BVH; `None` on the street.
+    terrain_z: Option<f64>,
     prims: Vec<Primitive>,
     shapes: Vec<Shape>,
     bvh: Bvh,
@@ -156,6 +182,8 @@ impl Scene {
             line,
             blocks: Vec::new(),
             cars: Vec::new(),
+            traffic: Vec::new(),
+            terrain_z: None,
             prims: Vec::new(),
             shapes: Vec::new(),
             bvh: Bvh::build(&[]),
@@ -171,6 +199,31 @@ impl Scene {
             blocks = scene.blocks.len(),
             cars = scene.cars.len(),
             "synthetic street laid out"
+        );
+        scene
+    }
+
+    /// Lays out the highway of `drive` from the seed over `[SCENE_START_M, s_end]`; its traffic
+    /// covers the first `duration_s` seconds.
+    pub fn highway(seed: u64, drive: &Drive, s_end: f64, duration_s: f64) -> Self {
+        let mut scene = Self {
+            line: drive.centreline(s_end + 1.0),
+            blocks: Vec::new(),
+            cars: Vec::new(),
+            traffic: Vec::new(),
+            terrain_z: Some(highway::TERRAIN_Z_M),
+            prims: Vec::new(),
+            shapes: Vec::new(),
+            bvh: Bvh::build(&[]),
+        };
+        highway::lay_out(&mut scene, seed, s_end);
+        scene.traffic = super::traffic::Vehicle::plan(seed, drive, duration_s, s_end);
+        scene.cars = scene.traffic.iter().map(|v| Car { seed: v.seed }).collect();
+        scene.bvh = Bvh::build(&scene.shapes);
+        tracing::debug!(
+            primitives = scene.prims.len(),
+            vehicles = scene.traffic.len(),
+            "synthetic highway laid out"
         );
         scene
     }
@@ -443,27 +496,49 @@ impl Scene {
         self.prims.len()
     }
 
-    /// The nearest surface along the ray, `None` for sky.
+    /// The nearest static surface along the ray, `None` for sky.
     pub fn trace(&self, ray: &Ray) -> Option<SurfaceHit> {
-        let (index, hit) = self.bvh.closest(&self.shapes, ray, 1e-6)?;
-        Some(self.resolve(&self.prims[index], &self.shapes[index], &hit))
+        let static_hit = self
+            .bvh
+            .closest(&self.shapes, ray, 1e-6)
+            .map(|(index, hit)| self.resolve(&self.prims[index], &self.shapes[index], &hit));
+        let Some(z0) = self.terrain_z else {
+            return static_hit;
+        };
+        // The terrain plane: seen from above only (it lies below every camera).
+        let t = (z0 - ray.origin.z) / ray.dir.z;
+        if !(ray.dir.z < 0.0 && t > 1e-6 && static_hit.is_none_or(|h| t < h.t)) {
+            return static_hit;
+        }
+        let p = ray.origin + ray.dir * t;
+        Some(SurfaceHit {
+            t,
+            material: Material::Grass,
+            uv: [p.x, p.y],
+            normal: Vector3::new(0.0, 0.0, 1.0),
+        })
     }
 
     fn resolve(&self, prim: &Primitive, shape: &Shape, hit: &ShapeHit) -> SurfaceHit {
         match *shape {
-            Shape::Triangle { .. } => {
+            Shape::Triangle { e1, e2, .. } => {
                 let (a, b) = (hit.param.x, hit.param.y);
                 let w0 = 1.0 - a - b;
                 let c = |k: usize| {
                     w0 * prim.coords[0][k] + a * prim.coords[1][k] + b * prim.coords[2][k]
                 };
-                let (t, n, u) = self.line.axes(c(2));
-                let normal = match prim.facing {
-                    Facing::Up => u,
-                    Facing::Left => n,
-                    Facing::Right => -n,
-                    Facing::Forward => t,
-                    Facing::Backward => -t,
+                let normal = if prim.facing == Facing::Geometric {
+                    let g = e1.cross(&e2).normalize();
+                    if g.z < 0.0 { -g } else { g }
+                } else {
+                    let (t, n, u) = self.line.axes(c(2));
+                    match prim.facing {
+                        Facing::Up | Facing::Geometric => u,
+                        Facing::Left => n,
+                        Facing::Right => -n,
+                        Facing::Forward => t,
+                        Facing::Backward => -t,
+                    }
                 };
                 SurfaceHit {
                     t: hit.t,
@@ -472,22 +547,7 @@ impl Scene {
                     normal,
                 }
             }
-            Shape::Box { axes, .. } => {
-                let axis = usize::from(hit.face / 2);
-                let sign = if hit.face % 2 == 1 { 1.0 } else { -1.0 };
-                // Texture plane: the two box coordinates other than the face normal's.
-                let (i, j) = match axis {
-                    0 => (1, 2),
-                    1 => (0, 2),
-                    _ => (0, 1),
-                };
-                SurfaceHit {
-                    t: hit.t,
-                    material: prim.material,
-                    uv: [hit.param[i], hit.param[j]],
-                    normal: axes[axis] * sign,
-                }
-            }
+            Shape::Box { axes, .. } => resolve_box(prim.material, &axes, hit),
             Shape::Cylinder { radius, .. } => {
                 let p = hit.param;
                 let (normal, uv) = match hit.face {
@@ -505,7 +565,39 @@ impl Scene {
                     normal,
                 }
             }
+            Shape::Sphere { radius, .. } => {
+                let p = hit.param;
+                SurfaceHit {
+                    t: hit.t,
+                    material: prim.material,
+                    uv: [p.y.atan2(p.x) * radius, p.z],
+                    normal: p / radius,
+                }
+            }
         }
+    }
+}
+
+/// The hit on an oriented box: texture coordinates in the face's plane (box coordinates, metres
+/// from the centre) and the face normal.
+pub(crate) fn resolve_box(
+    material: Material,
+    axes: &[Vector3<f64>; 3],
+    hit: &ShapeHit,
+) -> SurfaceHit {
+    let axis = usize::from(hit.face / 2);
+    let sign = if hit.face % 2 == 1 { 1.0 } else { -1.0 };
+    // Texture plane: the two box coordinates other than the face normal's.
+    let (i, j) = match axis {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    SurfaceHit {
+        t: hit.t,
+        material,
+        uv: [hit.param[i], hit.param[j]],
+        normal: axes[axis] * sign,
     }
 }
 

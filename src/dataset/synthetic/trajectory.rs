@@ -1,4 +1,6 @@
-//! The street's centreline and the vehicle that drives along it.
+//! The centreline and the vehicle that drives along it: the street's layout here, the
+//! highway's in `highway`; a scene's [`Drive`] bundles its centreline, speed profile and camera
+//! mount.
 //!
 //! The centreline is parameterised by arc length `s` (metres) through two smooth profiles: the
 //! heading `psi(s)` (integral of the horizontal curvature) and the pitch `phi(s)` (the road's
@@ -13,7 +15,7 @@
 //! the road at `s` is (tangent `t`, left `n`, up `u = t x n`), and a point with lateral offset `l`
 //! (positive left) and height `h` above the road is `W(s, l, h) = p(s) + l n(s) + h u(s)`.
 //!
-//! The layout is fixed (independent of the seed) so that its properties are guaranteed:
+//! The street's layout is fixed (independent of the seed) so that its properties are guaranteed:
 //! - corners: 90-degree left turns (peak curvature 0.03 /m, radius 33 m, 20 m ramps), the first
 //!   starting at s = 4 m, the next after straights of 74 m, 104 m, 134 m, ... The straights grow
 //!   so that the path is a square spiral that never comes near itself (see the tests);
@@ -25,7 +27,10 @@
 
 use nalgebra::Vector3;
 
+use super::SyntheticScene;
 use crate::geometry::{Se3, So3};
+
+mod highway;
 
 /// Peak horizontal curvature of a corner, 1/m (radius 33 m).
 const CORNER_PEAK_CURVATURE: f64 = 0.03;
@@ -168,7 +173,7 @@ impl RoadFrame {
     }
 }
 
-/// The street's centreline over `[0, s_max]` (a straight line before 0).
+/// A centreline over `[0, s_max]` (a straight line before 0).
 #[derive(Debug, Clone)]
 pub(crate) struct Centreline {
     corners: Vec<Bump>,
@@ -187,7 +192,7 @@ const GL4: [(f64, f64); 4] = [
 ];
 
 impl Centreline {
-    /// The centreline covering arc lengths up to `s_max` (> 0).
+    /// The street's centreline covering arc lengths up to `s_max` (> 0).
     pub fn new(s_max: f64) -> Self {
         let s_max = s_max.max(TABLE_STEP_M);
         let plateau = std::f64::consts::FRAC_PI_2 / CORNER_PEAK_CURVATURE - CORNER_RAMP_M;
@@ -226,6 +231,12 @@ impl Centreline {
             });
             k += 1;
         }
+        Self::from_profiles(corners, hills, s_max)
+    }
+
+    /// The centreline of the given curvature bumps and pitch steps up to `s_max`, its position
+    /// table integrated once.
+    fn from_profiles(corners: Vec<Bump>, hills: Vec<Step>, s_max: f64) -> Self {
         let mut line = Self {
             corners,
             hills,
@@ -243,6 +254,11 @@ impl Centreline {
         }
         line.table = table;
         line
+    }
+
+    /// The largest arc length covered, m.
+    pub fn s_max(&self) -> f64 {
+        self.s_max
     }
 
     /// Heading `psi(s)`, radians (0 along world x, positive to the left).
@@ -319,29 +335,121 @@ impl Centreline {
     }
 }
 
-/// Distance driven after `t` seconds, m (the closed-form integral of the speed profile).
+/// A speed profile `v(t) = mean - a1 cos(2 pi t / t1) + a2 sin(2 pi t / t2)`: two
+/// incommensurate oscillations, so the vehicle accelerates and brakes at a varying rate and a
+/// constant-velocity model is exact nowhere; the distance has a closed form.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct SpeedProfile {
+    /// Mean speed, m/s.
+    pub mean_mps: f64,
+    /// Amplitude (m/s) and period (s) of the slow oscillation.
+    pub a1_mps: f64,
+    pub t1_s: f64,
+    /// Amplitude (m/s) and period (s) of the fast oscillation.
+    pub a2_mps: f64,
+    pub t2_s: f64,
+}
+
+impl SpeedProfile {
+    /// The street's: 5.3 .. 11.7 m/s.
+    pub const STREET: Self = Self {
+        mean_mps: SPEED_MEAN,
+        a1_mps: SPEED_A1,
+        t1_s: SPEED_T1,
+        a2_mps: SPEED_A2,
+        t2_s: SPEED_T2,
+    };
+
+    /// Distance driven after `t` seconds, m (the closed-form integral of the speed).
+    pub fn distance_at(&self, t: f64) -> f64 {
+        let w1 = 2.0 * std::f64::consts::PI / self.t1_s;
+        let w2 = 2.0 * std::f64::consts::PI / self.t2_s;
+        self.mean_mps * t - self.a1_mps / w1 * (w1 * t).sin()
+            + self.a2_mps / w2 * (1.0 - (w2 * t).cos())
+    }
+
+    /// Speed after `t` seconds, m/s.
+    pub fn speed_at(&self, t: f64) -> f64 {
+        let w1 = 2.0 * std::f64::consts::PI / self.t1_s;
+        let w2 = 2.0 * std::f64::consts::PI / self.t2_s;
+        self.mean_mps - self.a1_mps * (w1 * t).cos() + self.a2_mps * (w2 * t).sin()
+    }
+
+    /// The band the speed stays in, m/s (`mean -+ (a1 + a2)`).
+    #[cfg(test)]
+    pub fn band_mps(&self) -> (f64, f64) {
+        let a = self.a1_mps.abs() + self.a2_mps.abs();
+        (self.mean_mps - a, self.mean_mps + a)
+    }
+}
+
+/// Distance driven on the street after `t` seconds, m.
+#[cfg(test)]
 pub(crate) fn distance_at(t: f64) -> f64 {
-    let w1 = 2.0 * std::f64::consts::PI / SPEED_T1;
-    let w2 = 2.0 * std::f64::consts::PI / SPEED_T2;
-    SPEED_MEAN * t - SPEED_A1 / w1 * (w1 * t).sin() + SPEED_A2 / w2 * (1.0 - (w2 * t).cos())
+    SpeedProfile::STREET.distance_at(t)
 }
 
-/// Speed after `t` seconds, m/s.
+/// Street speed after `t` seconds, m/s.
+#[cfg(test)]
 pub(crate) fn speed_at(t: f64) -> f64 {
-    let w1 = 2.0 * std::f64::consts::PI / SPEED_T1;
-    let w2 = 2.0 * std::f64::consts::PI / SPEED_T2;
-    SPEED_MEAN - SPEED_A1 * (w1 * t).cos() + SPEED_A2 * (w2 * t).sin()
+    SpeedProfile::STREET.speed_at(t)
 }
 
-/// The camera pose (camera-to-world) on the road at arc length `s`: at the camera's lateral offset
-/// and height, looking along the tangent (so it pitches with the grade), OpenCV axes
-/// (x right = -n, y down = -u, z forward = t).
-pub(crate) fn camera_t_wc(line: &Centreline, s: f64) -> Se3 {
+/// Which way a scene's vehicle drives: the centreline layout, the speed profile and where the
+/// camera is mounted. A property of the scene, so each scene's guarantees (tests) are about its
+/// own drive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Drive {
+    /// The scene whose centreline this is.
+    pub scene: SyntheticScene,
+    /// The vehicle's speed over time.
+    pub speed: SpeedProfile,
+    /// The camera's lateral offset from the centreline, m (positive left).
+    pub camera_lateral_m: f64,
+    /// The camera's height above the road, m.
+    pub camera_height_m: f64,
+}
+
+impl Drive {
+    /// The street: right-hand lane of a two-lane street, 1.5 m up, 5.3 .. 11.7 m/s.
+    pub const STREET: Self = Self {
+        scene: SyntheticScene::Street,
+        speed: SpeedProfile::STREET,
+        camera_lateral_m: CAMERA_LATERAL_M,
+        camera_height_m: CAMERA_HEIGHT_M,
+    };
+
+    /// The drive of `scene`.
+    pub fn for_scene(scene: SyntheticScene) -> Self {
+        match scene {
+            SyntheticScene::Street => Self::STREET,
+            SyntheticScene::Highway => highway::DRIVE,
+        }
+    }
+
+    /// The scene's centreline up to `s_max`.
+    pub fn centreline(&self, s_max: f64) -> Centreline {
+        match self.scene {
+            SyntheticScene::Street => Centreline::new(s_max),
+            SyntheticScene::Highway => highway::centreline(s_max),
+        }
+    }
+
+    /// The camera pose (camera-to-world) at arc length `s` (see [`camera_t_wc_at`]).
+    pub fn camera_t_wc(&self, line: &Centreline, s: f64) -> Se3 {
+        camera_t_wc_at(line, s, self.camera_lateral_m, self.camera_height_m)
+    }
+}
+
+/// The camera pose (camera-to-world) on the road at arc length `s`: at lateral offset
+/// `lateral_m` and height `height_m`, looking along the tangent (so it pitches with the grade),
+/// OpenCV axes (x right = -n, y down = -u, z forward = t).
+fn camera_t_wc_at(line: &Centreline, s: f64, lateral_m: f64, height_m: f64) -> Se3 {
     let f = line.frame(s);
     let r_wc = nalgebra::Matrix3::from_columns(&[-f.n, -f.u, f.t]);
     Se3::new(
         So3::from_matrix_unchecked(&r_wc),
-        f.point(CAMERA_LATERAL_M, CAMERA_HEIGHT_M),
+        f.point(lateral_m, height_m),
     )
 }
 

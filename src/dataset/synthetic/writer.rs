@@ -225,10 +225,11 @@ pub fn write_sequence(
     if opts.depth != DepthFormat::None {
         create_dir(&depth_dir)?;
     }
-    let mut rgb_index = String::from("# color images (synthetic street)\n# timestamp filename\n");
-    let mut depth_index = String::from("# depth maps (synthetic street)\n# timestamp filename\n");
-    let mut gt = String::from(
-        "# ground truth trajectory (synthetic street, camera-to-world, world z up)\n\
+    let scene = street.config().scene.name();
+    let mut rgb_index = format!("# color images (synthetic {scene})\n# timestamp filename\n");
+    let mut depth_index = format!("# depth maps (synthetic {scene})\n# timestamp filename\n");
+    let mut gt = format!(
+        "# ground truth trajectory (synthetic {scene}, camera-to-world, world z up)\n\
          # timestamp tx ty tz qx qy qz qw\n",
     );
     let mut times = String::new();
