@@ -53,8 +53,8 @@ pub struct RunArgs {
     #[arg(long, value_name = "HZ")]
     pub rate_hz: Option<f64>,
     /// The camera's height above the road in metres, or `dataset` for the height the dataset
-    /// documents (KITTI 1.65, the synthetic street and highway 1.5): the road plane then makes the map
-    /// metric (`camera.height_m`). Absent: the config's (off by default).
+    /// documents (KITTI 1.65, the synthetic street and highway 1.5): the road plane then makes the
+    /// map metric (`camera.height_m`). Absent: the config's (off by default).
     #[arg(long, value_name = "M|dataset")]
     pub camera_height: Option<String>,
     /// The synthetic scene (with `synthetic` as the dataset): `street` (default; town street,

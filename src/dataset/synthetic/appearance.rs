@@ -1,5 +1,5 @@
-//! What the street (and, in `highway`, the highway) looks like: albedo of every material as a function of its surface
-//! coordinates, fixed Lambertian sun-and-sky shading, and the sky.
+//! What the street (and, in `highway`, the highway) looks like: albedo of every material as a
+//! function of its surface coordinates, fixed Lambertian sun-and-sky shading, and the sky.
 //!
 //! Nothing here depends on the viewing direction except the band limiting (the footprint), so a
 //! surface point has the same colour from every camera: the scene is photometrically

@@ -1,5 +1,5 @@
-//! The synthetic street (or highway) as a [`Sequence`], so frame lists, the CLI and the pipeline read it like
-//! any recorded dataset (ground truth included).
+//! The synthetic street (or highway) as a [`Sequence`], so frame lists, the CLI and the pipeline
+//! read it like any recorded dataset (ground truth included).
 
 use image::RgbImage;
 

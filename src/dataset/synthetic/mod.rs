@@ -1,26 +1,43 @@
-//! A synthetic outdoor street with exact ground truth: the embedded default sequence of the demo
-//! and of the end-to-end tests.
+//! Synthetic outdoor drives with exact ground truth: a street (the embedded default sequence of
+//! the demo and of the end-to-end tests) and a highway ([`SyntheticScene`]).
 //!
-//! The scene is analytic and ray-cast (never rendered with the Gaussian rasterizer, which would
-//! make tests circular): a road with lane markings and asphalt texture that turns and climbs,
-//! building facades with windows on both sides, lamp poles, parked box-cars, and a sky at
-//! infinity. A vehicle camera drives along it at 10 Hz; every frame comes with its exact pose
-//! and per-pixel z-depth.
+//! The scenes are analytic and ray-cast (never rendered with the Gaussian rasterizer, which would
+//! make tests circular). The street: a road with lane markings and asphalt texture that turns
+//! and climbs, building facades with windows on both sides, lamp poles, parked box-cars, and a
+//! sky at infinity. The highway, a tuning proxy for highway drives: three lanes and shoulders
+//! (15.5 m of low-contrast asphalt with strictly periodic dashes and a chevron gore area) on an
+//! embankment in open terrain, guard rails with posts every 2 m, sparse trees 12 .. 40 m out, far
+//! hills 300 m and more away, and moving traffic. A vehicle camera drives along either at 10 Hz;
+//! every frame comes with its exact pose and per-pixel z-depth.
 //!
-//! - `trajectory`: the centreline (arc length, curvature and grade profiles) and the speed.
+//! - `trajectory`: each scene's [`Drive`](trajectory::Drive): the centreline (arc length,
+//!   curvature and grade profiles), the speed and the camera mount.
 //! - `scene`: the layout in road coordinates, turned into analytic primitives.
+//! - `traffic`: the highway's moving vehicles, posed per frame and traced beside the BVH.
 //! - `raycast`: exact ray / primitive intersection and the BVH.
 //! - `texture`: hashed-lattice gradient noise, band-limited.
 //! - `appearance`: materials, shading and sky.
 //! - `render`: supersampled colour and centre-ray depth.
 //! - `writer`: the TUM-like and KITTI layouts on disk.
 //!
-//! What every run guarantees (asserted by the tests from the poses, not assumed):
+//! What every street run guarantees (asserted by the tests from the poses, not assumed):
 //! - 200 frames or more turn by at least 90 degrees, climb a 6 % grade (about 4.5 m) and both
 //!   accelerate and brake (speed 5.3 .. 11.7 m/s), so a constant-velocity model is exact nowhere;
 //! - already frames 10..40 turn, pitch and change speed;
-//! - the same seed gives byte-identical images; the seed varies the buildings, cars, poles and
-//!   textures, never the path.
+//! - the path keeps clear of itself up to [`MAX_FRAMES`].
+//!
+//! What every highway run guarantees (`tests_highway.rs`):
+//! - speed 21 .. 29 m/s (2.1 .. 2.9 m per frame), accelerating and braking;
+//! - frames 0..40 are in a 250 m radius bend (radius never under 150 m; 13 degrees of turn) and
+//!   pitch up a 2.5 % grade by about 0.8 degrees; 200 frames climb 8 m; the heading stays within
+//!   20 degrees of world x, so the path never comes back near itself at any length;
+//! - the camera is 1.5 m above the middle lane; 25 .. 45 % of each tested frame is sky;
+//! - a car overtakes in the left lane (+4.5 m/s) from frame 0 and a truck in the right lane
+//!   (18 m/s) is passed by frame 39: moving vehicles cover a part of every tested frame, and the
+//!   ground-truth depth includes them where their pose at the frame's time puts them.
+//!
+//! Both: the same seed gives byte-identical images; the seed varies the layout's objects and the
+//! textures, never the path. The street's output does not depend on the highway's existence.
 //!
 //! Depth is the z-depth of the ray through each pixel's centre (`+inf` for sky); colour is the
 //! tent-filtered mean of `n x n` stratified rays per pixel (see `render.rs`).
@@ -285,7 +302,7 @@ impl SyntheticStreet {
             seed = config.seed,
             path_m = last,
             primitives = scene.primitive_count(),
-            "synthetic street ready"
+            "synthetic sequence ready"
         );
         Ok(Self {
             config,

@@ -1,5 +1,6 @@
 //! Exact ray casting against analytic primitives (triangles, oriented boxes, vertical capped
-//! cylinders, spheres) through a bounding-volume hierarchy. Everything is f64: depth is ground truth.
+//! cylinders, spheres) through a bounding-volume hierarchy. Everything is f64: depth is ground
+//! truth.
 
 use nalgebra::Vector3;
 
@@ -40,8 +41,8 @@ pub(crate) enum Shape {
 
 /// Where a ray met a primitive: distance and primitive-specific parameters (triangle:
 /// barycentrics of v1 and v2; box: the point in box coordinates; cylinder and sphere: the point
-/// relative to the base or centre) and which face (box: 2 * axis + (1 if the + side); cylinder: 0 side, 1 top,
-/// 2 bottom).
+/// relative to the base or centre) and which face (box: 2 * axis + (1 if the + side); cylinder:
+/// 0 side, 1 top, 2 bottom; sphere: 0).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct ShapeHit {
     pub t: f64,
