@@ -1,26 +1,43 @@
-//! A synthetic outdoor street with exact ground truth: the embedded default sequence of the demo
-//! and of the end-to-end tests.
+//! Synthetic outdoor drives with exact ground truth: a street (the embedded default sequence of
+//! the demo and of the end-to-end tests) and a highway ([`SyntheticScene`]).
 //!
-//! The scene is analytic and ray-cast (never rendered with the Gaussian rasterizer, which would
-//! make tests circular): a road with lane markings and asphalt texture that turns and climbs,
-//! building facades with windows on both sides, lamp poles, parked box-cars, and a sky at
-//! infinity. A vehicle camera drives along it at 10 Hz; every frame comes with its exact pose
-//! and per-pixel z-depth.
+//! The scenes are analytic and ray-cast (never rendered with the Gaussian rasterizer, which would
+//! make tests circular). The street: a road with lane markings and asphalt texture that turns
+//! and climbs, building facades with windows on both sides, lamp poles, parked box-cars, and a
+//! sky at infinity. The highway, a tuning proxy for highway drives: three lanes and shoulders
+//! (15.5 m of low-contrast asphalt with strictly periodic dashes and a chevron gore area) on an
+//! embankment in open terrain, guard rails with posts every 2 m, sparse trees 12 .. 40 m out, far
+//! hills 300 m and more away, and moving traffic. A vehicle camera drives along either at 10 Hz;
+//! every frame comes with its exact pose and per-pixel z-depth.
 //!
-//! - `trajectory`: the centreline (arc length, curvature and grade profiles) and the speed.
+//! - `trajectory`: each scene's [`Drive`](trajectory::Drive): the centreline (arc length,
+//!   curvature and grade profiles), the speed and the camera mount.
 //! - `scene`: the layout in road coordinates, turned into analytic primitives.
+//! - `traffic`: the highway's moving vehicles, posed per frame and traced beside the BVH.
 //! - `raycast`: exact ray / primitive intersection and the BVH.
 //! - `texture`: hashed-lattice gradient noise, band-limited.
 //! - `appearance`: materials, shading and sky.
 //! - `render`: supersampled colour and centre-ray depth.
 //! - `writer`: the TUM-like and KITTI layouts on disk.
 //!
-//! What every run guarantees (asserted by the tests from the poses, not assumed):
+//! What every street run guarantees (asserted by the tests from the poses, not assumed):
 //! - 200 frames or more turn by at least 90 degrees, climb a 6 % grade (about 4.5 m) and both
 //!   accelerate and brake (speed 5.3 .. 11.7 m/s), so a constant-velocity model is exact nowhere;
 //! - already frames 10..40 turn, pitch and change speed;
-//! - the same seed gives byte-identical images; the seed varies the buildings, cars, poles and
-//!   textures, never the path.
+//! - the path keeps clear of itself up to [`MAX_FRAMES`].
+//!
+//! What every highway run guarantees (`tests_highway.rs`):
+//! - speed 21 .. 29 m/s (2.1 .. 2.9 m per frame), accelerating and braking;
+//! - frames 0..40 are in a 250 m radius bend (radius never under 150 m; 13 degrees of turn) and
+//!   pitch up a 2.5 % grade by about 0.8 degrees; 200 frames climb 8 m; the heading stays within
+//!   20 degrees of world x, so the path never comes back near itself at any length;
+//! - the camera is 1.5 m above the middle lane; 25 .. 45 % of each tested frame is sky;
+//! - a car overtakes in the left lane (+4.5 m/s) from frame 0 and a truck in the right lane
+//!   (18 m/s) is passed by frame 39: moving vehicles cover a part of every tested frame, and the
+//!   ground-truth depth includes them where their pose at the frame's time puts them.
+//!
+//! Both: the same seed gives byte-identical images; the seed varies the layout's objects and the
+//! textures, never the path. The street's output does not depend on the highway's existence.
 //!
 //! Depth is the z-depth of the ray through each pixel's centre (`+inf` for sky); colour is the
 //! tent-filtered mean of `n x n` stratified rays per pixel (see `render.rs`).
@@ -31,6 +48,7 @@ mod raycast;
 mod render;
 mod scene;
 mod texture;
+mod traffic;
 pub(crate) mod trajectory;
 pub(crate) mod writer;
 
@@ -47,6 +65,31 @@ pub const MAX_FRAMES: usize = 5000;
 pub const MAX_SAMPLES_PER_FRAME: u64 = 1 << 26;
 /// How far the street continues past the last camera, m.
 const LOOKAHEAD_M: f64 = 250.0;
+/// How far the highway continues past the last camera, m (its far end is open terrain).
+const HIGHWAY_LOOKAHEAD_M: f64 = 800.0;
+
+/// Which synthetic scene is rendered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SyntheticScene {
+    /// A town street at 5 .. 12 m/s: two lanes, facades, parked cars, 90-degree corners,
+    /// 6 % hills.
+    #[default]
+    Street,
+    /// A highway at 20 .. 30 m/s: three lanes on an embankment in open terrain, guard rails,
+    /// sparse trees, far hills (about a third of the image is sky), a 250 m radius S-bend
+    /// ramp with a 2.5 % grade, and traffic (cars overtaking, trucks being passed).
+    Highway,
+}
+
+impl SyntheticScene {
+    /// The scene's name as the command line and file headers spell it: `street`, `highway`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SyntheticScene::Street => "street",
+            SyntheticScene::Highway => "highway",
+        }
+    }
+}
 
 /// How the camera's intrinsics are chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -78,6 +121,8 @@ pub struct SyntheticConfig {
     pub supersampling: u32,
     /// Frame rate, Hz, in [1, 100].
     pub frame_rate_hz: f64,
+    /// The scene (the street by default).
+    pub scene: SyntheticScene,
 }
 
 impl Default for SyntheticConfig {
@@ -91,6 +136,7 @@ impl Default for SyntheticConfig {
             camera: CameraModel::HorizontalFov { degrees: 80.0 },
             supersampling: 3,
             frame_rate_hz: 10.0,
+            scene: SyntheticScene::Street,
         }
     }
 }
@@ -212,11 +258,13 @@ impl SyntheticFrame {
     }
 }
 
-/// The synthetic street sequence: poses are computed at creation, images on demand.
+/// The synthetic street (or highway, see [`SyntheticConfig::scene`]) sequence: poses are
+/// computed at creation, images on demand.
 #[derive(Debug, Clone)]
 pub struct SyntheticStreet {
     config: SyntheticConfig,
     intrinsics: Intrinsics,
+    drive: trajectory::Drive,
     scene: scene::Scene,
     /// Arc length of each frame's camera, m.
     arc_m: Vec<f64>,
@@ -225,30 +273,41 @@ pub struct SyntheticStreet {
 }
 
 impl SyntheticStreet {
-    /// Builds the street for `config` (validated).
+    /// Builds the street (or highway) for `config` (validated).
     pub fn new(config: SyntheticConfig) -> Result<Self> {
         let intrinsics = config.intrinsics()?;
+        let drive = trajectory::Drive::for_scene(config.scene);
         let arc_m: Vec<f64> = (0..config.frames)
-            .map(|i| trajectory::distance_at(i as f64 / config.frame_rate_hz))
+            .map(|i| drive.speed.distance_at(i as f64 / config.frame_rate_hz))
             .collect();
         let last = arc_m.last().copied().unwrap_or(0.0);
-        let scene = scene::Scene::new(config.seed, last + LOOKAHEAD_M);
+        let scene = match config.scene {
+            SyntheticScene::Street => scene::Scene::new(config.seed, last + LOOKAHEAD_M),
+            SyntheticScene::Highway => scene::Scene::highway(
+                config.seed,
+                &drive,
+                last + HIGHWAY_LOOKAHEAD_M,
+                (config.frames.max(1) - 1) as f64 / config.frame_rate_hz,
+            ),
+        };
         let t_wc = arc_m
             .iter()
-            .map(|&s| trajectory::camera_t_wc(&scene.line, s))
+            .map(|&s| drive.camera_t_wc(&scene.line, s))
             .collect();
         tracing::info!(
+            scene = ?config.scene,
             frames = config.frames,
             width = config.width,
             height = config.height,
             seed = config.seed,
             path_m = last,
             primitives = scene.primitive_count(),
-            "synthetic street ready"
+            "synthetic sequence ready"
         );
         Ok(Self {
             config,
             intrinsics,
+            drive,
             scene,
             arc_m,
             t_wc,
@@ -258,6 +317,19 @@ impl SyntheticStreet {
     /// The configuration.
     pub fn config(&self) -> &SyntheticConfig {
         &self.config
+    }
+
+    /// The world of frame `i`: the static scene and, on the highway, the traffic at its time.
+    fn frame_scene(&self, i: usize) -> traffic::FrameScene<'_> {
+        match self.config.scene {
+            SyntheticScene::Street => traffic::FrameScene::still(&self.scene),
+            SyntheticScene::Highway => traffic::FrameScene::at(
+                &self.scene,
+                &self.drive,
+                i as f64 / self.config.frame_rate_hz,
+                scene::SCENE_START_M,
+            ),
+        }
     }
 
     /// Number of frames.
@@ -316,7 +388,7 @@ impl SyntheticStreet {
         };
         let jitter_seed = texture::mix64(self.config.seed ^ 0x5eed_5a3f);
         let buffers = render::render(
-            &self.scene,
+            &self.frame_scene(i),
             &appearance,
             &self.intrinsics,
             &t_wc,
@@ -347,7 +419,10 @@ impl SyntheticStreet {
         let line = &self.scene.line;
         Ok(RoadState {
             arc_length_m: s,
-            speed_mps: trajectory::speed_at(i as f64 / self.config.frame_rate_hz),
+            speed_mps: self
+                .drive
+                .speed
+                .speed_at(i as f64 / self.config.frame_rate_hz),
             heading_rad: line.heading(s),
             curvature_per_m: line.curvature(s),
             pitch_rad: line.pitch(s),
@@ -375,3 +450,5 @@ pub struct RoadState {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_highway;
