@@ -185,6 +185,11 @@ pub struct TrackingSection {
     /// budget (every preset). Results then depend on machine load, so deterministic mode refuses
     /// a budget.
     pub frame_time_budget_ms: f64,
+    /// Map prior: correspondences the map's render cannot lift (too transparent there, a depth
+    /// edge) take the 3D point of their feature track as the local window triangulated it
+    /// after the last bundle adjustment (`pointmap::Landmarks`). `false` is the paper's path
+    /// (render depth only).
+    pub landmarks: bool,
 }
 
 impl Default for TrackingSection {
@@ -198,6 +203,7 @@ impl Default for TrackingSection {
             gate_step_fraction: 0.3,
             gate_max_rotation_deg: 2.0,
             frame_time_budget_ms: 0.0,
+            landmarks: false,
         }
     }
 }
@@ -825,6 +831,7 @@ impl SlamConfig {
         c.photometric.lm.max_iterations = t.max_iterations;
         c.gate.max_step_fraction = t.gate_step_fraction;
         c.gate.max_rotation_deg = t.gate_max_rotation_deg;
+        c.prior.landmark_fill = t.landmarks;
         c.frame_budget = (t.frame_time_budget_ms > 0.0)
             .then(|| std::time::Duration::from_secs_f64(t.frame_time_budget_ms * 1e-3));
         c.validate()?;

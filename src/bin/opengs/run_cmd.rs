@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticScene, SyntheticStreet};
-use opengs_slam::dataset::{DatasetFormat, FrameList, Sequence, open_sequence};
+use opengs_slam::dataset::{DatasetFormat, FrameList, Replay, Sequence, open_sequence};
 use opengs_slam::experiment::{
     PerceptualDistance, Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
 };
@@ -30,7 +30,8 @@ pub struct RunArgs {
     /// Preset: reference, paper, cpu, ci.
     #[arg(long, default_value = "cpu")]
     pub preset: String,
-    /// Replay only the frame indices in this file, re-timestamped uniformly.
+    /// Replay only the frame indices in this file, re-timestamped uniformly (recorded datasets
+    /// and the synthetic scenes; `opengs stride-list` makes variable-stride lists).
     #[arg(long)]
     pub frames: Option<PathBuf>,
     /// Front end: geometric, xfeat:PATH, dust3r:DIR.
@@ -80,15 +81,35 @@ pub struct RunArgs {
 pub enum Source {
     /// A recorded dataset.
     Recorded(Box<dyn Sequence>),
-    /// The synthetic street (ground-truth sky masks).
-    Synthetic(Box<SyntheticStreet>),
+    /// The synthetic street or highway (ground-truth sky masks), whole or through a frame list.
+    Synthetic {
+        scene: Arc<SyntheticStreet>,
+        replay: Option<Replay<Arc<SyntheticStreet>>>,
+    },
 }
 
 impl Source {
     pub fn sequence(&self) -> &dyn Sequence {
         match self {
             Source::Recorded(s) => s.as_ref(),
-            Source::Synthetic(s) => s.as_ref(),
+            Source::Synthetic {
+                replay: Some(r), ..
+            } => r,
+            Source::Synthetic { scene, .. } => scene.as_ref(),
+        }
+    }
+
+    /// The ground-truth sky mask of frame `index` of [`Source::sequence`], where one is known.
+    pub fn sky_mask(&self, index: usize) -> opengs_slam::Result<Option<Vec<bool>>> {
+        match self {
+            Source::Recorded(_) => Ok(None),
+            Source::Synthetic { scene, replay } => {
+                let source_index = match replay {
+                    Some(r) => r.info(index)?.source_index,
+                    None => index,
+                };
+                Ok(Some(scene.render(source_index)?.sky_mask()))
+            }
         }
     }
 }
@@ -96,13 +117,18 @@ impl Source {
 pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>> {
     let source = if args.dataset == "synthetic" {
         let (w, h) = parse_size(&args.synthetic_size)?;
-        Source::Synthetic(Box::new(SyntheticStreet::new(SyntheticConfig {
+        let scene = Arc::new(SyntheticStreet::new(SyntheticConfig {
             width: w,
             height: h,
             frames: args.synthetic_frames,
             scene: args.scene.map_or(SyntheticScene::Street, Into::into),
             ..SyntheticConfig::default()
-        })?))
+        })?);
+        let replay = match &args.frames {
+            Some(list) => Some(FrameList::read(list)?.apply(Arc::clone(&scene))?),
+            None => None,
+        };
+        Source::Synthetic { scene, replay }
     } else {
         let format = args
             .format
@@ -115,10 +141,7 @@ pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>>
             None => Source::Recorded(Box::new(seq)),
         }
     };
-    if args.frames.is_some() && matches!(source, Source::Synthetic(_)) {
-        return Err("--frames applies to recorded datasets only".into());
-    }
-    if args.scene.is_some() && !matches!(source, Source::Synthetic(_)) {
+    if args.scene.is_some() && !matches!(source, Source::Synthetic { .. }) {
         return Err("--scene applies to the synthetic dataset only".into());
     }
     Ok(source)
@@ -286,12 +309,7 @@ pub fn execute(
         pace_hz,
         ..RunOptions::default()
     };
-    let sky = |i: usize| -> opengs_slam::Result<Option<Vec<bool>>> {
-        match source {
-            Source::Synthetic(s) => Ok(Some(s.render(i)?.sky_mask())),
-            Source::Recorded(_) => Ok(None),
-        }
-    };
+    let sky = |i: usize| source.sky_mask(i);
     let outcome = run_sequence(seq, config, &options, Some(&sky), &mut on_progress)?;
     bar.finish_and_clear();
     Ok(outcome)
