@@ -9,7 +9,7 @@
 //! (0/1, final), `prior_source` (`map_pnp`, `pointmap_pnp`, `constant_velocity`,
 //! `constant_position` for tracked frames; `init`, `init_two_view`, `blind`, `external`, or
 //! `tracked` for a tracked frame whose tracking failed), `pnp_inliers`, `pnp_candidates` (points
-//! lifted for PnP), `pnp_inlier_coverage` (fraction of an 8x6 image grid's cells holding an
+//! lifted for PnP), `pnp_from_landmarks` (of those, from the landmarks), `pnp_inlier_coverage` (fraction of an 8x6 image grid's cells holding an
 //! inlier), `pnp_failure` (the reason, quoted), then lengths in map units between camera
 //! centres: `pnp_step`, `predicted_step` (the constant-velocity prediction), `tracked_step` (the
 //! gate's pose) - all three from frame `k-1`'s pose as the tracker held it - and `final_step`
@@ -31,7 +31,7 @@ use super::run::RunOutcome;
 
 /// The header line of `frames.csv` (module docs), without its newline.
 pub const FRAMES_CSV_HEADER: &str = "index,source_index,timestamp_s,state,keyframe,prior_source,\
-pnp_inliers,pnp_candidates,pnp_inlier_coverage,pnp_failure,pnp_step,predicted_step,tracked_step,\
+pnp_inliers,pnp_candidates,pnp_from_landmarks,pnp_inlier_coverage,pnp_failure,pnp_step,predicted_step,tracked_step,\
 final_step,true_step_m,step_ratio,gate_verdict,gate_reason,gate_translation_deviation,\
 gate_translation_limit,refine_iterations,cost_before,cost_after,push_ms,gaussians";
 
@@ -43,7 +43,7 @@ pub fn frames_csv(run: &RunOutcome) -> String {
     s.push('\n');
     for (f, step) in run.frames.iter().zip(&steps) {
         let d = &f.diagnostics;
-        let cells: [String; 25] = [
+        let cells: [String; 26] = [
             f.index.to_string(),
             f.source_index.to_string(),
             format!("{:.6}", f.result.timestamp.as_secs_f64()),
@@ -52,6 +52,7 @@ pub fn frames_csv(run: &RunOutcome) -> String {
             d.source_name().to_string(),
             opt(d.pnp_inliers),
             opt(d.pnp_candidates),
+            opt(d.pnp_from_landmarks),
             opt(d.pnp_inlier_coverage),
             d.pnp_failure.as_deref().map(quoted).unwrap_or_default(),
             opt(d.pnp_step),

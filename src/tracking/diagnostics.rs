@@ -57,6 +57,9 @@ pub struct FrameDiagnostics {
     pub pnp_inliers: Option<usize>,
     /// Points lifted for PnP (the candidates it was given), when PnP ran.
     pub pnp_candidates: Option<usize>,
+    /// Of those, the points that came from the mapper's landmarks instead of the render
+    /// (`tracking.landmarks`).
+    pub pnp_from_landmarks: Option<usize>,
     /// Fraction of the image grid's cells holding a PnP inlier
     /// ([`crate::tracking::prior::inlier_coverage`]).
     pub pnp_inlier_coverage: Option<f64>,
@@ -92,6 +95,7 @@ impl FrameDiagnostics {
             prior_source: None,
             pnp_inliers: None,
             pnp_candidates: None,
+            pnp_from_landmarks: None,
             pnp_inlier_coverage: None,
             pnp_failure: None,
             pnp_step: None,
@@ -116,6 +120,7 @@ impl FrameDiagnostics {
             prior_source: Some(out.prior_source),
             pnp_inliers: out.pnp.as_ref().map(|p| p.num_inliers),
             pnp_candidates: out.lifted.as_ref().map(|l| l.points_w.len()),
+            pnp_from_landmarks: out.lifted.as_ref().map(|l| l.from_landmarks),
             pnp_inlier_coverage: out.pnp.as_ref().map(|p| p.inlier_coverage),
             pnp_failure: out.pnp_failure.clone(),
             pnp_step: out.pnp.as_ref().map(|p| step(&p.t_cw)),
