@@ -13,37 +13,48 @@ use std::collections::BTreeMap;
 
 use nalgebra::Vector3;
 
+/// One track's world point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Landmark {
+    /// World point, map units.
+    pub point_w: Vector3<f64>,
+    /// Predicted relative standard deviation of its depth, `sqrt(2) sigma_px / (f parallax)`
+    /// (the triangulation's): the tracker uses only well-observed landmarks.
+    pub relative_depth_sigma: f64,
+}
+
 /// World points (map units) of feature tracks, by track id.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Landmarks {
-    points_w: BTreeMap<u64, Vector3<f64>>,
+    points: BTreeMap<u64, Landmark>,
 }
 
 impl Landmarks {
-    /// From `(track id, world point)` pairs; non-finite points are left out (a later id
-    /// replaces an earlier one).
-    pub fn from_points(points: impl IntoIterator<Item = (u64, [f64; 3])>) -> Self {
-        let points_w = points
+    /// From `(track id, landmark)` pairs; landmarks with a non-finite point or sigma are left
+    /// out (a later id replaces an earlier one).
+    pub fn from_points(points: impl IntoIterator<Item = (u64, Landmark)>) -> Self {
+        let points = points
             .into_iter()
-            .filter(|(_, p)| p.iter().all(|v| v.is_finite()))
-            .map(|(id, p)| (id, Vector3::from(p)))
+            .filter(|(_, l)| {
+                l.point_w.iter().all(|v| v.is_finite()) && l.relative_depth_sigma.is_finite()
+            })
             .collect();
-        Self { points_w }
+        Self { points }
     }
 
-    /// The point of track `track_id`, when it has one.
-    pub fn get(&self, track_id: u64) -> Option<&Vector3<f64>> {
-        self.points_w.get(&track_id)
+    /// The landmark of track `track_id`, when it has one.
+    pub fn get(&self, track_id: u64) -> Option<&Landmark> {
+        self.points.get(&track_id)
     }
 
     /// Number of landmarks.
     pub fn len(&self) -> usize {
-        self.points_w.len()
+        self.points.len()
     }
 
     /// True when there are none.
     pub fn is_empty(&self) -> bool {
-        self.points_w.is_empty()
+        self.points.is_empty()
     }
 }
 
@@ -53,16 +64,25 @@ mod tests {
 
     #[test]
     fn lookup_by_track_and_non_finite_points_are_dropped() {
+        let at = |x: f64, y: f64, z: f64, sigma: f64| Landmark {
+            point_w: Vector3::new(x, y, z),
+            relative_depth_sigma: sigma,
+        };
         let l = Landmarks::from_points([
-            (3, [1.0, 2.0, 3.0]),
-            (5, [f64::NAN, 0.0, 1.0]),
-            (7, [0.0, 0.0, f64::INFINITY]),
-            (9, [-1.0, 0.5, 4.0]),
+            (3, at(1.0, 2.0, 3.0, 0.01)),
+            (5, at(f64::NAN, 0.0, 1.0, 0.01)),
+            (7, at(0.0, 0.0, f64::INFINITY, 0.01)),
+            (8, at(0.0, 0.0, 1.0, f64::NAN)),
+            (9, at(-1.0, 0.5, 4.0, 0.2)),
         ]);
         assert_eq!(l.len(), 2);
-        assert_eq!(l.get(3), Some(&Vector3::new(1.0, 2.0, 3.0)));
-        assert_eq!(l.get(9), Some(&Vector3::new(-1.0, 0.5, 4.0)));
-        assert!(l.get(5).is_none() && l.get(7).is_none() && l.get(4).is_none());
+        assert_eq!(
+            l.get(3).map(|l| l.point_w),
+            Some(Vector3::new(1.0, 2.0, 3.0))
+        );
+        assert_eq!(l.get(9).map(|l| l.relative_depth_sigma), Some(0.2));
+        assert!(l.get(5).is_none() && l.get(7).is_none() && l.get(8).is_none());
+        assert!(l.get(4).is_none());
         assert!(Landmarks::default().is_empty());
     }
 }

@@ -35,7 +35,7 @@ pub mod xfeat;
 #[cfg(feature = "onnx")]
 pub use crate::onnx::{ExecutionProvider, OnnxConfig};
 pub use geometric::{Geometric, GeometricConfig, TwoViewConfig};
-pub use landmarks::Landmarks;
+pub use landmarks::{Landmark, Landmarks};
 
 use crate::error::{Error, Result};
 use crate::geometry::{Intrinsics, So3};

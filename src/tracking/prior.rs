@@ -81,6 +81,11 @@ pub struct PriorConfig {
     /// discontinuity, outside) takes its track's landmark when the mapper has one
     /// ([`fill_from_landmarks`]).
     pub landmark_fill: bool,
+    /// Largest predicted relative depth error of a landmark the fill uses (0.1: a parallax of
+    /// about 4.6 degrees at 1 px noise and f = 177 px). Measured on KITTI 06 at 1/4 resolution:
+    /// with every landmark the fill helped the replays of 1..5-frame steps but cost 0.11 m on the
+    /// 1..3 replay seed 1; with this bound that replay was as before.
+    pub landmark_max_relative_depth_sigma: f64,
 }
 
 impl Default for PriorConfig {
@@ -96,6 +101,7 @@ impl Default for PriorConfig {
             good_min_inlier_ratio: 0.5,
             motion_min_consensus: 1.0,
             landmark_fill: false,
+            landmark_max_relative_depth_sigma: 0.1,
         }
     }
 }
@@ -113,6 +119,17 @@ impl PriorConfig {
             return Err(Error::invalid(
                 "prior.max_depth_jump",
                 format!("{} is not finite and >= 0", self.max_depth_jump),
+            ));
+        }
+        if !(self.landmark_max_relative_depth_sigma.is_finite()
+            && self.landmark_max_relative_depth_sigma > 0.0)
+        {
+            return Err(Error::invalid(
+                "prior.landmark_max_relative_depth_sigma",
+                format!(
+                    "{} is not finite and > 0",
+                    self.landmark_max_relative_depth_sigma
+                ),
             ));
         }
         if !self.min_confidence.is_finite() {
@@ -335,8 +352,10 @@ pub fn lift_from_render(
 }
 
 /// Map mode, second source (module docs): every usable correspondence that `lifted` does not
-/// hold yet and whose track has a landmark gets that landmark's world point, when the point lies
-/// in front of frame `k-1`'s camera `t_cw_a` (a landmark behind it belongs to a wrong track).
+/// hold yet and whose track has a well-observed landmark (relative depth sigma at most
+/// [`PriorConfig::landmark_max_relative_depth_sigma`]) gets that landmark's world point, when the
+/// point lies in front of frame `k-1`'s camera `t_cw_a` (a landmark behind it belongs to a wrong
+/// track).
 /// Returns how many were added (also counted in [`LiftedPoints::from_landmarks`]).
 pub fn fill_from_landmarks(
     lifted: &mut LiftedPoints,
@@ -356,13 +375,16 @@ pub fn fill_from_landmarks(
         if have[i] || !usable(c, config)? {
             continue;
         }
-        let Some(p_w) = c.track_id.and_then(|id| landmarks.get(id)) else {
+        let Some(landmark) = c.track_id.and_then(|id| landmarks.get(id)) else {
             continue;
         };
-        if t_cw_a.transform_point(p_w).z <= 0.0 {
+        // `Landmarks` holds finite sigmas only.
+        if landmark.relative_depth_sigma > config.landmark_max_relative_depth_sigma
+            || t_cw_a.transform_point(&landmark.point_w).z <= 0.0
+        {
             continue;
         }
-        lifted.push(i, *p_w, c.pixel_b);
+        lifted.push(i, landmark.point_w, c.pixel_b);
         added += 1;
     }
     lifted.from_landmarks += added;

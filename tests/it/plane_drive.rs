@@ -152,7 +152,12 @@ fn plane_drive_keeps_heading_and_revised_poses_do_no_harm() {
         eprintln!("plane drive (ci, seed {seed}): {f:?}");
         // Regression bounds at today's level (issue targets: heading within 3 degrees, RMS
         // under 5 % of the path, revised poses no worse than the returned ones).
-        assert!(f.ok >= 25, "seed {seed}: {} frames ok", f.ok);
+        assert!(
+            f.ok >= 25,
+            "seed {seed}: {} frames ok, {} weak",
+            f.ok,
+            f.weak
+        );
         assert!(
             f.heading_deg < 6.0,
             "seed {seed}: heading {:.2} deg",

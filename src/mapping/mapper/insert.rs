@@ -144,9 +144,17 @@ impl Mapper {
             &k,
             &self.config.triangulation,
         )?;
-        Ok(crate::pointmap::Landmarks::from_points(
-            tracks.iter().map(|t| (t.track_id, t.point_w)),
-        ))
+        Ok(crate::pointmap::Landmarks::from_points(tracks.iter().map(
+            |t| {
+                (
+                    t.track_id,
+                    crate::pointmap::Landmark {
+                        point_w: nalgebra::Vector3::from(t.point_w),
+                        relative_depth_sigma: t.relative_depth_sigma,
+                    },
+                )
+            },
+        )))
     }
 
     pub(super) fn pose_table(&self) -> std::collections::BTreeMap<u64, Se3> {

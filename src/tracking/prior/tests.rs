@@ -3,6 +3,7 @@ use nalgebra::{Vector2, Vector3};
 use super::*;
 use crate::gaussians::{Gaussian, GaussianMap};
 use crate::geometry::So3;
+use crate::pointmap::Landmark;
 use crate::render::cpu::CpuRasterizer;
 use crate::render::{Camera, Rasterizer, RenderOptions};
 
@@ -366,12 +367,19 @@ fn landmarks_fill_what_the_render_left_out() {
                 confidence: if id == 5 { 0.0 } else { 1.0 },
                 track_id: Some(id),
             });
-            landmark_points.push((id, [p_w.x, p_w.y, p_w.z]));
+            landmark_points.push((
+                id,
+                Landmark {
+                    point_w: p_w,
+                    // Track 11's depth is too poorly determined to be used.
+                    relative_depth_sigma: if id == 11 { 0.5 } else { 0.02 },
+                },
+            ));
         }
     }
     // Track 7's landmark lies behind camera a: a wrong association, never used.
     let behind = t_wc_a.transform_point(&Vector3::new(0.0, 0.0, -3.0));
-    landmark_points[7].1 = [behind.x, behind.y, behind.z];
+    landmark_points[7].1.point_w = behind;
     // Track 9 has no landmark.
     landmark_points.remove(9);
     let landmarks = Landmarks::from_points(landmark_points);
@@ -393,17 +401,17 @@ fn landmarks_fill_what_the_render_left_out() {
         &config,
     )
     .unwrap();
-    // 48 correspondences: 10 lifted; of the other 38 none is 5, 7 or 9 (all below 10), so all
-    // 38 are added.
-    assert_eq!(added, 38);
-    assert_eq!(lifted.from_landmarks, 38);
-    assert_eq!(lifted.points_w.len(), 48);
+    // 48 correspondences: 10 lifted; of the other 38 only track 11 (too uncertain) is left out
+    // (5, 7 and 9 are below 10).
+    assert_eq!(added, 37);
+    assert_eq!(lifted.from_landmarks, 37);
+    assert_eq!(lifted.points_w.len(), 47);
     let mut indices = lifted.correspondence_index.clone();
     indices.sort_unstable();
     indices.dedup();
-    assert_eq!(indices.len(), 48, "a correspondence was lifted twice");
-    // Now with nothing lifted by the render: 5 (confidence), 7 (behind) and 9 (no landmark)
-    // are the ones left out.
+    assert_eq!(indices.len(), 47, "a correspondence was lifted twice");
+    // Now with nothing lifted by the render: 5 (confidence), 7 (behind), 9 (no landmark) and 11
+    // (uncertain) are the ones left out.
     let mut only = LiftedPoints::default();
     let added = fill_from_landmarks(
         &mut only,
@@ -413,12 +421,12 @@ fn landmarks_fill_what_the_render_left_out() {
         &config,
     )
     .unwrap();
-    assert_eq!(added, 45);
+    assert_eq!(added, 44);
     assert!(
         !only
             .correspondence_index
             .iter()
-            .any(|i| [5, 7, 9].contains(i)),
+            .any(|i| [5, 7, 9, 11].contains(i)),
         "{:?}",
         only.correspondence_index
     );
