@@ -81,6 +81,9 @@ pub struct MapperConfig {
     /// The road plane fitted at each keyframe after its BA (for the metric scale from the
     /// camera's height, [`super::metric_scale`]); `None`: not fitted.
     pub road_plane: Option<RoadPlaneSetup>,
+    /// Triangulate the window's tracks after each BA for the tracker
+    /// ([`Mapper::landmarks`]; the system's `tracking.landmarks`). Off: no landmarks are made.
+    pub landmarks: bool,
 }
 
 /// How the mapper fits each keyframe's road plane.
@@ -117,6 +120,7 @@ impl MapperConfig {
             // Off: measured on the synthetic street it cost accuracy (README, "Sky masks").
             sky_mask: None,
             road_plane: None,
+            landmarks: false,
         }
     }
 

@@ -866,6 +866,7 @@ impl SlamConfig {
         // regulariser is a length, so its weight follows the map's unit.
         c.ba.isotropic_weight = (m.lambda_iso * f64::from(scale.isotropic_weight()) / 10.0) as f32;
         c.ba.seed = self.runtime.seed;
+        c.landmarks = self.tracking.landmarks;
         c.ba.background.learnable = m.learn_background;
         if !m.sky_mask {
             c.sky_mask = None;

@@ -47,7 +47,7 @@ fn landmarks_fill_the_map_prior_only_when_asked() {
         figures[1].1
     );
     // At 160x96 neither variant beats constant velocity on this street (README); the bound is
-    // against the render-only run (measured: 0.193 m with landmarks, 0.236 m without).
+    // against the render-only run (measured: 0.254 m with landmarks, 0.236 m without).
     assert!(
         figures[1].2 < 1.25 * figures[0].2,
         "landmarks on: ATE {:.3} against {:.3} without",

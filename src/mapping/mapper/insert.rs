@@ -132,11 +132,12 @@ impl Mapper {
     }
 
     /// The window's tracks triangulated with the keyframe poses as they are now (after the
-    /// bundle adjustment), for the tracker's PnP prior ([`Landmarks`](crate::pointmap::Landmarks)).
+    /// bundle adjustment), for the tracker's PnP prior ([`Landmarks`](crate::pointmap::Landmarks));
+    /// none unless [`MapperConfig::landmarks`](super::MapperConfig::landmarks) asks for them.
     pub fn landmarks(&self) -> Result<crate::pointmap::Landmarks> {
         let k = match self.store.iter().next() {
-            Some(kf) => *kf.intrinsics(),
-            None => return Ok(crate::pointmap::Landmarks::default()),
+            Some(kf) if self.config.landmarks => *kf.intrinsics(),
+            _ => return Ok(crate::pointmap::Landmarks::default()),
         };
         let (tracks, _) = triangulate_tracks(
             &self.window_observations(),
