@@ -103,6 +103,6 @@ mod tests {
         assert_eq!(opt::<usize>(None), "");
         assert_eq!(opt(Some(0.25)), "0.25");
         assert_eq!(quoted("a, \"b\"\nc"), "\"a, \"\"b\"\" c\"");
-        assert_eq!(FRAMES_CSV_HEADER.split(',').count(), 25);
+        assert_eq!(FRAMES_CSV_HEADER.split(',').count(), 26);
     }
 }
