@@ -26,7 +26,9 @@
 //!   [`LocalBundleAdjuster::set_iteration_count`]).
 //! - The poses of the first `pose_window` window entries (newest first: 3 per keyframe, 7 in the
 //!   initial BA) with the tracking rates x 0.5, updated as `T_cw <- Exp(tau) T_cw` every
-//!   iteration; the exposures `(a, b)` of every window view. The fixed keyframe (the first
+//!   iteration; the exposures `(a, b)` of every window view. With `pose_trust` (ours, off in the
+//!   paper's schedule) a free pose is projected back into the trust region around its tracked
+//!   pose after every step ([`pose_anchor`]). The fixed keyframe (the first
 //!   keyframe) moves in neither pose nor exposure, which fixes the gauge (and the brightness
 //!   gauge). Pose and exposure Adam state is created per call, as the reference's
 //!   per-keyframe optimiser; the random older views use their exposures read-only.
@@ -77,6 +79,7 @@ use super::densify::{
     prune_by_covisibility,
 };
 use super::iso::add_isotropic_loss;
+pub use pose_anchor::{PoseAnchor, PoseTrustConfig};
 pub use schedule::EarlyStopConfig;
 use schedule::{EarlyStop, ScheduleClock, sample_window_views};
 
@@ -137,6 +140,9 @@ pub struct ViewState {
     pub t_cw: Se3,
     /// `(a, b)`.
     pub exposure: Exposure,
+    /// The trust region a free pose is projected back into after every step
+    /// ([`pose_anchor`]); `None` leaves it free (the paper).
+    pub anchor: Option<PoseAnchor>,
 }
 
 impl ViewState {
@@ -145,6 +151,7 @@ impl ViewState {
         Self {
             t_cw,
             exposure: Exposure::IDENTITY,
+            anchor: None,
         }
     }
 }
@@ -257,6 +264,9 @@ pub struct BaConfig {
     /// Stop a call once its loss stops falling ([`schedule`], "Convergence stop"); `None` runs
     /// every iteration (the paper).
     pub early_stop: Option<EarlyStopConfig>,
+    /// Keep every free keyframe pose within the tracker's trust region of its tracked pose
+    /// ([`pose_anchor`]); `None` leaves the poses free (the paper).
+    pub pose_trust: Option<PoseTrustConfig>,
 }
 
 impl BaConfig {
@@ -286,6 +296,7 @@ impl BaConfig {
             seed: 0,
             views_per_iteration: 0,
             early_stop: None,
+            pose_trust: None,
         }
     }
 
@@ -319,6 +330,9 @@ impl BaConfig {
         }
         if let Some(e) = &self.early_stop {
             e.validate()?;
+        }
+        if let Some(t) = &self.pose_trust {
+            t.validate()?;
         }
         Ok(())
     }
@@ -785,6 +799,9 @@ impl LocalBundleAdjuster {
                 if free[k] {
                     let tau = nalgebra::Vector6::from_column_slice(&delta[..6]);
                     state.t_cw = state.t_cw.left_update(&tau);
+                    if let Some(anchor) = &state.anchor {
+                        state.t_cw = anchor.project(&state.t_cw);
+                    }
                 }
                 state.exposure.log_gain += delta[EXPOSURE_A];
                 state.exposure.bias += delta[EXPOSURE_B];
@@ -883,6 +900,7 @@ impl LocalBundleAdjuster {
     }
 }
 
+pub mod pose_anchor;
 pub mod schedule;
 mod view_loss;
 

@@ -54,6 +54,8 @@ pub struct Keyframe {
     frame_id: u64,
     timestamp: Timestamp,
     t_cw: Se3,
+    tracked_t_cw: Se3,
+    tracked_step: f64,
     exposure: Exposure,
     image: ImageF32,
     intrinsics: Intrinsics,
@@ -138,6 +140,8 @@ impl Keyframe {
             frame_id,
             timestamp,
             t_cw,
+            tracked_t_cw: t_cw,
+            tracked_step: 0.0,
             exposure: Exposure::IDENTITY,
             image,
             intrinsics,
@@ -155,6 +159,26 @@ impl Keyframe {
     pub fn with_exposure(mut self, exposure: Exposure) -> Result<Self> {
         check_exposure("keyframe.exposure", exposure)?;
         self.exposure = exposure;
+        Ok(self)
+    }
+
+    /// Sets the tracked pose and the distance of its centre from the previous keyframe's tracked
+    /// centre (scene units), which size the bundle adjustment's trust region
+    /// ([`super::ba::pose_anchor`]); by default the tracked pose is the keyframe's pose and
+    /// the step 0.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for a non-finite pose or a step that is not finite and `>= 0`.
+    pub fn with_tracked(mut self, tracked_t_cw: Se3, tracked_step: f64) -> Result<Self> {
+        check_pose("keyframe.tracked_t_cw", &tracked_t_cw)?;
+        if !(tracked_step.is_finite() && tracked_step >= 0.0) {
+            return Err(Error::invalid(
+                "keyframe.tracked_step",
+                format!("{tracked_step} is not finite and >= 0"),
+            ));
+        }
+        self.tracked_t_cw = tracked_t_cw;
+        self.tracked_step = tracked_step;
         Ok(self)
     }
 
@@ -244,6 +268,17 @@ impl Keyframe {
     /// Camera-from-world pose.
     pub fn t_cw(&self) -> &Se3 {
         &self.t_cw
+    }
+
+    /// The pose the tracker gave the keyframe (moved with every gauge change, never by the BA).
+    pub fn tracked_t_cw(&self) -> &Se3 {
+        &self.tracked_t_cw
+    }
+
+    /// Distance of the tracked centre from the previous keyframe's tracked centre, scene units
+    /// (0 for the first keyframe and for restored keyframes saved without it).
+    pub fn tracked_step(&self) -> f64 {
+        self.tracked_step
     }
 
     /// Camera centre in world coordinates, `-R^T t`.
@@ -708,6 +743,8 @@ impl KeyframeStore {
     pub fn change_gauge(&mut self, gauge: &crate::geometry::gauge::GaugeChange) {
         for e in self.entries.values_mut() {
             e.keyframe.t_cw = gauge.t_cw(&e.keyframe.t_cw);
+            e.keyframe.tracked_t_cw = gauge.t_cw(&e.keyframe.tracked_t_cw);
+            e.keyframe.tracked_step *= gauge.scale;
             e.keyframe.median_depth *= gauge.scale;
         }
     }

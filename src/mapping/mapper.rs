@@ -38,7 +38,7 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::render::{Camera, Rasterizer, RenderOutput};
 
-use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, ViewState};
+use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, PoseTrustConfig, ViewState};
 use super::dense::{DenseCandidates, DenseInsertionConfig};
 use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{InsertionConfig, MapView};
@@ -641,6 +641,16 @@ impl Mapper {
             .next_id()
             .ok_or_else(|| Error::InvalidState("mapper: keyframe ids exhausted".into()))?;
         let median_depth = self.scale.reference_depth() as f64;
+        // The tracked step sizes the BA's trust region: measured between tracked poses, so that
+        // what the BA did to the previous keyframe does not widen or narrow this one's.
+        let tracked_step = self
+            .store
+            .window_ids()
+            .first()
+            .and_then(|id| self.store.get(*id))
+            .map_or(0.0, |prev| {
+                (centre_of(&k.t_cw) - centre_of(prev.tracked_t_cw())).norm()
+            });
         let obs: Vec<super::keyframes::TrackObservation> = k
             .observations
             .iter()
@@ -656,6 +666,7 @@ impl Mapper {
             median_depth,
         )?
         .with_exposure(k.exposure)?
+        .with_tracked(k.t_cw, tracked_step)?
         .with_observations(obs)?;
         if let Some(m) = k.mask {
             kf = kf.with_mask(m)?;
@@ -809,6 +820,7 @@ impl Mapper {
         );
         older_ids.sort_unstable();
         older_ids.dedup();
+        let trust = self.config.ba.pose_trust;
         let (report, states) = {
             let views: Vec<BaView<'_>> = window_ids
                 .iter()
@@ -818,7 +830,7 @@ impl Mapper {
             let mut states: Vec<ViewState> = window_ids
                 .iter()
                 .filter_map(|id| self.store.get(*id))
-                .map(view_state)
+                .map(|k| view_state(k, trust))
                 .collect();
             let older: Vec<BaView<'_>> = older_ids
                 .iter()
@@ -828,7 +840,7 @@ impl Mapper {
             let older_states: Vec<ViewState> = older_ids
                 .iter()
                 .filter_map(|id| self.store.get(*id))
-                .map(view_state)
+                .map(|k| view_state(k, trust))
                 .collect();
             let mut run = if initial {
                 BaRun::initial(&self.config.ba, self.fixed_keyframe)
@@ -902,10 +914,15 @@ fn ba_view(k: &Keyframe) -> BaView<'_> {
     }
 }
 
-fn view_state(k: &Keyframe) -> ViewState {
+fn view_state(k: &Keyframe, trust: Option<PoseTrustConfig>) -> ViewState {
     let mut s = ViewState::new(*k.t_cw());
     s.exposure = k.exposure();
+    s.anchor = trust.map(|t| t.anchor(*k.tracked_t_cw(), k.tracked_step(), k.median_depth()));
     s
+}
+
+fn centre_of(t_cw: &Se3) -> nalgebra::Vector3<f64> {
+    -(t_cw.rotation.inverse().act(&t_cw.translation))
 }
 
 /// Largest BA iteration counter [`Mapper::restore`] accepts (10^9: more than 6 million

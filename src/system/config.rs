@@ -257,6 +257,11 @@ pub struct MappingSection {
     /// scale mapper, eq. 9-10) or `fixed` (the ablation without a scale mapper: the first
     /// pair's scale for all; `crate::system::pair_scale`).
     pub pointmap_scale: crate::system::pair_scale::PointmapScaleMode,
+    /// Keep each keyframe's bundle-adjusted pose within the tracker's trust region of its
+    /// tracked pose (the gate's `tracking.gate_step_fraction` of its tracked step from the
+    /// previous keyframe, at least 1 % of its median depth, and `tracking.gate_max_rotation_deg`;
+    /// `crate::mapping::ba::pose_anchor`). Off is the paper: the BA moves the poses freely.
+    pub pose_trust: bool,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
     /// mapper, so nothing is inserted, densified, pruned or bundle-adjusted. An instance in this
@@ -282,6 +287,7 @@ impl Default for MappingSection {
             max_stored_keyframes: 256,
             learn_background: true,
             sky_mask: false,
+            pose_trust: false,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }
@@ -867,6 +873,11 @@ impl SlamConfig {
         c.ba.isotropic_weight = (m.lambda_iso * f64::from(scale.isotropic_weight()) / 10.0) as f32;
         c.ba.seed = self.runtime.seed;
         c.landmarks = self.tracking.landmarks;
+        c.ba.pose_trust = m.pose_trust.then(|| crate::mapping::ba::PoseTrustConfig {
+            max_step_fraction: self.tracking.gate_step_fraction,
+            max_rotation_deg: self.tracking.gate_max_rotation_deg,
+            ..crate::mapping::ba::PoseTrustConfig::default()
+        });
         c.ba.background.learnable = m.learn_background;
         if !m.sky_mask {
             c.sky_mask = None;

@@ -7,9 +7,9 @@
 //! of the last camera's orientation relative to the first's: the truth has none), and the RMS of
 //! the camera centres after the best scale about frame 0 (a stricter fit than Sim(3): no rotation
 //! may hide a heading error), for the poses each push returned and for the poses after the
-//! bundle adjustment revised them.
+//! bundle adjustment revised them. One texture runs through the Rust API, the other through the C
+//! API (`ogs_create`, `ogs_push_frame`, `ogs_get_trajectory`), as the vehicle software calls it.
 
-use opengs_slam::Timestamp;
 use opengs_slam::dataset::{PlaneDrive, PlaneDriveConfig, Sequence};
 use opengs_slam::geometry::Se3;
 use opengs_slam::imgproc::{ImageView, PixelFormat};
@@ -63,39 +63,164 @@ fn heading_deg(est: &[nalgebra::Vector3<f64>], truth: &[nalgebra::Vector3<f64>])
         .to_degrees()
 }
 
-pub(crate) fn run_plane_drive(preset: &str, drive: PlaneDriveConfig) -> PlaneDriveFigures {
-    let seq = PlaneDrive::new(drive).unwrap();
-    let config = SlamConfig::preset(preset, camera_of(&seq)).unwrap();
+/// The poses of one run: each push's returned pose (the first pose initialisation fixed for
+/// the frames pushed before it, what a consumer would have next), the final trajectory, and
+/// the final states.
+struct DrivePoses {
+    returned_wc: Vec<Se3>,
+    revised_wc: Vec<Se3>,
+    revised_keyframe: Vec<bool>,
+    revised_state: Vec<FrameState>,
+}
+
+/// Pushes the drive through the Rust API.
+fn drive_rust(seq: &PlaneDrive, preset: &str) -> DrivePoses {
+    let config = SlamConfig::preset(preset, camera_of(seq)).unwrap();
     let mut slam = Slam::new(config).unwrap();
     let mut returned = Vec::new();
-    let mut truth = Vec::new();
-    let mut stamps: Vec<Timestamp> = Vec::new();
     for i in 0..seq.len() {
         let f = seq.frame(i).unwrap();
         let (w, h) = f.image.dimensions();
         let view = ImageView::packed(w, h, PixelFormat::Rgb8, f.image.as_raw());
-        let r = slam.push_frame(&view, f.timestamp, None).unwrap();
-        returned.push(r);
-        truth.push(f.ground_truth_t_cw.unwrap().inverse());
-        stamps.push(f.timestamp);
+        returned.push(slam.push_frame(&view, f.timestamp, None).unwrap());
     }
     slam.finish().unwrap();
     let revised: Vec<_> = slam.trajectory().to_vec();
     assert_eq!(revised.len(), seq.len());
-    // Frames pushed before the two-view start come back provisional; the first pose that
-    // initialisation fixed counts as returned for them (what a consumer would have next).
-    let returned_wc: Vec<Se3> = returned
-        .iter()
-        .zip(&revised)
-        .map(|(r, v)| {
-            if r.state == FrameState::Initializing {
-                v.t_wc
-            } else {
-                r.t_wc
-            }
-        })
+    DrivePoses {
+        returned_wc: returned
+            .iter()
+            .zip(&revised)
+            .map(|(r, v)| {
+                if r.state == FrameState::Initializing {
+                    v.t_wc
+                } else {
+                    r.t_wc
+                }
+            })
+            .collect(),
+        revised_wc: revised.iter().map(|r| r.t_wc).collect(),
+        revised_keyframe: revised.iter().map(|r| r.is_keyframe).collect(),
+        revised_state: revised.iter().map(|r| r.state).collect(),
+    }
+}
+
+/// Pushes the drive through the C API, as a C caller would: `ogs_create` with the `ci` preset
+/// and the drive's camera, `ogs_push_frame` per frame, `ogs_finish`, `ogs_get_trajectory`.
+fn drive_c_api(seq: &PlaneDrive) -> DrivePoses {
+    use opengs_slam::ffi::{
+        OgsFrameResult, OgsFrameState, OgsImage, OgsPixelFormat, OgsPreset, OgsStatus, ogs_create,
+        ogs_finish, ogs_get_trajectory, ogs_push_frame,
+    };
+    let k = seq.calibration().intrinsics;
+    let mut c = crate::ffi::config();
+    c.preset = OgsPreset::Ci as u32;
+    c.camera.width = k.width;
+    c.camera.height = k.height;
+    c.camera.fx = k.fx;
+    c.camera.fy = k.fy;
+    c.camera.cx = k.cx;
+    c.camera.cy = k.cy;
+    let mut slam = std::ptr::null_mut();
+    // SAFETY: a valid config and out pointer.
+    let s = unsafe { ogs_create(&c, &mut slam) };
+    assert_eq!(s, OgsStatus::Ok, "{}", crate::ffi::last_error());
+    let instance = crate::ffi::Instance(slam);
+    let pose =
+        |r: &OgsFrameResult| Se3::from_matrix(&nalgebra::Matrix4::from_row_slice(&r.t_wc)).unwrap();
+    let mut returned = Vec::new();
+    for i in 0..seq.len() {
+        let f = seq.frame(i).unwrap();
+        let (w, h) = f.image.dimensions();
+        let px = f.image.as_raw();
+        let img = OgsImage {
+            data: px.as_ptr(),
+            data_len: px.len(),
+            width: w,
+            height: h,
+            stride_bytes: w as usize * 3,
+            format: OgsPixelFormat::Rgb8 as u32,
+        };
+        // SAFETY: all-zero is a valid OgsFrameResult.
+        let mut r: OgsFrameResult = unsafe { std::mem::zeroed() };
+        // SAFETY: live instance; the pixels outlive the call; no mask; a writable result.
+        let s = unsafe {
+            ogs_push_frame(
+                instance.0,
+                &img,
+                f.timestamp.nanos(),
+                std::ptr::null(),
+                &mut r,
+            )
+        };
+        assert_eq!(s, OgsStatus::Ok, "frame {i}: {}", crate::ffi::last_error());
+        returned.push(r);
+    }
+    // SAFETY: live instance.
+    assert_eq!(unsafe { ogs_finish(instance.0) }, OgsStatus::Ok);
+    let mut count = 0usize;
+    // SAFETY: live instance; a size query with no buffer.
+    unsafe { ogs_get_trajectory(instance.0, std::ptr::null_mut(), 0, &mut count) };
+    assert_eq!(count, seq.len());
+    // SAFETY: all-zero is a valid OgsFrameResult.
+    let mut revised: Vec<OgsFrameResult> = vec![unsafe { std::mem::zeroed() }; count];
+    // SAFETY: a buffer of `count` results.
+    let s = unsafe { ogs_get_trajectory(instance.0, revised.as_mut_ptr(), count, &mut count) };
+    assert_eq!(s, OgsStatus::Ok, "{}", crate::ffi::last_error());
+    let state = |r: &OgsFrameResult| match r.state {
+        x if x == OgsFrameState::Ok as u32 => FrameState::Ok,
+        x if x == OgsFrameState::Weak as u32 => FrameState::Weak,
+        x if x == OgsFrameState::Lost as u32 => FrameState::Lost,
+        x if x == OgsFrameState::External as u32 => FrameState::External,
+        _ => FrameState::Initializing,
+    };
+    DrivePoses {
+        returned_wc: returned
+            .iter()
+            .zip(&revised)
+            .map(|(r, v)| {
+                if r.state == OgsFrameState::Initializing as u32 {
+                    pose(v)
+                } else {
+                    pose(r)
+                }
+            })
+            .collect(),
+        revised_wc: revised.iter().map(pose).collect(),
+        revised_keyframe: revised.iter().map(|r| r.is_keyframe == 1).collect(),
+        revised_state: revised.iter().map(state).collect(),
+    }
+}
+
+/// Which API a run goes through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Api {
+    Rust,
+    C,
+}
+
+pub(crate) fn run_plane_drive(
+    api: Api,
+    preset: &str,
+    drive: PlaneDriveConfig,
+) -> PlaneDriveFigures {
+    let seq = PlaneDrive::new(drive).unwrap();
+    let truth: Vec<Se3> = (0..seq.len())
+        .map(|i| seq.frame(i).unwrap().ground_truth_t_cw.unwrap().inverse())
         .collect();
-    let revised_wc: Vec<Se3> = revised.iter().map(|r| r.t_wc).collect();
+    let poses = match api {
+        Api::Rust => drive_rust(&seq, preset),
+        Api::C => {
+            assert_eq!(preset, "ci", "the C API run uses OGS_PRESET_CI");
+            drive_c_api(&seq)
+        }
+    };
+    let DrivePoses {
+        returned_wc,
+        revised_wc,
+        revised_keyframe,
+        revised_state,
+    } = poses;
     let g = centres_in_first_camera(&truth);
     let e_ret = centres_in_first_camera(&returned_wc);
     let e_rev = centres_in_first_camera(&revised_wc);
@@ -103,17 +228,17 @@ pub(crate) fn run_plane_drive(preset: &str, drive: PlaneDriveConfig) -> PlaneDri
         .angle()
         .to_degrees();
     if std::env::var_os("OGS_PLANE_TRACE").is_some() {
-        for (i, (r, v)) in returned_wc.iter().zip(&revised).enumerate() {
+        for (i, r) in returned_wc.iter().enumerate() {
             let w = (revised_wc[0].rotation.inverse() * r.rotation)
                 .log()
                 .map(f64::to_degrees);
-            let wr = (revised_wc[0].rotation.inverse() * v.t_wc.rotation)
+            let wr = (revised_wc[0].rotation.inverse() * revised_wc[i].rotation)
                 .log()
                 .map(f64::to_degrees);
             eprintln!(
                 "frame {i:2} {:?} kf={} returned c=({:+.3} {:+.3} {:+.3}) rot=({:+.2} {:+.2} {:+.2}) revised rot=({:+.2} {:+.2} {:+.2})",
-                v.state,
-                v.is_keyframe,
+                revised_state[i],
+                revised_keyframe[i],
                 e_ret[i].x,
                 e_ret[i].y,
                 e_ret[i].z,
@@ -126,7 +251,7 @@ pub(crate) fn run_plane_drive(preset: &str, drive: PlaneDriveConfig) -> PlaneDri
             );
         }
     }
-    let count = |s: FrameState| revised.iter().filter(|r| r.state == s).count();
+    let count = |s: FrameState| revised_state.iter().filter(|&&r| r == s).count();
     PlaneDriveFigures {
         heading_deg: heading_deg(&e_rev, &g),
         rotation_drift_deg: drift,
@@ -140,16 +265,17 @@ pub(crate) fn run_plane_drive(preset: &str, drive: PlaneDriveConfig) -> PlaneDri
 
 #[test]
 fn plane_drive_keeps_heading_and_revised_poses_do_no_harm() {
-    // Two textures: one run costs about 20 s on two cores.
-    for seed in [0, 2] {
+    // Two textures, one through each API: one run costs about 20 s on two cores.
+    for (api, seed) in [(Api::Rust, 0), (Api::C, 2)] {
         let f = run_plane_drive(
+            api,
             "ci",
             PlaneDriveConfig {
                 seed,
                 ..PlaneDriveConfig::default()
             },
         );
-        eprintln!("plane drive (ci, seed {seed}): {f:?}");
+        eprintln!("plane drive (ci, {api:?} API, seed {seed}): {f:?}");
         // Regression bounds at today's level (issue targets: heading within 3 degrees, RMS
         // under 5 % of the path, revised poses no worse than the returned ones).
         assert!(

@@ -576,3 +576,91 @@ fn unsampled_window_views_do_not_step() {
     assert_ne!(states[0], before[0], "the newest keyframe moves");
     assert_eq!(&states[1..], &before[1..], "the unrendered views stay");
 }
+
+#[test]
+fn anchored_poses_move_towards_the_truth_but_never_leave_their_trust_region() {
+    // The newest three poses start 3 % of the median depth and 1 degree off, each anchored at
+    // its start with a third of that: the BA pulls them towards the truth, the projection stops
+    // them at the region's edge, and the unanchored run of the same seed goes further.
+    let sc = scene(9);
+    let window_frames = [8usize, 6, 4, 2, 0];
+    let mut map = GaussianMap::new();
+    for i in [0, 4, 8] {
+        sc.add_gaussians(&mut map, i);
+    }
+    let truth: Vec<Se3> = window_frames.iter().map(|&i| sc.t_cw(i)).collect();
+    let window: Vec<BaView> = window_frames.iter().map(|&i| sc.view(i, false)).collect();
+    let scale = SceneScale::monocular();
+    let gate = BudgetGate::new(MapBudget::UNLIMITED);
+    let mut rng = Pcg32::new(100);
+    let mut start: Vec<ViewState> = truth.iter().map(|t| ViewState::new(*t)).collect();
+    for s in start.iter_mut().take(3) {
+        let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
+        let c = centre(&s.t_cw) + dir * 0.03;
+        s.t_cw = Se3::new(r, -(r.act(&c)));
+    }
+    let anchors: Vec<PoseAnchor> = start
+        .iter()
+        .map(|s| PoseAnchor {
+            t_cw: s.t_cw,
+            max_translation: 0.01,
+            max_rotation_rad: (1.0f64 / 3.0).to_radians(),
+        })
+        .collect();
+    let run_ba = |anchored: bool| -> Vec<ViewState> {
+        let mut states = start.clone();
+        if anchored {
+            for (s, a) in states.iter_mut().zip(&anchors).take(3) {
+                s.anchor = Some(*a);
+            }
+        }
+        let config = BaConfig::reference(&scale);
+        let mut ba = LocalBundleAdjuster::new(config, map.len()).expect("adjuster");
+        let mut m = map.clone();
+        let run = BaRun {
+            iterations: 60,
+            ..BaRun::per_keyframe(&config, Some(0))
+        };
+        ba.run(
+            &mut CpuRasterizer::new(),
+            &mut m,
+            &gate,
+            &window,
+            &mut states,
+            &[],
+            &[],
+            &run,
+        )
+        .expect("ba");
+        states
+    };
+    let anchored = run_ba(true);
+    let free = run_ba(false);
+    for k in 0..3 {
+        let a = &anchors[k];
+        let moved = (centre(&anchored[k].t_cw) - centre(&a.t_cw)).norm();
+        let e_start = (centre(&start[k].t_cw) - centre(&truth[k])).norm();
+        let e_anchored = (centre(&anchored[k].t_cw) - centre(&truth[k])).norm();
+        let e_free = (centre(&free[k].t_cw) - centre(&truth[k])).norm();
+        eprintln!(
+            "pose {k}: moved {moved:.4} of {:.4}; centre error {e_start:.4} -> anchored \
+             {e_anchored:.4}, free {e_free:.4}",
+            a.max_translation
+        );
+        assert!(
+            a.contains(&anchored[k].t_cw, 1e-9),
+            "pose {k} left its region"
+        );
+        assert!(
+            moved > 0.5 * a.max_translation,
+            "pose {k} barely moved: {moved}"
+        );
+        assert!(e_anchored < e_start, "pose {k}: {e_start} -> {e_anchored}");
+        assert!(
+            e_free < e_anchored,
+            "pose {k}: free {e_free}, anchored {e_anchored}"
+        );
+    }
+}

@@ -293,10 +293,20 @@ pub struct KeyframeRecord {
     pub has_mask: bool,
     /// Camera-from-world pose.
     pub t_cw: Se3,
+    /// The pose the tracker gave it ([`crate::mapping::keyframes::Keyframe::tracked_t_cw`]).
+    pub tracked_t_cw: Se3,
+    /// Its tracked step from the previous keyframe, map units.
+    pub tracked_step: f64,
 }
 
 const KEYFRAMES_HEADER: &str = "# keyframe_id frame_id timestamp_ns median_depth exposure_a \
-                                exposure_b mask T_cw(3x4 row-major)\n";
+                                exposure_b mask T_cw(3x4 row-major) tracked_T_cw(3x4 row-major) \
+                                tracked_step\n";
+
+/// Fields of a keyframe line written before the tracked pose and step were appended: such a
+/// line reads as tracked where it stands, with step 0.
+const KEYFRAME_FIELDS_WITHOUT_TRACKED: usize = 19;
+const KEYFRAME_FIELDS: usize = 32;
 
 /// The keyframe table: a header line, then one line per keyframe with every float in Rust's
 /// shortest round-trip notation.
@@ -316,7 +326,10 @@ pub fn encode_keyframes(records: &[KeyframeRecord]) -> String {
         for v in k.t_cw.to_rows_3x4() {
             text.push_str(&format!(" {v:e}"));
         }
-        text.push('\n');
+        for v in k.tracked_t_cw.to_rows_3x4() {
+            text.push_str(&format!(" {v:e}"));
+        }
+        text.push_str(&format!(" {:e}\n", k.tracked_step));
     }
     text
 }
@@ -401,12 +414,29 @@ fn data_lines<'a>(text: &'a str, path: &Path) -> Result<impl Iterator<Item = (us
 pub fn decode_keyframes(text: &str, path: &Path) -> Result<Vec<KeyframeRecord>> {
     let mut out = Vec::new();
     for (number, line) in data_lines(text, path)? {
-        let l = Line::new(path, number, line, 19)?;
-        let mut m = [0.0f64; 12];
-        for (j, v) in m.iter_mut().enumerate() {
-            *v = l.finite(7 + j, "pose entry")?;
-        }
-        let t_cw = Se3::from_rows_3x4(&m).map_err(|e| l.error(format!("pose: {e}")))?;
+        let expected = if line.split_whitespace().count() == KEYFRAME_FIELDS_WITHOUT_TRACKED {
+            KEYFRAME_FIELDS_WITHOUT_TRACKED
+        } else {
+            KEYFRAME_FIELDS
+        };
+        let l = Line::new(path, number, line, expected)?;
+        let pose_at = |first: usize, what: &str| -> Result<Se3> {
+            let mut m = [0.0f64; 12];
+            for (j, v) in m.iter_mut().enumerate() {
+                *v = l.finite(first + j, &format!("{what} entry"))?;
+            }
+            Se3::from_rows_3x4(&m).map_err(|e| l.error(format!("{what}: {e}")))
+        };
+        let t_cw = pose_at(7, "pose")?;
+        let (tracked_t_cw, tracked_step) = if expected == KEYFRAME_FIELDS {
+            let step = l.finite(31, "tracked step")?;
+            if step < 0.0 {
+                return Err(l.error(format!("tracked step {step} is negative")));
+            }
+            (pose_at(19, "tracked pose")?, step)
+        } else {
+            (t_cw, 0.0)
+        };
         out.push(KeyframeRecord {
             keyframe_id: l.parse(0, "keyframe id")?,
             frame_id: l.parse(1, "frame id")?,
@@ -415,6 +445,8 @@ pub fn decode_keyframes(text: &str, path: &Path) -> Result<Vec<KeyframeRecord>> 
             exposure: Exposure::new(l.finite(4, "exposure a")?, l.finite(5, "exposure b")?),
             has_mask: l.flag(6, "mask flag")?,
             t_cw,
+            tracked_t_cw,
+            tracked_step,
         });
     }
     Ok(out)
@@ -603,6 +635,8 @@ mod tests {
                 exposure: Exposure::new(1e-17, -0.25),
                 has_mask: i == 1,
                 t_cw: pose(f64::from(i)),
+                tracked_t_cw: pose(f64::from(i) + 0.5),
+                tracked_step: 0.25 * f64::from(i),
             })
             .collect();
         let text = encode_keyframes(&records);
@@ -613,11 +647,35 @@ mod tests {
                 (b.keyframe_id, b.frame_id, b.timestamp, b.has_mask)
             );
             assert_eq!((a.median_depth, a.exposure), (b.median_depth, b.exposure));
-            let (ma, mb) = (a.t_cw.to_rows_3x4(), b.t_cw.to_rows_3x4());
-            for (x, y) in ma.iter().zip(&mb) {
-                assert!((x - y).abs() <= 1e-15, "{x} {y}");
+            assert_eq!(a.tracked_step, b.tracked_step);
+            for (pa, pb) in [(a.t_cw, b.t_cw), (a.tracked_t_cw, b.tracked_t_cw)] {
+                let (ma, mb) = (pa.to_rows_3x4(), pb.to_rows_3x4());
+                for (x, y) in ma.iter().zip(&mb) {
+                    assert!((x - y).abs() <= 1e-15, "{x} {y}");
+                }
             }
         }
+        // A table written before the tracked columns: tracked where it stands, step 0.
+        let old: String = text
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split_whitespace().collect();
+                if l.starts_with('#') {
+                    format!("{l}\n")
+                } else {
+                    format!("{}\n", f[..19].join(" "))
+                }
+            })
+            .collect();
+        let back = decode_keyframes(&old, path()).unwrap();
+        assert_eq!(
+            back[2].tracked_t_cw.to_rows_3x4(),
+            back[2].t_cw.to_rows_3x4()
+        );
+        assert_eq!(back[2].tracked_step, 0.0);
+        let negative = text.replacen(" 5e-1\n", " -5e-1\n", 1);
+        assert_ne!(negative, text);
+        assert!(decode_keyframes(&negative, path()).is_err());
         // Line 3 is the second keyframe (line 1 is the header).
         let bad = text.replacen(" 10 ", " ten ", 1);
         let e = decode_keyframes(&bad, path()).unwrap_err();

@@ -237,6 +237,7 @@ fn read_keyframes(
             r.median_depth,
         )
         .and_then(|k| k.with_exposure(r.exposure))
+        .and_then(|k| k.with_tracked(r.tracked_t_cw, r.tracked_step))
         .and_then(|k| k.with_observations(obs))
         .map_err(bad)?;
         if r.has_mask {

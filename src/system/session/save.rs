@@ -94,6 +94,8 @@ fn write_mapper_files(mapper: &Mapper, dir: &Path) -> Result<MapperFiles> {
             exposure: k.exposure(),
             has_mask: k.mask().is_some(),
             t_cw: *k.t_cw(),
+            tracked_t_cw: *k.tracked_t_cw(),
+            tracked_step: k.tracked_step(),
         });
     }
     files.push(write_file(
