@@ -9,7 +9,8 @@
 //! - `reference` (= `Default`): the reference implementation's values at a reduced working
 //!   resolution where the paper's full resolution is not needed for the method (see each field).
 //! - `paper`: the exact reference values (full resolution, Adam, 100 tracking iterations,
-//!   150 mapping iterations per keyframe).
+//!   150 mapping iterations per keyframe), the paper's pointmap prior and chained scale, and
+//!   bundle-adjusted poses free of the tracker's trust region (`mapping.pose_trust` off).
 //! - `cpu`: the CPU profile: quarter-size mapping, Levenberg-Marquardt tracking on a 3-level
 //!   pyramid, capped iterations, aimed at a 51-frame KITTI run in about 15 minutes on 2 cores.
 //! - `ci`: small images and iteration counts for scenario tests (60 mapping iterations per
@@ -260,7 +261,8 @@ pub struct MappingSection {
     /// Keep each keyframe's bundle-adjusted pose within the tracker's trust region of its
     /// tracked pose (the gate's `tracking.gate_step_fraction` of its tracked step from the
     /// previous keyframe, at least 1 % of its median depth, and `tracking.gate_max_rotation_deg`;
-    /// `crate::mapping::ba::pose_anchor`). Off is the paper: the BA moves the poses freely.
+    /// `crate::mapping::ba::pose_anchor`). On by default; off (the `paper` preset) is the
+    /// paper: the BA moves the poses freely. README, "Unseen roads", has the figures.
     pub pose_trust: bool,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
@@ -287,7 +289,7 @@ impl Default for MappingSection {
             max_stored_keyframes: 256,
             learn_background: true,
             sky_mask: false,
-            pose_trust: false,
+            pose_trust: true,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }
@@ -441,6 +443,7 @@ impl SlamConfig {
                 c.mapping.pointmap_scale = crate::system::pair_scale::PointmapScaleMode::Chained;
                 c.tracking.solver = SolverKind::Adam;
                 c.tracking.motion_fallback = false;
+                c.mapping.pose_trust = false;
             }
             "cpu" => {
                 c.frame.tracking_scale = 0.5;

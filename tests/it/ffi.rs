@@ -49,6 +49,18 @@ pub(crate) fn config() -> OgsConfig {
     c
 }
 
+/// [`config`] (the `ci` preset) for a camera `k`.
+pub(crate) fn config_for_camera(k: &opengs_slam::geometry::Intrinsics) -> OgsConfig {
+    let mut c = config();
+    c.camera.width = k.width;
+    c.camera.height = k.height;
+    c.camera.fx = k.fx;
+    c.camera.fy = k.fy;
+    c.camera.cx = k.cx;
+    c.camera.cy = k.cy;
+    c
+}
+
 pub(crate) struct Instance(pub(crate) *mut OgsSlam);
 
 impl Instance {
@@ -604,13 +616,7 @@ fn sessions_save_load_and_continue_through_the_c_api() {
     use opengs_slam::dataset::Sequence;
     let f = fixture();
     let k = f.seq.calibration().intrinsics;
-    let mut c = config();
-    c.camera.width = k.width;
-    c.camera.height = k.height;
-    c.camera.fx = k.fx;
-    c.camera.fy = k.fy;
-    c.camera.cx = k.cx;
-    c.camera.cy = k.cy;
+    let c = config_for_camera(&k);
     let c_str = |p: &std::path::Path| CString::new(p.to_str().unwrap()).unwrap();
     let load = |dir: &CString, cfg: &OgsConfig| {
         let mut out = ptr::dangling_mut::<OgsSlam>();

@@ -46,7 +46,7 @@ impl Instance {
     }
 }
 
-fn rgb(px: &[u8], w: u32, h: u32) -> OgsImage {
+pub(crate) fn rgb(px: &[u8], w: u32, h: u32) -> OgsImage {
     OgsImage {
         data: px.as_ptr(),
         data_len: px.len(),
@@ -306,14 +306,7 @@ fn fixture_config() -> OgsConfig {
         .seq
         .calibration()
         .intrinsics;
-    let mut c = config();
-    c.camera.width = k.width;
-    c.camera.height = k.height;
-    c.camera.fx = k.fx;
-    c.camera.fy = k.fy;
-    c.camera.cx = k.cx;
-    c.camera.cy = k.cy;
-    c
+    crate::ffi::config_for_camera(&k)
 }
 
 /// Paths are bytes on Unix: a map exports to a path that is not UTF-8, and renders work once a

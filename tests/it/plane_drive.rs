@@ -109,18 +109,11 @@ fn drive_rust(seq: &PlaneDrive, preset: &str) -> DrivePoses {
 /// and the drive's camera, `ogs_push_frame` per frame, `ogs_finish`, `ogs_get_trajectory`.
 fn drive_c_api(seq: &PlaneDrive) -> DrivePoses {
     use opengs_slam::ffi::{
-        OgsFrameResult, OgsFrameState, OgsImage, OgsPixelFormat, OgsPreset, OgsStatus, ogs_create,
-        ogs_finish, ogs_get_trajectory, ogs_push_frame,
+        OgsFrameResult, OgsFrameState, OgsPreset, OgsStatus, ogs_create, ogs_finish,
+        ogs_get_trajectory, ogs_push_frame,
     };
-    let k = seq.calibration().intrinsics;
-    let mut c = crate::ffi::config();
-    c.preset = OgsPreset::Ci as u32;
-    c.camera.width = k.width;
-    c.camera.height = k.height;
-    c.camera.fx = k.fx;
-    c.camera.fy = k.fy;
-    c.camera.cx = k.cx;
-    c.camera.cy = k.cy;
+    let c = crate::ffi::config_for_camera(&seq.calibration().intrinsics);
+    assert_eq!(c.preset, OgsPreset::Ci as u32);
     let mut slam = std::ptr::null_mut();
     // SAFETY: a valid config and out pointer.
     let s = unsafe { ogs_create(&c, &mut slam) };
@@ -133,14 +126,7 @@ fn drive_c_api(seq: &PlaneDrive) -> DrivePoses {
         let f = seq.frame(i).unwrap();
         let (w, h) = f.image.dimensions();
         let px = f.image.as_raw();
-        let img = OgsImage {
-            data: px.as_ptr(),
-            data_len: px.len(),
-            width: w,
-            height: h,
-            stride_bytes: w as usize * 3,
-            format: OgsPixelFormat::Rgb8 as u32,
-        };
+        let img = crate::ffi_promises::rgb(px, w, h);
         // SAFETY: all-zero is a valid OgsFrameResult.
         let mut r: OgsFrameResult = unsafe { std::mem::zeroed() };
         // SAFETY: live instance; the pixels outlive the call; no mask; a writable result.
