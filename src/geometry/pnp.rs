@@ -53,7 +53,6 @@ pub struct PnpSolution {
     /// Camera-from-world pose.
     pub t_cw: Se3,
     /// `inliers[i]`: correspondence `i` reprojects within the threshold under `t_cw`.
-    #[allow(dead_code, reason = "only the unit tests use it")]
     pub inliers: Vec<bool>,
     /// Number of inliers.
     pub num_inliers: usize,

@@ -449,6 +449,8 @@ pub struct RoadState {
 }
 
 #[cfg(test)]
+mod test_frames;
+#[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod tests_highway;

@@ -4,6 +4,7 @@ use std::sync::OnceLock;
 
 use nalgebra::{Vector2, Vector3};
 
+use super::test_frames::RenderedFrames;
 use super::*;
 
 /// Resolution of the cheap tests.
@@ -31,23 +32,13 @@ fn street(frames: usize, seed: u64) -> SyntheticStreet {
 
 /// The shared 200-frame street at [`FULL`] and its rendered frames, each rendered once however
 /// many tests (running in parallel) ask for it.
-fn shared() -> &'static (SyntheticStreet, Vec<OnceLock<SyntheticFrame>>) {
-    static S: OnceLock<(SyntheticStreet, Vec<OnceLock<SyntheticFrame>>)> = OnceLock::new();
-    S.get_or_init(|| {
-        (
-            street_at(FULL, 200, 0),
-            RENDERED.iter().map(|_| OnceLock::new()).collect(),
-        )
-    })
+fn shared() -> &'static RenderedFrames {
+    static S: OnceLock<RenderedFrames> = OnceLock::new();
+    S.get_or_init(|| RenderedFrames::new(street_at(FULL, 200, 0), &RENDERED))
 }
 
 fn frame(i: usize) -> &'static SyntheticFrame {
-    let (st, cache) = shared();
-    let slot = RENDERED
-        .iter()
-        .position(|&r| r == i)
-        .expect("frame listed in RENDERED");
-    cache[slot].get_or_init(|| st.render(i).expect("render"))
+    shared().frame(i)
 }
 
 fn centre(t: &Se3) -> Vector3<f64> {
@@ -235,7 +226,7 @@ fn same_seed_gives_identical_images_for_any_thread_count() {
 
 #[test]
 fn depth_sky_and_contrast_are_sane() {
-    let (st, _) = shared();
+    let st = shared().seq();
     let k = st.intrinsics();
     let (w, h) = FULL;
     for i in [0usize, 40, 100, 150] {
@@ -377,7 +368,7 @@ fn warp(
 const WARP_THRESHOLD: f64 = 0.008;
 
 fn check_warp(label: &str, k_frame: usize) {
-    let (st, _) = shared();
+    let st = shared().seq();
     let k = st.intrinsics();
     let (a, b, c) = (frame(k_frame), frame(k_frame + 1), frame(k_frame + 2));
     let (ta, tb) = (
@@ -428,7 +419,7 @@ fn check_warp(label: &str, k_frame: usize) {
 /// In the first corner (curvature 0.03 /m) while the grade rises.
 #[test]
 fn warp_is_consistent_in_the_turn() {
-    let (st, _) = shared();
+    let st = shared().seq();
     let r = st.road_state(40).expect("frame");
     assert!(
         r.curvature_per_m > 0.025 && r.pitch_rate_per_m > 0.0,
@@ -440,7 +431,7 @@ fn warp_is_consistent_in_the_turn() {
 /// On the 6 % grade, on a straight.
 #[test]
 fn warp_is_consistent_on_the_slope() {
-    let (st, _) = shared();
+    let st = shared().seq();
     let r = st.road_state(100).expect("frame");
     assert!(r.curvature_per_m == 0.0 && r.pitch_rad > 0.05, "{r:?}");
     check_warp("slope", 100);
@@ -449,7 +440,7 @@ fn warp_is_consistent_on_the_slope() {
 /// On a flat straight.
 #[test]
 fn warp_is_consistent_on_the_straight() {
-    let (st, _) = shared();
+    let st = shared().seq();
     for i in 150..=152 {
         let r = st.road_state(i).expect("frame");
         assert!(

@@ -6,6 +6,7 @@ use std::sync::OnceLock;
 
 use nalgebra::{Vector2, Vector3};
 
+use super::test_frames::RenderedFrames;
 use super::traffic::Kind;
 use super::*;
 use crate::dataset::Sequence;
@@ -31,23 +32,13 @@ fn highway_at(size: (u32, u32), frames: usize, seed: u64) -> SyntheticStreet {
 
 /// The shared 40-frame highway at [`FULL`] (what `opengs run synthetic --scene highway`
 /// reads) and its rendered frames, each rendered once.
-fn shared() -> &'static (SyntheticStreet, Vec<OnceLock<SyntheticFrame>>) {
-    static S: OnceLock<(SyntheticStreet, Vec<OnceLock<SyntheticFrame>>)> = OnceLock::new();
-    S.get_or_init(|| {
-        (
-            highway_at(FULL, 40, 0),
-            RENDERED.iter().map(|_| OnceLock::new()).collect(),
-        )
-    })
+fn shared() -> &'static RenderedFrames {
+    static S: OnceLock<RenderedFrames> = OnceLock::new();
+    S.get_or_init(|| RenderedFrames::new(highway_at(FULL, 40, 0), &RENDERED))
 }
 
 fn frame(i: usize) -> &'static SyntheticFrame {
-    let (hw, cache) = shared();
-    let slot = RENDERED
-        .iter()
-        .position(|&r| r == i)
-        .expect("frame listed in RENDERED");
-    cache[slot].get_or_init(|| hw.render(i).expect("render"))
+    shared().frame(i)
 }
 
 fn dynamic_mask(hw: &SyntheticStreet, i: usize) -> Vec<bool> {
@@ -209,7 +200,7 @@ fn the_street_stays_the_default_and_unchanged() {
 
 #[test]
 fn highway_sky_fraction_is_about_a_third() {
-    let (hw, _) = shared();
+    let hw = shared().seq();
     let k = hw.intrinsics();
     let (w, h) = FULL;
     for i in RENDERED {
@@ -247,7 +238,7 @@ fn highway_sky_fraction_is_about_a_third() {
 
 #[test]
 fn traffic_is_in_the_depth_where_its_pose_says() {
-    let (hw, _) = shared();
+    let hw = shared().seq();
     let k = hw.intrinsics();
     let n = f64::from(FULL.0 * FULL.1);
     let mut seen = Vec::new();
@@ -301,7 +292,7 @@ fn traffic_is_in_the_depth_where_its_pose_says() {
 
 #[test]
 fn road_depth_lies_on_the_road_surface() {
-    let (hw, _) = shared();
+    let hw = shared().seq();
     let k = hw.intrinsics();
     let (w, h) = FULL;
     // Closed form on the flat start (no grade before s = 30 m; the bend only moves the road

@@ -136,6 +136,17 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Moves the three newest poses by 3 % of the median depth and 1 degree, random directions.
+fn perturb_newest_three(states: &mut [ViewState], rng: &mut Pcg32) {
+    for s in states.iter_mut().take(3) {
+        let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
+        let c = centre(&s.t_cw) + dir * 0.03;
+        s.t_cw = Se3::new(r, -(r.act(&c)));
+    }
+}
+
 #[test]
 fn ba_recovers_perturbed_window_poses_and_leaves_the_others_alone() {
     let sc = scene(9);
@@ -159,14 +170,7 @@ fn ba_recovers_perturbed_window_poses_and_leaves_the_others_alone() {
     for seed in 0..3u64 {
         let mut rng = Pcg32::new(100 + seed);
         let mut states: Vec<ViewState> = truth.iter().map(|t| ViewState::new(*t)).collect();
-        // The three newest: 3 % of the median depth and 1 degree, random directions.
-        for s in states.iter_mut().take(3) {
-            let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
-            let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
-            let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
-            let c = centre(&s.t_cw) + dir * 0.03;
-            s.t_cw = Se3::new(r, -(r.act(&c)));
-        }
+        perturb_newest_three(&mut states, &mut rng);
         let before = states.clone();
         let fixed = states[4].t_cw;
         let err = |st: &[ViewState]| -> (f64, f64) {
@@ -594,13 +598,7 @@ fn anchored_poses_move_towards_the_truth_but_never_leave_their_trust_region() {
     let gate = BudgetGate::new(MapBudget::UNLIMITED);
     let mut rng = Pcg32::new(100);
     let mut start: Vec<ViewState> = truth.iter().map(|t| ViewState::new(*t)).collect();
-    for s in start.iter_mut().take(3) {
-        let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
-        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
-        let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
-        let c = centre(&s.t_cw) + dir * 0.03;
-        s.t_cw = Se3::new(r, -(r.act(&c)));
-    }
+    perturb_newest_three(&mut start, &mut rng);
     let anchors: Vec<PoseAnchor> = start
         .iter()
         .map(|s| PoseAnchor {
