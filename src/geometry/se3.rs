@@ -74,6 +74,12 @@ impl Se3 {
         }
     }
 
+    /// For a camera-from-world pose `T_cw`: the camera centre in world coordinates, `-R^T t`
+    /// (the translation of `T_wc`).
+    pub fn camera_centre(&self) -> Vector3<f64> {
+        -(self.rotation.inverse().act(&self.translation))
+    }
+
     /// Applies the transform to a point.
     pub fn transform_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
         self.rotation.act(p) + self.translation
@@ -300,6 +306,17 @@ mod tests {
         m.fixed_view_mut::<3, 3>(0, 0).copy_from(&hat(&theta));
         m.fixed_view_mut::<3, 1>(0, 3).copy_from(&rho);
         m
+    }
+
+    #[test]
+    fn camera_centre_is_the_point_the_pose_maps_to_the_origin() {
+        let mut rng = SplitMix64::new(11);
+        for &angle in &ANGLES {
+            let t_cw = random_pose(&mut rng, angle);
+            let c = t_cw.camera_centre();
+            assert!(t_cw.transform_point(&c).norm() < 1e-12, "angle {angle}");
+            assert!((c - t_cw.inverse().translation).norm() < 1e-12);
+        }
     }
 
     #[test]

@@ -283,7 +283,7 @@ impl Keyframe {
 
     /// Camera centre in world coordinates, `-R^T t`.
     pub fn centre(&self) -> Vector3<f64> {
-        -(self.t_cw.rotation.inverse().act(&self.t_cw.translation))
+        self.t_cw.camera_centre()
     }
 
     /// Affine exposure `(a, b)`: the render is compared as `exp(a) I + b`.

@@ -649,7 +649,7 @@ impl Mapper {
             .first()
             .and_then(|id| self.store.get(*id))
             .map_or(0.0, |prev| {
-                (centre_of(&k.t_cw) - centre_of(prev.tracked_t_cw())).norm()
+                (k.t_cw.camera_centre() - prev.tracked_t_cw().camera_centre()).norm()
             });
         let obs: Vec<super::keyframes::TrackObservation> = k
             .observations
@@ -919,10 +919,6 @@ fn view_state(k: &Keyframe, trust: Option<PoseTrustConfig>) -> ViewState {
     s.exposure = k.exposure();
     s.anchor = trust.map(|t| t.anchor(*k.tracked_t_cw(), k.tracked_step(), k.median_depth()));
     s
-}
-
-fn centre_of(t_cw: &Se3) -> nalgebra::Vector3<f64> {
-    -(t_cw.rotation.inverse().act(&t_cw.translation))
 }
 
 /// Largest BA iteration counter [`Mapper::restore`] accepts (10^9: more than 6 million

@@ -9,7 +9,7 @@
 
 use crate::geometry::Se3;
 
-use super::gate::{GateReason, centre};
+use super::gate::GateReason;
 use super::tracker::{PriorSource, TrackOutput};
 
 /// How a frame got its pose.
@@ -112,8 +112,8 @@ impl FrameDiagnostics {
 
     /// What the tracker reported about a frame it tracked.
     pub(crate) fn tracked(out: &TrackOutput) -> Self {
-        let origin = centre(&out.previous_t_cw);
-        let step = |t_cw: &Se3| (centre(t_cw) - origin).norm();
+        let origin = out.previous_t_cw.camera_centre();
+        let step = |t_cw: &Se3| (t_cw.camera_centre() - origin).norm();
         Self {
             frame_id: out.frame_id,
             path: FramePath::Tracked,

@@ -95,11 +95,6 @@ pub struct GateDecision {
     pub rotation_deviation_deg: f64,
 }
 
-/// Camera centre `-R^T t` of a camera-from-world pose.
-pub(crate) fn centre(t_cw: &Se3) -> nalgebra::Vector3<f64> {
-    -(t_cw.rotation.inverse().act(&t_cw.translation))
-}
-
 /// Accepts `refined` over `prior_t_cw` or keeps the prior (module docs). `previous_t_cw` is the
 /// last tracked pose: with the prior it defines the step length the trust region scales with.
 pub fn gate(
@@ -108,9 +103,9 @@ pub fn gate(
     refined: &RefineResult,
     config: &GateConfig,
 ) -> GateDecision {
-    let step = (centre(prior_t_cw) - centre(previous_t_cw)).norm();
+    let step = (prior_t_cw.camera_centre() - previous_t_cw.camera_centre()).norm();
     let translation_limit = (config.max_step_fraction * step).max(config.min_translation);
-    let translation_deviation = (centre(&refined.t_cw) - centre(prior_t_cw)).norm();
+    let translation_deviation = (refined.t_cw.camera_centre() - prior_t_cw.camera_centre()).norm();
     let rotation_deviation_deg = (refined.t_cw.rotation * prior_t_cw.rotation.inverse())
         .angle()
         .to_degrees();

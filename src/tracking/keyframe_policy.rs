@@ -183,9 +183,7 @@ pub struct KeyframeDecision {
 /// Distance between the camera centres of two camera-from-world poses (the norm of the
 /// translation of `T_cw,a T_wc,b`).
 pub fn centre_distance(t_cw_a: &crate::geometry::Se3, t_cw_b: &crate::geometry::Se3) -> f64 {
-    let ca = -(t_cw_a.rotation.inverse().act(&t_cw_a.translation));
-    let cb = -(t_cw_b.rotation.inverse().act(&t_cw_b.translation));
-    (ca - cb).norm()
+    (t_cw_a.camera_centre() - t_cw_b.camera_centre()).norm()
 }
 
 /// Intersection over union of the sets `{i : a[i] > 0}` and `{i : b[i] > 0}` (0 when both are

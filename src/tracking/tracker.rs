@@ -44,7 +44,7 @@ use crate::pointmap::{PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOutput};
 use crate::time::Timestamp;
 
-use super::gate::{GateConfig, centre, gate};
+use super::gate::{GateConfig, gate};
 use super::motion::{MotionKind, MotionModel};
 use super::pair_scale::PairScale;
 use super::photometric::{PhotometricConfig, refine_until};
@@ -742,7 +742,7 @@ impl Tracker {
         let touched = out.touched.clone();
         timings.final_render_s = t.elapsed().as_secs_f64();
 
-        let prev_centre = centre(&prev.t_cw);
+        let prev_centre = prev.t_cw.camera_centre();
         let prev_t_cw = prev.t_cw;
         // State update (infallible from here: the timestamp was checked against the motion
         // model's last one, which is the previous frame's).
@@ -765,10 +765,10 @@ impl Tracker {
             pnp_quality = ?pnp.as_ref().map(|p| p.quality),
             lifted_n = lifted.as_ref().map(|l| l.points_w.len()),
             motion_explained = consensus.map(|c| c.explained),
-            prior_step = (centre(&prior_t_cw) - prev_centre).norm(),
-            pnp_step = pnp.as_ref().map(|p| (centre(&p.t_cw) - prev_centre).norm()),
-            velocity_step = velocity.map(|v| (centre(&v.t_cw) - prev_centre).norm()),
-            final_step = (centre(&decision.t_cw) - prev_centre).norm(),
+            prior_step = (prior_t_cw.camera_centre() - prev_centre).norm(),
+            pnp_step = pnp.as_ref().map(|p| (p.t_cw.camera_centre() - prev_centre).norm()),
+            velocity_step = velocity.map(|v| (v.t_cw.camera_centre() - prev_centre).norm()),
+            final_step = (decision.t_cw.camera_centre() - prev_centre).norm(),
             gate = ?decision.reason,
             total_s = timings.total_s,
             "frame tracked"

@@ -37,8 +37,8 @@ impl PoseAnchor {
         } else {
             t_cw.rotation
         };
-        let anchor_centre = centre(&self.t_cw);
-        let offset = centre(t_cw) - anchor_centre;
+        let anchor_centre = self.t_cw.camera_centre();
+        let offset = t_cw.camera_centre() - anchor_centre;
         let distance = offset.norm();
         let centre_w = if distance > self.max_translation {
             anchor_centre + offset * (self.max_translation / distance)
@@ -53,14 +53,10 @@ impl PoseAnchor {
 
     /// Whether `t_cw` is inside the region (up to `tolerance` in each limit's units).
     pub fn contains(&self, t_cw: &Se3, tolerance: f64) -> bool {
-        let distance = (centre(t_cw) - centre(&self.t_cw)).norm();
+        let distance = (t_cw.camera_centre() - self.t_cw.camera_centre()).norm();
         let angle = (t_cw.rotation * self.t_cw.rotation.inverse()).angle();
         distance <= self.max_translation + tolerance && angle <= self.max_rotation_rad + tolerance
     }
-}
-
-fn centre(t_cw: &Se3) -> nalgebra::Vector3<f64> {
-    -(t_cw.rotation.inverse().act(&t_cw.translation))
 }
 
 /// How the mapper sizes each keyframe's anchor (`ba.pose_trust` in the TOML).
@@ -151,7 +147,7 @@ mod tests {
         };
         let out = pose([0.0, 0.35, 0.0], [3.0, 2.0, 3.0]);
         let p = a.project(&out);
-        let c = centre(&p);
+        let c = p.camera_centre();
         assert!((c - Vector3::new(1.5, 2.0, 3.0)).norm() < 1e-12, "{c:?}");
         assert!((p.rotation * out.rotation.inverse()).angle() < 1e-12);
         assert!(a.contains(&p, 1e-12));
@@ -170,7 +166,7 @@ mod tests {
         let p = a.project(&out);
         let expected = So3::exp(&Vector3::new(0.0, 0.0, 0.2));
         assert!((p.rotation * expected.inverse()).angle() < 1e-12);
-        assert!((centre(&p) - Vector3::new(0.2, -0.1, 0.3)).norm() < 1e-12);
+        assert!((p.camera_centre() - Vector3::new(0.2, -0.1, 0.3)).norm() < 1e-12);
         assert!(a.contains(&p, 1e-12));
     }
 

@@ -115,16 +115,12 @@ impl Scene {
     }
 }
 
-fn centre(t: &Se3) -> Vector3<f64> {
-    -(t.rotation.inverse().act(&t.translation))
-}
-
 /// Translation (map units) and rotation (degrees) error of `t` against `truth`, both expressed
 /// relative to the fixed keyframe (the gauge): `T T_0^-1` against `T_true T_0,true^-1`.
 fn error(t: &Se3, truth: &Se3, fixed: &Se3, fixed_truth: &Se3) -> (f64, f64) {
     let rel = *t * fixed.inverse();
     let rel_true = *truth * fixed_truth.inverse();
-    let dt = (centre(&rel) - centre(&rel_true)).norm();
+    let dt = (rel.camera_centre() - rel_true.camera_centre()).norm();
     let dr = (rel.rotation * rel_true.rotation.inverse())
         .angle()
         .to_degrees();
@@ -142,7 +138,7 @@ fn perturb_newest_three(states: &mut [ViewState], rng: &mut Pcg32) {
         let dir = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
         let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
         let r = So3::exp(&(axis * 1f64.to_radians())) * s.t_cw.rotation;
-        let c = centre(&s.t_cw) + dir * 0.03;
+        let c = s.t_cw.camera_centre() + dir * 0.03;
         s.t_cw = Se3::new(r, -(r.act(&c)));
     }
 }
@@ -638,10 +634,10 @@ fn anchored_poses_move_towards_the_truth_but_never_leave_their_trust_region() {
     let free = run_ba(false);
     for k in 0..3 {
         let a = &anchors[k];
-        let moved = (centre(&anchored[k].t_cw) - centre(&a.t_cw)).norm();
-        let e_start = (centre(&start[k].t_cw) - centre(&truth[k])).norm();
-        let e_anchored = (centre(&anchored[k].t_cw) - centre(&truth[k])).norm();
-        let e_free = (centre(&free[k].t_cw) - centre(&truth[k])).norm();
+        let moved = (anchored[k].t_cw.camera_centre() - a.t_cw.camera_centre()).norm();
+        let e_start = (start[k].t_cw.camera_centre() - truth[k].camera_centre()).norm();
+        let e_anchored = (anchored[k].t_cw.camera_centre() - truth[k].camera_centre()).norm();
+        let e_free = (free[k].t_cw.camera_centre() - truth[k].camera_centre()).norm();
         eprintln!(
             "pose {k}: moved {moved:.4} of {:.4}; centre error {e_start:.4} -> anchored \
              {e_anchored:.4}, free {e_free:.4}",

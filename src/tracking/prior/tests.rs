@@ -191,7 +191,7 @@ fn the_motion_model_agrees_only_when_it_explains_as_many_points_as_pnp() {
     let config = PriorConfig::default();
     let pnp = estimate_prior(&lifted, &k(), &config).expect("prior");
     assert_eq!(pnp.num_inliers, lifted.points_w.len());
-    let c_b = centre_of(&t_cw_b());
+    let c_b = t_cw_b().camera_centre();
     let c_a = t_wc_a().translation;
     // A prediction with the right pose, and ones whose step from a is 1.5x / 0.5x the true
     // one (a stride replay's constant-velocity error), same rotation.
@@ -226,10 +226,6 @@ fn the_motion_model_agrees_only_when_it_explains_as_many_points_as_pnp() {
         ..config
     };
     assert!(bad.validate().is_err());
-}
-
-fn centre_of(t_cw: &Se3) -> Vector3<f64> {
-    -(t_cw.rotation.inverse().act(&t_cw.translation))
 }
 
 #[test]

@@ -346,7 +346,7 @@ fn prepare(street: &SyntheticStreet, i: usize, levels: usize) -> PreparedFrame {
 }
 
 fn errors(t: &Se3, truth: &Se3) -> (f64, f64) {
-    let trans = (gate::centre(t) - gate::centre(truth)).norm();
+    let trans = (t.camera_centre() - truth.camera_centre()).norm();
     let rot = (t.rotation * truth.rotation.inverse()).angle().to_degrees();
     (trans, rot)
 }

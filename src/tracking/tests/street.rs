@@ -125,7 +125,7 @@ fn both_solvers_converge_back_from_a_perturbed_start_on_the_synthetic_street() {
         let frame = prepare(street, k, 3);
         // 2 % of the median depth (1 in these units) and 2 degrees.
         let r0 = So3::exp(&(axis * 2f64.to_radians())) * truth.rotation;
-        let c0 = gate::centre(&truth) + dir * 0.02;
+        let c0 = truth.camera_centre() + dir * 0.02;
         let prior = Se3::new(r0, -(r0.act(&c0)));
         let (pt, pr) = errors(&prior, &truth);
         eprintln!(
@@ -204,7 +204,7 @@ fn a_passed_deadline_stops_the_refinement_and_a_far_one_changes_nothing() {
     let truth = scaled_t_cw(street, scene.k, scene.median);
     let frame = prepare(street, scene.k, 3);
     let r0 = So3::exp(&Vector3::new(0.0, 0.3f64.to_radians(), 0.0)) * truth.rotation;
-    let c0 = gate::centre(&truth) + Vector3::new(0.004, 0.0, 0.003);
+    let c0 = truth.camera_centre() + Vector3::new(0.004, 0.0, 0.003);
     let prior = Se3::new(r0, -(r0.act(&c0)));
     let scale = SceneScale::monocular();
     for cfg in [

@@ -291,7 +291,7 @@ fn perturbed_pose_is_recovered() {
             break;
         }
     }
-    let c_est = -(t_est.rotation.inverse().act(&t_est.translation));
+    let c_est = t_est.camera_centre();
     let trans_err = (c_est - c_true).norm() / median_depth;
     let rot_err = (t_est.rotation * r_true.inverse()).angle().to_degrees();
     eprintln!(
@@ -337,7 +337,7 @@ fn gauss_newton_on_the_normal_equations_recovers_the_pose() {
     let mut resid = ImageF32::zeros(96, 72, 3).expect("residual");
     let mut g = Gradients::default();
     let errors = |t: &Se3| {
-        let c = -(t.rotation.inverse().act(&t.translation));
+        let c = t.camera_centre();
         let rot = (t.rotation * r_true.inverse()).angle().to_degrees();
         ((c - c_true).norm() / median_depth, rot)
     };
