@@ -27,6 +27,8 @@ pub struct PerStage<T> {
     pub bundle_adjustment: T,
     /// [`Stage::DensifyPrune`].
     pub densify_prune: T,
+    /// [`Stage::FinalRefinement`].
+    pub final_refinement: T,
     /// [`Stage::Evaluation`].
     pub evaluation: T,
 }
@@ -43,6 +45,7 @@ impl<T> PerStage<T> {
             insertion: f(Stage::Insertion),
             bundle_adjustment: f(Stage::BundleAdjustment),
             densify_prune: f(Stage::DensifyPrune),
+            final_refinement: f(Stage::FinalRefinement),
             evaluation: f(Stage::Evaluation),
         }
     }

@@ -544,6 +544,5 @@ fn output_path(request: &ControlRequest) -> Result<PathBuf> {
 /// Saves `slam`'s session to `dir` ([`Slam::save_session`]: everything `Slam::load_session`
 /// needs to resume, written atomically).
 pub fn save_session(slam: &mut Slam, dir: &Path) -> Result<()> {
-    slam.finish()?;
     slam.save_session(dir)
 }

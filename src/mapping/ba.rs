@@ -79,6 +79,7 @@ use super::densify::{
     prune_by_covisibility,
 };
 use super::iso::add_isotropic_loss;
+pub use colour_refinement::{ColourRefinementConfig, ColourRefinementReport};
 pub use pose_anchor::{PoseAnchor, PoseTrustConfig};
 pub use schedule::EarlyStopConfig;
 use schedule::{EarlyStop, ScheduleClock, sample_window_views};
@@ -900,6 +901,7 @@ impl LocalBundleAdjuster {
     }
 }
 
+mod colour_refinement;
 pub mod pose_anchor;
 pub mod schedule;
 mod view_loss;

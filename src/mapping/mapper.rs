@@ -38,7 +38,10 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::render::{Camera, Rasterizer, RenderOutput};
 
-use super::ba::{BaConfig, BaRun, BaView, LocalBundleAdjuster, PoseTrustConfig, ViewState};
+use super::ba::{
+    BaConfig, BaRun, BaView, ColourRefinementConfig, ColourRefinementReport, LocalBundleAdjuster,
+    PoseTrustConfig, ViewState,
+};
 use super::dense::{DenseCandidates, DenseInsertionConfig};
 use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{InsertionConfig, MapView};
@@ -805,7 +808,33 @@ impl Mapper {
         Ok(())
     }
 
-    /// Runs the BA over the window (newest first) plus random older keyframes.
+    /// What the mapper's rasterizer has rendered (`None`: it does not count).
+    pub fn render_counters(&self) -> Option<crate::render::RenderCounters> {
+        self.raster.counters()
+    }
+
+    /// The final colour refinement ([`crate::mapping::ba::ColourRefinementConfig`]) over every
+    /// stored keyframe at its current pose and exposure; poses, exposures and the map's size do
+    /// not change. The window's visibility sets are refreshed after it.
+    ///
+    /// # Errors
+    /// The refinement's errors ([`LocalBundleAdjuster::refine_colours`]); rasterizer errors.
+    pub fn refine_colours(
+        &mut self,
+        config: &ColourRefinementConfig,
+    ) -> Result<ColourRefinementReport> {
+        let report = {
+            let views: Vec<BaView<'_>> = self.store.iter().map(ba_view).collect();
+            let states: Vec<ViewState> = self.store.iter().map(|k| view_state(k, None)).collect();
+            self.ba
+                .refine_colours(self.raster.as_mut(), &mut self.map, &views, &states, config)?
+        };
+        if report.iterations > 0 {
+            self.refresh_window_visibility()?;
+        }
+        Ok(report)
+    }
+
     /// Runs the BA; returns its iterations, first and last loss, and the seconds it spent in
     /// densification.
     fn optimise(&mut self, iterations: usize, initial: bool) -> Result<(usize, (f64, f64), f64)> {

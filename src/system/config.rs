@@ -264,6 +264,13 @@ pub struct MappingSection {
     /// `crate::mapping::ba::pose_anchor`). On by default; off (the `paper` preset) is the
     /// paper: the BA moves the poses freely. README, "Unseen roads", has the figures.
     pub pose_trust: bool,
+    /// Final colour refinement on `finish()` (`ogs_finish`, the daemon's shutdown save, `opengs
+    /// run`): iterations, one stored keyframe each, optimising the map with every pose held
+    /// (`crate::mapping::ba::colour_refinement`); 0 is off. The reference runs 26,000.
+    pub final_refinement_iterations: usize,
+    /// The refinement's wall-time budget in seconds, 0 = none. A run the budget cuts depends on
+    /// the machine's speed (reported in `metrics.json`), so the `ci` preset has none.
+    pub final_refinement_max_s: f64,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
     /// mapper, so nothing is inserted, densified, pruned or bundle-adjusted. An instance in this
@@ -290,6 +297,8 @@ impl Default for MappingSection {
             learn_background: true,
             sky_mask: false,
             pose_trust: true,
+            final_refinement_iterations: 26_000,
+            final_refinement_max_s: 10.0,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }
@@ -444,6 +453,7 @@ impl SlamConfig {
                 c.tracking.solver = SolverKind::Adam;
                 c.tracking.motion_fallback = false;
                 c.mapping.pose_trust = false;
+                c.mapping.final_refinement_max_s = 0.0;
             }
             "cpu" => {
                 c.frame.tracking_scale = 0.5;
@@ -454,6 +464,7 @@ impl SlamConfig {
                 c.mapping.iterations_per_keyframe = 60;
                 c.mapping.initial_ba_iterations = 100;
                 c.mapping.init_iterations = 200;
+                c.mapping.final_refinement_iterations = 1_000;
                 c.runtime.backend = BackendKind::Cpu;
             }
             "ci" => {
@@ -468,6 +479,8 @@ impl SlamConfig {
                 c.mapping.initial_ba_iterations = 40;
                 c.mapping.init_iterations = 100;
                 c.mapping.random_older_keyframes = 1;
+                c.mapping.final_refinement_iterations = 200;
+                c.mapping.final_refinement_max_s = 0.0;
                 c.runtime.backend = BackendKind::Cpu;
                 c.runtime.async_mapping = false;
                 c.runtime.deterministic = true;
@@ -594,11 +607,22 @@ impl SlamConfig {
         }
     }
 
+    /// The final colour refinement's settings (`mapping.final_refinement_*`).
+    pub(crate) fn colour_refinement(&self) -> crate::mapping::ba::ColourRefinementConfig {
+        crate::mapping::ba::ColourRefinementConfig {
+            iterations: self.mapping.final_refinement_iterations,
+            max_seconds: self.mapping.final_refinement_max_s,
+            ssim_weight: 0.2,
+            seed: self.runtime.seed,
+        }
+    }
+
     /// Checks every field; errors name it as `section.field`.
     pub fn validate(&self) -> Result<()> {
         fn bad(field: &str, why: String) -> Error {
             Error::invalid(format!("config {field}"), why)
         }
+        self.colour_refinement().validate()?;
         for (name, side) in [
             ("camera.width", self.camera.width),
             ("camera.height", self.camera.height),

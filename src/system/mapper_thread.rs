@@ -21,6 +21,7 @@ use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::Se3;
 use crate::geometry::gauge::GaugeChange;
+use crate::mapping::ba::{ColourRefinementConfig, ColourRefinementReport};
 use crate::mapping::mapper::{KeyframePose, Mapper, MapperConfig, MapperReport, NewKeyframe};
 use crate::pointmap::Landmarks;
 use crate::render::Rasterizer;
@@ -74,6 +75,14 @@ pub(crate) struct GaugeDone {
     pub landmarks: Arc<Landmarks>,
     /// Every stored keyframe, in the new gauge.
     pub keyframe_poses_full: Vec<KeyframePose>,
+}
+
+/// The mapper after its final colour refinement ([`MapperHandle::refine_colours`]).
+pub(crate) struct RefinementDone {
+    pub report: ColourRefinementReport,
+    pub snapshot: Arc<GaussianMap>,
+    /// The refinement's renders (`None`: the mapper's rasterizer does not count).
+    pub renders: Option<crate::render::RenderCounters>,
 }
 
 enum Mode {
@@ -301,18 +310,54 @@ impl MapperHandle {
                 "mapper: a gauge change waits until no keyframe is in flight".into(),
             ));
         }
-        let change = move |m: &mut Mapper| -> Result<GaugeDone> {
+        self.change(move |m: &mut Mapper| -> Result<GaugeDone> {
             m.change_gauge(&gauge, config, scale)?;
             Ok(GaugeDone {
                 snapshot: m.snapshot(),
                 landmarks: Arc::new(m.landmarks()?),
                 keyframe_poses_full: m.keyframes(),
             })
-        };
+        })
+    }
+
+    /// Runs the final colour refinement on the mapper ([`Mapper::refine_colours`]) and returns
+    /// its report, the refined snapshot and what it rendered. Only while no keyframe is in flight and no result
+    /// waits to be polled (call after [`MapperHandle::wait_idle`] and a poll).
+    ///
+    /// # Errors
+    /// [`Error::InvalidState`] while busy or with results pending, or when the mapper thread has
+    /// stopped; the refinement's own errors.
+    pub fn refine_colours(&mut self, config: ColourRefinementConfig) -> Result<RefinementDone> {
+        if self.busy() || !self.ready.is_empty() {
+            return Err(Error::InvalidState(
+                "mapper: the colour refinement waits until no keyframe is in flight".into(),
+            ));
+        }
+        self.change(move |m: &mut Mapper| {
+            let before = m.render_counters();
+            let report = m.refine_colours(&config)?;
+            let renders = match (before, m.render_counters()) {
+                (Some(a), Some(b)) => Some(b - a),
+                _ => None,
+            };
+            Ok(RefinementDone {
+                report,
+                snapshot: m.snapshot(),
+                renders,
+            })
+        })
+    }
+
+    /// Runs `change` on the mapper where it lives (inline, or as the mapper thread's next job)
+    /// and returns its result.
+    fn change<R: Send + 'static>(
+        &mut self,
+        change: impl FnOnce(&mut Mapper) -> Result<R> + Send + 'static,
+    ) -> Result<R> {
         match &mut self.mode {
             Mode::Inline(mapper) => change(mapper),
             Mode::Async { jobs, .. } => {
-                let (tx, rx) = channel::<Result<GaugeDone>>();
+                let (tx, rx) = channel::<Result<R>>();
                 let job: MapperChange = Box::new(move |m: &mut Mapper| {
                     let _ = tx.send(change(m));
                 });
@@ -320,7 +365,7 @@ impl MapperHandle {
                     .and_then(|j| j.send(Job::Change(job)).ok())
                     .ok_or_else(|| Error::InvalidState("the mapper thread has stopped".into()))?;
                 rx.recv().map_err(|_| {
-                    Error::InvalidState("the mapper thread failed while changing gauge".into())
+                    Error::InvalidState("the mapper thread failed while changing the map".into())
                 })?
             }
             Mode::Switching => Err(Error::InvalidState("mapper: switching modes".into())),

@@ -17,6 +17,7 @@ pub(crate) mod session;
 pub(crate) mod slam;
 pub(crate) mod types;
 
+pub use crate::mapping::ba::ColourRefinementReport;
 /// What each frame's pose rests on (`experiment::FrameRecord::diagnostics`, `frames.csv`): the
 /// tracking layer's types, read-only for callers.
 pub use crate::tracking::gate::GateReason;

@@ -16,6 +16,7 @@ use crate::gaussians::GaussianMap;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::pixels::downsample_mask_min;
 use crate::imgproc::{FrameConfig, FramePreparer, ImageF32, ImageView, WorkingSize};
+use crate::mapping::ba::ColourRefinementReport;
 use crate::render::{Camera, RenderCounters};
 
 use super::config::{MAX_CAMERA_PIXELS, MAX_CAMERA_SIDE, SlamConfig};
@@ -40,6 +41,7 @@ pub struct Slam {
     pub(super) placed_frame: Option<u64>,
     rejected_frames: u64,
     prepare_ms: f64,
+    last_refinement: Option<ColourRefinementReport>,
 }
 
 impl std::fmt::Debug for Slam {
@@ -106,6 +108,7 @@ impl Slam {
             placed_frame: None,
             rejected_frames: 0,
             prepare_ms: 0.0,
+            last_refinement: None,
         })
     }
 
@@ -392,16 +395,40 @@ impl Slam {
 
     /// Waits until the mapper has processed every keyframe handed to it (a no-op when mapping
     /// runs inline). Call before reading final results of an asynchronous run.
+    ///
+    /// Then the final colour refinement (`mapping.final_refinement_*`) optimises the map against
+    /// every stored keyframe with all poses held, within its time budget
+    /// ([`Slam::last_refinement`] reports it); it runs again only after new keyframes.
     pub fn finish(&mut self) -> Result<()> {
+        self.wait_for_mapping()?;
+        self.refine_colours()
+    }
+
+    /// Waits until the mapper has processed every keyframe handed to it, without the final
+    /// colour refinement (a save in the middle of a drive: [`Slam::save_session`]).
+    pub fn wait_for_mapping(&mut self) -> Result<()> {
         let updates = self.pipeline.finish()?;
         self.follow_gauge();
         self.apply(&updates);
         Ok(())
     }
 
+    fn refine_colours(&mut self) -> Result<()> {
+        if let Some(report) = self.pipeline.refine_colours()? {
+            self.last_refinement = Some(report);
+        }
+        Ok(())
+    }
+
+    /// The latest final colour refinement's report (`None` before one ran).
+    pub fn last_refinement(&self) -> Option<ColourRefinementReport> {
+        self.last_refinement
+    }
+
     /// [`Slam::finish`] for a process that must stop in time: after `patience`, the keyframe
     /// being mapped has its bundle adjustment cut short at its next iteration (kept, with the
-    /// pose and map its iterations so far gave it; logged). Returns whether it was cut.
+    /// pose and map its iterations so far gave it; logged). Returns whether it was cut. The final
+    /// colour refinement follows, within its own budget (`mapping.final_refinement_max_s`).
     pub fn finish_within(&mut self, patience: std::time::Duration) -> Result<bool> {
         let (updates, cut) = self.pipeline.finish_within(patience)?;
         self.follow_gauge();
@@ -412,6 +439,7 @@ impl Slam {
                 "mapping cut short to stop in time: the last keyframe is less refined"
             );
         }
+        self.refine_colours()?;
         Ok(cut)
     }
 

@@ -189,13 +189,15 @@ pub enum Stage {
     BundleAdjustment,
     /// Densification and pruning inside the bundle adjustment.
     DensifyPrune,
+    /// The final colour refinement after the last frame (`finish`).
+    FinalRefinement,
     /// Scoring the run: evaluation renders and image metrics.
     Evaluation,
 }
 
 impl Stage {
     /// Every stage, in a frame's order.
-    pub const ALL: [Stage; 9] = [
+    pub const ALL: [Stage; 10] = [
         Stage::Prepare,
         Stage::FrontEnd,
         Stage::Prior,
@@ -204,6 +206,7 @@ impl Stage {
         Stage::Insertion,
         Stage::BundleAdjustment,
         Stage::DensifyPrune,
+        Stage::FinalRefinement,
         Stage::Evaluation,
     ];
 
@@ -218,6 +221,7 @@ impl Stage {
             Stage::Insertion => "insertion",
             Stage::BundleAdjustment => "bundle_adjustment",
             Stage::DensifyPrune => "densify_prune",
+            Stage::FinalRefinement => "final_refinement",
             Stage::Evaluation => "evaluation",
         }
     }
@@ -227,12 +231,14 @@ impl Stage {
     }
 }
 
+const STAGES: usize = Stage::ALL.len();
+
 /// Seconds and rasterizer calls per [`Stage`] (of one frame, or summed over a run).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageBreakdown {
-    seconds: [f64; 9],
-    forward: [u64; 9],
-    backward: [u64; 9],
+    seconds: [f64; STAGES],
+    forward: [u64; STAGES],
+    backward: [u64; STAGES],
 }
 
 impl StageBreakdown {

@@ -391,7 +391,7 @@ fn plot_tracking(path: &Path, run: &RunOutcome, steps: &[FrameStep], fonts: bool
 }
 
 /// One colour per stage, in [`Stage::ALL`]'s order.
-const STAGE_COLOURS: [RGBColor; 9] = [
+const STAGE_COLOURS: [RGBColor; Stage::ALL.len()] = [
     RGBColor(148, 148, 148),
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
@@ -400,6 +400,7 @@ const STAGE_COLOURS: [RGBColor; 9] = [
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
     RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
     RGBColor(23, 190, 207),
 ];
 

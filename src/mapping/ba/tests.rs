@@ -658,3 +658,114 @@ fn anchored_poses_move_towards_the_truth_but_never_leave_their_trust_region() {
         );
     }
 }
+
+/// PSNR of `map` rendered at `t_cw` against `observed`, dB.
+fn psnr_at(map: &GaussianMap, sc: &Scene, i: usize) -> f64 {
+    let mut raster = CpuRasterizer::new();
+    let camera = Camera::new(sc.t_cw(i), sc.street.intrinsics());
+    let out = raster
+        .render(map, &camera, &RenderOptions::default())
+        .expect("render");
+    crate::eval::psnr(
+        &out.color,
+        &sc.images[i],
+        &crate::eval::PsnrOptions::default(),
+    )
+    .expect("psnr")
+}
+
+#[test]
+fn colour_refinement_sharpens_the_map_without_moving_poses_or_growing_it() {
+    let sc = scene(3);
+    let mut map = GaussianMap::new();
+    sc.add_gaussians(&mut map, 0);
+    // Washed-out colours: what a young map looks like before its colours converge.
+    for c in map.colors.iter_mut() {
+        for v in c.iter_mut() {
+            *v = 0.8 * *v + 0.1;
+        }
+    }
+    let frames = [0usize, 1, 2];
+    let views: Vec<BaView> = frames.iter().map(|&i| sc.view(i, false)).collect();
+    let states: Vec<ViewState> = frames.iter().map(|&i| ViewState::new(sc.t_cw(i))).collect();
+    let config = ColourRefinementConfig {
+        iterations: 150,
+        max_seconds: 0.0,
+        ssim_weight: 0.2,
+        seed: 3,
+    };
+    let refine = |map: &mut GaussianMap| {
+        let mut ba =
+            LocalBundleAdjuster::new(BaConfig::reference(&SceneScale::monocular()), map.len())
+                .expect("adjuster");
+        let mut raster = CpuRasterizer::new();
+        let report = ba
+            .refine_colours(&mut raster, map, &views, &states, &config)
+            .expect("refinement");
+        (report, ba.iteration_count())
+    };
+    let before = psnr_at(&map, &sc, 1);
+    let (len, mut again) = (map.len(), map.clone());
+    let (report, counter) = refine(&mut map);
+    let after = psnr_at(&map, &sc, 1);
+    eprintln!("refinement {report:?}: frame 1 PSNR {before:.2} -> {after:.2} dB");
+    assert_eq!(report.iterations, 150);
+    assert_eq!(report.keyframes, 3);
+    assert!(!report.stopped_by_time);
+    assert!(
+        report.last_pass_loss < 0.8 * report.first_pass_loss,
+        "{report:?}"
+    );
+    assert!(after > before + 1.0, "{before} -> {after}");
+    // No densification, no pruning, and the schedule counter does not move.
+    assert_eq!(map.len(), len);
+    assert_eq!(counter, 0);
+    // Deterministic: the same inputs give the same map, bit for bit.
+    refine(&mut again);
+    assert_eq!(again.colors, map.colors);
+    assert_eq!(again.means, map.means);
+}
+
+#[test]
+fn colour_refinement_stops_at_its_time_budget_and_rejects_bad_settings() {
+    let sc = scene(2);
+    let mut map = GaussianMap::new();
+    sc.add_gaussians(&mut map, 0);
+    let views: Vec<BaView> = (0..2).map(|i| sc.view(i, false)).collect();
+    let states: Vec<ViewState> = (0..2).map(|i| ViewState::new(sc.t_cw(i))).collect();
+    let mut ba = LocalBundleAdjuster::new(BaConfig::reference(&SceneScale::monocular()), map.len())
+        .expect("adjuster");
+    let mut raster = CpuRasterizer::new();
+    let budget = ColourRefinementConfig {
+        iterations: 1_000_000,
+        max_seconds: 0.05,
+        ssim_weight: 0.2,
+        seed: 0,
+    };
+    let r = ba
+        .refine_colours(&mut raster, &mut map, &views, &states, &budget)
+        .expect("refinement");
+    assert!(r.stopped_by_time);
+    assert!(r.iterations < 1_000_000);
+    let original = map.clone();
+    for bad in [
+        ColourRefinementConfig {
+            max_seconds: f64::NAN,
+            ..budget
+        },
+        ColourRefinementConfig {
+            ssim_weight: 1.5,
+            ..budget
+        },
+    ] {
+        let e = ba
+            .refine_colours(&mut raster, &mut map, &views, &states, &bad)
+            .expect_err("invalid");
+        assert!(e.to_string().contains("final_refinement"), "{e}");
+    }
+    let e = ba
+        .refine_colours(&mut raster, &mut map, &views, &states[..1], &budget)
+        .expect_err("states");
+    assert!(e.to_string().contains("colour refinement states"), "{e}");
+    assert_eq!(map.colors, original.colors);
+}

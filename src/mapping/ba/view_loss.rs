@@ -67,6 +67,15 @@ impl LocalBundleAdjuster {
 
     /// Adds the latest backward's per-Gaussian gradients, radii and densification statistic.
     pub(super) fn accumulate(&mut self) -> Result<()> {
+        self.accumulate_gradients()?;
+        let s = &self.scratch;
+        self.stats
+            .accumulate(&s.grads.mean2d_ndc_norm, &s.out.radii)
+    }
+
+    /// Adds the latest backward's per-Gaussian gradients and radii (not the densification
+    /// statistic: the final colour refinement never densifies).
+    pub(super) fn accumulate_gradients(&mut self) -> Result<()> {
         let s = &mut self.scratch;
         let g = &s.grads;
         let parts: [&[f32]; 5] = [
@@ -91,7 +100,7 @@ impl LocalBundleAdjuster {
         for (v, &r) in s.vis_radii.iter_mut().zip(&s.out.radii) {
             *v = (*v).max(r);
         }
-        self.stats.accumulate(&g.mean2d_ndc_norm, &s.out.radii)
+        Ok(())
     }
 }
 

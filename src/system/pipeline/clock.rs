@@ -152,6 +152,23 @@ impl StageClock {
         self.ba_view_renders += s.ba_view_renders;
     }
 
+    /// The final colour refinement (run after the last frame): its stage, and its renders
+    /// into the mapper's totals.
+    pub fn attribute_refinement(
+        &mut self,
+        seconds: f64,
+        renders: Option<RenderCounters>,
+    ) -> StageBreakdown {
+        let mut f = StageBreakdown::default();
+        let (forward, backward) = renders.map_or((0, 0), |r| (r.forward_calls, r.backward_calls));
+        f.add(Stage::FinalRefinement, seconds, forward, backward);
+        match (&mut self.mapper_renders, renders) {
+            (Some(total), Some(r)) => *total += r,
+            (total, _) => *total = None,
+        }
+        f
+    }
+
     /// Whether a frame is being timed ([`StageClock::begin`] .. [`StageClock::finish`]).
     pub fn in_frame(&self) -> bool {
         self.in_frame

@@ -65,6 +65,7 @@ use crate::error::{Error, Result};
 use crate::gaussians::{GaussianMap, SceneScale};
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::{ImageF32, PreparedFrame};
+use crate::mapping::ba::ColourRefinementReport;
 use crate::mapping::initializer::TwoViewInitializer;
 use crate::pointmap::PairPointmap;
 use crate::render::{Camera, Rasterizer, RenderCounters, RenderOptions, RenderOutput};
@@ -152,6 +153,8 @@ pub(crate) struct Pipeline {
     last_diagnostics: Vec<FrameDiagnostics>,
     /// Mapper steps collected outside a frame ([`Pipeline::finish`]).
     late_stages: StageBreakdown,
+    /// `keyframes_mapped` when the final colour refinement last ran.
+    refined_at_keyframes: Option<u32>,
     /// Whether the mapper's latest step failed.
     mapper_failed: bool,
     mapper_error: Option<String>,
@@ -231,6 +234,7 @@ impl Pipeline {
             last_stages: StageBreakdown::default(),
             last_diagnostics: Vec::new(),
             late_stages: StageBreakdown::default(),
+            refined_at_keyframes: None,
             mapper_failed: false,
             mapper_error: None,
             keyframes_mapped: 0,
@@ -422,6 +426,40 @@ impl Pipeline {
         let mut updates = self.collect_mapper_results()?;
         self.apply_pending_gauge(&mut updates)?;
         Ok(updates)
+    }
+
+    /// The final colour refinement (`mapping.final_refinement_*`) once every keyframe is mapped:
+    /// the map is optimised against every stored keyframe with the poses held, so no pose
+    /// update follows. Runs again only after new keyframes (a second `finish` without new
+    /// frames leaves the map as it is). `None` when it did not run (off, no map yet, nothing new,
+    /// localisation-only mode).
+    ///
+    /// # Errors
+    /// [`Error::InvalidState`] with a keyframe in flight (call after [`Pipeline::finish`]); the
+    /// refinement's errors.
+    pub fn refine_colours(&mut self) -> Result<Option<ColourRefinementReport>> {
+        let config = self.config.colour_refinement();
+        let Some(mapper) = self.mapper.as_mut() else {
+            return Ok(None);
+        };
+        // Localisation-only mode keeps the loaded map as it is.
+        if config.iterations == 0
+            || self.config.mapping.localisation_only
+            || self.refined_at_keyframes == Some(self.keyframes_mapped)
+        {
+            return Ok(None);
+        }
+        let done = mapper.refine_colours(config)?;
+        self.refined_at_keyframes = Some(self.keyframes_mapped);
+        self.snapshot = done.snapshot;
+        if let Some(t) = self.tracking.tracker_mut() {
+            t.invalidate_render();
+        }
+        let stages = self
+            .clock
+            .attribute_refinement(done.report.seconds, done.renders);
+        self.late_stages.accumulate(&stages);
+        Ok(Some(done.report))
     }
 
     /// [`Pipeline::finish`], cutting the keyframe in flight short after `patience`

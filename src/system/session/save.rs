@@ -184,14 +184,15 @@ impl Slam {
     /// the map, the keyframes at the mapping resolution with their poses and exposures, the
     /// tracker's last frame, the scene scale, the trajectory and the configuration (layout and
     /// guarantees in the `session` module docs). Waits for mapping first
-    /// ([`Slam::finish`]).
+    /// ([`Slam::wait_for_mapping`]: a save in the middle of a drive does not run the final
+    /// colour refinement; a save after [`Slam::finish`] has the refined map).
     ///
     /// # Errors
     /// [`Error::InvalidState`] before the map exists (nothing to resume); [`Error::InvalidInput`]
     /// when `dir` is a folder holding other things; [`Error::Io`] naming the file that could not
     /// be written (the previous session in `dir`, if any, is then untouched).
     pub fn save_session(&mut self, dir: &Path) -> Result<()> {
-        self.finish()?;
+        self.wait_for_mapping()?;
         let mut pipeline = self.pipeline.session_state()?;
         recover_interrupted_save(dir)?;
         check_replaceable(dir)?;

@@ -1,0 +1,253 @@
+//! Final colour refinement: after the last frame, the whole map is optimised against every stored
+//! keyframe with the poses held (the reference's `BackEnd.color_refinement`, which OpenGS-SLAM
+//! runs before its reported metrics although the paper never mentions it; MonoGS does the same).
+//!
+//! # What an iteration does
+//! One keyframe is rendered at its (final, fixed) pose and exposure; the loss is
+//! `(1 - lambda) L1 + lambda (1 - SSIM)` with `lambda = 0.2` (the reference's
+//! `opt_params.lambda_dssim`, used only here), the L1 the bundle adjustment's masked mean
+//! ([`super::view_loss`], sky term included) and SSIM the 11x11 Gaussian-window SSIM of the
+//! exposed render against the observation over the whole image, its gradient masked like the
+//! L1's (the caller's mask still removes what it marks); plus the isotropic term. Every
+//! Gaussian the view sees steps (visible-only Adam, as in the bundle adjustment).
+//!
+//! # How it differs from the bundle adjustment
+//! - No pose, exposure or background moves: the trajectory a caller already read stays valid.
+//! - No densification or pruning: the map's size, and so its budget, do not change.
+//! - The keyframes are visited in a shuffled order that covers each once before any repeats
+//!   (the reference draws each iteration at random, so some views are never visited in short
+//!   runs); the shuffle is seeded, so a run is deterministic.
+//! - The means' rate is the schedule's at step 20,000 or at the adjuster's counter, whichever is
+//!   later: the reference freezes it at its step-20,000 value. The counter itself does not move,
+//!   nor the densification statistics, so mapping can continue afterwards as if no refinement
+//!   had run (apart from the better map).
+//! - A time budget bounds it besides its iteration count; a run the budget cut is reported, and
+//!   only then depends on the machine's speed.
+
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+use crate::gaussians::GaussianMap;
+use crate::imgproc::ImageF32;
+use crate::imgproc::ssim::Ssim;
+use crate::optim::{GaussianGrads, visible_indices};
+use crate::render::{Camera, GradientRequest, OutputGradients, Rasterizer, RenderOptions};
+use crate::rng::Pcg32;
+
+use super::{BaView, LocalBundleAdjuster, ViewState};
+use crate::gaussians::map::ParamGroup;
+
+/// The step of the means' schedule the reference freezes the refinement's rate at.
+const FROZEN_POSITION_STEP: u64 = 20_000;
+
+/// How long the refinement runs (`mapping.final_refinement_*` in the TOML).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColourRefinementConfig {
+    /// Iterations (one keyframe each); 0 = off. The reference: 26,000.
+    pub iterations: usize,
+    /// Wall-time budget in seconds; 0 = none (iterations alone bound it).
+    pub max_seconds: f64,
+    /// `lambda` of the D-SSIM term (0.2).
+    pub ssim_weight: f32,
+    /// Seed of the visiting order.
+    pub seed: u64,
+}
+
+impl ColourRefinementConfig {
+    /// Checks every field (errors name it, prefixed `mapping.final_refinement_`).
+    pub fn validate(&self) -> Result<()> {
+        if !(self.max_seconds.is_finite() && self.max_seconds >= 0.0) {
+            return Err(Error::invalid(
+                "mapping.final_refinement_max_s",
+                format!("must be finite and >= 0, got {}", self.max_seconds),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.ssim_weight) {
+            return Err(Error::invalid(
+                "mapping.final_refinement_ssim_weight",
+                format!("must be in [0, 1], got {}", self.ssim_weight),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What a refinement did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ColourRefinementReport {
+    /// Iterations run.
+    pub iterations: usize,
+    /// Keyframes it drew from.
+    pub keyframes: usize,
+    /// The time budget ended it before its iterations.
+    pub stopped_by_time: bool,
+    /// Mean loss per iteration over the first pass through the keyframes (before their steps).
+    pub first_pass_loss: f64,
+    /// Mean loss per iteration over the last pass (before their steps).
+    pub last_pass_loss: f64,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+impl LocalBundleAdjuster {
+    /// Runs the final colour refinement over `views` at `states` (module docs); `map` must be
+    /// the map this adjuster optimises (appended Gaussians get fresh optimiser state).
+    ///
+    /// # Errors
+    /// [`Error::SizeMismatch`] when states and views disagree, the views' own validation errors
+    /// (nothing changes then); rasterizer and optimiser errors, with the map as far as the
+    /// iterations so far left it (every step checks its gradients before writing).
+    pub fn refine_colours(
+        &mut self,
+        raster: &mut dyn Rasterizer,
+        map: &mut GaussianMap,
+        views: &[BaView<'_>],
+        states: &[ViewState],
+        config: &ColourRefinementConfig,
+    ) -> Result<ColourRefinementReport> {
+        config.validate()?;
+        if views.len() != states.len() {
+            return Err(Error::size_mismatch(
+                "colour refinement states",
+                views.len(),
+                states.len(),
+            ));
+        }
+        for (i, v) in views.iter().enumerate() {
+            v.validate(i)?;
+        }
+        let started = Instant::now();
+        let mut report = ColourRefinementReport {
+            keyframes: views.len(),
+            ..Default::default()
+        };
+        if views.is_empty() || config.iterations == 0 || map.len() == 0 {
+            return Ok(report);
+        }
+        self.sync(map)?;
+        let step = self.iteration.max(FROZEN_POSITION_STEP);
+        self.adam
+            .set_lr(ParamGroup::Means, self.config.position_schedule.lr(step))?;
+        let options = RenderOptions {
+            background: self.background.color(),
+            ..self.config.render
+        };
+        let mut rng = Pcg32::new(config.seed ^ 0xc0f0_2e11_9e37_79b9);
+        let mut order: Vec<usize> = Vec::with_capacity(views.len());
+        let mut ssim = Ssim::new();
+        let mut exposed = ImageF32::zeros(1, 1, 3)?;
+        let mut ssim_grad = ImageF32::zeros(1, 1, 3)?;
+        let (mut pass_loss, mut pass_len) = (0.0f64, 0usize);
+        let lambda = config.ssim_weight;
+        for it in 0..config.iterations {
+            if config.max_seconds > 0.0 && started.elapsed().as_secs_f64() >= config.max_seconds {
+                report.stopped_by_time = true;
+                break;
+            }
+            if order.is_empty() {
+                if it > 0 {
+                    if report.first_pass_loss == 0.0 {
+                        report.first_pass_loss = pass_loss / pass_len as f64;
+                    }
+                    report.last_pass_loss = pass_loss / pass_len as f64;
+                    (pass_loss, pass_len) = (0.0, 0);
+                }
+                order.extend(0..views.len());
+                shuffle(&mut order, &mut rng);
+            }
+            let slot = order.pop().unwrap_or(0);
+            let (view, state) = (&views[slot], &states[slot]);
+            let camera = Camera::new(state.t_cw, view.intrinsics);
+            raster.forward(map, &camera, &options, &mut self.scratch.out)?;
+            let (w, h) = (camera.width(), camera.height());
+            self.scratch.ensure_image(w, h)?;
+            let n = map.len();
+            self.scratch.reset_sums(n);
+            let (l1, _, _) = self.view_loss(view, state)?;
+            let mut loss = f64::from(1.0 - lambda) * l1;
+            if lambda > 0.0 {
+                if (exposed.width(), exposed.height()) != (w, h) {
+                    exposed = ImageF32::zeros(w, h, 3)?;
+                    ssim_grad = ImageF32::zeros(w, h, 3)?;
+                }
+                let gain = state.exposure.log_gain.exp() as f32;
+                let bias = state.exposure.bias as f32;
+                for c in 0..3 {
+                    let src = self.scratch.out.color.plane(c);
+                    for (e, &v) in exposed.plane_mut(c).iter_mut().zip(src) {
+                        *e = gain * v + bias;
+                    }
+                }
+                let s = ssim.ssim_with_grad(&exposed, view.image, &mut ssim_grad)?;
+                loss += f64::from(lambda) * (1.0 - s);
+                let mask = self.scratch.loss_mask.data();
+                for c in 0..3 {
+                    let g = ssim_grad.plane(c);
+                    let up = self.scratch.up_color.plane_mut(c);
+                    for p in 0..up.len() {
+                        // d/dI of lambda (1 - SSIM(gain I + b)) = -lambda gain dSSIM/dI'.
+                        up[p] = (1.0 - lambda) * up[p] - lambda * gain * mask[p] * g[p];
+                    }
+                }
+            }
+            let up = OutputGradients {
+                color: Some(&self.scratch.up_color),
+                opacity: Some(&self.scratch.up_opacity),
+                depth: None,
+            };
+            raster.backward(&up, GradientRequest::All, &mut self.scratch.grads)?;
+            self.accumulate_gradients()?;
+            let iso = {
+                let grad = self.scratch.sums[ParamGroup::LogScales.index()]
+                    .as_chunks_mut::<3>()
+                    .0;
+                super::add_isotropic_loss(&map.log_scales, self.config.isotropic_weight, grad)?
+            };
+            loss += iso;
+            visible_indices(&self.scratch.vis_radii, &mut self.scratch.visible);
+            let s = &self.scratch.sums;
+            let grads = GaussianGrads {
+                means: &s[0],
+                rotations: &s[1],
+                log_scales: &s[2],
+                opacity_logits: &s[3],
+                colors: &s[4],
+            };
+            self.adam.step(map, &grads, &self.scratch.visible)?;
+            pass_loss += loss;
+            pass_len += 1;
+            report.iterations += 1;
+        }
+        if pass_len > 0 {
+            if report.first_pass_loss == 0.0 {
+                report.first_pass_loss = pass_loss / pass_len as f64;
+            }
+            report.last_pass_loss = pass_loss / pass_len as f64;
+        }
+        // The bundle adjustment sets its own rate at every step; restore it anyway so that a
+        // reader of the optimiser sees the schedule's value.
+        self.adam.set_lr(
+            ParamGroup::Means,
+            self.config.position_schedule.lr(self.iteration),
+        )?;
+        report.seconds = started.elapsed().as_secs_f64();
+        tracing::info!(
+            iterations = report.iterations,
+            keyframes = report.keyframes,
+            first_pass_loss = report.first_pass_loss,
+            last_pass_loss = report.last_pass_loss,
+            seconds = report.seconds,
+            stopped_by_time = report.stopped_by_time,
+            "final colour refinement"
+        );
+        Ok(report)
+    }
+}
+
+/// Fisher-Yates with the seeded generator.
+fn shuffle(items: &mut [usize], rng: &mut Pcg32) {
+    for i in (1..items.len()).rev() {
+        let j = rng.below((i + 1) as u32) as usize;
+        items.swap(i, j);
+    }
+}
