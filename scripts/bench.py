@@ -176,10 +176,28 @@ def baseline_binary(rev, target, features, out):
     return sha, cached, "built"
 
 
+_HOLDS_OUT = {}
+
+
+def holds_out_test_frames(bin_path):
+    """Whether this build's `opengs run` knows `--test-every` (held-out test frames, default 8):
+    the benchmark's workloads are c4ac998's, which mapped every frame, so such a build runs them
+    with `--test-every 0`."""
+    if bin_path not in _HOLDS_OUT:
+        try:
+            out = subprocess.run([bin_path, "run", "--help"], capture_output=True, text=True).stdout
+        except OSError:
+            out = ""
+        _HOLDS_OUT[bin_path] = "--test-every" in out
+    return _HOLDS_OUT[bin_path]
+
+
 def run_one(bin_path, args, backend, run_dir, log, timeout):
     shutil.rmtree(run_dir, ignore_errors=True)
     os.makedirs(os.path.dirname(run_dir), exist_ok=True)
     cmd = [bin_path] + args + ["--backend", backend, "--out", run_dir]
+    if args and args[0] == "run" and holds_out_test_frames(bin_path):
+        cmd += ["--test-every", "0"]
     t0 = time.time()
     with open(log, "w") as lf:
         try:

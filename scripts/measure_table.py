@@ -73,6 +73,33 @@ def main(out_dir):
             + " |"
         )
     print("\n".join(rows))
+    # Runs with held-out test frames (`--test-every N`): their scores apart, at the tracked and at
+    # the true pose, beside the paper's non-keyframe protocol of the same run.
+    tests = []
+    for name in names:
+        path = os.path.join(out_dir, name, "metrics.json")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            m = json.load(f)
+        if not m.get("test_every"):
+            continue
+        t, tt, nk = m.get("test") or {}, m.get("test_true_pose") or {}, m.get("non_keyframes") or {}
+        r = m.get("final_refinement") or {}
+        tests.append(
+            f"| {name} | {m['test_every']} | {t.get('frames', 0)} | {fmt(t.get('psnr_db'), '.2f')} | "
+            f"{fmt(t.get('psnr_no_sky_db'), '.2f')} | {fmt(t.get('ssim'), '.3f')} | "
+            f"{fmt(t.get('lpips'), '.3f')} | {fmt(tt.get('psnr_db'), '.2f')} | "
+            f"{nk.get('frames', 0)} | {fmt(nk.get('psnr_db'), '.2f')} | "
+            f"{r.get('iterations', 0)} in {fmt(r.get('seconds'), '.1f')} s |"
+        )
+    if tests:
+        print(
+            "\n| run | test every | test frames | PSNR (tracked pose) | no sky | SSIM | LPIPS | "
+            "PSNR (true pose) | non-keyframes | their PSNR | colour refinement |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|"
+        )
+        print("\n".join(tests))
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ pub(crate) mod ate;
 pub(crate) mod image_metrics;
 #[cfg(feature = "onnx")]
 pub(crate) mod lpips;
+pub(crate) mod pose_alignment;
 pub(crate) mod rpe;
 pub(crate) mod stats;
 pub(crate) mod trajectory;

@@ -143,6 +143,82 @@ pub struct RunMetrics {
     pub live: LiveMetrics,
     /// The metric scale from the camera's height; `None` when `camera.height_m` is off.
     pub metric_scale: Option<MetricScaleMetrics>,
+    /// Every `test_every`-th frame was held out from mapping (0: none).
+    pub test_every: usize,
+    /// The held-out test frames rendered at their tracked poses: the score that cannot flatter
+    /// (the map never saw them).
+    pub test: ImageQuality,
+    /// The same frames rendered at their true poses (ground truth carried into the map's frame
+    /// by a Sim(3) fitted to whole poses): rendering quality apart from tracking.
+    pub test_true_pose: ImageQuality,
+    /// The paper's protocol: non-keyframes that were not held out, at their tracked poses (the
+    /// same figures as `frames_scored`, `psnr_db`, `psnr_no_sky_db`, `ssim`, `lpips`).
+    pub non_keyframes: ImageQuality,
+    /// The final colour refinement; `None` when it did not run.
+    pub final_refinement: Option<RefinementMetrics>,
+}
+
+/// One evaluation protocol's image scores (means over its frames; `None` without frames).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ImageQuality {
+    /// Frames scored.
+    pub frames: usize,
+    /// Mean PSNR, dB (each frame's capped at 100 dB).
+    pub psnr_db: Option<f64>,
+    /// Mean PSNR without sky pixels, dB (where sky masks exist).
+    pub psnr_no_sky_db: Option<f64>,
+    /// Mean SSIM.
+    pub ssim: Option<f64>,
+    /// Mean LPIPS (full frame), when a model was configured.
+    pub lpips: Option<f64>,
+    /// The frame with the lowest PSNR: `[sequence index, dB]`.
+    pub worst: Option<(usize, f64)>,
+    /// The frame with the highest PSNR.
+    pub best: Option<(usize, f64)>,
+}
+
+impl ImageQuality {
+    /// The means of `scores`.
+    pub fn of(scores: &[crate::experiment::ImageScore]) -> Self {
+        let mean = |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        let by_psnr = |better: bool| {
+            scores
+                .iter()
+                .map(|s| (s.index, s.psnr_db.min(100.0)))
+                .reduce(|a, b| if (b.1 > a.1) == better { b } else { a })
+        };
+        Self {
+            frames: scores.len(),
+            psnr_db: mean(scores.iter().map(|s| s.psnr_db.min(100.0)).collect()),
+            psnr_no_sky_db: mean(
+                scores
+                    .iter()
+                    .filter_map(|s| s.psnr_no_sky_db.map(|p| p.min(100.0)))
+                    .collect(),
+            ),
+            ssim: mean(scores.iter().map(|s| s.ssim).collect()),
+            lpips: mean(scores.iter().filter_map(|s| s.lpips).collect()),
+            worst: by_psnr(false),
+            best: by_psnr(true),
+        }
+    }
+}
+
+/// The final colour refinement (`metrics.json` `final_refinement`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RefinementMetrics {
+    /// Iterations run (one keyframe each).
+    pub iterations: usize,
+    /// Keyframes it drew from.
+    pub keyframes: usize,
+    /// Its time budget ended it before its iterations.
+    pub stopped_by_time: bool,
+    /// Mean loss over its first pass through the keyframes.
+    pub first_pass_loss: f64,
+    /// Mean loss over its last pass.
+    pub last_pass_loss: f64,
+    /// Wall time, seconds.
+    pub seconds: f64,
 }
 
 /// The metric scale from the camera's height (`metrics.json` `metric_scale`).
@@ -350,6 +426,18 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             }),
             _ => None,
         },
+        test_every: run.test_every,
+        test: ImageQuality::of(&run.test.tracked_pose),
+        test_true_pose: ImageQuality::of(&run.test.true_pose),
+        non_keyframes: ImageQuality::of(&run.image_scores),
+        final_refinement: run.refinement.map(|r| RefinementMetrics {
+            iterations: r.iterations,
+            keyframes: r.keyframes,
+            stopped_by_time: r.stopped_by_time,
+            first_pass_loss: r.first_pass_loss,
+            last_pass_loss: r.last_pass_loss,
+            seconds: r.seconds,
+        }),
     })
 }
 

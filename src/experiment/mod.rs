@@ -11,11 +11,11 @@ pub(crate) mod stage_metrics;
 pub use frames_csv::{FRAMES_CSV_HEADER, frames_csv};
 pub use live_metrics::{Latency, LiveMetrics};
 pub use metrics::{
-    AteSummary, FrameStep, MetricScaleMetrics, RunMetrics, Spread, StateCounts, compute_metrics,
-    constant_velocity, frame_steps,
+    AteSummary, FrameStep, ImageQuality, MetricScaleMetrics, RefinementMetrics, RunMetrics, Spread,
+    StateCounts, compute_metrics, constant_velocity, frame_steps,
 };
 pub use run::{
     EvalRender, FrameRecord, ImageScore, Pacing, PerceptualDistance, Progress, RunOptions,
-    RunOutcome, SkyMaskFn, run_sequence,
+    RunOutcome, SkyMaskFn, TestEvaluation, run_sequence,
 };
 pub use stage_metrics::{MappingMetrics, PerStage, RasterizerMetrics, RenderCalls, run_stages};

@@ -52,6 +52,11 @@ pub struct RunOptions {
     pub poses_from_ground_truth: bool,
     /// Score every `eval_stride`-th non-keyframe (1 = all).
     pub eval_stride: usize,
+    /// Hold out frame `k` from mapping when `k > 0`, `k % test_every == 0` and the map exists
+    /// when it comes ([`Slam::push_held_out_frame`]): tracked, never a keyframe, scored as a
+    /// test frame at its tracked pose and, with ground truth, at its true pose. 0: none (the
+    /// paper's protocol alone, as before this option).
+    pub test_every: usize,
     /// Keep at most this many evaluation renders in memory for pictures (the metrics use all).
     pub keep_renders: usize,
     /// LPIPS, scored on the full frame of every evaluation frame (LPIPS has no mask, so the sky
@@ -69,6 +74,7 @@ impl Default for RunOptions {
         Self {
             poses_from_ground_truth: false,
             eval_stride: 1,
+            test_every: 0,
             keep_renders: 6,
             lpips: None,
             pace_hz: None,
@@ -81,6 +87,7 @@ impl std::fmt::Debug for RunOptions {
         f.debug_struct("RunOptions")
             .field("poses_from_ground_truth", &self.poses_from_ground_truth)
             .field("eval_stride", &self.eval_stride)
+            .field("test_every", &self.test_every)
             .field("keep_renders", &self.keep_renders)
             .field("lpips", &self.lpips.as_ref().map(|m| m.name().to_string()))
             .field("pace_hz", &self.pace_hz)
@@ -93,6 +100,7 @@ impl PartialEq for RunOptions {
     fn eq(&self, other: &Self) -> bool {
         self.poses_from_ground_truth == other.poses_from_ground_truth
             && self.eval_stride == other.eval_stride
+            && self.test_every == other.test_every
             && self.keep_renders == other.keep_renders
             && self.pace_hz == other.pace_hz
             && match (&self.lpips, &other.lpips) {
@@ -114,6 +122,8 @@ pub struct FrameRecord {
     pub result: FrameResult,
     /// Ground-truth `T_cw`, when known.
     pub ground_truth_t_cw: Option<Se3>,
+    /// Held out from mapping as a test frame ([`RunOptions::test_every`]).
+    pub held_out: bool,
     /// Wall time of `push_frame`, milliseconds.
     pub push_ms: f64,
     /// Gaussians after the frame.
@@ -159,10 +169,17 @@ pub struct RunOutcome {
     pub keyframes: Vec<KeyframeInfo>,
     /// The final status.
     pub status: SlamStatus,
-    /// Scores per evaluated frame.
+    /// Scores per evaluated non-keyframe that was not held out (the paper's protocol).
     pub image_scores: Vec<ImageScore>,
-    /// A few evaluation renders for pictures.
+    /// A few evaluation renders of those for pictures.
     pub renders: Vec<EvalRender>,
+    /// The held-out test frames ([`RunOptions::test_every`]): scores at the tracked pose, and
+    /// at the true pose where ground truth exists.
+    pub test: TestEvaluation,
+    /// [`RunOptions::test_every`] as the run used it.
+    pub test_every: usize,
+    /// The final colour refinement's report (`None`: it did not run).
+    pub refinement: Option<crate::system::ColourRefinementReport>,
     /// Wall time of the whole run (start-up, reading the frames, pushes, finish and the
     /// evaluation), seconds.
     pub seconds: f64,
@@ -181,6 +198,21 @@ pub struct RunOutcome {
     pub pacing: Option<Pacing>,
     /// The final map.
     pub map: std::sync::Arc<crate::gaussians::GaussianMap>,
+}
+
+/// The scores of the frames held out from mapping.
+#[derive(Debug, Clone, Default)]
+pub struct TestEvaluation {
+    /// Per test frame, rendered at its final tracked pose.
+    pub tracked_pose: Vec<ImageScore>,
+    /// Per test frame, rendered at its ground-truth pose carried into the map's frame by a
+    /// Sim(3) fitted to every posed frame ([`crate::eval::pose_alignment`]); empty without
+    /// ground truth or where the fit is degenerate.
+    pub true_pose: Vec<ImageScore>,
+    /// The test frame with the lowest PSNR at the tracked pose (pictures).
+    pub worst: Option<EvalRender>,
+    /// The test frame with the highest.
+    pub best: Option<EvalRender>,
 }
 
 /// Image-quality scores of one evaluated frame.
@@ -296,6 +328,11 @@ pub fn run_sequence(
                 p.frames_late += 1;
             }
         }
+        // Held out only once the map exists: the frames that start it are all mapped.
+        let held_out = options.test_every > 0
+            && index > 0
+            && index % options.test_every == 0
+            && slam.status().initialized;
         let t0 = Instant::now();
         first_push.get_or_insert(t0);
         let result = if options.poses_from_ground_truth {
@@ -305,7 +342,14 @@ pub fn run_sequence(
                     format!("frame {index} has no ground-truth pose"),
                 )
             })?;
-            slam.push_frame_with_pose(&view, frame.timestamp, &t_cw.inverse(), None)?
+            let t_wc = t_cw.inverse();
+            if held_out {
+                slam.push_held_out_frame(&view, frame.timestamp, Some(&t_wc), None)?
+            } else {
+                slam.push_frame_with_pose(&view, frame.timestamp, &t_wc, None)?
+            }
+        } else if held_out {
+            slam.push_held_out_frame(&view, frame.timestamp, None, None)?
         } else {
             slam.push_frame(&view, frame.timestamp, None)?
         };
@@ -336,6 +380,7 @@ pub fn run_sequence(
             source_index: frame.source_index,
             result,
             ground_truth_t_cw: frame.ground_truth_t_cw,
+            held_out,
             push_ms,
             gaussians,
             stages,
@@ -355,6 +400,7 @@ pub fn run_sequence(
     let evaluation = Instant::now();
     let (image_scores, renders) =
         score_images(&mut slam, sequence, &mut frames, options, sky_mask)?;
+    let test = score_test_frames(&mut slam, sequence, &mut frames, options, sky_mask)?;
     let evaluation_seconds = evaluation.elapsed().as_secs_f64();
     let seconds = start.elapsed().as_secs_f64();
     let (render_counters, (backend, kernel)) = slam.render_counters();
@@ -368,6 +414,9 @@ pub fn run_sequence(
         frames,
         image_scores,
         renders,
+        test,
+        test_every: options.test_every,
+        refinement: slam.last_refinement(),
         seconds,
         config: config.clone(),
         pacing,
@@ -375,9 +424,9 @@ pub fn run_sequence(
     })
 }
 
-/// Renders every `eval_stride`-th non-keyframe from the final map at its final pose and scores
-/// it against the observed frame at the mapping resolution; the time and renders of each go to
-/// its frame's [`Stage::Evaluation`].
+/// Renders every `eval_stride`-th non-keyframe that was not held out from the final map at its
+/// final pose and scores it against the observed frame at the mapping resolution; the time and
+/// renders of each go to its frame's [`Stage::Evaluation`].
 fn score_images(
     slam: &mut Slam,
     sequence: &dyn Sequence,
@@ -385,79 +434,173 @@ fn score_images(
     options: &RunOptions,
     sky_mask: Option<&SkyMaskFn<'_>>,
 ) -> Result<(Vec<ImageScore>, Vec<EvalRender>)> {
-    let k = slam.mapping_intrinsics();
     let mut scores = Vec::new();
     let mut renders = Vec::new();
     let candidates: Vec<(usize, Se3)> = frames
         .iter()
         .enumerate()
         .filter(|(_, f)| {
-            !f.result.is_keyframe && f.result.state != crate::system::FrameState::Initializing
+            !f.result.is_keyframe
+                && !f.held_out
+                && f.result.state != crate::system::FrameState::Initializing
         })
         .map(|(i, f)| (i, f.result.t_wc))
         .collect();
     for &(position, t_wc) in candidates.iter().step_by(options.eval_stride) {
-        let started = Instant::now();
-        let counted = slam.render_counters().0;
-        let index = frames[position].index;
-        let frame = sequence.frame(index)?;
-        let (w, h) = frame.image.dimensions();
-        let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
-        let observed = slam.observed_at_mapping_resolution(&view)?;
-        let rendered = slam.render(&t_wc, &k)?.color;
-        let psnr_db =
-            crate::eval::psnr(&rendered, &observed, &crate::eval::PsnrOptions::default())?;
-        let ssim = crate::eval::image_metrics::ssim(&rendered, &observed, true)?;
-        let non_sky = match sky_mask {
-            Some(f) => match f(index)? {
-                Some(sky) => Some(non_sky_at(&sky, w as usize, h as usize, &observed)?),
-                None => None,
+        let (score, render) =
+            score_frame(slam, sequence, frames, position, &t_wc, options, sky_mask)?;
+        scores.push(score);
+        if renders.len() < options.keep_renders {
+            renders.push(render);
+        }
+    }
+    Ok((scores, renders))
+}
+
+/// Scores every held-out frame at its tracked pose and, with ground truth, at its true pose.
+fn score_test_frames(
+    slam: &mut Slam,
+    sequence: &dyn Sequence,
+    frames: &mut [FrameRecord],
+    options: &RunOptions,
+    sky_mask: Option<&SkyMaskFn<'_>>,
+) -> Result<TestEvaluation> {
+    let mut test = TestEvaluation::default();
+    let held: Vec<usize> = (0..frames.len()).filter(|&i| frames[i].held_out).collect();
+    if held.is_empty() {
+        return Ok(test);
+    }
+    let alignment = true_pose_alignment(frames);
+    for &position in &held {
+        let t_wc = frames[position].result.t_wc;
+        let (score, render) =
+            score_frame(slam, sequence, frames, position, &t_wc, options, sky_mask)?;
+        let worse = test
+            .worst
+            .as_ref()
+            .is_none_or(|w| score.psnr_db < psnr_of(&test.tracked_pose, w.index));
+        let better = test
+            .best
+            .as_ref()
+            .is_none_or(|b| score.psnr_db > psnr_of(&test.tracked_pose, b.index));
+        test.tracked_pose.push(score);
+        if worse {
+            test.worst = Some(render.clone());
+        }
+        if better {
+            test.best = Some(render);
+        }
+        if let (Some(s), Some(gt)) = (&alignment, frames[position].ground_truth_t_cw) {
+            let t_wc_true = crate::eval::pose_alignment::pose_in_estimate_frame(s, &gt.inverse());
+            let (score, _) = score_frame(
+                slam, sequence, frames, position, &t_wc_true, options, sky_mask,
+            )?;
+            test.true_pose.push(score);
+        }
+    }
+    Ok(test)
+}
+
+fn psnr_of(scores: &[ImageScore], index: usize) -> f64 {
+    scores
+        .iter()
+        .find(|s| s.index == index)
+        .map_or(f64::NAN, |s| s.psnr_db)
+}
+
+/// The ground truth's similarity into the map's frame over every posed frame with ground truth;
+/// `None` (logged) with fewer than three or a degenerate fit.
+fn true_pose_alignment(
+    frames: &[FrameRecord],
+) -> Option<crate::geometry::umeyama::SimilarityTransform> {
+    let (gt, est): (Vec<Se3>, Vec<Se3>) = frames
+        .iter()
+        .filter(|f| f.result.state != crate::system::FrameState::Initializing)
+        .filter_map(|f| f.ground_truth_t_cw.map(|g| (g.inverse(), f.result.t_wc)))
+        .unzip();
+    if gt.len() < 3 {
+        return None;
+    }
+    match crate::eval::pose_alignment::align_poses_sim3(&gt, &est) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::warn!(error = %e, "test frames: no true-pose scores (alignment failed)");
+            None
+        }
+    }
+}
+
+/// Renders the final map at `t_wc` for frame `frames[position]` and scores it against the
+/// observed frame at the mapping resolution; the time and renders go to the frame's
+/// [`Stage::Evaluation`].
+fn score_frame(
+    slam: &mut Slam,
+    sequence: &dyn Sequence,
+    frames: &mut [FrameRecord],
+    position: usize,
+    t_wc: &Se3,
+    options: &RunOptions,
+    sky_mask: Option<&SkyMaskFn<'_>>,
+) -> Result<(ImageScore, EvalRender)> {
+    let k = slam.mapping_intrinsics();
+    let started = Instant::now();
+    let counted = slam.render_counters().0;
+    let index = frames[position].index;
+    let frame = sequence.frame(index)?;
+    let (w, h) = frame.image.dimensions();
+    let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
+    let observed = slam.observed_at_mapping_resolution(&view)?;
+    let rendered = slam.render(t_wc, &k)?.color;
+    let psnr_db = crate::eval::psnr(&rendered, &observed, &crate::eval::PsnrOptions::default())?;
+    let ssim = crate::eval::image_metrics::ssim(&rendered, &observed, true)?;
+    let non_sky = match sky_mask {
+        Some(f) => match f(index)? {
+            Some(sky) => Some(non_sky_at(&sky, w as usize, h as usize, &observed)?),
+            None => None,
+        },
+        None => None,
+    };
+    let psnr_no_sky_db = match &non_sky {
+        Some(mask) if mask.iter().any(|&m| m) => Some(crate::eval::psnr(
+            &rendered,
+            &observed,
+            &crate::eval::PsnrOptions {
+                pixel_mask: Some(mask),
+                ..Default::default()
             },
-            None => None,
-        };
-        let psnr_no_sky_db = match &non_sky {
-            Some(mask) if mask.iter().any(|&m| m) => Some(crate::eval::psnr(
-                &rendered,
-                &observed,
-                &crate::eval::PsnrOptions {
-                    pixel_mask: Some(mask),
-                    ..Default::default()
-                },
-            )?),
-            _ => None,
-        };
-        // Full frame: LPIPS has no mask (crate::eval::lpips, "Masks").
-        let lpips = match &options.lpips {
-            Some(metric) => Some(metric.distance(&rendered, &observed)?),
-            None => None,
-        };
-        let renders_made = match (counted, slam.render_counters().0) {
-            (Some(a), Some(b)) => b - a,
-            _ => RenderCounters::default(),
-        };
-        frames[position].stages.add(
-            Stage::Evaluation,
-            started.elapsed().as_secs_f64(),
-            renders_made.forward_calls,
-            renders_made.backward_calls,
-        );
-        scores.push(ImageScore {
+        )?),
+        _ => None,
+    };
+    // Full frame: LPIPS has no mask (crate::eval::lpips, "Masks").
+    let lpips = match &options.lpips {
+        Some(metric) => Some(metric.distance(&rendered, &observed)?),
+        None => None,
+    };
+    let renders_made = match (counted, slam.render_counters().0) {
+        (Some(a), Some(b)) => b - a,
+        _ => RenderCounters::default(),
+    };
+    frames[position].stages.add(
+        Stage::Evaluation,
+        started.elapsed().as_secs_f64(),
+        renders_made.forward_calls,
+        renders_made.backward_calls,
+    );
+    Ok((
+        ImageScore {
             index,
             psnr_db,
             psnr_no_sky_db,
             ssim,
             lpips,
-        });
-        if renders.len() < options.keep_renders {
-            renders.push(EvalRender {
-                index,
-                rendered,
-                observed,
-                non_sky,
-            });
-        }
-    }
-    Ok((scores, renders))
+        },
+        EvalRender {
+            index,
+            rendered,
+            observed,
+            non_sky,
+        },
+    ))
 }
 
 /// The native sky mask reduced to the mapping resolution: a working pixel is scored only when

@@ -174,6 +174,51 @@ impl Slam {
         self.run_pipeline(input, Some(t_wc.inverse()))
     }
 
+    /// Tracks a frame held out from mapping: an evaluation frame whose image the map must
+    /// never see. It is tracked (or placed at `t_w_vehicle`, an external vehicle pose, in an
+    /// instance fed external poses) and its pose reported like any other; it never becomes a
+    /// keyframe, so it is never bundle-adjusted, never inserts Gaussians and never enters the
+    /// colour refinement, and a keyframe that follows it takes no dense points from their pair.
+    /// The front end's feature tracks do run through it, as through every tracked frame.
+    ///
+    /// # Errors
+    /// [`Error::InvalidState`] before the map exists (the frames that start it are mapped, so
+    /// initialisation cannot hold one out); otherwise as [`Slam::push_frame`] and
+    /// [`Slam::push_frame_with_pose`].
+    pub fn push_held_out_frame(
+        &mut self,
+        image: &ImageView<'_>,
+        timestamp: Timestamp,
+        t_w_vehicle: Option<&Se3>,
+        mask: Option<&ImageView<'_>>,
+    ) -> Result<FrameResult> {
+        if !self.pipeline.has_map() {
+            self.rejected_frames += 1;
+            return Err(Error::InvalidState(
+                "a held-out frame needs a map: the frames that initialise it are all mapped".into(),
+            ));
+        }
+        if let Some(t) = t_w_vehicle {
+            let finite = t.translation.iter().all(|v| v.is_finite())
+                && t.rotation.matrix().iter().all(|v| v.is_finite());
+            if !finite {
+                self.rejected_frames += 1;
+                return Err(Error::invalid("external pose t_w_vehicle", "not finite"));
+            }
+        }
+        let mut input = match self.prepare_input(image, timestamp, mask) {
+            Ok(i) => i,
+            Err(e) => {
+                self.rejected_frames += 1;
+                tracing::warn!(error = %e, "frame refused");
+                return Err(e);
+            }
+        };
+        input.held_out = true;
+        let external = t_w_vehicle.map(|t| (*t * self.t_vehicle_camera()).inverse());
+        self.run_pipeline(input, external)
+    }
+
     fn t_vehicle_camera(&self) -> Se3 {
         self.config
             .camera
@@ -255,6 +300,7 @@ impl Slam {
             tracking,
             mapping,
             map_mask,
+            held_out: false,
         })
     }
 

@@ -152,16 +152,21 @@ impl TrackingStage {
 
     /// The dense points of the just tracked keyframe `frame` paired with the frame it was
     /// tracked from (the tracker's [`Tracker::keyframe_partner`]); `None` from a source without
-    /// dense points, or without a partner. See [`dense_of`] for errors.
+    /// dense points, without a partner, or when the partner is `held_out` (an evaluation frame
+    /// whose image must not shape the map). See [`dense_of`] for errors.
     pub fn tracked_keyframe_dense(
         &mut self,
         frame_id: u64,
         frame: &PreparedFrame,
+        held_out: Option<u64>,
     ) -> Option<DensePointmap> {
         if !self.source.provides_dense() {
             return None;
         }
         let partner = self.tracker.as_ref()?.keyframe_partner()?;
+        if Some(partner.id) == held_out {
+            return None;
+        }
         let b = PointmapFrame {
             id: partner.id,
             image: partner.image,
@@ -233,18 +238,19 @@ impl TrackingStage {
     }
 
     /// The dense points of the newest external frame, `frame` (a new keyframe), paired with the
-    /// external frame before it; `None` from a source without dense points, or for the first
-    /// external frame. See [`dense_of`] for errors.
+    /// external frame before it; `None` from a source without dense points, for the first
+    /// external frame, or when that frame is `held_out`. See [`dense_of`] for errors.
     pub fn external_keyframe_dense(
         &mut self,
         frame_id: u64,
         frame: &PreparedFrame,
+        held_out: Option<u64>,
     ) -> Option<DensePointmap> {
         let partner = self
             .external
             .partner
             .as_ref()
-            .filter(|_| self.source.provides_dense())?;
+            .filter(|p| self.source.provides_dense() && Some(p.frame_id) != held_out)?;
         let b = PointmapFrame {
             id: partner.frame_id,
             image: &partner.image,

@@ -76,10 +76,10 @@ fn frames_csv_has_a_row_per_frame_that_agrees_with_the_trajectory_files() {
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    // A run this short may score fewer than the 10 non-keyframes image metrics need: the command
+    // A run this short may score fewer than the 10 frames image metrics need: the command
     // then fails after writing every file.
     assert!(
-        out.status.success() || stderr.contains("non-keyframes could be scored"),
+        out.status.success() || stderr.contains("frames could be scored"),
         "{stderr}"
     );
     let (header, rows) = read_csv(&dir.path().join("frames.csv"));

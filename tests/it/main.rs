@@ -9,6 +9,7 @@ mod ffi;
 mod ffi_promises;
 mod frames_csv;
 mod fuzz_props;
+mod held_out;
 mod landmarks;
 #[cfg(feature = "onnx")]
 mod live;

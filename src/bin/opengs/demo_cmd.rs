@@ -49,12 +49,18 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         scene: None,
         synthetic_size: args.size,
         eval_stride: 1,
+        test_every: 8,
         lpips: args.lpips,
     };
     let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;
     let source = run_cmd::open_source(&run_args)?;
     let config = run_cmd::build_config(&run_args, source.sequence())?;
-    let outcome = run_cmd::execute(&source, &config, false, 1, None, lpips)?;
+    let options = opengs_slam::experiment::RunOptions {
+        test_every: run_args.test_every,
+        lpips,
+        ..opengs_slam::experiment::RunOptions::default()
+    };
+    let outcome = run_cmd::execute(&source, &config, &options)?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     run_cmd::print_summary(&metrics, &args.out);

@@ -34,6 +34,12 @@ pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetric
         side_by_side(&r.observed, &r.rendered)
             .save(out.join(format!("renders/frame_{:06}.png", r.index)))?;
     }
+    for (r, name) in [(&run.test.worst, "worst"), (&run.test.best, "best")] {
+        if let Some(r) = r {
+            side_by_side(&r.observed, &r.rendered)
+                .save(out.join(format!("renders/test_{name}_frame_{:06}.png", r.index)))?;
+        }
+    }
     let mut plots = Vec::new();
     if let Some(aligned) = aligned_positions(run) {
         plot_top_view(&out.join("trajectory_top.png"), &aligned, fonts)?;
@@ -627,19 +633,85 @@ fn report_md(
         rate(r.forward_pairs_per_second),
         rate(r.backward_pairs_per_second)
     );
-    if m.frames_scored < 10 {
+    let _ = writeln!(
+        s,
+        "\n## Rendering quality\n\n| protocol | frames | PSNR dB | PSNR no sky dB | SSIM | LPIPS \
+         | worst (frame, dB) | best (frame, dB) |\n|---|---|---|---|---|---|---|---|"
+    );
+    let frame_db = |v: Option<(usize, f64)>| {
+        v.map(|(i, db)| format!("{i}, {db:.2}"))
+            .unwrap_or_else(|| "n/a".into())
+    };
+    for (name, q) in [
+        (
+            format!(
+                "test frames (every {}th, never mapped), tracked pose",
+                m.test_every
+            ),
+            &m.test,
+        ),
+        ("test frames, true pose".to_string(), &m.test_true_pose),
+        (
+            "non-keyframes (the paper's protocol), tracked pose".to_string(),
+            &m.non_keyframes,
+        ),
+    ] {
         let _ = writeln!(
             s,
-            "\n**Image metrics are not meaningful: only {} non-keyframes were scored (at least \
-             10 are needed).**",
-            m.frames_scored
+            "| {name} | {} | {} | {} | {} | {} | {} | {} |",
+            q.frames,
+            f(q.psnr_db),
+            f(q.psnr_no_sky_db),
+            f(q.ssim),
+            f(q.lpips),
+            frame_db(q.worst),
+            frame_db(q.best)
+        );
+    }
+    match &m.final_refinement {
+        Some(r) => {
+            let _ = writeln!(
+                s,
+                "\nFinal colour refinement (every pose held): {} iterations over {} keyframes in \
+                 {:.1} s{}; loss per iteration {:.4} on its first pass, {:.4} on its last.",
+                r.iterations,
+                r.keyframes,
+                r.seconds,
+                if r.stopped_by_time {
+                    ", ended by its time budget"
+                } else {
+                    ""
+                },
+                r.first_pass_loss,
+                r.last_pass_loss
+            );
+        }
+        None => {
+            let _ = writeln!(s, "\nNo final colour refinement ran.");
+        }
+    }
+    if m.frames_scored + m.test.frames < 10 {
+        let _ = writeln!(
+            s,
+            "\n**Image metrics are not meaningful: only {} non-keyframes and {} test frames were \
+             scored (at least 10 are needed).**",
+            m.frames_scored, m.test.frames
         );
     }
     for (title, file) in plots {
         let _ = writeln!(s, "\n## {title}\n\n![{title}]({file})");
     }
+    if let (Some(worst), Some(best)) = (&run.test.worst, &run.test.best) {
+        let _ = writeln!(
+            s,
+            "\n## Test frames: the worst and the best (observed | rendered, tracked pose)\n\n\
+             ![worst test frame {0}](renders/test_worst_frame_{0:06}.png)\n\n\
+             ![best test frame {1}](renders/test_best_frame_{1:06}.png)",
+            worst.index, best.index
+        );
+    }
     if !run.renders.is_empty() {
-        let _ = writeln!(s, "\n## Renders (observed | rendered)\n");
+        let _ = writeln!(s, "\n## Renders of non-keyframes (observed | rendered)\n");
         for r in &run.renders {
             let _ = writeln!(s, "![frame {0}](renders/frame_{0:06}.png)", r.index);
         }

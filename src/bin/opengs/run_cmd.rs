@@ -71,6 +71,12 @@ pub struct RunArgs {
     /// Score every n-th non-keyframe.
     #[arg(long, default_value_t = 1)]
     pub eval_stride: usize,
+    /// Hold every N-th frame out of mapping (frames k > 0 with k % N == 0, once the map
+    /// exists): tracked, never a keyframe, scored as a test frame at its tracked pose and, with
+    /// ground truth, at its true pose (`metrics.json` `test`, `test_true_pose`). 0: none, the
+    /// paper's protocol alone (what the measured figures before this option used).
+    #[arg(long, default_value_t = 8, value_name = "N")]
+    pub test_every: usize,
     /// An LPIPS ONNX model (e.g. ../shared/models/lpips_alex.onnx) to score the evaluation
     /// frames with; needs the cargo feature `onnx` and ONNX Runtime (ORT_DYLIB_PATH).
     #[arg(long, value_name = "PATH")]
@@ -229,22 +235,26 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
         Some("gt") => true,
         Some(other) => return Err(format!("--poses {other:?}: only `gt` is known").into()),
     };
-    let outcome = execute(
-        &source,
-        &config,
-        gt_poses,
-        args.eval_stride,
-        args.rate_hz,
+    let options = RunOptions {
+        poses_from_ground_truth: gt_poses,
+        eval_stride: args.eval_stride,
+        test_every: args.test_every,
         lpips,
-    )?;
+        pace_hz: args.rate_hz,
+        ..RunOptions::default()
+    };
+    let outcome = execute(&source, &config, &options)?;
     let metrics = compute_metrics(&outcome, outcome.mean_lpips().map(|(m, _)| m))?;
     report::write_all(&args.out, source.sequence(), &outcome, &metrics)?;
     print_summary(&metrics, &args.out);
-    if metrics.frames_scored < 10 {
+    let scored = metrics.frames_scored + metrics.test.frames;
+    if scored < 10 {
         return Err(format!(
-            "only {} non-keyframes could be scored (at least 10 are needed for image metrics \
-             worth reporting); see {}",
+            "only {} frames could be scored ({} non-keyframes, {} test frames; at least 10 are \
+             needed for image metrics worth reporting); see {}",
+            scored,
             metrics.frames_scored,
+            metrics.test.frames,
             args.out.join("report.md").display()
         )
         .into());
@@ -280,10 +290,7 @@ pub fn load_lpips(
 pub fn execute(
     source: &Source,
     config: &SlamConfig,
-    gt_poses: bool,
-    eval_stride: usize,
-    pace_hz: Option<f64>,
-    lpips: Option<Arc<dyn PerceptualDistance>>,
+    options: &RunOptions,
 ) -> Result<RunOutcome, Box<dyn std::error::Error>> {
     let seq = source.sequence();
     let bar = indicatif::ProgressBar::new(seq.len() as u64);
@@ -302,15 +309,8 @@ pub fn execute(
             p.gaussians
         ));
     };
-    let options = RunOptions {
-        poses_from_ground_truth: gt_poses,
-        eval_stride,
-        lpips,
-        pace_hz,
-        ..RunOptions::default()
-    };
     let sky = |i: usize| source.sky_mask(i);
-    let outcome = run_sequence(seq, config, &options, Some(&sky), &mut on_progress)?;
+    let outcome = run_sequence(seq, config, options, Some(&sky), &mut on_progress)?;
     bar.finish_and_clear();
     Ok(outcome)
 }
@@ -365,6 +365,36 @@ pub fn print_summary(m: &RunMetrics, out: &Path) {
         f(m.ssim, ""),
         m.frames_scored
     );
+    if m.test_every > 0 {
+        println!(
+            "test frames (every {}th, never mapped): PSNR {} (no sky {})  SSIM {}  LPIPS {}  on \
+             {} frames at the tracked pose; at the true pose PSNR {} on {}",
+            m.test_every,
+            f(m.test.psnr_db, " dB"),
+            f(m.test.psnr_no_sky_db, " dB"),
+            f(m.test.ssim, ""),
+            f(m.test.lpips, ""),
+            m.test.frames,
+            f(m.test_true_pose.psnr_db, " dB"),
+            m.test_true_pose.frames
+        );
+    }
+    if let Some(r) = &m.final_refinement {
+        println!(
+            "final colour refinement: {} iterations over {} keyframes in {:.1} s{}, loss {:.4} -> \
+             {:.4}",
+            r.iterations,
+            r.keyframes,
+            r.seconds,
+            if r.stopped_by_time {
+                " (time budget)"
+            } else {
+                ""
+            },
+            r.first_pass_loss,
+            r.last_pass_loss
+        );
+    }
     match m.lpips {
         Some(l) => println!(
             "LPIPS {l:.4} on {} non-keyframes (full frame)",

@@ -19,6 +19,7 @@ impl Pipeline {
         t_cw: Se3,
     ) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
+        let held_out = input.held_out;
         self.last_diagnostics
             .push(FrameDiagnostics::untracked(id, FramePath::External));
         self.enter(Stage::FrontEnd);
@@ -38,7 +39,8 @@ impl Pipeline {
             external_t_cw: Some(t_cw),
             observations,
         };
-        if !self.wants_keyframe(&t_cw, &view.touched, view.median_depth) {
+        let previous_held_out = std::mem::replace(&mut self.last_held_out, held_out.then_some(id));
+        if held_out || !self.wants_keyframe(&t_cw, &view.touched, view.median_depth) {
             return Ok(vec![PoseUpdate {
                 frame_id: id,
                 t_cw,
@@ -51,7 +53,7 @@ impl Pipeline {
         self.enter(Stage::FrontEnd);
         kf.dense = self
             .tracking
-            .external_keyframe_dense(id, &buffered.input.tracking)
+            .external_keyframe_dense(id, &buffered.input.tracking, previous_held_out)
             .map(|points| DenseCandidates {
                 points,
                 intrinsics: self.k_track,

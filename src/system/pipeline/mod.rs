@@ -96,6 +96,9 @@ pub(crate) struct FrameInput {
     pub mapping: PreparedFrame,
     /// The caller's mask at the mapping resolution.
     pub map_mask: Option<ImageF32>,
+    /// Held out from mapping (an evaluation frame): tracked, never a keyframe
+    /// ([`super::Slam::push_held_out_frame`]).
+    pub held_out: bool,
 }
 
 /// A revised pose of one frame (the newest, or earlier ones after initialisation and mapping).
@@ -153,6 +156,9 @@ pub(crate) struct Pipeline {
     last_diagnostics: Vec<FrameDiagnostics>,
     /// Mapper steps collected outside a frame ([`Pipeline::finish`]).
     late_stages: StageBreakdown,
+    /// The newest frame if it was held out from mapping (a keyframe paired with it takes no
+    /// dense points from the pair).
+    last_held_out: Option<u64>,
     /// `keyframes_mapped` when the final colour refinement last ran.
     refined_at_keyframes: Option<u32>,
     /// Whether the mapper's latest step failed.
@@ -235,6 +241,7 @@ impl Pipeline {
             last_diagnostics: Vec::new(),
             late_stages: StageBreakdown::default(),
             refined_at_keyframes: None,
+            last_held_out: None,
             mapper_failed: false,
             mapper_error: None,
             keyframes_mapped: 0,

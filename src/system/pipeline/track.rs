@@ -15,6 +15,7 @@ use super::{pointmap_scale, state_of};
 impl Pipeline {
     pub(super) fn track_step(&mut self, input: FrameInput) -> Result<Vec<PoseUpdate>> {
         let id = input.frame_id;
+        let held_out = input.held_out;
         self.enter(Stage::Refine);
         let out = self.tracking.track(
             &input.tracking,
@@ -56,7 +57,9 @@ impl Pipeline {
         };
         let is_kf = state != FrameState::Lost
             && !self.config.mapping.localisation_only
+            && !held_out
             && self.wants_keyframe(&out.t_cw, &out.touched, out.median_depth);
+        let previous_held_out = std::mem::replace(&mut self.last_held_out, held_out.then_some(id));
         if !is_kf {
             return Ok(vec![PoseUpdate {
                 frame_id: id,
@@ -70,7 +73,7 @@ impl Pipeline {
         self.enter(Stage::FrontEnd);
         kf.dense = self
             .tracking
-            .tracked_keyframe_dense(id, &buffered.input.tracking)
+            .tracked_keyframe_dense(id, &buffered.input.tracking, previous_held_out)
             .map(|points| DenseCandidates {
                 points,
                 intrinsics: self.k_track,
