@@ -45,7 +45,9 @@ pub struct DaemonOptions {
     /// Period of the stale-resource cleanup of dead processes.
     pub cleanup_interval: Duration,
     /// On stopping, how long to wait for the keyframe being mapped before its bundle
-    /// adjustment is cut short ([`Slam::finish_within`]); the final save comes after.
+    /// adjustment is cut short ([`Slam::finish_within`]); the final colour refinement follows
+    /// within its own budget (`mapping.final_refinement_max_s`), then the final save. A save on
+    /// command during the drive waits for mapping but does not refine.
     pub stop_patience: Duration,
 }
 
