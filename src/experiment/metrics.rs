@@ -145,6 +145,8 @@ pub struct RunMetrics {
     pub metric_scale: Option<MetricScaleMetrics>,
     /// Every `test_every`-th frame was held out from mapping (0: none).
     pub test_every: usize,
+    /// The size every image metric was computed at, `[width, height]`.
+    pub evaluation_size: (u32, u32),
     /// The held-out test frames rendered at their tracked poses: the score that cannot flatter
     /// (the map never saw them).
     pub test: ImageQuality,
@@ -427,6 +429,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
             _ => None,
         },
         test_every: run.test_every,
+        evaluation_size: run.evaluation_size,
         test: ImageQuality::of(&run.test.tracked_pose),
         test_true_pose: ImageQuality::of(&run.test.true_pose),
         non_keyframes: ImageQuality::of(&run.image_scores),

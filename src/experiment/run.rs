@@ -59,6 +59,10 @@ pub struct RunOptions {
     pub test_every: usize,
     /// Keep at most this many evaluation renders in memory for pictures (the metrics use all).
     pub keep_renders: usize,
+    /// Score every frame at this fraction of the camera's native size (each side), whatever the
+    /// mapping resolution, so that runs at different resolutions compare; `None`: at the
+    /// mapping resolution (the figures before this option).
+    pub eval_scale: Option<f64>,
     /// LPIPS, scored on the full frame of every evaluation frame (LPIPS has no mask, so the sky
     /// counts; the sky-masked figure is PSNR's). `None`: not scored.
     pub lpips: Option<Arc<dyn PerceptualDistance>>,
@@ -76,6 +80,7 @@ impl Default for RunOptions {
             eval_stride: 1,
             test_every: 0,
             keep_renders: 6,
+            eval_scale: None,
             lpips: None,
             pace_hz: None,
         }
@@ -89,6 +94,7 @@ impl std::fmt::Debug for RunOptions {
             .field("eval_stride", &self.eval_stride)
             .field("test_every", &self.test_every)
             .field("keep_renders", &self.keep_renders)
+            .field("eval_scale", &self.eval_scale)
             .field("lpips", &self.lpips.as_ref().map(|m| m.name().to_string()))
             .field("pace_hz", &self.pace_hz)
             .finish()
@@ -102,6 +108,7 @@ impl PartialEq for RunOptions {
             && self.eval_stride == other.eval_stride
             && self.test_every == other.test_every
             && self.keep_renders == other.keep_renders
+            && self.eval_scale == other.eval_scale
             && self.pace_hz == other.pace_hz
             && match (&self.lpips, &other.lpips) {
                 (None, None) => true,
@@ -178,6 +185,8 @@ pub struct RunOutcome {
     pub test: TestEvaluation,
     /// [`RunOptions::test_every`] as the run used it.
     pub test_every: usize,
+    /// The size every frame was scored at, `(width, height)` ([`RunOptions::eval_scale`]).
+    pub evaluation_size: (u32, u32),
     /// The final colour refinement's report (`None`: it did not run).
     pub refinement: Option<crate::system::ColourRefinementReport>,
     /// Wall time of the whole run (start-up, reading the frames, pushes, finish and the
@@ -287,6 +296,8 @@ pub fn run_sequence(
     }
     let start = Instant::now();
     let mut slam = Slam::new(config.clone())?;
+    // Checked before the run, so that a long run cannot fail at its evaluation.
+    let eval = EvalSize::new(&slam, options.eval_scale)?;
     // Start-up (rasterizers, front end) is preparation of the first frame.
     let mut startup_s = start.elapsed().as_secs_f64();
     if let Some(metric) = &options.lpips {
@@ -399,8 +410,8 @@ pub fn run_sequence(
     }
     let evaluation = Instant::now();
     let (image_scores, renders) =
-        score_images(&mut slam, sequence, &mut frames, options, sky_mask)?;
-    let test = score_test_frames(&mut slam, sequence, &mut frames, options, sky_mask)?;
+        score_images(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
+    let test = score_test_frames(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
     let evaluation_seconds = evaluation.elapsed().as_secs_f64();
     let seconds = start.elapsed().as_secs_f64();
     let (render_counters, (backend, kernel)) = slam.render_counters();
@@ -417,6 +428,7 @@ pub fn run_sequence(
         test,
         test_every: options.test_every,
         refinement: slam.last_refinement(),
+        evaluation_size: (eval.intrinsics(&slam).width, eval.intrinsics(&slam).height),
         seconds,
         config: config.clone(),
         pacing,
@@ -425,10 +437,11 @@ pub fn run_sequence(
 }
 
 /// Renders every `eval_stride`-th non-keyframe that was not held out from the final map at its
-/// final pose and scores it against the observed frame at the mapping resolution; the time and
+/// final pose and scores it against the observed frame at the evaluation size; the time and
 /// renders of each go to its frame's [`Stage::Evaluation`].
 fn score_images(
     slam: &mut Slam,
+    eval: &EvalSize,
     sequence: &dyn Sequence,
     frames: &mut [FrameRecord],
     options: &RunOptions,
@@ -447,8 +460,9 @@ fn score_images(
         .map(|(i, f)| (i, f.result.t_wc))
         .collect();
     for &(position, t_wc) in candidates.iter().step_by(options.eval_stride) {
-        let (score, render) =
-            score_frame(slam, sequence, frames, position, &t_wc, options, sky_mask)?;
+        let (score, render) = score_frame(
+            slam, eval, sequence, frames, position, &t_wc, options, sky_mask,
+        )?;
         scores.push(score);
         if renders.len() < options.keep_renders {
             renders.push(render);
@@ -460,6 +474,7 @@ fn score_images(
 /// Scores every held-out frame at its tracked pose and, with ground truth, at its true pose.
 fn score_test_frames(
     slam: &mut Slam,
+    eval: &EvalSize,
     sequence: &dyn Sequence,
     frames: &mut [FrameRecord],
     options: &RunOptions,
@@ -473,8 +488,9 @@ fn score_test_frames(
     let alignment = true_pose_alignment(frames);
     for &position in &held {
         let t_wc = frames[position].result.t_wc;
-        let (score, render) =
-            score_frame(slam, sequence, frames, position, &t_wc, options, sky_mask)?;
+        let (score, render) = score_frame(
+            slam, eval, sequence, frames, position, &t_wc, options, sky_mask,
+        )?;
         let worse = test
             .worst
             .as_ref()
@@ -493,7 +509,7 @@ fn score_test_frames(
         if let (Some(s), Some(gt)) = (&alignment, frames[position].ground_truth_t_cw) {
             let t_wc_true = crate::eval::pose_alignment::pose_in_estimate_frame(s, &gt.inverse());
             let (score, _) = score_frame(
-                slam, sequence, frames, position, &t_wc_true, options, sky_mask,
+                slam, eval, sequence, frames, position, &t_wc_true, options, sky_mask,
             )?;
             test.true_pose.push(score);
         }
@@ -531,10 +547,12 @@ fn true_pose_alignment(
 }
 
 /// Renders the final map at `t_wc` for frame `frames[position]` and scores it against the
-/// observed frame at the mapping resolution; the time and renders go to the frame's
+/// observed frame at the evaluation size (`eval`); the time and renders go to the frame's
 /// [`Stage::Evaluation`].
+#[allow(clippy::too_many_arguments)]
 fn score_frame(
     slam: &mut Slam,
+    eval: &EvalSize,
     sequence: &dyn Sequence,
     frames: &mut [FrameRecord],
     position: usize,
@@ -542,14 +560,14 @@ fn score_frame(
     options: &RunOptions,
     sky_mask: Option<&SkyMaskFn<'_>>,
 ) -> Result<(ImageScore, EvalRender)> {
-    let k = slam.mapping_intrinsics();
+    let k = eval.intrinsics(slam);
     let started = Instant::now();
     let counted = slam.render_counters().0;
     let index = frames[position].index;
     let frame = sequence.frame(index)?;
     let (w, h) = frame.image.dimensions();
     let view = ImageView::packed(w, h, PixelFormat::Rgb8, frame.image.as_raw());
-    let observed = slam.observed_at_mapping_resolution(&view)?;
+    let observed = eval.observed(slam, &view)?;
     let rendered = slam.render(t_wc, &k)?.color;
     let psnr_db = crate::eval::psnr(&rendered, &observed, &crate::eval::PsnrOptions::default())?;
     let ssim = crate::eval::image_metrics::ssim(&rendered, &observed, true)?;
@@ -601,6 +619,53 @@ fn score_frame(
             non_sky,
         },
     ))
+}
+
+/// The size frames are scored at: the mapping resolution, or a fraction of the native size with
+/// its own preparation (the same undistortion and resampling the mapper's frames get).
+enum EvalSize {
+    Mapping,
+    Scaled(Box<crate::imgproc::FramePreparer>),
+}
+
+impl EvalSize {
+    fn new(slam: &Slam, scale: Option<f64>) -> Result<Self> {
+        let Some(scale) = scale else {
+            return Ok(Self::Mapping);
+        };
+        if !(scale.is_finite() && scale > 0.0 && scale <= 1.0) {
+            return Err(Error::invalid(
+                "run eval_scale",
+                format!("{scale} is not in (0, 1]"),
+            ));
+        }
+        let config = crate::imgproc::FrameConfig {
+            working_size: crate::imgproc::WorkingSize::Scale(scale),
+            pyramid_levels: 1,
+            ..crate::imgproc::FrameConfig::default()
+        };
+        let preparer = crate::imgproc::FramePreparer::new(
+            slam.native_intrinsics(),
+            slam.config().distortion().as_ref(),
+            &config,
+        )
+        .map_err(|e| Error::invalid("run eval_scale", e.to_string()))?;
+        Ok(Self::Scaled(Box::new(preparer)))
+    }
+
+    fn intrinsics(&self, slam: &Slam) -> crate::geometry::Intrinsics {
+        match self {
+            Self::Mapping => slam.mapping_intrinsics(),
+            Self::Scaled(p) => p.level_intrinsics()[0],
+        }
+    }
+
+    fn observed(&self, slam: &Slam, view: &ImageView<'_>) -> Result<ImageF32> {
+        match self {
+            Self::Mapping => slam.observed_at_mapping_resolution(view),
+            Self::Scaled(p) => Ok(p.prepare_image(view.to_rgb_f32()?)?.color().clone()),
+        }
+    }
 }
 
 /// The native sky mask reduced to the mapping resolution: a working pixel is scored only when

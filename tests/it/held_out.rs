@@ -18,9 +18,15 @@ fn held_out_frames_are_tracked_and_scored_but_never_mapped() -> Result<()> {
     config.runtime.async_mapping = false;
     let options = RunOptions {
         test_every: 4,
+        // Scored at half the camera's size, apart from the mapping resolution (the camera's).
+        eval_scale: Some(0.5),
         ..RunOptions::default()
     };
     let run = run_sequence(&seq, &config, &options, None, &mut |_| {})?;
+    assert_eq!(run.evaluation_size, (48, 32));
+    let worst = run.test.worst.as_ref().expect("test renders");
+    assert_eq!((worst.rendered.width(), worst.rendered.height()), (48, 32));
+    assert_eq!((worst.observed.width(), worst.observed.height()), (48, 32));
     let held: Vec<usize> = run
         .frames
         .iter()
@@ -86,6 +92,24 @@ fn held_out_frames_are_tracked_and_scored_but_never_mapped() -> Result<()> {
         stages.backward_renders(Stage::FinalRefinement),
         r.iterations as u64
     );
+    Ok(())
+}
+
+#[test]
+fn an_evaluation_scale_outside_0_1_is_refused_before_the_run() -> Result<()> {
+    let seq = street(3, 96, 64);
+    let config = SlamConfig::preset("ci", camera_of(&seq))?;
+    for bad in [0.0, 1.5, f64::NAN] {
+        let options = RunOptions {
+            eval_scale: Some(bad),
+            ..RunOptions::default()
+        };
+        let mut pushed = 0;
+        let e = run_sequence(&seq, &config, &options, None, &mut |_| pushed += 1)
+            .expect_err("bad scale");
+        assert!(e.to_string().contains("eval_scale"), "{e}");
+        assert_eq!(pushed, 0, "the run started");
+    }
     Ok(())
 }
 

@@ -50,6 +50,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         synthetic_size: args.size,
         eval_stride: 1,
         test_every: 8,
+        eval_scale: None,
         lpips: args.lpips,
     };
     let lpips = run_cmd::load_lpips(run_args.lpips.as_deref())?;

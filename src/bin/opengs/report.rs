@@ -635,8 +635,9 @@ fn report_md(
     );
     let _ = writeln!(
         s,
-        "\n## Rendering quality\n\n| protocol | frames | PSNR dB | PSNR no sky dB | SSIM | LPIPS \
-         | worst (frame, dB) | best (frame, dB) |\n|---|---|---|---|---|---|---|---|"
+        "\n## Rendering quality\n\nScored at {}x{}.\n\n| protocol | frames | PSNR dB | PSNR no sky dB | SSIM | LPIPS \
+         | worst (frame, dB) | best (frame, dB) |\n|---|---|---|---|---|---|---|---|",
+        m.evaluation_size.0, m.evaluation_size.1
     );
     let frame_db = |v: Option<(usize, f64)>| {
         v.map(|(i, db)| format!("{i}, {db:.2}"))

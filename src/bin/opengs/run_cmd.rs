@@ -77,6 +77,11 @@ pub struct RunArgs {
     /// paper's protocol alone (what the measured figures before this option used).
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub test_every: usize,
+    /// Score every frame at this fraction of the camera's native size (each side), whatever the
+    /// mapping resolution, so that presets and resolution scales compare. Absent: at the mapping
+    /// resolution (the measured table's figures).
+    #[arg(long, value_name = "F")]
+    pub eval_scale: Option<f64>,
     /// An LPIPS ONNX model (e.g. ../shared/models/lpips_alex.onnx) to score the evaluation
     /// frames with; needs the cargo feature `onnx` and ONNX Runtime (ORT_DYLIB_PATH).
     #[arg(long, value_name = "PATH")]
@@ -239,6 +244,7 @@ pub fn run(args: RunArgs) -> crate::anyhow_like::Result {
         poses_from_ground_truth: gt_poses,
         eval_stride: args.eval_stride,
         test_every: args.test_every,
+        eval_scale: args.eval_scale,
         lpips,
         pace_hz: args.rate_hz,
         ..RunOptions::default()
