@@ -157,7 +157,7 @@ pub struct RunMetrics {
     /// same figures as `frames_scored`, `psnr_db`, `psnr_no_sky_db`, `ssim`, `lpips`).
     pub non_keyframes: ImageQuality,
     /// The final colour refinement; `None` when it did not run.
-    pub final_refinement: Option<RefinementMetrics>,
+    pub final_refinement: Option<crate::system::ColourRefinementReport>,
 }
 
 /// One evaluation protocol's image scores (means over its frames; `None` without frames).
@@ -204,23 +204,6 @@ impl ImageQuality {
             best: by_psnr(true),
         }
     }
-}
-
-/// The final colour refinement (`metrics.json` `final_refinement`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct RefinementMetrics {
-    /// Iterations run (one keyframe each).
-    pub iterations: usize,
-    /// Keyframes it drew from.
-    pub keyframes: usize,
-    /// Its time budget ended it before its iterations.
-    pub stopped_by_time: bool,
-    /// Mean loss over its first pass through the keyframes.
-    pub first_pass_loss: f64,
-    /// Mean loss over its last pass.
-    pub last_pass_loss: f64,
-    /// Wall time, seconds.
-    pub seconds: f64,
 }
 
 /// The metric scale from the camera's height (`metrics.json` `metric_scale`).
@@ -433,14 +416,7 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         test: ImageQuality::of(&run.test.tracked_pose),
         test_true_pose: ImageQuality::of(&run.test.true_pose),
         non_keyframes: ImageQuality::of(&run.image_scores),
-        final_refinement: run.refinement.map(|r| RefinementMetrics {
-            iterations: r.iterations,
-            keyframes: r.keyframes,
-            stopped_by_time: r.stopped_by_time,
-            first_pass_loss: r.first_pass_loss,
-            last_pass_loss: r.last_pass_loss,
-            seconds: r.seconds,
-        }),
+        final_refinement: run.refinement,
     })
 }
 

@@ -11,8 +11,8 @@ pub(crate) mod stage_metrics;
 pub use frames_csv::{FRAMES_CSV_HEADER, frames_csv};
 pub use live_metrics::{Latency, LiveMetrics};
 pub use metrics::{
-    AteSummary, FrameStep, ImageQuality, MetricScaleMetrics, RefinementMetrics, RunMetrics, Spread,
-    StateCounts, compute_metrics, constant_velocity, frame_steps,
+    AteSummary, FrameStep, ImageQuality, MetricScaleMetrics, RunMetrics, Spread, StateCounts,
+    compute_metrics, constant_velocity, frame_steps,
 };
 pub use run::{
     EvalRender, FrameRecord, ImageScore, Pacing, PerceptualDistance, Progress, RunOptions,

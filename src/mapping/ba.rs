@@ -744,12 +744,7 @@ impl LocalBundleAdjuster {
                 times.backward += t.elapsed().as_secs_f64();
             }
             let t = Instant::now();
-            let iso = {
-                let grad = self.scratch.sums[ParamGroup::LogScales.index()]
-                    .as_chunks_mut::<3>()
-                    .0;
-                add_isotropic_loss(&map.log_scales, self.config.isotropic_weight, grad)?
-            };
+            let iso = self.add_isotropic_term(map)?;
             loss += iso;
             times.loss += t.elapsed().as_secs_f64();
             if it == 0 {
@@ -776,16 +771,7 @@ impl LocalBundleAdjuster {
             if !densify_now {
                 let lr = self.config.position_schedule.lr(self.iteration);
                 self.adam.set_lr(ParamGroup::Means, lr)?;
-                visible_indices(&self.scratch.vis_radii, &mut self.scratch.visible);
-                let s = &self.scratch.sums;
-                let grads = GaussianGrads {
-                    means: &s[0],
-                    rotations: &s[1],
-                    log_scales: &s[2],
-                    opacity_logits: &s[3],
-                    colors: &s[4],
-                };
-                self.adam.step(map, &grads, &self.scratch.visible)?;
+                self.step_visible_gaussians(map)?;
             }
             // A window view not rendered this iteration was not observed: its pose and exposure
             // Adam neither steps nor counts the iteration (a zero gradient would still move the
@@ -850,6 +836,28 @@ impl LocalBundleAdjuster {
             "local bundle adjustment"
         );
         Ok(report)
+    }
+
+    /// Adds the isotropic term's gradient to the iteration's sums and returns its loss.
+    fn add_isotropic_term(&mut self, map: &GaussianMap) -> Result<f64> {
+        let grad = self.scratch.sums[ParamGroup::LogScales.index()]
+            .as_chunks_mut::<3>()
+            .0;
+        add_isotropic_loss(&map.log_scales, self.config.isotropic_weight, grad)
+    }
+
+    /// One Adam step of the Gaussians the iteration's renders saw, on its summed gradients.
+    fn step_visible_gaussians(&mut self, map: &mut GaussianMap) -> Result<()> {
+        visible_indices(&self.scratch.vis_radii, &mut self.scratch.visible);
+        let s = &self.scratch.sums;
+        let grads = GaussianGrads {
+            means: &s[0],
+            rotations: &s[1],
+            log_scales: &s[2],
+            opacity_logits: &s[3],
+            colors: &s[4],
+        };
+        self.adam.step(map, &grads, &self.scratch.visible)
     }
 
     /// Renders the window, counts per Gaussian the keyframes whose render touched it (written to

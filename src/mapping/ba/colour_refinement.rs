@@ -30,7 +30,6 @@ use crate::error::{Error, Result};
 use crate::gaussians::GaussianMap;
 use crate::imgproc::ImageF32;
 use crate::imgproc::ssim::Ssim;
-use crate::optim::{GaussianGrads, visible_indices};
 use crate::render::{Camera, GradientRequest, OutputGradients, Rasterizer, RenderOptions};
 use crate::rng::Pcg32;
 
@@ -72,8 +71,8 @@ impl ColourRefinementConfig {
     }
 }
 
-/// What a refinement did.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// What a refinement did (`metrics.json` `final_refinement`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct ColourRefinementReport {
     /// Iterations run.
     pub iterations: usize,
@@ -197,23 +196,8 @@ impl LocalBundleAdjuster {
             };
             raster.backward(&up, GradientRequest::All, &mut self.scratch.grads)?;
             self.accumulate_gradients()?;
-            let iso = {
-                let grad = self.scratch.sums[ParamGroup::LogScales.index()]
-                    .as_chunks_mut::<3>()
-                    .0;
-                super::add_isotropic_loss(&map.log_scales, self.config.isotropic_weight, grad)?
-            };
-            loss += iso;
-            visible_indices(&self.scratch.vis_radii, &mut self.scratch.visible);
-            let s = &self.scratch.sums;
-            let grads = GaussianGrads {
-                means: &s[0],
-                rotations: &s[1],
-                log_scales: &s[2],
-                opacity_logits: &s[3],
-                colors: &s[4],
-            };
-            self.adam.step(map, &grads, &self.scratch.visible)?;
+            loss += self.add_isotropic_term(map)?;
+            self.step_visible_gaussians(map)?;
             pass_loss += loss;
             pass_len += 1;
             report.iterations += 1;
