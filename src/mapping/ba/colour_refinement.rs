@@ -137,6 +137,7 @@ impl LocalBundleAdjuster {
         let mut exposed = ImageF32::zeros(1, 1, 3)?;
         let mut ssim_grad = ImageF32::zeros(1, 1, 3)?;
         let (mut pass_loss, mut pass_len) = (0.0f64, 0usize);
+        let mut first_pass: Option<f64> = None;
         let lambda = config.ssim_weight;
         for it in 0..config.iterations {
             if config.max_seconds > 0.0 && started.elapsed().as_secs_f64() >= config.max_seconds {
@@ -145,10 +146,9 @@ impl LocalBundleAdjuster {
             }
             if order.is_empty() {
                 if it > 0 {
-                    if report.first_pass_loss == 0.0 {
-                        report.first_pass_loss = pass_loss / pass_len as f64;
-                    }
-                    report.last_pass_loss = pass_loss / pass_len as f64;
+                    let mean = pass_loss / pass_len as f64;
+                    first_pass.get_or_insert(mean);
+                    report.last_pass_loss = mean;
                     (pass_loss, pass_len) = (0.0, 0);
                 }
                 order.extend(0..views.len());
@@ -203,11 +203,11 @@ impl LocalBundleAdjuster {
             report.iterations += 1;
         }
         if pass_len > 0 {
-            if report.first_pass_loss == 0.0 {
-                report.first_pass_loss = pass_loss / pass_len as f64;
-            }
-            report.last_pass_loss = pass_loss / pass_len as f64;
+            let mean = pass_loss / pass_len as f64;
+            first_pass.get_or_insert(mean);
+            report.last_pass_loss = mean;
         }
+        report.first_pass_loss = first_pass.unwrap_or(0.0);
         // The bundle adjustment sets its own rate at every step; restore it anyway so that a
         // reader of the optimiser sees the schedule's value.
         self.adam.set_lr(
