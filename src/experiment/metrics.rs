@@ -156,8 +156,15 @@ pub struct RunMetrics {
     /// The paper's protocol: non-keyframes that were not held out, at their tracked poses (the
     /// same figures as `frames_scored`, `psnr_db`, `psnr_no_sky_db`, `ssim`, `lpips`).
     pub non_keyframes: ImageQuality,
+    /// The keyframes at their final poses: the map's fit to the views it was optimised on
+    /// (LPIPS too when a model is given). Not a quality figure: its gap to `test` is what the
+    /// map does not carry to views it never saw.
+    pub keyframes_fit: ImageQuality,
     /// The final colour refinement; `None` when it did not run.
     pub final_refinement: Option<crate::system::ColourRefinementReport>,
+    /// Where the map's Gaussians came from and went: new areas against detail, and what the
+    /// prunes and the budget took back.
+    pub map_growth: crate::system::MapGrowth,
 }
 
 /// One evaluation protocol's image scores (means over its frames; `None` without frames).
@@ -416,7 +423,9 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         test: ImageQuality::of(&run.test.tracked_pose),
         test_true_pose: ImageQuality::of(&run.test.true_pose),
         non_keyframes: ImageQuality::of(&run.image_scores),
+        keyframes_fit: ImageQuality::of(&run.keyframe_scores),
         final_refinement: run.refinement,
+        map_growth: run.status.map_growth,
     })
 }
 

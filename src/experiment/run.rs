@@ -180,6 +180,9 @@ pub struct RunOutcome {
     pub image_scores: Vec<ImageScore>,
     /// A few evaluation renders of those for pictures.
     pub renders: Vec<EvalRender>,
+    /// Scores per keyframe at its final pose: how well the map fits the views it was
+    /// optimised on (the gap to the test frames is what the map does not generalise).
+    pub keyframe_scores: Vec<ImageScore>,
     /// The held-out test frames ([`RunOptions::test_every`]): scores at the tracked pose, and
     /// at the true pose where ground truth exists.
     pub test: TestEvaluation,
@@ -412,6 +415,8 @@ pub fn run_sequence(
     let (image_scores, renders) =
         score_images(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
     let test = score_test_frames(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
+    let keyframe_scores =
+        score_keyframes(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
     let evaluation_seconds = evaluation.elapsed().as_secs_f64();
     let seconds = start.elapsed().as_secs_f64();
     let (render_counters, (backend, kernel)) = slam.render_counters();
@@ -425,6 +430,7 @@ pub fn run_sequence(
         frames,
         image_scores,
         renders,
+        keyframe_scores,
         test,
         test_every: options.test_every,
         refinement: slam.last_refinement(),
@@ -469,6 +475,31 @@ fn score_images(
         }
     }
     Ok((scores, renders))
+}
+
+/// Scores every keyframe at its final pose (its observed frame against the final map).
+fn score_keyframes(
+    slam: &mut Slam,
+    eval: &EvalSize,
+    sequence: &dyn Sequence,
+    frames: &mut [FrameRecord],
+    options: &RunOptions,
+    sky_mask: Option<&SkyMaskFn<'_>>,
+) -> Result<Vec<ImageScore>> {
+    let keyframes: Vec<(usize, Se3)> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.result.is_keyframe)
+        .map(|(i, f)| (i, f.result.t_wc))
+        .collect();
+    let mut scores = Vec::with_capacity(keyframes.len());
+    for (position, t_wc) in keyframes {
+        let (score, _) = score_frame(
+            slam, eval, sequence, frames, position, &t_wc, options, sky_mask,
+        )?;
+        scores.push(score);
+    }
+    Ok(scores)
 }
 
 /// Scores every held-out frame at its tracked pose and, with ground truth, at its true pose.

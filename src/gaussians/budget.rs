@@ -70,6 +70,13 @@ impl BudgetGate {
         self
     }
 
+    /// This gate with its Gaussian count limited to at most `max_gaussians` (the bytes limit
+    /// stays): a tighter cap for one source of growth.
+    pub fn capped(mut self, max_gaussians: usize) -> Self {
+        self.budget.max_gaussians = self.budget.max_gaussians.min(max_gaussians);
+        self
+    }
+
     /// The budget enforced.
     pub fn budget(&self) -> MapBudget {
         self.budget

@@ -79,7 +79,9 @@ use super::densify::{
     prune_by_covisibility,
 };
 use super::iso::add_isotropic_loss;
-pub use colour_refinement::{ColourRefinementConfig, ColourRefinementReport};
+pub use colour_refinement::{
+    ColourRefinementConfig, ColourRefinementReport, RefinementDensifyConfig,
+};
 pub use pose_anchor::{PoseAnchor, PoseTrustConfig};
 pub use schedule::EarlyStopConfig;
 use schedule::{EarlyStop, ScheduleClock, sample_window_views};

@@ -43,6 +43,7 @@ use super::ba::{
     PoseTrustConfig, ViewState,
 };
 use super::dense::{DenseCandidates, DenseInsertionConfig};
+use super::densify::DensifyReport;
 use super::depth_fill::{DepthFillConfig, fill_depth};
 use super::insertion::{InsertionConfig, MapView};
 use super::keyframes::{Keyframe, KeyframeId, KeyframeStore, KeyframeStoreConfig};
@@ -176,6 +177,16 @@ pub struct NewKeyframe {
     pub dense: Option<DenseCandidates>,
 }
 
+/// What a mapper step's bundle adjustment did ([`MapperReport`] carries it on).
+#[derive(Debug, Clone, Copy, Default)]
+struct BaSummary {
+    iterations: usize,
+    loss: (f64, f64),
+    densify_s: f64,
+    densify: DensifyReport,
+    covisibility_pruned: usize,
+}
+
 /// What one mapper step did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct MapperReport {
@@ -199,6 +210,10 @@ pub struct MapperReport {
     pub iterations: usize,
     /// BA loss at start and end.
     pub loss: (f64, f64),
+    /// The BA's densification and pruning (clones, splits, prunes, refusals by the budget).
+    pub densify: DensifyReport,
+    /// Gaussians the covisibility prune removed after the BA.
+    pub covisibility_pruned: usize,
     /// Map size after the step.
     pub gaussians: usize,
     /// Wall time, seconds.
@@ -515,7 +530,7 @@ impl Mapper {
         let inserted = self.insert(frame0, &cam0, &empty, &pts, &cols, &conf, id0)?;
         self.store.set_initialised();
         let mark1 = stages::Mark::now(self.raster.as_ref());
-        let (iterations, loss, densify_s) = self.optimise(self.config.init_iterations, true)?;
+        let ba = self.optimise(self.config.init_iterations, true)?;
         let mark_ba = stages::Mark::now(self.raster.as_ref());
         let sky_pixels = match (self.make_sky_mask(id0)?, self.make_sky_mask(id1)?) {
             (Some(a), Some(b)) => {
@@ -548,11 +563,20 @@ impl Mapper {
             dense_inserted: 0,
             sky_pixels,
             road_planes,
-            iterations,
-            loss,
+            iterations: ba.iterations,
+            loss: ba.loss,
+            densify: ba.densify,
+            covisibility_pruned: ba.covisibility_pruned,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
-            stages: MapperStages::from_marks(mark0, mark1, mark_ba, mark2, densify_s, iterations),
+            stages: MapperStages::from_marks(
+                mark0,
+                mark1,
+                mark_ba,
+                mark2,
+                ba.densify_s,
+                ba.iterations,
+            ),
         };
         tracing::info!(?report, "map initialised");
         Ok(report)
@@ -596,7 +620,7 @@ impl Mapper {
         } else {
             self.config.ba.iterations_per_keyframe
         };
-        let (iterations, loss, densify_s) = self.optimise(iterations, initial)?;
+        let ba = self.optimise(iterations, initial)?;
         let mark_ba = stages::Mark::now(self.raster.as_ref());
         if initial {
             self.initial_ba_done = true;
@@ -616,11 +640,20 @@ impl Mapper {
             dense_inserted,
             sky_pixels,
             road_planes,
-            iterations,
-            loss,
+            iterations: ba.iterations,
+            loss: ba.loss,
+            densify: ba.densify,
+            covisibility_pruned: ba.covisibility_pruned,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
-            stages: MapperStages::from_marks(mark0, mark1, mark_ba, mark2, densify_s, iterations),
+            stages: MapperStages::from_marks(
+                mark0,
+                mark1,
+                mark_ba,
+                mark2,
+                ba.densify_s,
+                ba.iterations,
+            ),
         };
         tracing::info!(
             keyframe = id,
@@ -826,8 +859,14 @@ impl Mapper {
         let report = {
             let views: Vec<BaView<'_>> = self.store.iter().map(ba_view).collect();
             let states: Vec<ViewState> = self.store.iter().map(|k| view_state(k, None)).collect();
-            self.ba
-                .refine_colours(self.raster.as_mut(), &mut self.map, &views, &states, config)?
+            self.ba.refine_colours(
+                self.raster.as_mut(),
+                &mut self.map,
+                &views,
+                &states,
+                &self.gate,
+                config,
+            )?
         };
         if report.iterations > 0 {
             self.refresh_window_visibility()?;
@@ -837,9 +876,9 @@ impl Mapper {
 
     /// Runs the BA; returns its iterations, first and last loss, and the seconds it spent in
     /// densification.
-    fn optimise(&mut self, iterations: usize, initial: bool) -> Result<(usize, (f64, f64), f64)> {
+    fn optimise(&mut self, iterations: usize, initial: bool) -> Result<BaSummary> {
         if iterations == 0 {
-            return Ok((0, (0.0, 0.0), 0.0));
+            return Ok(BaSummary::default());
         }
         let window_ids: Vec<KeyframeId> = self.store.window_ids().to_vec();
         let mut older_ids = Vec::new();
@@ -899,11 +938,13 @@ impl Mapper {
                 lr.step();
             }
         }
-        Ok((
-            report.iterations,
-            (report.initial_loss, report.final_loss),
-            report.times.densify,
-        ))
+        Ok(BaSummary {
+            iterations: report.iterations,
+            loss: (report.initial_loss, report.final_loss),
+            densify_s: report.times.densify,
+            densify: report.densify,
+            covisibility_pruned: report.covisibility_pruned,
+        })
     }
 
     /// Densification and pruning renumber the Gaussians, so after a BA every window keyframe's

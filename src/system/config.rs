@@ -271,6 +271,20 @@ pub struct MappingSection {
     /// The refinement's wall-time budget in seconds, 0 = none. A run the budget cuts depends on
     /// the machine's speed (reported in `metrics.json`), so the `ci` preset has none.
     pub final_refinement_max_s: f64,
+    /// Detail densification in the final refinement: clone and split (3DGS's rule) after every
+    /// this many of its iterations, in their first half; 0 is off
+    /// (`crate::mapping::ba::colour_refinement`).
+    pub final_refinement_densify_every: usize,
+    /// The most the refinement's densification may grow the map, as a multiple of its size
+    /// when the refinement began (the budget bounds it too).
+    pub final_refinement_densify_max_growth: f64,
+    /// The densification's prune threshold during mapping: a Gaussian whose opacity is below it
+    /// at a densify step is removed (`crate::mapping::densify`). The reference's 0.7 (its
+    /// `gaussian_th`) is the default.
+    pub densify_min_opacity: f32,
+    /// The mean screen-space gradient (NDC units) at or above which a Gaussian is cloned or
+    /// split (3DGS's 2e-4, the default).
+    pub densify_grad_threshold: f32,
     /// Localisation-only mode: frames are tracked against a loaded map
     /// ([`crate::system::Slam::load_session`]) that stays as it is: no keyframe reaches the
     /// mapper, so nothing is inserted, densified, pruned or bundle-adjusted. An instance in this
@@ -299,6 +313,10 @@ impl Default for MappingSection {
             pose_trust: true,
             final_refinement_iterations: 26_000,
             final_refinement_max_s: 10.0,
+            final_refinement_densify_every: 0,
+            final_refinement_densify_max_growth: 4.0,
+            densify_min_opacity: 0.7,
+            densify_grad_threshold: 2e-4,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
             localisation_only: false,
         }
@@ -548,7 +566,13 @@ impl SlamConfig {
     /// A stable 64-bit hash of the TOML text (FNV-1a), stored in sessions to spot a resume with
     /// a different configuration.
     pub fn hash(&self) -> u64 {
-        let text = self.to_toml_string().unwrap_or_default();
+        Self::hash_text(&self.to_toml_string().unwrap_or_default())
+    }
+
+    /// [`SlamConfig::hash`] of a configuration's TOML text as written: a session checks its
+    /// file against this, so that a file written before a key was added (which re-serialises
+    /// with the key's default) still matches its manifest.
+    pub(crate) fn hash_text(text: &str) -> u64 {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;
         for b in text.bytes() {
             h ^= b as u64;
@@ -614,6 +638,13 @@ impl SlamConfig {
             max_seconds: self.mapping.final_refinement_max_s,
             ssim_weight: 0.2,
             seed: self.runtime.seed,
+            densify: (self.mapping.final_refinement_densify_every > 0).then(|| {
+                crate::mapping::ba::RefinementDensifyConfig {
+                    every: self.mapping.final_refinement_densify_every,
+                    max_growth: self.mapping.final_refinement_densify_max_growth,
+                    ..Default::default()
+                }
+            }),
         }
     }
 
@@ -771,6 +802,18 @@ impl SlamConfig {
                 format!("{} is not finite and >= 0", m.early_stop_min_decrease),
             ));
         }
+        if !(0.0..1.0).contains(&m.densify_min_opacity) {
+            return Err(bad(
+                "mapping.densify_min_opacity",
+                format!("{} is not in [0, 1)", m.densify_min_opacity),
+            ));
+        }
+        if !(m.densify_grad_threshold.is_finite() && m.densify_grad_threshold > 0.0) {
+            return Err(bad(
+                "mapping.densify_grad_threshold",
+                format!("{} is not finite and > 0", m.densify_grad_threshold),
+            ));
+        }
         if m.random_older_keyframes > 16 {
             return Err(bad(
                 "mapping.random_older_keyframes",
@@ -899,6 +942,8 @@ impl SlamConfig {
         // regulariser is a length, so its weight follows the map's unit.
         c.ba.isotropic_weight = (m.lambda_iso * f64::from(scale.isotropic_weight()) / 10.0) as f32;
         c.ba.seed = self.runtime.seed;
+        c.ba.densify.min_opacity = m.densify_min_opacity;
+        c.ba.densify.grad_threshold = m.densify_grad_threshold;
         c.landmarks = self.tracking.landmarks;
         c.ba.pose_trust = m.pose_trust.then(|| crate::mapping::ba::PoseTrustConfig {
             max_step_fraction: self.tracking.gate_step_fraction,

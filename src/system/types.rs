@@ -147,6 +147,52 @@ pub struct SlamStatus {
     pub mapper: MapperActivity,
     /// The metric scale from the camera's height (`camera.height_m`); `None` when it is off.
     pub metric_scale: Option<MetricScaleInfo>,
+    /// Where the map's Gaussians came from and went, summed over every mapper step.
+    pub map_growth: MapGrowth,
+}
+
+/// How the map grew and shrank ([`SlamStatus::map_growth`], `metrics.json` `map_growth`): the
+/// budget is shared between new areas (insertion of what the map does not explain) and detail
+/// (the bundle adjustment's clones and splits where the image gradient asks for it); pruning
+/// and coarsening give room back. Counted since the map started (a loaded session starts at 0).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MapGrowth {
+    /// Gaussians inserted for what the map did not explain: tracks, dense points (new areas).
+    pub inserted: u64,
+    /// Clones added by densification (detail; the bundle adjustment's and the final
+    /// refinement's).
+    pub cloned: u64,
+    /// Gaussians split into smaller children (detail; each adds one Gaussian net).
+    pub split: u64,
+    /// Removed by the densification's prune: low opacity, too large on screen or in the world.
+    pub pruned: u64,
+    /// Removed by the covisibility prune (seen by too few keyframes).
+    pub covisibility_pruned: u64,
+    /// Removed by coarsening to make room for an insertion under the budget.
+    pub coarsened: u64,
+    /// Clones and splits the budget refused.
+    pub densify_refused: u64,
+}
+
+impl MapGrowth {
+    /// Adds one mapper step.
+    pub(crate) fn add(&mut self, r: &crate::mapping::mapper::MapperReport) {
+        self.inserted += r.inserted as u64;
+        self.cloned += r.densify.cloned as u64;
+        self.split += r.densify.split as u64;
+        self.pruned += r.densify.pruned as u64;
+        self.covisibility_pruned += r.covisibility_pruned as u64;
+        self.coarsened += r.coarsened as u64;
+        self.densify_refused += r.densify.refused as u64;
+    }
+
+    /// Adds the final colour refinement's densification.
+    pub(crate) fn add_refinement(&mut self, r: &crate::mapping::ba::ColourRefinementReport) {
+        self.cloned += r.cloned as u64;
+        self.split += r.split as u64;
+        self.pruned += r.pruned as u64;
+        self.densify_refused += r.refused as u64;
+    }
 }
 
 /// Where the metric scale from the camera's height stands ([`SlamStatus::metric_scale`]).

@@ -540,6 +540,52 @@ fn broken_sessions_are_refused_naming_the_file() {
     assert!(load(&d).is_ok());
 }
 
+/// 64-bit FNV-1a, 16 hex digits (the session manifest's checksum and configuration hash).
+fn fnv1a64(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+#[test]
+fn a_session_written_before_a_config_key_existed_still_loads() {
+    // An older build wrote config.toml without the keys added since; its manifest's hash and
+    // checksum are those of the file as written. Loading re-serialises the file with the new
+    // keys' defaults, which must not count as a changed file.
+    let f = fixture();
+    let (_t, d) = f.copy();
+    let path = d.join("config.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let old: String = text
+        .lines()
+        .filter(|l| {
+            !l.starts_with("densify_min_opacity") && !l.starts_with("final_refinement_densify")
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert!(old.len() < text.len(), "the keys were not in config.toml");
+    std::fs::write(&path, &old).unwrap();
+    let manifest_path = d.join("session.toml");
+    let mut manifest: toml::Table =
+        toml::from_str(&std::fs::read_to_string(&manifest_path).unwrap()).unwrap();
+    manifest.insert("config_hash".into(), fnv1a64(old.as_bytes()).into());
+    let files = manifest["files"].as_array_mut().unwrap();
+    let record = files
+        .iter_mut()
+        .find(|r| r["name"].as_str() == Some("config.toml"))
+        .unwrap()
+        .as_table_mut()
+        .unwrap();
+    record.insert("bytes".into(), (old.len() as i64).into());
+    record.insert("fnv1a64".into(), fnv1a64(old.as_bytes()).into());
+    std::fs::write(&manifest_path, toml::to_string(&manifest).unwrap()).unwrap();
+    let slam = Slam::load_session(&d, f.config.clone()).expect("an older session loads");
+    assert_eq!(slam.keyframes().len(), f.keyframes_at_save.len());
+}
+
 #[test]
 fn asynchronous_mapping_saves_from_the_mapper_thread() {
     let f = fixture();

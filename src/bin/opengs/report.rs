@@ -656,6 +656,10 @@ fn report_md(
             "non-keyframes (the paper's protocol), tracked pose".to_string(),
             &m.non_keyframes,
         ),
+        (
+            "keyframes (the views the map was fitted to; not a quality figure)".to_string(),
+            &m.keyframes_fit,
+        ),
     ] {
         let _ = writeln!(
             s,
@@ -691,6 +695,21 @@ fn report_md(
             let _ = writeln!(s, "\nNo final colour refinement ran.");
         }
     }
+    let g = &m.map_growth;
+    let _ = writeln!(
+        s,
+        "\nMap growth: {} Gaussians now; {} inserted for new areas, {} cloned and {} split for \
+         detail ({} refused by the budget); {} pruned by densification, {} by covisibility, {} \
+         coarsened away.",
+        m.gaussians,
+        g.inserted,
+        g.cloned,
+        g.split,
+        g.densify_refused,
+        g.pruned,
+        g.covisibility_pruned,
+        g.coarsened
+    );
     if m.frames_scored + m.test.frames < 10 {
         let _ = writeln!(
             s,

@@ -11,28 +11,45 @@
 //! L1's (the caller's mask still removes what it marks); plus the isotropic term. Every
 //! Gaussian the view sees steps (visible-only Adam, as in the bundle adjustment).
 //!
+//! # Detail densification (optional, [`RefinementDensifyConfig`])
+//! The map a SLAM run leaves is as dense as its insertion made it: the bundle adjustment's
+//! densification fires every 150 iterations and its prune removes every Gaussian under 0.7
+//! opacity, so detail the images show (edges, texture) is drawn by too few, too large
+//! Gaussians. With `densify` set, the refinement accumulates 3DGS's statistic (the mean
+//! screen-space gradient over the views that saw a Gaussian) and every `every` iterations, in
+//! the first `until_fraction` of its iterations, clones and splits by 3DGS's rule and prunes what
+//! is nearly transparent (`min_opacity`, 3DGS's 0.005) or too large in the world
+//! ([`super::super::densify::densify_and_prune`], with no screen-radius prune: 3DGS only prunes
+//! by screen size after its opacity resets). Growth goes through the map's [`BudgetGate`],
+//! further capped at `max_growth` times the map's size when the refinement began: the map
+//! never exceeds its budget, and a refinement never turns a small map into one the machine
+//! cannot render in time. Clones and splits inherit their parent's keyframe and observation
+//! count. The densification renumbers the Gaussians, so the bundle adjustment's own statistics
+//! are reset afterwards (mapping that continues starts a fresh accumulation).
+//!
 //! # How it differs from the bundle adjustment
 //! - No pose, exposure or background moves: the trajectory a caller already read stays valid.
-//! - No densification or pruning: the map's size, and so its budget, do not change.
+//! - Without `densify`, no densification or pruning: the map's size does not change.
 //! - The keyframes are visited in a shuffled order that covers each once before any repeats
 //!   (the reference draws each iteration at random, so some views are never visited in short
 //!   runs); the shuffle is seeded, so a run is deterministic.
 //! - The means' rate is the schedule's at step 20,000 or at the adjuster's counter, whichever is
 //!   later: the reference freezes it at its step-20,000 value. The counter itself does not move,
-//!   nor the densification statistics, so mapping can continue afterwards as if no refinement
-//!   had run (apart from the better map).
+//!   nor (without `densify`) the densification statistics, so mapping can continue afterwards
+//!   as if no refinement had run (apart from the better map).
 //! - A time budget bounds it besides its iteration count; a run the budget cut is reported, and
 //!   only then depends on the machine's speed.
 
 use std::time::Instant;
 
 use crate::error::{Error, Result};
-use crate::gaussians::GaussianMap;
+use crate::gaussians::{BudgetGate, GaussianMap};
 use crate::imgproc::ImageF32;
 use crate::imgproc::ssim::Ssim;
 use crate::render::{Camera, GradientRequest, OutputGradients, Rasterizer, RenderOptions};
 use crate::rng::Pcg32;
 
+use super::super::densify::{DensifyConfig, DensifyStats, densify_and_prune};
 use super::{BaView, LocalBundleAdjuster, ViewState};
 use crate::gaussians::map::ParamGroup;
 
@@ -50,6 +67,35 @@ pub struct ColourRefinementConfig {
     pub ssim_weight: f32,
     /// Seed of the visiting order.
     pub seed: u64,
+    /// Detail densification during the refinement (module docs); `None` keeps the map's size.
+    pub densify: Option<RefinementDensifyConfig>,
+}
+
+/// The refinement's densification (module docs; `mapping.final_refinement_densify_*`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefinementDensifyConfig {
+    /// Densify after every this many iterations (3DGS: 100).
+    pub every: usize,
+    /// Densify only in this leading fraction of the iterations, so that what it adds is
+    /// optimised afterwards (3DGS: 15,000 of 30,000, 0.5).
+    pub until_fraction: f64,
+    /// Prune opacity below this at each densification (3DGS: 0.005).
+    pub min_opacity: f32,
+    /// The map may grow to at most this many times its size when the refinement began (and
+    /// never past its budget).
+    pub max_growth: f64,
+}
+
+impl Default for RefinementDensifyConfig {
+    /// 3DGS's interval, window and opacity threshold; at most 4x growth.
+    fn default() -> Self {
+        Self {
+            every: 100,
+            until_fraction: 0.5,
+            min_opacity: 0.005,
+            max_growth: 4.0,
+        }
+    }
 }
 
 impl ColourRefinementConfig {
@@ -66,6 +112,32 @@ impl ColourRefinementConfig {
                 "mapping.final_refinement_ssim_weight",
                 format!("must be in [0, 1], got {}", self.ssim_weight),
             ));
+        }
+        if let Some(d) = &self.densify {
+            if d.every == 0 {
+                return Err(Error::invalid(
+                    "mapping.final_refinement_densify_every",
+                    "must be > 0 (0 in the TOML turns the densification off)",
+                ));
+            }
+            if !(0.0..=1.0).contains(&d.until_fraction) {
+                return Err(Error::invalid(
+                    "mapping.final_refinement_densify_until",
+                    format!("must be in [0, 1], got {}", d.until_fraction),
+                ));
+            }
+            if !(0.0..1.0).contains(&d.min_opacity) {
+                return Err(Error::invalid(
+                    "mapping.final_refinement_densify_min_opacity",
+                    format!("must be in [0, 1), got {}", d.min_opacity),
+                ));
+            }
+            if !(d.max_growth.is_finite() && d.max_growth >= 1.0) {
+                return Err(Error::invalid(
+                    "mapping.final_refinement_densify_max_growth",
+                    format!("must be finite and >= 1, got {}", d.max_growth),
+                ));
+            }
         }
         Ok(())
     }
@@ -86,11 +158,26 @@ pub struct ColourRefinementReport {
     pub last_pass_loss: f64,
     /// Wall time, seconds.
     pub seconds: f64,
+    /// Gaussians when it began.
+    pub gaussians_start: usize,
+    /// Gaussians when it ended.
+    pub gaussians_end: usize,
+    /// Densifications run (0 without `densify`).
+    pub densifications: usize,
+    /// Clones its densification added.
+    pub cloned: usize,
+    /// Gaussians its densification split.
+    pub split: usize,
+    /// Gaussians its densification pruned.
+    pub pruned: usize,
+    /// Clones and splits the budget (or the growth cap) refused.
+    pub refused: usize,
 }
 
 impl LocalBundleAdjuster {
     /// Runs the final colour refinement over `views` at `states` (module docs); `map` must be
-    /// the map this adjuster optimises (appended Gaussians get fresh optimiser state).
+    /// the map this adjuster optimises (appended Gaussians get fresh optimiser state); `gate`
+    /// bounds the densification's growth.
     ///
     /// # Errors
     /// [`Error::SizeMismatch`] when states and views disagree, the views' own validation errors
@@ -102,6 +189,7 @@ impl LocalBundleAdjuster {
         map: &mut GaussianMap,
         views: &[BaView<'_>],
         states: &[ViewState],
+        gate: &BudgetGate,
         config: &ColourRefinementConfig,
     ) -> Result<ColourRefinementReport> {
         config.validate()?;
@@ -118,12 +206,26 @@ impl LocalBundleAdjuster {
         let started = Instant::now();
         let mut report = ColourRefinementReport {
             keyframes: views.len(),
+            gaussians_start: map.len(),
+            gaussians_end: map.len(),
             ..Default::default()
         };
         if views.is_empty() || config.iterations == 0 || map.len() == 0 {
             return Ok(report);
         }
         self.sync(map)?;
+        // The growth cap, within the map's own budget.
+        let detail = config.densify.map(|d| {
+            let cap = (map.len() as f64 * d.max_growth).floor() as usize;
+            let densify = DensifyConfig {
+                min_opacity: d.min_opacity,
+                max_screen_radius_px: None,
+                ..self.config.densify
+            };
+            let last = (config.iterations as f64 * d.until_fraction).floor() as usize;
+            (d.every, last, densify, gate.capped(cap.max(map.len())))
+        });
+        let mut stats = DensifyStats::new(if detail.is_some() { map.len() } else { 0 });
         let step = self.iteration.max(FROZEN_POSITION_STEP);
         self.adam
             .set_lr(ParamGroup::Means, self.config.position_schedule.lr(step))?;
@@ -201,7 +303,24 @@ impl LocalBundleAdjuster {
             pass_loss += loss;
             pass_len += 1;
             report.iterations += 1;
+            if let Some((every, last, densify, capped)) = &detail {
+                let g = &self.scratch.grads;
+                stats.accumulate(&g.mean2d_ndc_norm, &self.scratch.out.radii)?;
+                if report.iterations % every == 0 && report.iterations <= *last {
+                    let seed = config.seed ^ (report.iterations as u64).wrapping_mul(0x2545_f491);
+                    let d =
+                        densify_and_prune(map, &mut self.adam, &mut stats, densify, capped, seed)?;
+                    report.densifications += 1;
+                    report.cloned += d.cloned;
+                    report.split += d.split;
+                    report.pruned += d.pruned;
+                    report.refused += d.refused;
+                    // The bundle adjustment's statistics no longer match the renumbered map.
+                    self.stats = DensifyStats::new(map.len());
+                }
+            }
         }
+        report.gaussians_end = map.len();
         if pass_len > 0 {
             let mean = pass_loss / pass_len as f64;
             first_pass.get_or_insert(mean);
@@ -222,6 +341,11 @@ impl LocalBundleAdjuster {
             last_pass_loss = report.last_pass_loss,
             seconds = report.seconds,
             stopped_by_time = report.stopped_by_time,
+            gaussians_start = report.gaussians_start,
+            gaussians_end = report.gaussians_end,
+            cloned = report.cloned,
+            split = report.split,
+            pruned = report.pruned,
             "final colour refinement"
         );
         Ok(report)

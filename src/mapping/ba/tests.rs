@@ -693,6 +693,7 @@ fn colour_refinement_sharpens_the_map_without_moving_poses_or_growing_it() {
         max_seconds: 0.0,
         ssim_weight: 0.2,
         seed: 3,
+        densify: None,
     };
     let refine = |map: &mut GaussianMap| {
         let mut ba =
@@ -700,7 +701,7 @@ fn colour_refinement_sharpens_the_map_without_moving_poses_or_growing_it() {
                 .expect("adjuster");
         let mut raster = CpuRasterizer::new();
         let report = ba
-            .refine_colours(&mut raster, map, &views, &states, &config)
+            .refine_colours(&mut raster, map, &views, &states, &unlimited(), &config)
             .expect("refinement");
         (report, ba.iteration_count())
     };
@@ -741,9 +742,11 @@ fn colour_refinement_stops_at_its_time_budget_and_rejects_bad_settings() {
         max_seconds: 0.05,
         ssim_weight: 0.2,
         seed: 0,
+        densify: None,
     };
+    let gate = unlimited();
     let r = ba
-        .refine_colours(&mut raster, &mut map, &views, &states, &budget)
+        .refine_colours(&mut raster, &mut map, &views, &states, &gate, &budget)
         .expect("refinement");
     assert!(r.stopped_by_time);
     assert!(r.iterations < 1_000_000);
@@ -757,15 +760,120 @@ fn colour_refinement_stops_at_its_time_budget_and_rejects_bad_settings() {
             ssim_weight: 1.5,
             ..budget
         },
+        ColourRefinementConfig {
+            densify: Some(RefinementDensifyConfig {
+                every: 0,
+                ..Default::default()
+            }),
+            ..budget
+        },
+        ColourRefinementConfig {
+            densify: Some(RefinementDensifyConfig {
+                max_growth: 0.5,
+                ..Default::default()
+            }),
+            ..budget
+        },
+        ColourRefinementConfig {
+            densify: Some(RefinementDensifyConfig {
+                until_fraction: f64::NAN,
+                ..Default::default()
+            }),
+            ..budget
+        },
     ] {
         let e = ba
-            .refine_colours(&mut raster, &mut map, &views, &states, &bad)
+            .refine_colours(&mut raster, &mut map, &views, &states, &gate, &bad)
             .expect_err("invalid");
         assert!(e.to_string().contains("final_refinement"), "{e}");
     }
     let e = ba
-        .refine_colours(&mut raster, &mut map, &views, &states[..1], &budget)
+        .refine_colours(&mut raster, &mut map, &views, &states[..1], &gate, &budget)
         .expect_err("states");
     assert!(e.to_string().contains("colour refinement states"), "{e}");
     assert_eq!(map.colors, original.colors);
+}
+
+fn unlimited() -> BudgetGate {
+    BudgetGate::new(MapBudget::UNLIMITED)
+}
+
+#[test]
+fn refinement_densification_adds_detail_within_its_cap_and_the_budget() {
+    let sc = scene(3);
+    let mut full = GaussianMap::new();
+    sc.add_gaussians(&mut full, 0);
+    // A sparse, blurry map: every 9th Gaussian of the dense one, three times as large (what a
+    // map looks like where insertion was coarse and detail is missing).
+    let mut sparse = GaussianMap::new();
+    for i in (0..full.len()).step_by(9) {
+        let mut g = full.get(i).expect("gaussian");
+        for s in g.log_scale.iter_mut() {
+            *s += 3.0f32.ln();
+        }
+        sparse.push(g, 0).expect("push");
+    }
+    let frames = [0usize, 1, 2];
+    let views: Vec<BaView> = frames.iter().map(|&i| sc.view(i, false)).collect();
+    let states: Vec<ViewState> = frames.iter().map(|&i| ViewState::new(sc.t_cw(i))).collect();
+    let plain = ColourRefinementConfig {
+        iterations: 300,
+        max_seconds: 0.0,
+        ssim_weight: 0.2,
+        seed: 5,
+        densify: None,
+    };
+    let detail = ColourRefinementConfig {
+        densify: Some(RefinementDensifyConfig {
+            every: 30,
+            until_fraction: 0.5,
+            min_opacity: 0.005,
+            max_growth: 4.0,
+        }),
+        ..plain
+    };
+    let refine = |map: &mut GaussianMap, config: &ColourRefinementConfig, gate: &BudgetGate| {
+        let mut ba =
+            LocalBundleAdjuster::new(BaConfig::reference(&SceneScale::monocular()), map.len())
+                .expect("adjuster");
+        let mut raster = CpuRasterizer::new();
+        ba.refine_colours(&mut raster, map, &views, &states, gate, config)
+            .expect("refinement")
+    };
+    let n0 = sparse.len();
+    let before = psnr_at(&sparse, &sc, 1);
+    let mut without = sparse.clone();
+    let r_plain = refine(&mut without, &plain, &unlimited());
+    let mut with = sparse.clone();
+    let r_detail = refine(&mut with, &detail, &unlimited());
+    let (p_plain, p_detail) = (psnr_at(&without, &sc, 1), psnr_at(&with, &sc, 1));
+    eprintln!(
+        "{n0} Gaussians, PSNR {before:.2} dB; refined {p_plain:.2} dB ({} Gaussians), with \
+         densification {p_detail:.2} dB ({} Gaussians; {r_detail:?})",
+        without.len(),
+        with.len()
+    );
+    assert_eq!(r_plain.gaussians_end, n0);
+    assert_eq!(without.len(), n0);
+    assert_eq!(r_detail.densifications, 5);
+    assert!(r_detail.cloned + r_detail.split > n0 / 4, "{r_detail:?}");
+    assert_eq!(r_detail.gaussians_end, with.len());
+    assert!(
+        with.len() > n0 && with.len() <= 4 * n0,
+        "{} of {n0}",
+        with.len()
+    );
+    assert!(p_detail > p_plain + 0.5, "{p_plain} -> {p_detail}");
+    // Deterministic.
+    let mut again = sparse.clone();
+    refine(&mut again, &detail, &unlimited());
+    assert_eq!(again.means, with.means);
+    assert_eq!(again.colors, with.colors);
+    // A tight budget: the map ends at or under it, and the refusals are counted.
+    let limit = n0 + 20;
+    let tight = BudgetGate::new(MapBudget::new(limit, u64::MAX));
+    let mut capped = sparse.clone();
+    let r_tight = refine(&mut capped, &detail, &tight);
+    assert!(capped.len() <= limit, "{} > {limit}", capped.len());
+    assert!(r_tight.refused > 0, "{r_tight:?}");
 }

@@ -157,6 +157,7 @@ impl Pipeline {
         self.snapshot = Arc::clone(&init.snapshot);
         self.background = init.background;
         self.keyframes_mapped += 2;
+        self.map_growth.add(&init.report);
         self.scale = Some(scale);
         self.metric = external;
         self.start_metric_scale(external, false)?;

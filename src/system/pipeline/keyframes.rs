@@ -115,6 +115,7 @@ impl Pipeline {
                     self.background = d.background;
                     self.timings.mapping_ms = d.report.seconds * 1e3;
                     self.keyframes_mapped += 1;
+                    self.map_growth.add(&d.report);
                     for &(frame_id, t_cw) in &d.keyframe_poses {
                         updates.push(PoseUpdate {
                             frame_id,

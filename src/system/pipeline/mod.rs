@@ -77,8 +77,8 @@ use super::backend::{make_rasterizer, make_source};
 use super::config::{PriorMode, SlamConfig};
 use super::mapper_thread::MapperHandle;
 use super::types::{
-    FrameState, KeyframeInfo, MapperActivity, MetricScaleInfo, SlamStatus, Stage, StageBreakdown,
-    StageTimings,
+    FrameState, KeyframeInfo, MapGrowth, MapperActivity, MetricScaleInfo, SlamStatus, Stage,
+    StageBreakdown, StageTimings,
 };
 use clock::StageClock;
 
@@ -165,6 +165,8 @@ pub(crate) struct Pipeline {
     mapper_failed: bool,
     mapper_error: Option<String>,
     keyframes_mapped: u32,
+    /// Where the map's Gaussians came from and went.
+    map_growth: MapGrowth,
     /// Frames whose refinement the per-frame time budget cut short.
     budget_exhausted_frames: u64,
     pointmap_priors: u64,
@@ -245,6 +247,7 @@ impl Pipeline {
             mapper_failed: false,
             mapper_error: None,
             keyframes_mapped: 0,
+            map_growth: MapGrowth::default(),
             budget_exhausted_frames: 0,
             pointmap_priors: 0,
             pointmap_scale_missing: 0,
@@ -458,6 +461,7 @@ impl Pipeline {
         }
         let done = mapper.refine_colours(config)?;
         self.refined_at_keyframes = Some(self.keyframes_mapped);
+        self.map_growth.add_refinement(&done.report);
         self.snapshot = done.snapshot;
         if let Some(t) = self.tracking.tracker_mut() {
             t.invalidate_render();
@@ -517,6 +521,7 @@ impl Pipeline {
                     None => MapperActivity::Idle,
                 },
             },
+            map_growth: self.map_growth,
             metric_scale: self.metric_scale_status().map(|s| MetricScaleInfo {
                 estimate: s.estimate,
                 spread: s.spread,

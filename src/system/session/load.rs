@@ -295,10 +295,12 @@ impl Slam {
             dir,
             files: &manifest.files,
         };
-        let saved = folder.read_text(CONFIG_FILE, |text, path| {
-            SlamConfig::from_toml_str(text).map_err(|e| Error::parse(path, 0, e.to_string()))
+        let (saved, saved_hash) = folder.read_text(CONFIG_FILE, |text, path| {
+            let config = SlamConfig::from_toml_str(text)
+                .map_err(|e| Error::parse(path, 0, e.to_string()))?;
+            Ok((config, SlamConfig::hash_text(text)))
         })?;
-        if format!("{:016x}", saved.hash()) != manifest.config_hash {
+        if format!("{saved_hash:016x}") != manifest.config_hash {
             return Err(Error::parse(
                 folder.path(CONFIG_FILE),
                 0,
