@@ -415,8 +415,23 @@ pub fn run_sequence(
     let (image_scores, renders) =
         score_images(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
     let test = score_test_frames(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
-    let keyframe_scores =
-        score_keyframes(&mut slam, &eval, sequence, &mut frames, options, sky_mask)?;
+    // Every keyframe at its final pose: the map's fit to what it was optimised on.
+    let keyframe_poses: Vec<(usize, Se3)> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.result.is_keyframe)
+        .map(|(i, f)| (i, f.result.t_wc))
+        .collect();
+    let (keyframe_scores, _) = score_at(
+        &mut slam,
+        &eval,
+        sequence,
+        &mut frames,
+        &keyframe_poses,
+        0,
+        options,
+        sky_mask,
+    )?;
     let evaluation_seconds = evaluation.elapsed().as_secs_f64();
     let seconds = start.elapsed().as_secs_f64();
     let (render_counters, (backend, kernel)) = slam.render_counters();
@@ -453,8 +468,6 @@ fn score_images(
     options: &RunOptions,
     sky_mask: Option<&SkyMaskFn<'_>>,
 ) -> Result<(Vec<ImageScore>, Vec<EvalRender>)> {
-    let mut scores = Vec::new();
-    let mut renders = Vec::new();
     let candidates: Vec<(usize, Se3)> = frames
         .iter()
         .enumerate()
@@ -464,42 +477,45 @@ fn score_images(
                 && f.result.state != crate::system::FrameState::Initializing
         })
         .map(|(i, f)| (i, f.result.t_wc))
+        .step_by(options.eval_stride)
         .collect();
-    for &(position, t_wc) in candidates.iter().step_by(options.eval_stride) {
-        let (score, render) = score_frame(
-            slam, eval, sequence, frames, position, &t_wc, options, sky_mask,
-        )?;
-        scores.push(score);
-        if renders.len() < options.keep_renders {
-            renders.push(render);
-        }
-    }
-    Ok((scores, renders))
+    score_at(
+        slam,
+        eval,
+        sequence,
+        frames,
+        &candidates,
+        options.keep_renders,
+        options,
+        sky_mask,
+    )
 }
 
-/// Scores every keyframe at its final pose (its observed frame against the final map).
-fn score_keyframes(
+/// Scores the frames at `positions` (each at its pose) and keeps the renders of the first
+/// `keep` for pictures.
+#[allow(clippy::too_many_arguments)]
+fn score_at(
     slam: &mut Slam,
     eval: &EvalSize,
     sequence: &dyn Sequence,
     frames: &mut [FrameRecord],
+    positions: &[(usize, Se3)],
+    keep: usize,
     options: &RunOptions,
     sky_mask: Option<&SkyMaskFn<'_>>,
-) -> Result<Vec<ImageScore>> {
-    let keyframes: Vec<(usize, Se3)> = frames
-        .iter()
-        .enumerate()
-        .filter(|(_, f)| f.result.is_keyframe)
-        .map(|(i, f)| (i, f.result.t_wc))
-        .collect();
-    let mut scores = Vec::with_capacity(keyframes.len());
-    for (position, t_wc) in keyframes {
-        let (score, _) = score_frame(
-            slam, eval, sequence, frames, position, &t_wc, options, sky_mask,
+) -> Result<(Vec<ImageScore>, Vec<EvalRender>)> {
+    let mut scores = Vec::with_capacity(positions.len());
+    let mut renders = Vec::new();
+    for (position, t_wc) in positions {
+        let (score, render) = score_frame(
+            slam, eval, sequence, frames, *position, t_wc, options, sky_mask,
         )?;
         scores.push(score);
+        if renders.len() < keep {
+            renders.push(render);
+        }
     }
-    Ok(scores)
+    Ok((scores, renders))
 }
 
 /// Scores every held-out frame at its tracked pose and, with ground truth, at its true pose.

@@ -187,6 +187,14 @@ struct BaSummary {
     covisibility_pruned: usize,
 }
 
+impl BaSummary {
+    /// The step's stage times from its marks (start, before the BA, after it, end).
+    fn stages(&self, marks: [stages::Mark; 4]) -> MapperStages {
+        let [m0, m1, m_ba, m2] = marks;
+        MapperStages::from_marks(m0, m1, m_ba, m2, self.densify_s, self.iterations)
+    }
+}
+
 /// What one mapper step did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct MapperReport {
@@ -569,14 +577,7 @@ impl Mapper {
             covisibility_pruned: ba.covisibility_pruned,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
-            stages: MapperStages::from_marks(
-                mark0,
-                mark1,
-                mark_ba,
-                mark2,
-                ba.densify_s,
-                ba.iterations,
-            ),
+            stages: ba.stages([mark0, mark1, mark_ba, mark2]),
         };
         tracing::info!(?report, "map initialised");
         Ok(report)
@@ -646,14 +647,7 @@ impl Mapper {
             covisibility_pruned: ba.covisibility_pruned,
             gaussians: self.map.len(),
             seconds: start.elapsed().as_secs_f64(),
-            stages: MapperStages::from_marks(
-                mark0,
-                mark1,
-                mark_ba,
-                mark2,
-                ba.densify_s,
-                ba.iterations,
-            ),
+            stages: ba.stages([mark0, mark1, mark_ba, mark2]),
         };
         tracing::info!(
             keyframe = id,

@@ -272,8 +272,10 @@ pub struct MappingSection {
     /// the machine's speed (reported in `metrics.json`), so the `ci` preset has none.
     pub final_refinement_max_s: f64,
     /// Detail densification in the final refinement: clone and split (3DGS's rule) after every
-    /// this many of its iterations, in their first half; 0 is off
-    /// (`crate::mapping::ba::colour_refinement`).
+    /// this many of its iterations, in the first half of its iterations and of its time budget;
+    /// 0 is off (`crate::mapping::ba::colour_refinement`). 100 in `reference` (its 26,000
+    /// iterations are for a GPU); off in `paper` (the reference code does not), `cpu` and `ci`
+    /// (too few iterations for it to pay: README, "Map quality").
     pub final_refinement_densify_every: usize,
     /// The most the refinement's densification may grow the map, as a multiple of its size
     /// when the refinement began (the budget bounds it too).
@@ -313,7 +315,7 @@ impl Default for MappingSection {
             pose_trust: true,
             final_refinement_iterations: 26_000,
             final_refinement_max_s: 10.0,
-            final_refinement_densify_every: 0,
+            final_refinement_densify_every: 100,
             final_refinement_densify_max_growth: 4.0,
             densify_min_opacity: 0.7,
             densify_grad_threshold: 2e-4,
@@ -472,6 +474,8 @@ impl SlamConfig {
                 c.tracking.motion_fallback = false;
                 c.mapping.pose_trust = false;
                 c.mapping.final_refinement_max_s = 0.0;
+                // The reference's refinement does not densify.
+                c.mapping.final_refinement_densify_every = 0;
             }
             "cpu" => {
                 c.frame.tracking_scale = 0.5;
@@ -483,6 +487,9 @@ impl SlamConfig {
                 c.mapping.initial_ba_iterations = 100;
                 c.mapping.init_iterations = 200;
                 c.mapping.final_refinement_iterations = 1_000;
+                // Densifying pays only with thousands of refinement iterations (README, "Map
+                // quality"); 1,000 within 10 s on a CPU are too few.
+                c.mapping.final_refinement_densify_every = 0;
                 c.runtime.backend = BackendKind::Cpu;
             }
             "ci" => {
@@ -499,6 +506,7 @@ impl SlamConfig {
                 c.mapping.random_older_keyframes = 1;
                 c.mapping.final_refinement_iterations = 200;
                 c.mapping.final_refinement_max_s = 0.0;
+                c.mapping.final_refinement_densify_every = 0;
                 c.runtime.backend = BackendKind::Cpu;
                 c.runtime.async_mapping = false;
                 c.runtime.deterministic = true;

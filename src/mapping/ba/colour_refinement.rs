@@ -17,7 +17,8 @@
 //! opacity, so detail the images show (edges, texture) is drawn by too few, too large
 //! Gaussians. With `densify` set, the refinement accumulates 3DGS's statistic (the mean
 //! screen-space gradient over the views that saw a Gaussian) and every `every` iterations, in
-//! the first `until_fraction` of its iterations, clones and splits by 3DGS's rule and prunes what
+//! the first `until_fraction` of its iterations (and of its time budget, when it has one),
+//! clones and splits by 3DGS's rule and prunes what
 //! is nearly transparent (`min_opacity`, 3DGS's 0.005) or too large in the world
 //! ([`super::super::densify::densify_and_prune`], with no screen-radius prune: 3DGS only prunes
 //! by screen size after its opacity resets). Growth goes through the map's [`BudgetGate`],
@@ -76,8 +77,9 @@ pub struct ColourRefinementConfig {
 pub struct RefinementDensifyConfig {
     /// Densify after every this many iterations (3DGS: 100).
     pub every: usize,
-    /// Densify only in this leading fraction of the iterations, so that what it adds is
-    /// optimised afterwards (3DGS: 15,000 of 30,000, 0.5).
+    /// Densify only in this leading fraction of the iterations (and of the time budget, when
+    /// there is one), so that what it adds is optimised afterwards (3DGS: 15,000 of 30,000,
+    /// 0.5).
     pub until_fraction: f64,
     /// Prune opacity below this at each densification (3DGS: 0.005).
     pub min_opacity: f32,
@@ -225,6 +227,7 @@ impl LocalBundleAdjuster {
             let last = (config.iterations as f64 * d.until_fraction).floor() as usize;
             (d.every, last, densify, gate.capped(cap.max(map.len())))
         });
+        let until_s = config.max_seconds * config.densify.map_or(0.0, |d| d.until_fraction);
         let mut stats = DensifyStats::new(if detail.is_some() { map.len() } else { 0 });
         let step = self.iteration.max(FROZEN_POSITION_STEP);
         self.adam
@@ -306,7 +309,11 @@ impl LocalBundleAdjuster {
             if let Some((every, last, densify, capped)) = &detail {
                 let g = &self.scratch.grads;
                 stats.accumulate(&g.mean2d_ndc_norm, &self.scratch.out.radii)?;
-                if report.iterations % every == 0 && report.iterations <= *last {
+                // The window is the leading fraction of the iterations and, under a time
+                // budget, of the seconds too: what is added must have time to be optimised.
+                let in_time =
+                    config.max_seconds == 0.0 || started.elapsed().as_secs_f64() < until_s;
+                if report.iterations % every == 0 && report.iterations <= *last && in_time {
                     let seed = config.seed ^ (report.iterations as u64).wrapping_mul(0x2545_f491);
                     let d =
                         densify_and_prune(map, &mut self.adam, &mut stats, densify, capped, seed)?;
