@@ -63,8 +63,9 @@ pub unsafe extern "C" fn ogs_destroy(slam: *mut OgsSlam) {
 /// inline), so that poses and the map are final; then runs the final colour refinement (the map
 /// optimised against every stored keyframe with all poses held: no pose changes), bounded by the
 /// config's `mapping.final_refinement_iterations` and `final_refinement_max_s` (the `reference`
-/// preset: at most 10 s; `ci`: 200 iterations, no time bound). It runs again only after new
-/// keyframes.
+/// preset: at most 10 s; `ci`: 200 iterations, no time bound). In the `reference` preset it also
+/// densifies (`final_refinement_densify_every`): the map may grow, never past its budget, by at
+/// most `final_refinement_densify_max_growth` times. It runs again only after new keyframes.
 ///
 /// Threading: one call per instance at a time; blocks the calling thread.
 ///
