@@ -71,10 +71,13 @@ fn stage_times_add_up_to_the_run_and_every_render_has_a_stage() {
     assert!(stages.backward_renders(Stage::BundleAdjustment) > 0);
     assert_eq!(stages.backward_renders(Stage::KeyframeDecision), 0);
     assert_eq!(stages.forward_renders(Stage::DensifyPrune), 0);
+    // One render per scored frame: the non-keyframes, the test frames (at both poses) and the
+    // keyframes' fit.
     assert_eq!(
         stages.forward_renders(Stage::Evaluation),
-        m.frames_scored as u64
+        (m.frames_scored + m.test.frames + m.test_true_pose.frames + m.keyframes_fit.frames) as u64
     );
+    assert!(m.keyframes_fit.frames > 0);
     // The BA's own forward renders are part of its stage's.
     assert!(m.mapping.ba_iterations > 0);
     assert!(m.mapping.ba_view_renders > 0);
