@@ -47,6 +47,7 @@ pub fn run(args: DemoArgs) -> crate::anyhow_like::Result {
         camera_height: None,
         synthetic_frames: args.frames,
         scene: None,
+        route: None,
         synthetic_size: args.size,
         eval_stride: 1,
         test_every: 8,

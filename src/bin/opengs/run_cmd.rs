@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use opengs_slam::dataset::synthetic::{SyntheticConfig, SyntheticScene, SyntheticStreet};
+use opengs_slam::dataset::synthetic::{
+    SyntheticConfig, SyntheticRoute, SyntheticScene, SyntheticStreet,
+};
 use opengs_slam::dataset::{DatasetFormat, FrameList, Replay, Sequence, open_sequence};
 use opengs_slam::experiment::{
     PerceptualDistance, Progress, RunMetrics, RunOptions, RunOutcome, compute_metrics, run_sequence,
@@ -62,6 +64,10 @@ pub struct RunArgs {
     /// 5-12 m/s) or `highway` (20-30 m/s, open terrain, traffic); see `opengs synth --help`.
     #[arg(long, value_enum)]
     pub scene: Option<crate::synth_cmd::SceneArg>,
+    /// The synthetic street's route: `spiral` (default; never comes back), `loop` (a circuit
+    /// driven lap after lap, about 790 frames a lap) or `loop-aliased` (two legs look alike).
+    #[arg(long, value_enum)]
+    pub route: Option<crate::synth_cmd::RouteArg>,
     /// Frames of the synthetic street.
     #[arg(long, default_value_t = 40)]
     pub synthetic_frames: usize,
@@ -133,6 +139,7 @@ pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>>
             height: h,
             frames: args.synthetic_frames,
             scene: args.scene.map_or(SyntheticScene::Street, Into::into),
+            route: args.route.map_or(SyntheticRoute::Spiral, Into::into),
             ..SyntheticConfig::default()
         })?);
         let replay = match &args.frames {
@@ -152,8 +159,9 @@ pub fn open_source(args: &RunArgs) -> Result<Source, Box<dyn std::error::Error>>
             None => Source::Recorded(Box::new(seq)),
         }
     };
-    if args.scene.is_some() && !matches!(source, Source::Synthetic { .. }) {
-        return Err("--scene applies to the synthetic dataset only".into());
+    if (args.scene.is_some() || args.route.is_some()) && !matches!(source, Source::Synthetic { .. })
+    {
+        return Err("--scene and --route apply to the synthetic dataset only".into());
     }
     Ok(source)
 }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use opengs_slam::dataset::synthetic::{
-    CameraModel, DepthFormat, ImageFormat, Layout, SyntheticConfig, SyntheticScene,
+    CameraModel, DepthFormat, ImageFormat, Layout, SyntheticConfig, SyntheticRoute, SyntheticScene,
     SyntheticStreet, WriteOptions, write_sequence,
 };
 
@@ -16,6 +16,9 @@ pub struct SynthArgs {
     /// Which scene to render.
     #[arg(long, value_enum, default_value_t = SceneArg::Street)]
     scene: SceneArg,
+    /// The street's route: spiral (default), loop, loop-aliased.
+    #[arg(long, value_enum, default_value_t = RouteArg::Spiral)]
+    route: RouteArg,
     /// Number of frames (10 Hz).
     #[arg(long, default_value_t = 200)]
     frames: usize,
@@ -65,6 +68,28 @@ impl From<SceneArg> for SyntheticScene {
     }
 }
 
+/// The street's routes, as the command line names them.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum RouteArg {
+    /// A square spiral of ever longer blocks that never comes back near itself.
+    Spiral,
+    /// A 669 m circuit of town blocks (corners, a 6 % hill, speed changes) driven lap after
+    /// lap, about 790 frames a lap: long runs come back to where they have been.
+    Loop,
+    /// The loop whose third leg has the first leg's buildings: a place that looks like another.
+    LoopAliased,
+}
+
+impl From<RouteArg> for SyntheticRoute {
+    fn from(arg: RouteArg) -> Self {
+        match arg {
+            RouteArg::Spiral => SyntheticRoute::Spiral,
+            RouteArg::Loop => SyntheticRoute::Loop,
+            RouteArg::LoopAliased => SyntheticRoute::LoopAliased,
+        }
+    }
+}
+
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum LayoutArg {
     /// rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt, intrinsics.txt.
@@ -93,6 +118,7 @@ pub fn run(args: SynthArgs) -> crate::anyhow_like::Result {
         },
         supersampling: args.supersampling,
         scene: args.scene.into(),
+        route: args.route.into(),
         ..SyntheticConfig::default()
     })?;
     let opts = WriteOptions {

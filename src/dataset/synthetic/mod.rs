@@ -36,6 +36,11 @@
 //!   (18 m/s) is passed by frame 39: moving vehicles cover a part of every tested frame, and the
 //!   ground-truth depth includes them where their pose at the frame's time puts them.
 //!
+//! The street's routes ([`SyntheticRoute`]): the spiral above, or a loop (`trajectory::circuit`):
+//! a closed circuit of town blocks with corners, a hill and the same speed changes, driven lap
+//! after lap (about 790 frames a lap), so that a long run comes back to where it has been; its
+//! aliased variant gives two legs the same buildings (a place that looks like another).
+//!
 //! Both: the same seed gives byte-identical images; the seed varies the layout's objects and the
 //! textures, never the path. The street's output does not depend on the highway's existence.
 //!
@@ -91,6 +96,38 @@ impl SyntheticScene {
     }
 }
 
+/// Which way the street's vehicle drives (the highway has one route, its own).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SyntheticRoute {
+    /// A square spiral of ever longer blocks that never comes back near itself.
+    #[default]
+    Spiral,
+    /// A closed circuit of town blocks (about 669 m: two flat 100 m straights, two 90 m
+    /// straights over a 6 % hill, four 90-degree corners) driven lap after lap, about 790
+    /// frames a lap: a long run comes back to where it has been.
+    Loop,
+    /// The loop whose third leg has the first leg's buildings, parked cars and poles (the legs
+    /// are geometrically identical): a place that looks like another, the trap for place
+    /// recognition.
+    LoopAliased,
+}
+
+impl SyntheticRoute {
+    /// The route's name as the command line spells it: `spiral`, `loop`, `loop-aliased`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SyntheticRoute::Spiral => "spiral",
+            SyntheticRoute::Loop => "loop",
+            SyntheticRoute::LoopAliased => "loop-aliased",
+        }
+    }
+
+    /// Whether the route comes back to where it has been.
+    pub fn revisits(self) -> bool {
+        !matches!(self, SyntheticRoute::Spiral)
+    }
+}
+
 /// How the camera's intrinsics are chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum CameraModel {
@@ -123,6 +160,8 @@ pub struct SyntheticConfig {
     pub frame_rate_hz: f64,
     /// The scene (the street by default).
     pub scene: SyntheticScene,
+    /// The street's route (the spiral by default); the highway has only its own.
+    pub route: SyntheticRoute,
 }
 
 impl Default for SyntheticConfig {
@@ -137,6 +176,7 @@ impl Default for SyntheticConfig {
             supersampling: 3,
             frame_rate_hz: 10.0,
             scene: SyntheticScene::Street,
+            route: SyntheticRoute::Spiral,
         }
     }
 }
@@ -182,6 +222,16 @@ impl SyntheticConfig {
             return Err(Error::invalid(
                 "synthetic.frame_rate_hz",
                 format!("{} is outside [1, 100]", self.frame_rate_hz),
+            ));
+        }
+        if self.route.revisits() && self.scene != SyntheticScene::Street {
+            return Err(Error::invalid(
+                "synthetic.route",
+                format!(
+                    "the {} route is the street's; the {} drives its own",
+                    self.route.name(),
+                    self.scene.name()
+                ),
             ));
         }
         match self.camera {
@@ -281,9 +331,14 @@ impl SyntheticStreet {
             .map(|i| drive.speed.distance_at(i as f64 / config.frame_rate_hz))
             .collect();
         let last = arc_m.last().copied().unwrap_or(0.0);
-        let scene = match config.scene {
-            SyntheticScene::Street => scene::Scene::new(config.seed, last + LOOKAHEAD_M),
-            SyntheticScene::Highway => scene::Scene::highway(
+        let scene = match (config.scene, config.route) {
+            (SyntheticScene::Street, SyntheticRoute::Spiral) => {
+                scene::Scene::new(config.seed, last + LOOKAHEAD_M)
+            }
+            (SyntheticScene::Street, route) => {
+                scene::Scene::circuit(config.seed, route == SyntheticRoute::LoopAliased, last)
+            }
+            (SyntheticScene::Highway, _) => scene::Scene::highway(
                 config.seed,
                 &drive,
                 last + HIGHWAY_LOOKAHEAD_M,
@@ -296,6 +351,7 @@ impl SyntheticStreet {
             .collect();
         tracing::info!(
             scene = ?config.scene,
+            route = config.route.name(),
             frames = config.frames,
             width = config.width,
             height = config.height,
@@ -381,6 +437,11 @@ impl SyntheticStreet {
     /// Renders frame `i` (parallel over rows; identical for any thread count).
     pub fn render(&self, i: usize) -> Result<SyntheticFrame> {
         let t_wc = self.t_wc(i)?;
+        self.render_from(i, &t_wc)
+    }
+
+    /// Renders the world of frame `i` (its traffic) from the camera pose `t_wc`.
+    fn render_from(&self, i: usize, t_wc: &Se3) -> Result<SyntheticFrame> {
         let appearance = appearance::Appearance {
             blocks: &self.scene.blocks,
             cars: &self.scene.cars,
@@ -391,7 +452,7 @@ impl SyntheticStreet {
             &self.frame_scene(i),
             &appearance,
             &self.intrinsics,
-            &t_wc,
+            t_wc,
             self.config.supersampling,
             jitter_seed,
         );
@@ -454,3 +515,5 @@ mod test_frames;
 mod tests;
 #[cfg(test)]
 mod tests_highway;
+#[cfg(test)]
+mod tests_loop;

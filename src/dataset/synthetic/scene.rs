@@ -21,7 +21,7 @@ use nalgebra::Vector3;
 
 use super::raycast::{Bvh, Ray, Shape, ShapeHit};
 use super::texture::{hash3, unit};
-use super::trajectory::{Centreline, Drive};
+use super::trajectory::{Centreline, Drive, circuit};
 
 pub(crate) mod highway;
 
@@ -49,6 +49,28 @@ pub(crate) const SCENE_START_M: f64 = -30.0;
 const END_WALL_HEIGHT_M: f64 = 30.0;
 /// Lateral position of the poles, m.
 const POLE_M: f64 = 6.2;
+
+/// Offset between the random streams of two stretches (see [`Stretch`]): no stretch has this
+/// many blocks, cars or poles.
+const STREAM_STRIDE: i64 = 1 << 20;
+
+/// A stretch of road whose buildings, parked cars and poles are drawn from their own random
+/// stream `key`: two stretches of equal length with the same key get the same objects at the
+/// same road coordinates (the loop's aliased variant: a place that looks like another). The
+/// spiral street is one stretch with key 0.
+#[derive(Debug, Clone, Copy)]
+struct Stretch {
+    s0: f64,
+    s1: f64,
+    key: i64,
+}
+
+impl Stretch {
+    /// The index object `k` of this stretch draws its random numbers with.
+    fn stream(&self, k: i64) -> i64 {
+        self.key * STREAM_STRIDE + k
+    }
+}
 
 /// The direction a surface faces, in the road frame at its `s`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -188,10 +210,15 @@ impl Scene {
             shapes: Vec::new(),
             bvh: Bvh::build(&[]),
         };
-        scene.add_ground(s_end);
-        scene.add_buildings(seed, s_end);
-        scene.add_cars(seed, s_end);
-        scene.add_poles(seed, s_end);
+        let street = [Stretch {
+            s0: SCENE_START_M,
+            s1: s_end,
+            key: 0,
+        }];
+        scene.add_ground(SCENE_START_M, s_end);
+        scene.add_buildings(seed, &street);
+        scene.add_cars(seed, &street);
+        scene.add_poles(seed, &street);
         scene.add_end_wall(s_end);
         scene.bvh = Bvh::build(&scene.shapes);
         tracing::debug!(
@@ -199,6 +226,43 @@ impl Scene {
             blocks = scene.blocks.len(),
             cars = scene.cars.len(),
             "synthetic street laid out"
+        );
+        scene
+    }
+
+    /// Lays out the loop route's circuit from the seed (see [`circuit`]): one lap of street,
+    /// which every lap drives through, on a centreline covering the camera's arc lengths up to
+    /// `s_camera_max`. Each leg is a stretch of its own; with `aliased`, leg 2 repeats leg 0's
+    /// buildings, cars and poles (the legs are geometrically identical).
+    pub fn circuit(seed: u64, aliased: bool, s_camera_max: f64) -> Self {
+        let lap = circuit::lap_length_m();
+        let mut scene = Self {
+            line: circuit::centreline(s_camera_max.max(lap) + 1.0),
+            blocks: Vec::new(),
+            cars: Vec::new(),
+            traffic: Vec::new(),
+            terrain_z: None,
+            prims: Vec::new(),
+            shapes: Vec::new(),
+            bvh: Bvh::build(&[]),
+        };
+        let legs: Vec<Stretch> = (0..4)
+            .map(|leg| Stretch {
+                s0: circuit::leg_start_m(0, leg),
+                s1: circuit::leg_start_m(0, leg) + circuit::leg_length_m(leg),
+                key: if aliased && leg == 2 { 0 } else { leg as i64 },
+            })
+            .collect();
+        scene.add_ground(0.0, lap);
+        scene.add_buildings(seed, &legs);
+        scene.add_cars(seed, &legs);
+        scene.add_poles(seed, &legs);
+        scene.bvh = Bvh::build(&scene.shapes);
+        tracing::debug!(
+            primitives = scene.prims.len(),
+            blocks = scene.blocks.len(),
+            aliased,
+            "synthetic circuit laid out"
         );
         scene
     }
@@ -256,16 +320,16 @@ impl Scene {
         }
     }
 
-    fn add_ground(&mut self, s_end: f64) {
+    fn add_ground(&mut self, s_start: f64, s_end: f64) {
         // Lateral strips too: across a turn the two rungs of a quad are not parallel (and with
         // the grade not coplanar), and narrow strips keep the triangles within millimetres of
         // the exact ruled surface W(s, l, 0).
         const STRIPS: usize = 10;
-        let n = ((s_end - SCENE_START_M) / MESH_STEP_M).ceil() as usize;
+        let n = ((s_end - s_start) / MESH_STEP_M).ceil() as usize;
         let g = GROUND_HALF_M;
         for i in 0..n {
-            let a = SCENE_START_M + (s_end - SCENE_START_M) * i as f64 / n as f64;
-            let b = SCENE_START_M + (s_end - SCENE_START_M) * (i + 1) as f64 / n as f64;
+            let a = s_start + (s_end - s_start) * i as f64 / n as f64;
+            let b = s_start + (s_end - s_start) * (i + 1) as f64 / n as f64;
             for j in 0..STRIPS {
                 let l0 = -g + 2.0 * g * j as f64 / STRIPS as f64;
                 let l1 = -g + 2.0 * g * (j + 1) as f64 / STRIPS as f64;
@@ -279,11 +343,19 @@ impl Scene {
         }
     }
 
-    fn add_buildings(&mut self, seed: u64, s_end: f64) {
+    fn add_buildings(&mut self, seed: u64, stretches: &[Stretch]) {
+        for stretch in stretches {
+            self.add_stretch_buildings(seed, stretch);
+        }
+    }
+
+    fn add_stretch_buildings(&mut self, seed: u64, stretch: &Stretch) {
+        let s_end = stretch.s1;
         for (side_index, side) in [(0i64, -1.0f64), (1, 1.0)] {
-            let mut s0 = SCENE_START_M;
-            let mut k = 0i64;
+            let mut s0 = stretch.s0;
+            let mut j = 0i64;
             while s0 < s_end {
+                let k = stretch.stream(j);
                 let tag = 10 + side_index;
                 let len = 9.0 + 19.0 * rnd(seed, tag, k, 0);
                 let set_back = rnd(seed, tag, k, 1) < 0.2;
@@ -305,7 +377,7 @@ impl Scene {
                 self.mesh_block(&block, self.blocks.len() as u32);
                 self.blocks.push(block);
                 s0 = s1;
-                k += 1;
+                j += 1;
             }
         }
     }
@@ -383,12 +455,19 @@ impl Scene {
         );
     }
 
-    fn add_cars(&mut self, seed: u64, s_end: f64) {
+    fn add_cars(&mut self, seed: u64, stretches: &[Stretch]) {
+        for stretch in stretches {
+            self.add_stretch_cars(seed, stretch);
+        }
+    }
+
+    fn add_stretch_cars(&mut self, seed: u64, stretch: &Stretch) {
         const SLOT_M: f64 = 6.5;
         for (side_index, side) in [(0i64, -1.0f64), (1, 1.0)] {
             let tag = 20 + side_index;
-            let slots = ((s_end - 10.0 - SCENE_START_M) / SLOT_M).floor() as i64;
-            for k in 0..slots {
+            let slots = ((stretch.s1 - 10.0 - stretch.s0) / SLOT_M).floor() as i64;
+            for j in 0..slots {
+                let k = stretch.stream(j);
                 if rnd(seed, tag, k, 0) > 0.5 {
                     continue;
                 }
@@ -396,8 +475,7 @@ impl Scene {
                 let width = 1.7 + 0.15 * rnd(seed, tag, k, 2);
                 let body_top = 0.95 + 0.15 * rnd(seed, tag, k, 3);
                 let cabin_h = 0.45 + 0.12 * rnd(seed, tag, k, 4);
-                let s =
-                    SCENE_START_M + 5.0 + k as f64 * SLOT_M + 1.2 * (rnd(seed, tag, k, 5) - 0.5);
+                let s = stretch.s0 + 5.0 + j as f64 * SLOT_M + 1.2 * (rnd(seed, tag, k, 5) - 0.5);
                 let l = side * (4.6 + 0.2 * (rnd(seed, tag, k, 6) - 0.5));
                 let car = self.cars.len() as u32;
                 self.cars.push(Car {
@@ -433,12 +511,19 @@ impl Scene {
         }
     }
 
-    fn add_poles(&mut self, seed: u64, s_end: f64) {
+    fn add_poles(&mut self, seed: u64, stretches: &[Stretch]) {
+        for stretch in stretches {
+            self.add_stretch_poles(seed, stretch);
+        }
+    }
+
+    fn add_stretch_poles(&mut self, seed: u64, stretch: &Stretch) {
         for (side_index, side) in [(0i64, -1.0f64), (1, 1.0)] {
             let tag = 30 + side_index;
-            let mut s = SCENE_START_M + 8.0 + 12.0 * rnd(seed, tag, -1, 0);
-            let mut k = 0i64;
-            while s < s_end - 5.0 {
+            let mut s = stretch.s0 + 8.0 + 12.0 * rnd(seed, tag, stretch.stream(-1), 0);
+            let mut j = 0i64;
+            while s < stretch.s1 - 5.0 {
+                let k = stretch.stream(j);
                 let height = 6.0 + 1.5 * rnd(seed, tag, k, 1);
                 let f = self.line.frame(s);
                 let base = f.point(side * POLE_M, 0.0) - Vector3::new(0.0, 0.0, BELOW_M);
@@ -470,7 +555,7 @@ impl Scene {
                     },
                 );
                 s += 18.0 + 14.0 * rnd(seed, tag, k, 2);
-                k += 1;
+                j += 1;
             }
         }
     }

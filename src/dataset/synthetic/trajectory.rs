@@ -30,6 +30,7 @@ use nalgebra::Vector3;
 use super::SyntheticScene;
 use crate::geometry::{Se3, So3};
 
+pub(crate) mod circuit;
 mod highway;
 
 /// Peak horizontal curvature of a corner, 1/m (radius 33 m).
