@@ -11,9 +11,14 @@
 //! - the window, newest first as the reference keeps it (`window_ids()[0]` is the newest), with
 //!   each member's [`Visibility`]; a new keyframe joins at the front and at most one member
 //!   leaves per insertion, by the rule of [`super::window`];
-//! - the evicted keyframes ("outside the window"), kept up to
+//! - the evicted keyframes ("outside the window"), kept in full up to
 //!   [`KeyframeStoreConfig::max_outside_window`] (the reference keeps all of them; the cap bounds
-//!   memory on long runs). Beyond the cap the oldest (smallest id) is dropped and reported;
+//!   memory on long runs). Beyond the cap the oldest (smallest id) is archived and reported: the
+//!   store keeps an [`ArchivedKeyframe`] of it (pose, covisibility, place descriptor, thumbnail:
+//!   a few kilobytes; the table of what is kept at which size is in `archive`), up to
+//!   [`KeyframeStoreConfig::max_archived`], beyond which the oldest archive is forgotten and
+//!   counted. So a long run's keyframe storage grows by at most
+//!   [`ArchivedKeyframe::max_bytes_for`] per keyframe once the full keyframes reach their cap;
 //! - a seeded generator for the two random older keyframes the BA adds to each iteration
 //!   ([`KeyframeStore::sample_outside`]), so runs are reproducible.
 //!
@@ -23,6 +28,7 @@
 //! dropped.
 
 use std::collections::BTreeMap;
+use std::collections::VecDeque;
 
 use nalgebra::Vector3;
 
@@ -33,6 +39,10 @@ use crate::exposure::Exposure;
 use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
 use crate::rng::Pcg32;
+
+mod archive;
+
+pub use archive::{ArchivedKeyframe, Covisible, DESCRIPTOR_LEN, Thumbnail};
 
 /// Keyframe identifier: assigned in increasing order, never reused.
 pub type KeyframeId = u32;
@@ -322,14 +332,14 @@ impl Keyframe {
         self.observations.as_deref()
     }
 
-    /// Heap bytes held (image, mask, observations), for memory reports.
-    #[allow(dead_code, reason = "only the unit tests use it")]
+    /// Heap bytes held (image, masks, observations), for memory reports.
     pub fn size_in_bytes(&self) -> usize {
         let image = std::mem::size_of_val(self.image.data());
-        let mask = self
-            .mask
-            .as_ref()
-            .map_or(0, |m| std::mem::size_of_val(m.data()));
+        let mask = [&self.mask, &self.sky]
+            .iter()
+            .filter_map(|m| m.as_ref())
+            .map(|m| std::mem::size_of_val(m.data()))
+            .sum::<usize>();
         let obs = self
             .observations
             .as_ref()
@@ -357,6 +367,8 @@ pub struct KeyframeStoreConfig {
     pub max_outside_window: usize,
     /// Seed of the random choice of older keyframes.
     pub seed: u64,
+    /// Archived keyframes kept (beyond the full ones); the oldest beyond it is forgotten.
+    pub max_archived: usize,
 }
 
 impl Default for KeyframeStoreConfig {
@@ -365,6 +377,7 @@ impl Default for KeyframeStoreConfig {
             window: WindowConfig::default(),
             max_outside_window: 256,
             seed: 0,
+            max_archived: 100_000,
         }
     }
 }
@@ -383,8 +396,26 @@ pub struct InsertReport {
     pub id: KeyframeId,
     /// The window member that left the window, if one did, and why.
     pub evicted: Option<(KeyframeId, EvictionReason)>,
-    /// Keyframes dropped from the store entirely (beyond the outside-window cap), oldest first.
-    pub dropped: Vec<KeyframeId>,
+    /// Keyframes no longer held in full (beyond the outside-window cap), oldest first: each is
+    /// in the archive now.
+    pub archived: Vec<KeyframeId>,
+    /// Archived keyframes forgotten beyond [`KeyframeStoreConfig::max_archived`], oldest first.
+    pub forgotten: Vec<KeyframeId>,
+}
+
+/// How much the store holds ([`KeyframeStore::footprint`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StoreFootprint {
+    /// Keyframes held in full (window and outside).
+    pub full: usize,
+    /// Their heap bytes (images, masks, observations, visibility sets).
+    pub full_bytes: u64,
+    /// Archived keyframes.
+    pub archived: usize,
+    /// Their bytes.
+    pub archived_bytes: u64,
+    /// Archived keyframes forgotten beyond the archive's cap, since the store began.
+    pub forgotten: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -392,6 +423,8 @@ struct Entry {
     keyframe: Keyframe,
     /// `Some` exactly for window members.
     visibility: Option<Visibility>,
+    /// The window members it shared Gaussians with when it left the window (empty before).
+    covisible: Vec<Covisible>,
 }
 
 /// All keyframes: the window and the retained older ones; see the module docs.
@@ -406,6 +439,10 @@ pub struct KeyframeStore {
     initialised: bool,
     next_id: Option<KeyframeId>,
     rng: Pcg32,
+    /// Increasing ids.
+    archive: VecDeque<ArchivedKeyframe>,
+    archived_bytes: u64,
+    forgotten: u64,
 }
 
 impl KeyframeStore {
@@ -423,6 +460,9 @@ impl KeyframeStore {
             initialised: false,
             next_id: Some(0),
             rng: Pcg32::new(config.seed),
+            archive: VecDeque::new(),
+            archived_bytes: 0,
+            forgotten: 0,
         })
     }
 
@@ -455,6 +495,7 @@ impl KeyframeStore {
             let entry = Entry {
                 keyframe: k,
                 visibility: None,
+                covisible: Vec::new(),
             };
             if store.entries.insert(id, entry).is_some() {
                 return Err(Error::invalid(
@@ -552,6 +593,7 @@ impl KeyframeStore {
             Entry {
                 keyframe,
                 visibility: Some(visibility),
+                covisible: Vec::new(),
             },
         );
         self.window.insert(0, id);
@@ -576,28 +618,106 @@ impl KeyframeStore {
         };
         let evicted = choice.map(|(k, reason)| {
             let gone = self.window.remove(k);
+            let covisible = self.covisible_with_window(gone);
             if let Some(e) = self.entries.get_mut(&gone) {
                 e.visibility = None;
+                e.covisible = covisible;
             }
             let at = self.outside.partition_point(|&o| o < gone);
             self.outside.insert(at, gone);
             tracing::debug!(keyframe = gone, ?reason, "keyframe left the window");
             (gone, reason)
         });
-        let mut dropped = Vec::new();
+        let mut archived = Vec::new();
         while self.outside.len() > self.config.max_outside_window {
             let oldest = self.outside.remove(0);
-            self.entries.remove(&oldest);
-            dropped.push(oldest);
+            if let Some(e) = self.entries.remove(&oldest) {
+                self.push_archive(ArchivedKeyframe::from_keyframe(&e.keyframe, e.covisible));
+            }
+            archived.push(oldest);
         }
-        if !dropped.is_empty() {
-            tracing::debug!(?dropped, "keyframes dropped beyond the outside-window cap");
+        let mut forgotten = Vec::new();
+        while self.archive.len() > self.config.max_archived {
+            if let Some(a) = self.archive.pop_front() {
+                self.archived_bytes -= a.size_in_bytes() as u64;
+                self.forgotten += 1;
+                forgotten.push(a.id);
+            }
+        }
+        if !archived.is_empty() {
+            tracing::debug!(
+                ?archived,
+                ?forgotten,
+                "keyframes archived beyond the outside-window cap"
+            );
         }
         Ok(InsertReport {
             id,
             evicted,
-            dropped,
+            archived,
+            forgotten,
         })
+    }
+
+    fn push_archive(&mut self, archived: ArchivedKeyframe) {
+        self.archived_bytes += archived.size_in_bytes() as u64;
+        self.archive.push_back(archived);
+    }
+
+    /// The window members (other than `id`) that share Gaussians with window member `id`, and
+    /// how many: its covisibility when it leaves the window.
+    fn covisible_with_window(&self, id: KeyframeId) -> Vec<Covisible> {
+        let Some(mine) = self.entries.get(&id).and_then(|e| e.visibility.as_ref()) else {
+            return Vec::new();
+        };
+        self.window
+            .iter()
+            .filter(|&&other| other != id)
+            .filter_map(|other| {
+                let theirs = self.entries.get(other)?.visibility.as_ref()?;
+                let shared = mine.intersection_len(theirs);
+                (shared > 0).then(|| Covisible {
+                    id: *other,
+                    shared: u32::try_from(shared).unwrap_or(u32::MAX),
+                })
+            })
+            .collect()
+    }
+
+    /// Archived keyframes, increasing ids.
+    pub fn archive(&self) -> impl ExactSizeIterator<Item = &ArchivedKeyframe> {
+        self.archive.iter()
+    }
+
+    /// Adds saved archives back (a loaded session), oldest first; each must be older than every
+    /// keyframe held in full and than the archives already here.
+    ///
+    /// # Errors
+    /// [`Error::InvalidInput`] for an archive out of order; the store keeps those before it.
+    pub fn restore_archive(&mut self, archive: Vec<ArchivedKeyframe>) -> Result<()> {
+        let first_full = self.entries.keys().next().copied();
+        for a in archive {
+            let after_last = self.archive.back().is_none_or(|b| b.id < a.id);
+            if !after_last || first_full.is_some_and(|f| a.id >= f) {
+                return Err(Error::invalid(
+                    "restored keyframe archive",
+                    format!("archived keyframe {} is out of order", a.id),
+                ));
+            }
+            self.push_archive(a);
+        }
+        Ok(())
+    }
+
+    /// How much the store holds.
+    pub fn footprint(&self) -> StoreFootprint {
+        StoreFootprint {
+            full: self.entries.len(),
+            full_bytes: self.size_in_bytes() as u64,
+            archived: self.archive.len(),
+            archived_bytes: self.archived_bytes,
+            forgotten: self.forgotten,
+        }
     }
 
     /// The keyframe `id`, if the store still holds it.
@@ -642,8 +762,7 @@ impl KeyframeStore {
         self.entries.is_empty()
     }
 
-    /// Heap bytes held by the keyframes and the window's visibility sets.
-    #[allow(dead_code, reason = "only the unit tests use it")]
+    /// Heap bytes held by the full keyframes and the window's visibility sets.
     pub fn size_in_bytes(&self) -> usize {
         self.entries
             .values()
@@ -746,6 +865,10 @@ impl KeyframeStore {
             e.keyframe.tracked_t_cw = gauge.t_cw(&e.keyframe.tracked_t_cw);
             e.keyframe.tracked_step *= gauge.scale;
             e.keyframe.median_depth *= gauge.scale;
+        }
+        for a in &mut self.archive {
+            a.t_cw = gauge.t_cw(&a.t_cw);
+            a.median_depth *= gauge.scale;
         }
     }
 

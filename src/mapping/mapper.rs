@@ -266,6 +266,8 @@ pub struct MapperState {
     pub observations: Vec<TrackObservation>,
     /// Counters and flags.
     pub counters: MapperCounters,
+    /// The archived keyframes, increasing ids (all older than the stored ones).
+    pub archive: Vec<crate::mapping::keyframes::ArchivedKeyframe>,
 }
 
 /// A stored keyframe as [`Mapper::keyframes`] lists it.
@@ -361,6 +363,7 @@ impl Mapper {
             window,
             observations,
             counters,
+            archive,
         } = state;
         map.validate()?;
         if counters.ba_iterations > MAX_RESTORED_ITERATIONS {
@@ -389,6 +392,7 @@ impl Mapper {
             counters.store_initialised,
             counters.next_keyframe_id,
         )?;
+        mapper.store.restore_archive(archive)?;
         mapper.map = map;
         mapper.observations = observations;
         mapper.initial_ba_done = counters.initial_ba_done;
@@ -461,19 +465,31 @@ impl Mapper {
         self.ba.background().color()
     }
 
-    /// The stored keyframes with their current poses.
+    /// Every keyframe with its current pose: the archived ones (at their pose when archived)
+    /// first, then those held in full; increasing ids.
     pub fn keyframes(&self) -> Vec<KeyframePose> {
         let window: BTreeSet<KeyframeId> = self.store.window_ids().iter().copied().collect();
-        self.store
-            .iter()
-            .map(|k| KeyframePose {
+        let archived = self.store.archive().map(|a| KeyframePose {
+            keyframe_id: a.id,
+            frame_id: a.frame_id,
+            timestamp: a.timestamp,
+            t_cw: a.t_cw,
+            in_window: false,
+        });
+        archived
+            .chain(self.store.iter().map(|k| KeyframePose {
                 keyframe_id: k.id(),
                 frame_id: k.frame_id(),
                 timestamp: k.timestamp(),
                 t_cw: *k.t_cw(),
                 in_window: window.contains(&k.id()),
-            })
+            }))
             .collect()
+    }
+
+    /// How much the keyframe store holds.
+    pub fn store_footprint(&self) -> crate::mapping::keyframes::StoreFootprint {
+        self.store.footprint()
     }
 
     /// Number of stored keyframes.
@@ -702,8 +718,8 @@ impl Mapper {
             kf = kf.with_mask(m)?;
         }
         let report = self.store.insert(kf, visibility.unwrap_or_default())?;
-        for gone in &report.dropped {
-            tracing::debug!(keyframe = gone, "keyframe dropped from the store");
+        for gone in &report.forgotten {
+            tracing::debug!(keyframe = gone, "archived keyframe forgotten");
         }
         let kept: BTreeSet<u64> = self.store.iter().map(|k| k.frame_id()).collect();
         self.observations.retain(|o| kept.contains(&o.frame_id));

@@ -243,8 +243,11 @@ pub struct MappingSection {
     pub lambda_iso: f64,
     /// Adaptive learning rate from keyframe rotation (eq. 13).
     pub adaptive_lr: bool,
-    /// Keyframes kept outside the window (memory cap).
+    /// Keyframes held in full (window included; memory cap): older ones are archived.
     pub max_stored_keyframes: usize,
+    /// Archived keyframes kept (pose, covisibility, place descriptor, thumbnail: a few KB each);
+    /// beyond it the oldest are forgotten.
+    pub max_archived_keyframes: usize,
     /// A learnable background colour (sky model).
     pub learn_background: bool,
     /// Sky masks for the bundle adjustment: each keyframe's pixels that the map leaves
@@ -310,6 +313,7 @@ impl Default for MappingSection {
             lambda_iso: 10.0,
             adaptive_lr: true,
             max_stored_keyframes: 256,
+            max_archived_keyframes: 100_000,
             learn_background: true,
             sky_mask: false,
             pose_trust: true,
@@ -965,6 +969,7 @@ impl SlamConfig {
         c.store.window.size = m.window_size;
         c.store.max_outside_window = m.max_stored_keyframes.saturating_sub(m.window_size);
         c.store.seed = self.runtime.seed;
+        c.store.max_archived = m.max_archived_keyframes;
         if !m.adaptive_lr {
             c.adaptive_lr = None;
         }

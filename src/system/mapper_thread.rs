@@ -37,6 +37,8 @@ pub(crate) struct MapperDone {
     pub keyframe_poses: Vec<(u64, Se3)>,
     /// Every stored keyframe.
     pub keyframe_poses_full: Vec<KeyframePose>,
+    /// How much the keyframe store holds.
+    pub store: crate::mapping::keyframes::StoreFootprint,
 }
 
 fn done_of(mapper: &Mapper, report: MapperReport) -> Result<MapperDone> {
@@ -52,6 +54,7 @@ fn done_of(mapper: &Mapper, report: MapperReport) -> Result<MapperDone> {
             .map(|k| (k.frame_id, k.t_cw))
             .collect(),
         keyframe_poses_full: full,
+        store: mapper.store_footprint(),
     })
 }
 

@@ -30,6 +30,6 @@ pub use pair_scale::PointmapScaleMode;
 pub use session::SAVE_PAUSE_ENV;
 pub use slam::Slam;
 pub use types::{
-    FrameResult, FrameState, KeyframeInfo, MapGrowth, MapperActivity, MetricScaleInfo,
-    RenderedView, SlamStatus, Stage, StageBreakdown, StageTimings,
+    FrameResult, FrameState, KeyframeInfo, KeyframeStorage, MapGrowth, MapperActivity,
+    MetricScaleInfo, RenderedView, SlamStatus, Stage, StageBreakdown, StageTimings,
 };

@@ -149,6 +149,43 @@ pub struct SlamStatus {
     pub metric_scale: Option<MetricScaleInfo>,
     /// Where the map's Gaussians came from and went, summed over every mapper step.
     pub map_growth: MapGrowth,
+    /// What the keyframe store holds, as of the mapper's last step.
+    pub keyframe_storage: KeyframeStorage,
+}
+
+/// What the keyframe store holds ([`SlamStatus::keyframe_storage`]): the newest keyframes in
+/// full (image at the mapping resolution, masks, track observations; up to
+/// `mapping.max_stored_keyframes`), the older ones archived (pose, covisibility, a place
+/// descriptor and an 8-bit thumbnail; up to `mapping.max_archived_keyframes`, beyond which the
+/// oldest are forgotten).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct KeyframeStorage {
+    /// Keyframes held in full.
+    pub full: u32,
+    /// Their bytes (images, masks, observations, visibility sets).
+    pub full_bytes: u64,
+    /// Archived keyframes.
+    pub archived: u32,
+    /// Their bytes.
+    pub archived_bytes: u64,
+    /// Archived keyframes forgotten beyond the archive's cap.
+    pub forgotten: u64,
+    /// The most bytes one archived keyframe takes at this mapping resolution and window size:
+    /// once the full keyframes reach their cap, storage grows by at most this per keyframe.
+    pub archived_bytes_per_keyframe_max: u64,
+}
+
+impl KeyframeStorage {
+    pub(crate) fn of(footprint: &crate::mapping::keyframes::StoreFootprint, max_each: u64) -> Self {
+        Self {
+            full: footprint.full as u32,
+            full_bytes: footprint.full_bytes,
+            archived: footprint.archived as u32,
+            archived_bytes: footprint.archived_bytes,
+            forgotten: footprint.forgotten,
+            archived_bytes_per_keyframe_max: max_each,
+        }
+    }
 }
 
 /// How the map grew and shrank ([`SlamStatus::map_growth`], `metrics.json` `map_growth`): the

@@ -263,7 +263,7 @@ fn the_outside_cap_drops_the_oldest() {
         let r = s
             .insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
             .unwrap();
-        dropped.extend(r.dropped);
+        dropped.extend(r.archived);
     }
     assert_eq!(dropped, vec![0, 1, 2, 3]);
     // 6 keyframes of 4x3x3 f32 pixels, 4 window sets of 100 indices.
@@ -271,6 +271,70 @@ fn the_outside_cap_drops_the_oldest() {
     assert_eq!(s.outside_ids(), &[4, 5]);
     assert!(s.get(0).is_none());
     assert_eq!(s.len(), 6);
+    // What left is archived, with the window members it shared Gaussians with when it left.
+    let archived: Vec<_> = s.archive().map(|a| a.id).collect();
+    assert_eq!(archived, vec![0, 1, 2, 3]);
+    for a in s.archive() {
+        assert_eq!(a.frame_id, u64::from(a.id) * 5);
+        assert_eq!(a.t_cw, *kf(a.id, f64::from(a.id)).t_cw());
+        assert!(
+            !a.covisible.is_empty(),
+            "keyframe {} has no covisibility",
+            a.id
+        );
+        // Sets 20 id .. 20 id + 100 overlap by 100 - 20 |i - j| when closer than 5 ids.
+        for c in &a.covisible {
+            let gap = a.id.abs_diff(c.id);
+            assert!(gap < 5, "{} and {}", a.id, c.id);
+            assert_eq!(c.shared, 100 - 20 * gap);
+        }
+    }
+    let f = s.footprint();
+    assert_eq!((f.full, f.archived, f.forgotten), (6, 4, 0));
+    assert_eq!(f.full_bytes, s.size_in_bytes() as u64);
+    let each = ArchivedKeyframe::max_bytes_for(4, 3, config.window.size) as u64;
+    assert!(f.archived_bytes > 0 && f.archived_bytes <= 4 * each);
+}
+
+#[test]
+fn the_archive_forgets_the_oldest_beyond_its_cap() {
+    let config = KeyframeStoreConfig {
+        max_outside_window: 2,
+        max_archived: 3,
+        ..Default::default()
+    };
+    let mut s = KeyframeStore::new(config).unwrap();
+    s.set_initialised();
+    let mut forgotten = Vec::new();
+    for id in 0..12u32 {
+        let r = s
+            .insert(kf(id, f64::from(id)), vis(20 * id..20 * id + 100))
+            .unwrap();
+        forgotten.extend(r.forgotten);
+    }
+    assert_eq!(forgotten, vec![0, 1, 2]);
+    let archived: Vec<_> = s.archive().map(|a| a.id).collect();
+    assert_eq!(archived, vec![3, 4, 5]);
+    let f = s.footprint();
+    assert_eq!((f.archived, f.forgotten), (3, 3));
+    let bytes: usize = s.archive().map(|a| a.size_in_bytes()).sum();
+    assert_eq!(f.archived_bytes, bytes as u64);
+    // Restoring an archive keeps the order rule: older than every keyframe held in full.
+    let saved: Vec<_> = s.archive().cloned().collect();
+    let mut fresh = KeyframeStore::new(config).unwrap();
+    fresh.insert(kf(0, 0.0), vis(0..10)).unwrap();
+    assert!(fresh.restore_archive(saved.clone()).is_err());
+    let mut empty = KeyframeStore::new(config).unwrap();
+    empty.restore_archive(saved.clone()).unwrap();
+    assert_eq!(empty.archive().count(), 3);
+    let mut reversed = saved;
+    reversed.reverse();
+    assert!(
+        KeyframeStore::new(config)
+            .unwrap()
+            .restore_archive(reversed)
+            .is_err()
+    );
 }
 
 #[test]

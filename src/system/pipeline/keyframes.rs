@@ -116,6 +116,7 @@ impl Pipeline {
                     self.timings.mapping_ms = d.report.seconds * 1e3;
                     self.keyframes_mapped += 1;
                     self.map_growth.add(&d.report);
+                    self.store_footprint = d.store;
                     for &(frame_id, t_cw) in &d.keyframe_poses {
                         updates.push(PoseUpdate {
                             frame_id,

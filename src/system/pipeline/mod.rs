@@ -77,8 +77,8 @@ use super::backend::{make_rasterizer, make_source};
 use super::config::{PriorMode, SlamConfig};
 use super::mapper_thread::MapperHandle;
 use super::types::{
-    FrameState, KeyframeInfo, MapGrowth, MapperActivity, MetricScaleInfo, SlamStatus, Stage,
-    StageBreakdown, StageTimings,
+    FrameState, KeyframeInfo, KeyframeStorage, MapGrowth, MapperActivity, MetricScaleInfo,
+    SlamStatus, Stage, StageBreakdown, StageTimings,
 };
 use clock::StageClock;
 
@@ -173,6 +173,8 @@ pub(crate) struct Pipeline {
     pointmap_scale_missing: u64,
     /// Frames the keyframe policy would have made keyframes had the mapper not been busy.
     keyframes_refused_mapper_busy: u64,
+    /// The keyframe store's footprint after the mapper's last step.
+    store_footprint: crate::mapping::keyframes::StoreFootprint,
     /// Added to the front end's track ids: a restored pipeline's source numbers its tracks from
     /// 0 again, and they must not meet the saved keyframes' tracks.
     track_id_base: u64,
@@ -252,6 +254,7 @@ impl Pipeline {
             pointmap_priors: 0,
             pointmap_scale_missing: 0,
             keyframes_refused_mapper_busy: 0,
+            store_footprint: Default::default(),
             track_id_base: 0,
             metric_scale: None,
             pending_factor: None,
@@ -522,6 +525,14 @@ impl Pipeline {
                 },
             },
             map_growth: self.map_growth,
+            keyframe_storage: KeyframeStorage::of(
+                &self.store_footprint,
+                crate::mapping::keyframes::ArchivedKeyframe::max_bytes_for(
+                    self.k_map.width as usize,
+                    self.k_map.height as usize,
+                    self.config.mapping.window_size,
+                ) as u64,
+            ),
             metric_scale: self.metric_scale_status().map(|s| MetricScaleInfo {
                 estimate: s.estimate,
                 spread: s.spread,

@@ -1,6 +1,6 @@
 //! The encodings of a session's files (layout in the [module docs](super)): raw f32 images, the
-//! map's exact colours and bookkeeping beside the PLY, track observations, the keyframe table and
-//! the trajectory. Writers return bytes (the caller checksums and stores them); readers take
+//! map's exact colours and bookkeeping beside the PLY, track observations, the keyframe table, the
+//! keyframe archive and the trajectory. Writers return bytes (the caller checksums and stores them); readers take
 //! bytes and the file's path, which every error names (with the 1-based line for text files).
 //! Readers check every length and number before using it: bad bytes give [`Error::Parse`], never
 //! a panic.
@@ -11,8 +11,9 @@ use crate::Timestamp;
 use crate::error::{Error, Result};
 use crate::exposure::Exposure;
 use crate::gaussians::GaussianMap;
-use crate::geometry::Se3;
+use crate::geometry::{Intrinsics, Se3};
 use crate::imgproc::ImageF32;
+use crate::mapping::keyframes::{ArchivedKeyframe, Covisible, DESCRIPTOR_LEN, Thumbnail};
 use crate::mapping::triangulate::TrackObservation;
 use crate::system::types::{FrameResult, FrameState};
 
@@ -22,6 +23,8 @@ const IMAGE_MAGIC: &[u8; 8] = b"OGSIMG01";
 const MAP_EXTRA_MAGIC: &[u8; 8] = b"OGSMAPX1";
 /// Magic of the track-observation file.
 const TRACKS_MAGIC: &[u8; 8] = b"OGSTRK01";
+/// Magic of the keyframe archive.
+const ARCHIVE_MAGIC: &[u8; 8] = b"OGSARC01";
 
 /// 64-bit FNV-1a of `bytes` (the manifest's per-file checksum: it finds truncation and
 /// corruption, it is no defence against deliberate tampering).
@@ -271,6 +274,123 @@ pub fn decode_tracks(bytes: &[u8], path: &Path) -> Result<Vec<TrackObservation>>
             ));
         }
         out.push(o);
+    }
+    r.finish()?;
+    Ok(out)
+}
+
+/// The keyframe archive: a count, then per keyframe its id (u32), frame id (u64), timestamp
+/// (i64 ns), `T_cw` (12 f64, 3x4 row-major), exposure and median depth (3 f64), covisibility
+/// (u32 count, then id and shared count as u32 pairs), descriptor (64 f32), thumbnail
+/// intrinsics (fx, fy, cx, cy as f64, width and height as u32) and its RGB bytes.
+pub fn encode_archive(archive: &[ArchivedKeyframe]) -> Vec<u8> {
+    let mut out = Vec::new();
+    out.extend_from_slice(ARCHIVE_MAGIC);
+    out.extend_from_slice(&(archive.len() as u64).to_le_bytes());
+    for a in archive {
+        out.extend_from_slice(&a.id.to_le_bytes());
+        out.extend_from_slice(&a.frame_id.to_le_bytes());
+        out.extend_from_slice(&a.timestamp.nanos().to_le_bytes());
+        let m = a.t_cw.matrix();
+        for r in 0..3 {
+            for c in 0..4 {
+                out.extend_from_slice(&m[(r, c)].to_le_bytes());
+            }
+        }
+        for v in [a.exposure.log_gain, a.exposure.bias, a.median_depth] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&(a.covisible.len() as u32).to_le_bytes());
+        for c in &a.covisible {
+            out.extend_from_slice(&c.id.to_le_bytes());
+            out.extend_from_slice(&c.shared.to_le_bytes());
+        }
+        for v in a.descriptor {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        let k = &a.thumbnail.intrinsics;
+        for v in [k.fx, k.fy, k.cx, k.cy] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&k.width.to_le_bytes());
+        out.extend_from_slice(&k.height.to_le_bytes());
+        out.extend_from_slice(&a.thumbnail.rgb);
+    }
+    out
+}
+
+/// Reads [`encode_archive`]'s bytes; every pose, exposure, depth and intrinsics is checked.
+pub fn decode_archive(bytes: &[u8], path: &Path) -> Result<Vec<ArchivedKeyframe>> {
+    let mut r = Reader::new(bytes, path, ARCHIVE_MAGIC)?;
+    let n = r.count("archived keyframe count")?;
+    // Each takes at least 400 bytes: bounded by the file's length before allocating.
+    if n.checked_mul(400).is_none_or(|b| b > bytes.len()) {
+        return Err(Error::parse(
+            path,
+            0,
+            format!(
+                "truncated: {n} archived keyframes do not fit in {} bytes",
+                bytes.len()
+            ),
+        ));
+    }
+    let bad = |what: String| Error::parse(path, 0, what);
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let what = format!("archived keyframe {i}");
+        let id = r.u32(&what)?;
+        let frame_id = r.u64(&what)?;
+        let timestamp = Timestamp::from_nanos(r.u64(&what)? as i64);
+        let mut m = nalgebra::Matrix4::identity();
+        for row in 0..3 {
+            for col in 0..4 {
+                m[(row, col)] = r.f64(&what)?;
+            }
+        }
+        let t_cw = Se3::from_matrix(&m).map_err(|e| bad(format!("{what}: pose: {e}")))?;
+        let exposure = Exposure {
+            log_gain: r.f64(&what)?,
+            bias: r.f64(&what)?,
+        };
+        let median_depth = r.f64(&what)?;
+        if !(exposure.is_finite() && median_depth.is_finite() && median_depth > 0.0) {
+            return Err(bad(format!("{what}: exposure or median depth not finite")));
+        }
+        let covisible_len = r.u32(&what)? as usize;
+        let pairs = r.u32s(covisible_len.saturating_mul(2), &what)?;
+        let covisible = pairs
+            .chunks_exact(2)
+            .map(|p| Covisible {
+                id: p[0],
+                shared: p[1],
+            })
+            .collect();
+        let d = r.f32s(DESCRIPTOR_LEN, &what)?;
+        let mut descriptor = [0.0f32; DESCRIPTOR_LEN];
+        descriptor.copy_from_slice(&d);
+        if descriptor.iter().any(|v| !v.is_finite()) {
+            return Err(bad(format!("{what}: descriptor not finite")));
+        }
+        let (fx, fy, cx, cy) = (r.f64(&what)?, r.f64(&what)?, r.f64(&what)?, r.f64(&what)?);
+        let (w, h) = (r.u32(&what)?, r.u32(&what)?);
+        let intrinsics = Intrinsics::new(fx, fy, cx, cy, w, h)
+            .map_err(|e| bad(format!("{what}: thumbnail intrinsics: {e}")))?;
+        let len = (w as usize)
+            .checked_mul(h as usize)
+            .and_then(|p| p.checked_mul(3))
+            .ok_or_else(|| bad(format!("{what}: thumbnail {w}x{h} overflows")))?;
+        let rgb = r.take(len, &what)?.to_vec();
+        out.push(ArchivedKeyframe {
+            id,
+            frame_id,
+            timestamp,
+            t_cw,
+            exposure,
+            median_depth,
+            covisible,
+            descriptor,
+            thumbnail: Thumbnail { intrinsics, rgb },
+        });
     }
     r.finish()?;
     Ok(out)
@@ -622,6 +742,60 @@ mod tests {
         assert!(decode_tracks(&huge, path()).is_err());
         assert!(decode_tracks(&bytes[..bytes.len() - 3], path()).is_err());
         assert!(decode_tracks(b"OGSIMG01", path()).is_err());
+    }
+
+    #[test]
+    fn the_archive_round_trips_and_bad_bytes_are_refused() {
+        let archive: Vec<ArchivedKeyframe> = (0..3u32)
+            .map(|i| {
+                let mut descriptor = [0.0f32; DESCRIPTOR_LEN];
+                descriptor[i as usize] = 1.0;
+                ArchivedKeyframe {
+                    id: 10 + i,
+                    frame_id: 100 + u64::from(i),
+                    timestamp: Timestamp::from_nanos(-7 + i64::from(i)),
+                    t_cw: pose(f64::from(i)),
+                    exposure: Exposure::new(0.125, -0.5),
+                    median_depth: 3.25,
+                    covisible: (0..i)
+                        .map(|j| Covisible {
+                            id: j,
+                            shared: 9 * j,
+                        })
+                        .collect(),
+                    descriptor,
+                    thumbnail: Thumbnail {
+                        intrinsics: Intrinsics::new(10.0, 10.0, 2.5, 1.5, 5, 3).unwrap(),
+                        rgb: (0..45).map(|v| (v * 5 + i) as u8).collect(),
+                    },
+                }
+            })
+            .collect();
+        let bytes = encode_archive(&archive);
+        let back = decode_archive(&bytes, path()).unwrap();
+        assert_eq!(back.len(), 3);
+        for (a, b) in archive.iter().zip(&back) {
+            // Poses go through `Se3::from_matrix` (projected onto SO(3) again): 1e-15, not bits.
+            assert!((a.t_cw.matrix() - b.t_cw.matrix()).norm() < 1e-12);
+            let mut b = b.clone();
+            b.t_cw = a.t_cw;
+            assert_eq!(*a, b);
+        }
+        assert!(decode_archive(&bytes[..bytes.len() - 1], path()).is_err());
+        let mut huge = bytes.clone();
+        huge[8..16].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(decode_archive(&huge, path()).is_err());
+        let mut nan = bytes.clone();
+        // The first keyframe's median depth: after magic, count, id, frame, time, pose, (a, b).
+        let at = 8 + 8 + 4 + 8 + 8 + 96 + 16;
+        nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+        assert!(decode_archive(&nan, path()).is_err());
+        assert!(decode_archive(b"OGSTRK01", path()).is_err());
+        assert!(
+            decode_archive(&encode_archive(&[]), path())
+                .unwrap()
+                .is_empty()
+        );
     }
 
     #[test]

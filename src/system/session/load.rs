@@ -17,10 +17,11 @@ use crate::system::slam::Slam;
 use crate::system::types::FrameResult;
 
 use super::files::{
-    apply_map_extra, decode_image, decode_keyframes, decode_tracks, decode_trajectory, fnv1a64,
+    apply_map_extra, decode_archive, decode_image, decode_keyframes, decode_tracks,
+    decode_trajectory, fnv1a64,
 };
 use super::{
-    CONFIG_FILE, FORMAT, FileRecord, KEYFRAMES_FILE, LAST_FRAME_FILE, MANIFEST_FILE,
+    ARCHIVE_FILE, CONFIG_FILE, FORMAT, FileRecord, KEYFRAMES_FILE, LAST_FRAME_FILE, MANIFEST_FILE,
     MAP_EXTRA_FILE, MAP_FILE, Manifest, TRACKS_FILE, TRAJECTORY_FILE, VERSION, keyframe_image_name,
     keyframe_mask_name,
 };
@@ -349,6 +350,13 @@ impl Slam {
             )));
         }
 
+        // Sessions saved before the archive existed have none.
+        let archive = if folder.files.iter().any(|f| f.name == ARCHIVE_FILE) {
+            decode_archive(&folder.read(ARCHIVE_FILE)?, &folder.path(ARCHIVE_FILE))?
+        } else {
+            Vec::new()
+        };
+
         let mut slam = Slam::new(config)?;
         let k_map = slam.mapping_intrinsics();
         let k_track = slam.tracking_intrinsics();
@@ -402,6 +410,7 @@ impl Slam {
             keyframes,
             window: s.window.clone(),
             observations,
+            archive,
             counters: MapperCounters {
                 next_keyframe_id: s.next_keyframe_id,
                 store_initialised: s.store_initialised,

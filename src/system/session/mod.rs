@@ -18,6 +18,10 @@
 //!   image at the mapping resolution as raw little-endian f32 with a small header (magic,
 //!   width, height, channels). Raw f32 rather than 16-bit PNG because the mapper continues on
 //!   exactly these values: a 16-bit PNG would quantise them to 1/65535;
+//! - `archive.bin`: the keyframes no longer held in full
+//!   ([`crate::mapping::keyframes::ArchivedKeyframe`]: pose, exposure, median depth,
+//!   covisibility, place descriptor, 8-bit thumbnail); a session saved before the archive existed
+//!   has none and loads with an empty archive;
 //! - `tracks.bin`: the mapper's feature-track observations of the stored keyframes (track id,
 //!   frame id, pixel), which the triangulation of new points reads;
 //! - `last_frame.bin`: the last frame at the tracking resolution (raw f32), the tracker's frame
@@ -82,6 +86,8 @@ pub const KEYFRAMES_FILE: &str = "keyframes.txt";
 pub const KEYFRAME_DIR: &str = "keyframes";
 /// The track observations.
 pub const TRACKS_FILE: &str = "tracks.bin";
+/// The archived keyframes.
+pub const ARCHIVE_FILE: &str = "archive.bin";
 /// The last frame at the tracking resolution.
 pub const LAST_FRAME_FILE: &str = "last_frame.bin";
 /// The trajectory.

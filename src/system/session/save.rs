@@ -11,14 +11,14 @@ use crate::mapping::mapper::Mapper;
 use crate::system::slam::Slam;
 
 use super::files::{
-    KeyframeRecord, encode_image, encode_keyframes, encode_map_extra, encode_tracks,
-    encode_trajectory,
+    KeyframeRecord, encode_archive, encode_image, encode_keyframes, encode_map_extra,
+    encode_tracks, encode_trajectory,
 };
 use super::recover::recover_interrupted_save;
 use super::{
-    CONFIG_FILE, FORMAT, FileRecord, KEYFRAME_DIR, KEYFRAMES_FILE, LAST_FRAME_FILE, MANIFEST_FILE,
-    MAP_EXTRA_FILE, MAP_FILE, Manifest, StateRecord, TRACKS_FILE, TRAJECTORY_FILE, VERSION,
-    keyframe_image_name, keyframe_mask_name, pose_rows,
+    ARCHIVE_FILE, CONFIG_FILE, FORMAT, FileRecord, KEYFRAME_DIR, KEYFRAMES_FILE, LAST_FRAME_FILE,
+    MANIFEST_FILE, MAP_EXTRA_FILE, MAP_FILE, Manifest, StateRecord, TRACKS_FILE, TRAJECTORY_FILE,
+    VERSION, keyframe_image_name, keyframe_mask_name, pose_rows,
 };
 
 /// Writes `bytes` to `dir/name` and syncs it; returns its manifest record.
@@ -105,6 +105,8 @@ fn write_mapper_files(mapper: &Mapper, dir: &Path) -> Result<MapperFiles> {
     )?);
     let observations = mapper.track_observations();
     files.push(write_file(dir, TRACKS_FILE, &encode_tracks(observations))?);
+    let archive: Vec<_> = store.archive().cloned().collect();
+    files.push(write_file(dir, ARCHIVE_FILE, &encode_archive(&archive))?);
     Ok(MapperFiles {
         files,
         counters: mapper.counters(),
