@@ -165,6 +165,19 @@ pub struct RunMetrics {
     /// Where the map's Gaussians came from and went: new areas against detail, and what the
     /// prunes and the budget took back.
     pub map_growth: crate::system::MapGrowth,
+    /// Frames the system refused (bad input), counted and skipped; the first 20 listed.
+    pub refused_frames: RefusedFrames,
+    /// Gaps in the timestamps the motion model bridged.
+    pub timestamp_gaps: crate::system::TimestampGaps,
+}
+
+/// [`RunMetrics::refused_frames`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefusedFrames {
+    /// How many.
+    pub count: usize,
+    /// The first 20, with the reason.
+    pub first: Vec<super::run::RefusedFrame>,
 }
 
 /// One evaluation protocol's image scores (means over its frames; `None` without frames).
@@ -426,6 +439,11 @@ pub fn compute_metrics(run: &RunOutcome, lpips: Option<f64>) -> Result<RunMetric
         keyframes_fit: ImageQuality::of(&run.keyframe_scores),
         final_refinement: run.refinement,
         map_growth: run.status.map_growth,
+        refused_frames: RefusedFrames {
+            count: run.refused.len(),
+            first: run.refused.iter().take(20).cloned().collect(),
+        },
+        timestamp_gaps: run.status.timestamp_gaps,
     })
 }
 

@@ -170,8 +170,10 @@ pub struct Pacing {
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunOutcome {
-    /// Per frame, in push order.
+    /// Per frame, in push order (frames the system refused are not among them).
     pub frames: Vec<FrameRecord>,
+    /// Frames the system refused (bad input: all black, saturated, ...), counted and skipped.
+    pub refused: Vec<RefusedFrame>,
     /// The keyframes at the end.
     pub keyframes: Vec<KeyframeInfo>,
     /// The final status.
@@ -268,6 +270,15 @@ pub struct Progress<'a> {
     pub gaussians: usize,
 }
 
+/// A frame the system refused ([`RunOutcome::refused`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RefusedFrame {
+    /// Its index in the sequence.
+    pub index: usize,
+    /// Why.
+    pub reason: String,
+}
+
 /// A per-frame sky mask at native resolution (`true` = sky), for sequences that know it.
 pub type SkyMaskFn<'a> = dyn Fn(usize) -> Result<Option<Vec<bool>>> + 'a;
 
@@ -326,6 +337,7 @@ pub fn run_sequence(
         idle_seconds: 0.0,
     });
     let mut first_push: Option<Instant> = None;
+    let mut refused = Vec::new();
     for index in 0..total {
         let read = Instant::now();
         let frame = sequence.frame(index)?;
@@ -349,7 +361,7 @@ pub fn run_sequence(
             && slam.status().initialized;
         let t0 = Instant::now();
         first_push.get_or_insert(t0);
-        let result = if options.poses_from_ground_truth {
+        let pushed = if options.poses_from_ground_truth {
             let t_cw = frame.ground_truth_t_cw.ok_or_else(|| {
                 Error::invalid(
                     "run --poses gt",
@@ -358,14 +370,27 @@ pub fn run_sequence(
             })?;
             let t_wc = t_cw.inverse();
             if held_out {
-                slam.push_held_out_frame(&view, frame.timestamp, Some(&t_wc), None)?
+                slam.push_held_out_frame(&view, frame.timestamp, Some(&t_wc), None)
             } else {
-                slam.push_frame_with_pose(&view, frame.timestamp, &t_wc, None)?
+                slam.push_frame_with_pose(&view, frame.timestamp, &t_wc, None)
             }
         } else if held_out {
-            slam.push_held_out_frame(&view, frame.timestamp, None, None)?
+            slam.push_held_out_frame(&view, frame.timestamp, None, None)
         } else {
-            slam.push_frame(&view, frame.timestamp, None)?
+            slam.push_frame(&view, frame.timestamp, None)
+        };
+        // A frame the system refuses (bad input) is counted and skipped: a drive goes on.
+        let result = match pushed {
+            Ok(r) => r,
+            Err(e @ (Error::InvalidInput { .. } | Error::SizeMismatch { .. })) => {
+                tracing::warn!(frame = index, error = %e, "frame refused; skipped");
+                refused.push(RefusedFrame {
+                    index,
+                    reason: e.to_string(),
+                });
+                continue;
+            }
+            Err(e) => return Err(e),
         };
         let push_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut stages = slam.last_frame_stages();
@@ -440,6 +465,7 @@ pub fn run_sequence(
         render_counters,
         rasterizer: (backend.to_string(), kernel.to_string()),
         mapping_counts: slam.mapping_counts(),
+        refused,
         keyframes: slam.keyframes(),
         status: slam.status(),
         frames,

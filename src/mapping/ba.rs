@@ -545,18 +545,23 @@ impl LocalBundleAdjuster {
 
     /// Tells the adjuster that the map was compacted with `keep` outside it (e.g. coarsening
     /// under the budget), so its per-Gaussian state follows. Appends need no call: Gaussians
-    /// appended at the end of the map get zero state at the next [`LocalBundleAdjuster::run`].
+    /// appended at the end of the map get zero state at the next [`LocalBundleAdjuster::run`]
+    /// (or here, when a mask covers them first).
     ///
     /// # Errors
-    /// [`Error::SizeMismatch`] for a mask of another length; nothing changes then.
+    /// [`Error::SizeMismatch`] for a mask shorter than the state; nothing changes then.
     pub fn retain(&mut self, keep: &[bool]) -> Result<()> {
-        if keep.len() != self.adam.len() || keep.len() != self.stats.len() {
+        if keep.len() < self.adam.len() || keep.len() < self.stats.len() {
             return Err(Error::size_mismatch(
                 "LocalBundleAdjuster::retain mask",
                 self.adam.len(),
                 keep.len(),
             ));
         }
+        // Gaussians added since the last run (every Gaussian of a map restored from a session)
+        // have no optimiser state yet: they get the fresh state `sync` would give them.
+        self.adam.append(keep.len() - self.adam.len());
+        self.stats.resize(keep.len());
         self.adam.retain(keep)?;
         self.stats.retain(keep)?;
         Ok(())

@@ -684,24 +684,29 @@ impl KeyframeStore {
             .collect()
     }
 
-    /// Archived keyframes, increasing ids.
+    /// Archived keyframes, in the order they were archived (oldest id first among those that left
+    /// together; a keyframe the window kept long is archived after younger ones).
     pub fn archive(&self) -> impl ExactSizeIterator<Item = &ArchivedKeyframe> {
         self.archive.iter()
     }
 
-    /// Adds saved archives back (a loaded session), oldest first; each must be older than every
-    /// keyframe held in full and than the archives already here.
+    /// Adds saved archives back (a loaded session), in their archive order; each id must be
+    /// below the next keyframe id, held neither in full nor in the archive already.
     ///
     /// # Errors
-    /// [`Error::InvalidInput`] for an archive out of order; the store keeps those before it.
+    /// [`Error::InvalidInput`] for a repeated or future id; the store keeps those before it.
     pub fn restore_archive(&mut self, archive: Vec<ArchivedKeyframe>) -> Result<()> {
-        let first_full = self.entries.keys().next().copied();
+        let mut seen: std::collections::BTreeSet<KeyframeId> =
+            self.archive.iter().map(|a| a.id).collect();
         for a in archive {
-            let after_last = self.archive.back().is_none_or(|b| b.id < a.id);
-            if !after_last || first_full.is_some_and(|f| a.id >= f) {
+            let future = self.next_id.is_some_and(|n| a.id >= n);
+            if future || self.entries.contains_key(&a.id) || !seen.insert(a.id) {
                 return Err(Error::invalid(
                     "restored keyframe archive",
-                    format!("archived keyframe {} is out of order", a.id),
+                    format!(
+                        "archived keyframe {} is held already or not below the next id",
+                        a.id
+                    ),
                 ));
             }
             self.push_archive(a);

@@ -465,8 +465,8 @@ impl Mapper {
         self.ba.background().color()
     }
 
-    /// Every keyframe with its current pose: the archived ones (at their pose when archived)
-    /// first, then those held in full; increasing ids.
+    /// Every keyframe with its current pose (the archived ones at their pose when archived),
+    /// increasing ids.
     pub fn keyframes(&self) -> Vec<KeyframePose> {
         let window: BTreeSet<KeyframeId> = self.store.window_ids().iter().copied().collect();
         let archived = self.store.archive().map(|a| KeyframePose {
@@ -476,7 +476,7 @@ impl Mapper {
             t_cw: a.t_cw,
             in_window: false,
         });
-        archived
+        let mut all: Vec<KeyframePose> = archived
             .chain(self.store.iter().map(|k| KeyframePose {
                 keyframe_id: k.id(),
                 frame_id: k.frame_id(),
@@ -484,7 +484,10 @@ impl Mapper {
                 t_cw: *k.t_cw(),
                 in_window: window.contains(&k.id()),
             }))
-            .collect()
+            .collect();
+        // The window can hold an old keyframe long after younger ones were archived.
+        all.sort_by_key(|k| k.keyframe_id);
+        all
     }
 
     /// How much the keyframe store holds.

@@ -186,6 +186,10 @@ pub struct TrackingSection {
     /// budget (every preset). Results then depend on machine load, so deterministic mode refuses
     /// a budget.
     pub frame_time_budget_ms: f64,
+    /// An interval between two accepted frames longer than this, seconds, is a gap (frames not
+    /// delivered): counted in `SlamStatus::timestamp_gaps` and logged; the motion model bridges
+    /// it (its prediction scales with the interval).
+    pub gap_s: f64,
     /// Map prior: correspondences the map's render cannot lift (too transparent there, a depth
     /// edge) take the 3D point of their feature track as the local window triangulated it
     /// after the last bundle adjustment (`pointmap::Landmarks`). `false` is the paper's path
@@ -204,6 +208,7 @@ impl Default for TrackingSection {
             gate_step_fraction: 0.3,
             gate_max_rotation_deg: 2.0,
             frame_time_budget_ms: 0.0,
+            gap_s: 0.5,
             landmarks: false,
         }
     }
@@ -746,6 +751,12 @@ impl SlamConfig {
             return Err(bad(
                 "tracking.frame_time_budget_ms",
                 format!("{} is not finite and >= 0", t.frame_time_budget_ms),
+            ));
+        }
+        if !(t.gap_s.is_finite() && t.gap_s > 0.0) {
+            return Err(bad(
+                "tracking.gap_s",
+                format!("{} is not finite and > 0", t.gap_s),
             ));
         }
         if t.frame_time_budget_ms > 0.0 && self.runtime.deterministic {

@@ -31,5 +31,5 @@ pub use session::SAVE_PAUSE_ENV;
 pub use slam::Slam;
 pub use types::{
     FrameResult, FrameState, KeyframeInfo, KeyframeStorage, MapGrowth, MapperActivity,
-    MetricScaleInfo, RenderedView, SlamStatus, Stage, StageBreakdown, StageTimings,
+    MetricScaleInfo, RenderedView, SlamStatus, Stage, StageBreakdown, StageTimings, TimestampGaps,
 };

@@ -22,7 +22,7 @@ use crate::render::{Camera, RenderCounters};
 use super::config::{MAX_CAMERA_PIXELS, MAX_CAMERA_SIDE, SlamConfig};
 use super::pipeline::{FrameInput, Pipeline, PoseUpdate};
 use super::types::{
-    FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageBreakdown,
+    FrameResult, FrameState, KeyframeInfo, RenderedView, SlamStatus, StageBreakdown, TimestampGaps,
 };
 
 /// One RGB-only Gaussian-splatting SLAM instance for one camera.
@@ -40,6 +40,7 @@ pub struct Slam {
     /// The id of the frame that followed the last [`Slam::set_initial_pose`].
     pub(super) placed_frame: Option<u64>,
     rejected_frames: u64,
+    timestamp_gaps: TimestampGaps,
     prepare_ms: f64,
     last_refinement: Option<ColourRefinementReport>,
 }
@@ -107,6 +108,7 @@ impl Slam {
             resumed_frames: None,
             placed_frame: None,
             rejected_frames: 0,
+            timestamp_gaps: TimestampGaps::default(),
             prepare_ms: 0.0,
             last_refinement: None,
         })
@@ -217,6 +219,29 @@ impl Slam {
         input.held_out = true;
         let external = t_w_vehicle.map(|t| (*t * self.t_vehicle_camera()).inverse());
         self.run_pipeline(input, external)
+    }
+
+    /// Counts the interval before accepted frame `frame_id` as a gap when it is longer than
+    /// `tracking.gap_s`.
+    fn note_gap(&mut self, frame_id: u64, timestamp: Timestamp) {
+        let Some(before) = frame_id
+            .checked_sub(1)
+            .and_then(|i| self.trajectory.get(i as usize))
+        else {
+            return;
+        };
+        let dt = (timestamp.nanos() - before.timestamp.nanos()) as f64 * 1e-9;
+        if dt > self.config.tracking.gap_s {
+            let g = &mut self.timestamp_gaps;
+            g.count += 1;
+            g.longest_s = g.longest_s.max(dt);
+            g.last_frame_id = Some(frame_id);
+            tracing::warn!(
+                frame = frame_id,
+                gap_s = dt,
+                "no frame for {dt:.2} s: the motion model bridges the gap"
+            );
+        }
     }
 
     fn t_vehicle_camera(&self) -> Se3 {
@@ -335,6 +360,7 @@ impl Slam {
         };
         self.follow_gauge();
         self.apply(&updates);
+        self.note_gap(frame_id, timestamp);
         self.pipeline.end_frame();
         self.trajectory
             .last()
@@ -543,6 +569,7 @@ impl Slam {
         let mut s = self.pipeline.status();
         s.frames = self.trajectory.len() as u64;
         s.rejected_frames = self.rejected_frames;
+        s.timestamp_gaps = self.timestamp_gaps;
         s.timings.prepare_ms = self.prepare_ms;
         s
     }

@@ -151,6 +151,20 @@ pub struct SlamStatus {
     pub map_growth: MapGrowth,
     /// What the keyframe store holds, as of the mapper's last step.
     pub keyframe_storage: KeyframeStorage,
+    /// Gaps in the frames' timestamps (`tracking.gap_s`).
+    pub timestamp_gaps: TimestampGaps,
+}
+
+/// Intervals between accepted frames longer than `tracking.gap_s` (frames the camera did not
+/// deliver): the motion model bridged them ([`SlamStatus::timestamp_gaps`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct TimestampGaps {
+    /// Gaps seen.
+    pub count: u64,
+    /// The longest, seconds.
+    pub longest_s: f64,
+    /// The frame after the latest gap.
+    pub last_frame_id: Option<u64>,
 }
 
 /// What the keyframe store holds ([`SlamStatus::keyframe_storage`]): the newest keyframes in

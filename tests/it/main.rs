@@ -2,6 +2,7 @@
 //! again). Tests that need `../shared` data, lavapipe or ONNX Runtime go through [`prereq`].
 
 mod dataset;
+mod drive_faults;
 #[cfg(feature = "onnx")]
 mod dust3r;
 mod eval;
@@ -18,6 +19,7 @@ mod plane_drive;
 mod pointmap;
 mod prereq;
 mod public_api;
+mod soak;
 mod stage_timing;
 mod system;
 mod system_session;

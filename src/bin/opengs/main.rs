@@ -10,6 +10,7 @@ mod plot_plane;
 mod render_cmd;
 mod report;
 mod run_cmd;
+mod soak_cmd;
 mod stride_cmd;
 mod synth_cmd;
 
@@ -39,6 +40,9 @@ enum Command {
     /// Write a synthetic sequence (the street or, with `--scene highway`, the highway: images,
     /// depth, ground truth) to a directory.
     Synth(synth_cmd::SynthArgs),
+    /// Push thousands of frames of the synthetic loop route through the system, sampling memory,
+    /// map size, keyframe storage and tracking time after every frame (CSV, JSON, plot).
+    Soak(soak_cmd::SoakArgs),
     /// Write a variable-stride frame list (seeded steps of 1..=N frames) for `run --frames`.
     StrideList(stride_cmd::StrideListArgs),
 }
@@ -58,6 +62,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => render_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::Synth(args) => synth_cmd::run(args),
+        Command::Soak(args) => soak_cmd::run(args),
         Command::StrideList(args) => stride_cmd::run(args),
     };
     match result {

@@ -24,7 +24,7 @@ type Res = Result<(), Box<dyn std::error::Error>>;
 pub fn write_all(out: &Path, seq: &dyn Sequence, run: &RunOutcome, m: &RunMetrics) -> Res {
     std::fs::create_dir_all(out.join("renders"))
         .map_err(|e| format!("creating {}: {e}", out.display()))?;
-    let fonts = register_font();
+    let fonts = fonts_available();
     write_trajectories(out, run)?;
     opengs_slam::gaussians::save_ply(&run.map, &out.join("map.ply"))?;
     std::fs::write(out.join("config.toml"), run.config.to_toml_string()?)?;
@@ -156,6 +156,12 @@ fn aligned_positions(run: &RunOutcome) -> Option<Aligned> {
         est: est_p,
         errors,
     })
+}
+
+/// Whether plot labels can be drawn (the font is registered once per process).
+pub fn fonts_available() -> bool {
+    static FONTS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FONTS.get_or_init(register_font)
 }
 
 /// Registers DejaVu Sans for plot labels (plotters' `ab_glyph` backend needs a font at run
@@ -709,6 +715,20 @@ fn report_md(
         g.pruned,
         g.covisibility_pruned,
         g.coarsened
+    );
+    let r = &m.refused_frames;
+    let gaps = &m.timestamp_gaps;
+    let _ = writeln!(
+        s,
+        "\nInput: {} frames refused and skipped{}; {} gaps in the timestamps bridged by the motion \
+         model (longest {:.2} s).",
+        r.count,
+        r.first.first().map_or(String::new(), |f| format!(
+            " (first: frame {}, {})",
+            f.index, f.reason
+        )),
+        gaps.count,
+        gaps.longest_s
     );
     if m.frames_scored + m.test.frames < 10 {
         let _ = writeln!(

@@ -472,6 +472,20 @@ impl SyntheticStreet {
         })
     }
 
+    /// One lap's length, m, on a route that comes back (`None` on the spiral and the highway).
+    pub fn lap_length_m(&self) -> Option<f64> {
+        (self.config.scene == SyntheticScene::Street && self.config.route.revisits())
+            .then(trajectory::circuit::lap_length_m)
+    }
+
+    /// The lap frame `i` is on (0 for the first), on a route that comes back.
+    pub fn lap(&self, i: usize) -> Result<Option<usize>> {
+        self.check_index(i)?;
+        Ok(self
+            .lap_length_m()
+            .map(|lap| (self.arc_m[i] / lap).floor() as usize))
+    }
+
     /// Where frame `i` is on the road and how the vehicle moves there (descriptive: the ground
     /// truth is [`SyntheticStreet::t_cw`]).
     pub fn road_state(&self, i: usize) -> Result<RoadState> {

@@ -319,22 +319,26 @@ fn the_archive_forgets_the_oldest_beyond_its_cap() {
     assert_eq!((f.archived, f.forgotten), (3, 3));
     let bytes: usize = s.archive().map(|a| a.size_in_bytes()).sum();
     assert_eq!(f.archived_bytes, bytes as u64);
-    // Restoring an archive keeps the order rule: older than every keyframe held in full.
+    // Restoring an archive: ids neither held in full nor repeated nor in the future.
     let saved: Vec<_> = s.archive().cloned().collect();
-    let mut fresh = KeyframeStore::new(config).unwrap();
-    fresh.insert(kf(0, 0.0), vis(0..10)).unwrap();
-    assert!(fresh.restore_archive(saved.clone()).is_err());
-    let mut empty = KeyframeStore::new(config).unwrap();
-    empty.restore_archive(saved.clone()).unwrap();
-    assert_eq!(empty.archive().count(), 3);
-    let mut reversed = saved;
-    reversed.reverse();
+    let restore = |held: &[u32], next: u32, archive: Vec<ArchivedKeyframe>| {
+        let keyframes = held.iter().map(|&i| kf(i, f64::from(i))).collect();
+        let mut st = KeyframeStore::restore(config, keyframes, Vec::new(), true, Some(next))?;
+        st.restore_archive(archive)?;
+        Ok::<_, Error>(st.archive().count())
+    };
+    assert_eq!(restore(&[9, 10], 12, saved.clone()).unwrap(), 3);
     assert!(
-        KeyframeStore::new(config)
-            .unwrap()
-            .restore_archive(reversed)
-            .is_err()
+        restore(&[4, 10], 12, saved.clone()).is_err(),
+        "4 is held in full"
     );
+    assert!(
+        restore(&[9, 10], 5, saved.clone()).is_err(),
+        "5 is not below the next id"
+    );
+    let mut twice = saved.clone();
+    twice.push(saved[0].clone());
+    assert!(restore(&[9, 10], 12, twice).is_err());
 }
 
 #[test]

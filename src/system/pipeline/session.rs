@@ -100,6 +100,7 @@ impl Pipeline {
         let snapshot = mapper.snapshot();
         let background = mapper.background();
         let keyframes = mapper.keyframes();
+        self.store_footprint = mapper.store_footprint();
         let handle = MapperHandle::restored(mapper, self.config.runtime.async_mapping)?;
         let tracker_config = self.config.tracker_config(&scale)?;
         let median_depth_min_opacity = tracker_config.median_depth_min_opacity;
