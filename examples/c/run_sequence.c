@@ -3,13 +3,14 @@
  * through the opengs-slam C API and writes the trajectory (TUM format).
  *
  *   run_sequence SEQ_DIR OUT_TRAJECTORY [--frames N] [--preset reference|paper|cpu|ci]
- *                [--intrinsics FX FY CX CY] [--map OUT.ply]
+ *                [--intrinsics FX FY CX CY] [--map OUT.ply] [--soak-csv OUT.csv]
  *
  * SEQ_DIR is what `opengs synth --ppm --layout kitti --out DIR` writes under DIR/sequences/00:
  * image_2/NNNNNN.ppm, times.txt (seconds) and calib.txt (P2: the 3x4 projection K [I | 0]).
  * The intrinsics come from calib.txt unless given; the image size from the first frame.
  * After the run it also checks that a repeated timestamp is refused (bad input through the C
- * API) and renders one view.
+ * API) and renders one view. With --soak-csv it writes, after every frame, the process's resident
+ * set size and what `ogs_poll_status` reports (the C side of `scripts/soak`).
  */
 #include "opengs_slam.h"
 
@@ -121,6 +122,16 @@ static int read_calib(const char *path, double *fx, double *fy, double *cx, doub
     return found;
 }
 
+/* The resident set size of this process in bytes (Linux /proc/self/statm), 0 elsewhere. */
+static uint64_t rss_bytes(void) {
+    unsigned long long pages_total = 0, pages_resident = 0;
+    FILE *f = fopen("/proc/self/statm", "r");
+    if (!f) return 0;
+    if (fscanf(f, "%llu %llu", &pages_total, &pages_resident) != 2) pages_resident = 0;
+    fclose(f);
+    return (uint64_t)pages_resident * 4096u;
+}
+
 static int check(OgsStatus s, const char *what) {
     if (s != OGS_STATUS_OK) {
         fprintf(stderr, "%s failed (%d): %s\n", what, (int)s, ogs_last_error());
@@ -143,7 +154,8 @@ static int parse_preset(const char *name, uint32_t *out) {
 }
 
 int main(int argc, char **argv) {
-    const char *seq, *traj_path, *map_path = NULL;
+    const char *seq, *traj_path, *map_path = NULL, *soak_path = NULL;
+    FILE *soak = NULL;
     long max_frames = -1;
     uint32_t preset = OGS_PRESET_CI;
     double fx = 0, fy = 0, cx = 0, cy = 0;
@@ -182,6 +194,8 @@ int main(int argc, char **argv) {
             i += 4;
         } else if (strcmp(argv[i], "--map") == 0 && i + 1 < argc) {
             map_path = argv[++i];
+        } else if (strcmp(argv[i], "--soak-csv") == 0 && i + 1 < argc) {
+            soak_path = argv[++i];
         } else {
             fprintf(stderr, "unknown argument %s\n", argv[i]);
             return 2;
@@ -209,6 +223,15 @@ int main(int argc, char **argv) {
     config.camera.height = first.height;
     config.backend = OGS_BACKEND_CPU;
     if (check(ogs_create(&config, &slam), "ogs_create")) goto done;
+    if (soak_path) {
+        soak = fopen(soak_path, "w");
+        if (!soak) {
+            fprintf(stderr, "cannot write %s: %s\n", soak_path, strerror(errno));
+            goto done;
+        }
+        fprintf(soak, "frame,rss_bytes,gaussians,map_bytes,keyframes,tracking_ms,mapper_state,"
+                      "state,keyframe\n");
+    }
 
     snprintf(path, sizeof path, "%s/times.txt", seq);
     times = fopen(path, "r");
@@ -239,6 +262,18 @@ int main(int argc, char **argv) {
             }
             printf("frame %" PRIu64 " t=%" PRId64 " ns state=%u keyframe=%u\n", r.frame_id,
                    r.timestamp_ns, r.state, r.is_keyframe);
+            if (soak) {
+                OgsSlamStatus st;
+                memset(&st, 0, sizeof st);
+                st.struct_size = sizeof st;
+                if (check(ogs_poll_status(slam, &st), "ogs_poll_status")) {
+                    free(img.data);
+                    goto done;
+                }
+                fprintf(soak, "%" PRIu64 ",%" PRIu64 ",%" PRIu64 ",%" PRIu64 ",%u,%.3f,%u,%u,%u\n",
+                        r.frame_id, rss_bytes(), st.gaussians, st.map_bytes, st.keyframes,
+                        st.tracking_ms, st.mapper_state, r.state, r.is_keyframe);
+            }
             /* Bad input: the same timestamp again must be refused, leaving the state as it was. */
             if (n == 0 && ogs_push_frame(slam, &view, t_ns, NULL, NULL) == OGS_STATUS_OK) {
                 fprintf(stderr, "a repeated timestamp was accepted\n");
@@ -350,6 +385,7 @@ int main(int argc, char **argv) {
 
 done:
     if (out) fclose(out);
+    if (soak && fclose(soak)) rc = 1;
     if (times) fclose(times);
     free(traj);
     free(first.data);
