@@ -197,19 +197,23 @@ fn rnd(seed: u64, tag: i64, index: i64, slot: i64) -> f64 {
 }
 
 impl Scene {
-    /// Lays out the street from the seed over arc lengths `[SCENE_START_M, s_end]`.
-    pub fn new(seed: u64, s_end: f64) -> Self {
-        let line = Centreline::new(s_end + 1.0);
-        let mut scene = Self {
+    /// A scene on `line` with nothing laid out yet (and the terrain plane at `terrain_z`).
+    fn empty(line: Centreline, terrain_z: Option<f64>) -> Self {
+        Self {
             line,
             blocks: Vec::new(),
             cars: Vec::new(),
             traffic: Vec::new(),
-            terrain_z: None,
+            terrain_z,
             prims: Vec::new(),
             shapes: Vec::new(),
             bvh: Bvh::build(&[]),
-        };
+        }
+    }
+
+    /// Lays out the street from the seed over arc lengths `[SCENE_START_M, s_end]`.
+    pub fn new(seed: u64, s_end: f64) -> Self {
+        let mut scene = Self::empty(Centreline::new(s_end + 1.0), None);
         let street = [Stretch {
             s0: SCENE_START_M,
             s1: s_end,
@@ -236,16 +240,7 @@ impl Scene {
     /// buildings, cars and poles (the legs are geometrically identical).
     pub fn circuit(seed: u64, aliased: bool, s_camera_max: f64) -> Self {
         let lap = circuit::lap_length_m();
-        let mut scene = Self {
-            line: circuit::centreline(s_camera_max.max(lap) + 1.0),
-            blocks: Vec::new(),
-            cars: Vec::new(),
-            traffic: Vec::new(),
-            terrain_z: None,
-            prims: Vec::new(),
-            shapes: Vec::new(),
-            bvh: Bvh::build(&[]),
-        };
+        let mut scene = Self::empty(circuit::centreline(s_camera_max.max(lap) + 1.0), None);
         let legs: Vec<Stretch> = (0..4)
             .map(|leg| Stretch {
                 s0: circuit::leg_start_m(0, leg),
@@ -270,16 +265,7 @@ impl Scene {
     /// Lays out the highway of `drive` from the seed over `[SCENE_START_M, s_end]`; its traffic
     /// covers the first `duration_s` seconds.
     pub fn highway(seed: u64, drive: &Drive, s_end: f64, duration_s: f64) -> Self {
-        let mut scene = Self {
-            line: drive.centreline(s_end + 1.0),
-            blocks: Vec::new(),
-            cars: Vec::new(),
-            traffic: Vec::new(),
-            terrain_z: Some(highway::TERRAIN_Z_M),
-            prims: Vec::new(),
-            shapes: Vec::new(),
-            bvh: Bvh::build(&[]),
-        };
+        let mut scene = Self::empty(drive.centreline(s_end + 1.0), Some(highway::TERRAIN_Z_M));
         highway::lay_out(&mut scene, seed, s_end);
         scene.traffic = super::traffic::Vehicle::plan(seed, drive, duration_s, s_end);
         scene.cars = scene.traffic.iter().map(|v| Car { seed: v.seed }).collect();

@@ -133,6 +133,23 @@ struct Step {
 }
 
 impl Step {
+    /// A hill: the pitch rises to `pitch` over `ramp` from `start`, holds, and returns to flat
+    /// over `ramp` from `start + hold`.
+    fn hill(start: f64, hold: f64, ramp: f64, pitch: f64) -> [Step; 2] {
+        [
+            Step {
+                start,
+                ramp,
+                delta: pitch,
+            },
+            Step {
+                start: start + hold,
+                ramp,
+                delta: -pitch,
+            },
+        ]
+    }
+
     fn value(&self, s: f64) -> f64 {
         let x = (s - self.start) / self.ramp;
         if x <= 0.0 {
@@ -220,16 +237,7 @@ impl Centreline {
                 break;
             }
             let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
-            hills.push(Step {
-                start: s0,
-                ramp: HILL_RAMP_M,
-                delta: sign * pitch,
-            });
-            hills.push(Step {
-                start: s0 + HILL_HOLD_M,
-                ramp: HILL_RAMP_M,
-                delta: -sign * pitch,
-            });
+            hills.extend(Step::hill(s0, HILL_HOLD_M, HILL_RAMP_M, sign * pitch));
             k += 1;
         }
         Self::from_profiles(corners, hills, s_max)

@@ -79,17 +79,12 @@ pub(crate) fn centreline(s_max: f64) -> Centreline {
             let straight = leg_length_m(leg) - corner_length_m();
             if leg % 2 == 1 {
                 let sign = if leg == 1 { 1.0 } else { -1.0 };
-                let s0 = start + HILL_OFFSET_M;
-                hills.push(Step {
-                    start: s0,
-                    ramp: HILL_RAMP_M,
-                    delta: sign * pitch,
-                });
-                hills.push(Step {
-                    start: s0 + HILL_HOLD_M,
-                    ramp: HILL_RAMP_M,
-                    delta: -sign * pitch,
-                });
+                hills.extend(Step::hill(
+                    start + HILL_OFFSET_M,
+                    HILL_HOLD_M,
+                    HILL_RAMP_M,
+                    sign * pitch,
+                ));
             }
             corners.push(Bump {
                 start: start + straight,
