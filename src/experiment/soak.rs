@@ -204,10 +204,7 @@ pub fn soak(
             storage: status.keyframe_storage,
             tracking_ms: status.tracking_ms,
             push_ms,
-            mapper_busy: !matches!(
-                status.mapper,
-                MapperActivity::Idle | MapperActivity::NotStarted
-            ),
+            mapper_busy: matches!(status.mapper, MapperActivity::Mapping { .. }),
             state: result.state,
             is_keyframe: result.is_keyframe,
             resumed,
