@@ -21,7 +21,8 @@
 //! `gate_verdict` (`accepted`, `prior_kept`, `lost`), `gate_reason`,
 //! `gate_translation_deviation` and `gate_translation_limit` (map units), `refine_iterations`,
 //! `cost_before` and `cost_after` (the photometric cost at the prior and at the refined pose),
-//! `push_ms` and `gaussians` (after the frame). A cell is empty where the value does not exist
+//! `push_ms`, `gaussians` (after the frame) and `second_hypothesis` (1 where the motion
+//! model's prediction replaced a rejected weak PnP prior). A cell is empty where the value does not exist
 //! for the frame (no PnP before the map, no ratio without ground truth).
 
 use std::fmt::Write as _;
@@ -33,7 +34,7 @@ use super::run::RunOutcome;
 pub const FRAMES_CSV_HEADER: &str = "index,source_index,timestamp_s,state,keyframe,prior_source,\
 pnp_inliers,pnp_candidates,pnp_from_landmarks,pnp_inlier_coverage,pnp_failure,pnp_step,predicted_step,tracked_step,\
 final_step,true_step_m,step_ratio,gate_verdict,gate_reason,gate_translation_deviation,\
-gate_translation_limit,refine_iterations,cost_before,cost_after,push_ms,gaussians";
+gate_translation_limit,refine_iterations,cost_before,cost_after,push_ms,gaussians,second_hypothesis";
 
 /// `frames.csv` of `run` (module docs): the header and one line per frame, in push order.
 pub fn frames_csv(run: &RunOutcome) -> String {
@@ -43,7 +44,7 @@ pub fn frames_csv(run: &RunOutcome) -> String {
     s.push('\n');
     for (f, step) in run.frames.iter().zip(&steps) {
         let d = &f.diagnostics;
-        let cells: [String; 26] = [
+        let cells: [String; 27] = [
             f.index.to_string(),
             f.source_index.to_string(),
             format!("{:.6}", f.result.timestamp.as_secs_f64()),
@@ -73,6 +74,7 @@ pub fn frames_csv(run: &RunOutcome) -> String {
             opt(d.cost_after),
             format!("{:.3}", f.push_ms),
             f.gaussians.to_string(),
+            opt(d.second_hypothesis.map(u8::from)),
         ];
         let _ = writeln!(s, "{}", cells.join(","));
     }
@@ -103,6 +105,6 @@ mod tests {
         assert_eq!(opt::<usize>(None), "");
         assert_eq!(opt(Some(0.25)), "0.25");
         assert_eq!(quoted("a, \"b\"\nc"), "\"a, \"\"b\"\" c\"");
-        assert_eq!(FRAMES_CSV_HEADER.split(',').count(), 26);
+        assert_eq!(FRAMES_CSV_HEADER.split(',').count(), 27);
     }
 }

@@ -84,6 +84,9 @@ pub struct FrameDiagnostics {
     pub cost_before: Option<f64>,
     /// Photometric cost at the refined pose.
     pub cost_after: Option<f64>,
+    /// Whether the motion model's prediction won as the second hypothesis over a rejected weak
+    /// PnP prior ([`TrackOutput::second_hypothesis`]; `None` off the tracked path).
+    pub second_hypothesis: Option<bool>,
 }
 
 impl FrameDiagnostics {
@@ -107,6 +110,7 @@ impl FrameDiagnostics {
             refine_iterations: None,
             cost_before: None,
             cost_after: None,
+            second_hypothesis: None,
         }
     }
 
@@ -132,6 +136,7 @@ impl FrameDiagnostics {
             refine_iterations: Some(out.refine.iterations),
             cost_before: Some(out.refine.initial_cost),
             cost_after: Some(out.refine.final_cost),
+            second_hypothesis: Some(out.second_hypothesis),
         }
     }
 

@@ -16,7 +16,11 @@
 //!    failed PnP leaves the previous pose (constant position) and a weak one is used as it is.
 //! 3. Refinement ([`super::photometric::refine_until`], with the frame budget's deadline) from
 //!    the prior, then the gate ([`super::gate::gate`]) accepts the refined pose or keeps the
-//!    prior.
+//!    prior. When the prior is a weak PnP pose that contradicted the motion model's prediction
+//!    and the gate rejects its refinement, the prediction is refined and gated too, and wins if
+//!    the pose the gate leaves it at has a clearly lower photometric cost
+//!    ([`TrackOutput::second_hypothesis`], [`SECOND_HYPOTHESIS_MAX_COST_RATIO`]): a wrong step kept there would become the next
+//!    velocity, and the trust region around it would reject every correction after.
 //! 4. A final render at the chosen pose gives the per-Gaussian `touched` counts and the median
 //!    rendered depth (`depth / opacity` over pixels with opacity above
 //!    [`TrackerConfig::median_depth_min_opacity`]) for the keyframe policy.
@@ -44,16 +48,24 @@ use crate::pointmap::{PointmapFrame, PointmapSource};
 use crate::render::{Camera, Rasterizer, RenderOutput};
 use crate::time::Timestamp;
 
-use super::gate::{GateConfig, gate};
+use super::gate::{GateConfig, GateDecision, TrackingState, gate};
 use super::motion::{MotionKind, MotionModel};
 use super::pair_scale::PairScale;
-use super::photometric::{PhotometricConfig, refine_until};
+use super::photometric::{PhotometricConfig, RefineResult, refine_until};
 use super::prior::{
     LiftedPoints, PriorConfig, PriorQuality, estimate_prior, fill_from_landmarks,
     lift_from_pointmap, lift_from_render, motion_consensus,
 };
 
 mod output;
+
+/// The motion model's prediction replaces a rejected weak PnP pose only where its photometric
+/// cost is below this fraction of the PnP pose's. Two plausible poses' costs differ by a few
+/// percent (coverage, exposure; on the synthetic highway's early frames, where the motion
+/// model's velocity still carries the initialisation's scale, the prediction was 1 % cheaper
+/// and wrong); a PnP pose one step off costs 3.5 times the right one on the street's turn
+/// (`tests/misleading_prior.rs`).
+pub const SECOND_HYPOTHESIS_MAX_COST_RATIO: f64 = 0.8;
 
 pub use output::{PriorSource, StageTimings, TrackOutput};
 
@@ -676,7 +688,7 @@ impl Tracker {
             PriorSource::MapPnp
         };
         let mut consensus = None;
-        let (prior_source, prior_t_cw) = match (&pnp, config.prior_mode) {
+        let (mut prior_source, mut prior_t_cw) = match (&pnp, config.prior_mode) {
             (_, PriorMode::MotionOnly) => match velocity {
                 Some(v) => (PriorSource::ConstantVelocity, v.t_cw),
                 None => (PriorSource::ConstantPosition, prev.t_cw),
@@ -705,7 +717,7 @@ impl Tracker {
         // 3. Refinement and gate.
         let t = Instant::now();
         let deadline = config.frame_budget.map(|b| started + b);
-        let refined = refine_until(
+        let mut refined = refine_until(
             map,
             &prior_t_cw,
             frame,
@@ -713,13 +725,53 @@ impl Tracker {
             &config.photometric,
             deadline,
         )?;
+        let mut decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
+        // A weak PnP pose chosen over a motion prediction it contradicts, whose refinement the
+        // gate then rejects, is the ambiguous case: keeping it would make a possibly wrong step
+        // the motion model's next velocity, and every later correction would fall outside a
+        // trust region centred on it. The prediction is refined as a second hypothesis and
+        // replaces the first when the pose the gate leaves it at (refined, or the prediction
+        // itself when the refinement cannot improve on it) explains the frame clearly better
+        // ([`SECOND_HYPOTHESIS_MAX_COST_RATIO`]).
+        let kept_cost = |r: &RefineResult, d: &GateDecision| {
+            if d.state == TrackingState::Ok {
+                r.final_cost
+            } else {
+                r.initial_cost
+            }
+        };
+        let mut second_hypothesis = false;
+        if decision.state == TrackingState::Weak
+            && prior_source == pnp_source
+            && consensus.is_some_and(|c| !c.agrees)
+            && let Some(v) = velocity
+        {
+            let alternative =
+                refine_until(map, &v.t_cw, frame, raster, &config.photometric, deadline)?;
+            let alternative_decision = gate(&v.t_cw, &prev.t_cw, &alternative, &config.gate);
+            tracing::debug!(
+                frame_id,
+                pnp_cost = kept_cost(&refined, &decision),
+                prediction_cost = kept_cost(&alternative, &alternative_decision),
+                prediction_gate = ?alternative_decision.reason,
+                "second hypothesis"
+            );
+            if kept_cost(&alternative, &alternative_decision)
+                < SECOND_HYPOTHESIS_MAX_COST_RATIO * kept_cost(&refined, &decision)
+            {
+                prior_source = PriorSource::ConstantVelocity;
+                prior_t_cw = v.t_cw;
+                refined = alternative;
+                decision = alternative_decision;
+                second_hypothesis = true;
+            }
+        }
         timings.refine_s = t.elapsed().as_secs_f64();
         timings.refine_levels_s = refined
             .levels
             .iter()
             .map(|l| (l.level, l.seconds))
             .collect();
-        let decision = gate(&prior_t_cw, &prev.t_cw, &refined, &config.gate);
 
         // 4. Final render. The cached render is invalid from here until the state update.
         self.final_render_pose = None;
@@ -770,6 +822,7 @@ impl Tracker {
             velocity_step = velocity.map(|v| (v.t_cw.camera_centre() - prev_centre).norm()),
             final_step = (decision.t_cw.camera_centre() - prev_centre).norm(),
             gate = ?decision.reason,
+            second_hypothesis,
             total_s = timings.total_s,
             "frame tracked"
         );
@@ -790,6 +843,7 @@ impl Tracker {
             pointmap,
             refine: refined,
             gate: decision,
+            second_hypothesis,
             timings,
             touched,
             median_depth,

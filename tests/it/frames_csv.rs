@@ -140,6 +140,12 @@ fn frames_csv_has_a_row_per_frame_that_agrees_with_the_trajectory_files() {
             tracked += 1;
             assert!(num(row, "refine_iterations").is_some(), "{row:?}");
             assert!(num(row, "tracked_step").is_some(), "{row:?}");
+            assert!(
+                ["0", "1"].contains(&row["second_hypothesis"].as_str()),
+                "{row:?}"
+            );
+        } else {
+            assert!(row["second_hypothesis"].is_empty(), "{row:?}");
         }
         if !row["pnp_failure"].is_empty() {
             assert!(row["pnp_inliers"].is_empty(), "{row:?}");

@@ -23,6 +23,7 @@ use crate::imgproc::frame::{FrameConfig, FramePreparer, PreparedFrame};
 use crate::render::Rasterizer;
 use crate::render::cpu::CpuRasterizer;
 
+mod misleading_prior;
 mod refinement;
 mod street;
 mod tracker_input;

@@ -94,6 +94,10 @@ pub struct TrackOutput {
     pub refine: RefineResult,
     /// The gate's decision.
     pub gate: GateDecision,
+    /// The weak PnP prior's refinement was rejected and the motion model's prediction, refined
+    /// and gated as a second hypothesis, explained the frame better (`prior_source`, `refine`
+    /// and `gate` are then its).
+    pub second_hypothesis: bool,
     /// Per-stage wall times.
     pub timings: StageTimings,
     /// Per Gaussian of the map: pixels it touched in the final render (covisibility).
