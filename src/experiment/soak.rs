@@ -41,6 +41,9 @@ pub struct SoakSample {
     pub index: usize,
     /// Resident set size of the process after the frame, bytes (`None` off Linux).
     pub rss_bytes: Option<u64>,
+    /// Bytes the process's allocations hold after the frame (`None` off glibc): with RSS it
+    /// separates what the program keeps from what the allocator keeps of freed memory.
+    pub heap_bytes: Option<u64>,
     /// Gaussians in the map.
     pub gaussians: usize,
     /// Bytes of the map, optimiser state included.
@@ -83,7 +86,7 @@ pub struct SoakOutcome {
 /// The CSV header of [`SoakOutcome::csv`].
 pub const SOAK_CSV_HEADER: &str = "frame,rss_bytes,gaussians,map_bytes,keyframes,full_keyframes,\
 full_keyframe_bytes,archived_keyframes,archived_keyframe_bytes,tracking_ms,push_ms,mapper_busy,\
-state,keyframe,resumed,x,y,z,true_x,true_y,true_z";
+state,keyframe,resumed,x,y,z,true_x,true_y,true_z,heap_bytes";
 
 impl SoakOutcome {
     /// One CSV row per sample under [`SOAK_CSV_HEADER`].
@@ -96,7 +99,7 @@ impl SoakOutcome {
                 |c| format!("{:.4},{:.4},{:.4}", c.x, c.y, c.z),
             );
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{:.3},{:.3},{},{},{},{},{:.4},{:.4},{:.4},{t}\n",
+                "{},{},{},{},{},{},{},{},{},{:.3},{:.3},{},{},{},{},{:.4},{:.4},{:.4},{t},{}\n",
                 s.index,
                 s.rss_bytes.map_or(String::new(), |r| r.to_string()),
                 s.gaussians,
@@ -115,6 +118,7 @@ impl SoakOutcome {
                 s.centre.x,
                 s.centre.y,
                 s.centre.z,
+                s.heap_bytes.map_or(String::new(), |b| b.to_string()),
             ));
         }
         out
@@ -127,6 +131,40 @@ pub fn rss_bytes() -> Option<u64> {
     let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// Bytes in use by the process's allocations (glibc `mallinfo2`: every arena's allocated chunks
+/// plus the mmapped ones); `None` where the C library is not glibc.
+pub fn heap_bytes() -> Option<u64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        /// glibc's `struct mallinfo2`: ten `size_t` fields.
+        #[repr(C)]
+        struct MallInfo2 {
+            arena: usize,
+            ordblks: usize,
+            smblks: usize,
+            hblks: usize,
+            hblkhd: usize,
+            usmblks: usize,
+            fsmblks: usize,
+            uordblks: usize,
+            fordblks: usize,
+            keepcost: usize,
+        }
+        unsafe extern "C" {
+            fn mallinfo2() -> MallInfo2;
+        }
+        // SAFETY: `mallinfo2` (glibc >= 2.33) takes no arguments, returns the struct by value
+        // with the layout declared above, and only reads the allocator's statistics under its
+        // own locks.
+        let info = unsafe { mallinfo2() };
+        Some((info.uordblks + info.hblkhd) as u64)
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        None
+    }
 }
 
 /// Pushes every frame of `sequence` through a new [`Slam`] built from `config`, sampling after
@@ -198,6 +236,7 @@ pub fn soak(
         let sample = SoakSample {
             index,
             rss_bytes: rss_bytes(),
+            heap_bytes: heap_bytes(),
             gaussians: status.gaussians,
             map_bytes: status.map_bytes,
             keyframes: status.keyframes,
@@ -294,6 +333,13 @@ pub struct SoakSummary {
     pub rss_end: Option<u64>,
     /// RSS growth per keyframe made after that frame, bytes.
     pub rss_growth_per_keyframe: Option<f64>,
+    /// The allocations' bytes at that frame.
+    pub heap_from: Option<u64>,
+    /// The allocations' bytes at the end.
+    pub heap_end: Option<u64>,
+    /// Their growth per keyframe made after that frame, bytes: what the program keeps, where
+    /// RSS also counts the freed memory the allocator has not returned.
+    pub heap_growth_per_keyframe: Option<f64>,
     /// Mean tracking time over the frames `[from_frame * 3/5, from_frame)` (frames 300-500 of a
     /// 500 cut-off), ms.
     pub tracking_ms_early: f64,
@@ -444,6 +490,12 @@ pub fn summarise(
         rss_growth_per_keyframe: at
             .rss_bytes
             .zip(last.rss_bytes)
+            .and_then(|(a, b)| per_kf(a, b)),
+        heap_from: at.heap_bytes,
+        heap_end: last.heap_bytes,
+        heap_growth_per_keyframe: at
+            .heap_bytes
+            .zip(last.heap_bytes)
             .and_then(|(a, b)| per_kf(a, b)),
         tracking_ms_early: early,
         tracking_ms_late: late,

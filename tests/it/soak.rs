@@ -102,6 +102,18 @@ fn a_long_run_stays_in_its_map_budget_and_its_documented_keyframe_growth() {
         last.keyframes > at_save.keyframes,
         "no keyframe after loading"
     );
+    // Where the allocator reports its bytes in use (glibc), every frame samples them (they can
+    // exceed RSS: mmapped zeroed buffers are counted whole, resident only where written).
+    if cfg!(all(target_os = "linux", target_env = "gnu")) {
+        for x in &outcome.samples {
+            assert!(
+                x.heap_bytes.is_some_and(|b| b > 1 << 20),
+                "frame {}",
+                x.index
+            );
+        }
+        assert!(summary.heap_growth_per_keyframe.is_some());
+    }
     let at_least = outcome.samples[SAVE_AT - 1].storage.archived;
     assert!(
         at_save.storage.archived >= at_least,

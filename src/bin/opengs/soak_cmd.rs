@@ -51,6 +51,12 @@ pub struct SoakArgs {
     /// With `--resume`: the first frame to push.
     #[arg(long, default_value_t = 0)]
     start: usize,
+    /// With `--resume`: localise in the loaded map (`mapping.localisation_only`: frames are
+    /// tracked, the map stays as saved), as a vehicle does on a route it has mapped before. A
+    /// session mapped at ground-truth poses is in the world's frame, so the error is measured
+    /// without any alignment.
+    #[arg(long, requires = "resume")]
+    localise: bool,
     /// `gt`: map with the ground-truth poses instead of tracking (memory and mapping over a long
     /// run, apart from tracking failures).
     #[arg(long)]
@@ -91,6 +97,12 @@ pub fn run(args: SoakArgs) -> crate::anyhow_like::Result {
         other => return Err(format!("--backend {other:?} is neither cpu nor auto").into()),
     };
     config.runtime.async_mapping = false;
+    if args.localise {
+        if args.poses.is_some() {
+            return Err("--localise tracks every frame: it takes no --poses".into());
+        }
+        config.mapping.localisation_only = true;
+    }
     config.validate()?;
     std::fs::create_dir_all(&args.out)?;
     let options = SoakOptions {
@@ -146,6 +158,7 @@ pub fn run(args: SoakArgs) -> crate::anyhow_like::Result {
             "poses": args.poses,
             "resume": args.resume.as_ref().map(|p| p.display().to_string()),
             "start": args.start,
+            "localise": args.localise,
             "lap_length_m": street.lap_length_m(),
         },
         "summary": summary,
@@ -172,7 +185,8 @@ fn print_summary(s: &SoakSummary) {
     println!(
         "from frame {}: keyframe storage {:.2} -> {:.2} MB ({:?} B per keyframe; the archive \
          {:?} B per keyframe, bound {} B; full keyframes {:.2} MB, at most {:.2} MB after); \
-         RSS {:.1} -> {:.1} MB ({:?} B per keyframe)",
+         RSS {:.1} -> {:.1} MB ({:?} B per keyframe); allocations {:.1} -> {:.1} MB ({:?} B per \
+         keyframe)",
         s.growth_from_frame,
         s.storage_bytes_from as f64 / 1e6,
         s.storage_bytes_end as f64 / 1e6,
@@ -184,6 +198,9 @@ fn print_summary(s: &SoakSummary) {
         s.rss_from.unwrap_or(0) as f64 / 1e6,
         s.rss_end.unwrap_or(0) as f64 / 1e6,
         s.rss_growth_per_keyframe.map(|v| v.round()),
+        s.heap_from.unwrap_or(0) as f64 / 1e6,
+        s.heap_end.unwrap_or(0) as f64 / 1e6,
+        s.heap_growth_per_keyframe.map(|v| v.round()),
     );
     println!(
         "tracking: {:.1} ms early, {:.1} ms over the last 200 frames ({:.2}x)",
@@ -262,6 +279,11 @@ fn plot(path: &std::path::Path, o: &SoakOutcome, s: &SoakSummary) -> crate::anyh
         "memory, MB",
         vec![
             ("RSS", BLUE, pts(&|x| x.rss_bytes.unwrap_or(0) as f64 / 1e6)),
+            (
+                "allocations",
+                BLACK,
+                pts(&|x| x.heap_bytes.unwrap_or(0) as f64 / 1e6),
+            ),
             (
                 "keyframe storage",
                 RED,
