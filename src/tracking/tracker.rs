@@ -19,8 +19,9 @@
 //!    prior. When the prior is a weak PnP pose that contradicted the motion model's prediction
 //!    and the gate rejects its refinement, the prediction is refined and gated too, and wins if
 //!    the pose the gate leaves it at has a clearly lower photometric cost
-//!    ([`TrackOutput::second_hypothesis`], [`SECOND_HYPOTHESIS_MAX_COST_RATIO`]): a wrong step kept there would become the next
-//!    velocity, and the trust region around it would reject every correction after.
+//!    ([`TrackOutput::second_hypothesis`], [`SECOND_HYPOTHESIS_MAX_COST_RATIO`]): a wrong step
+//!    kept there would become the next velocity, and the trust region around it would reject
+//!    every correction after.
 //! 4. A final render at the chosen pose gives the per-Gaussian `touched` counts and the median
 //!    rendered depth (`depth / opacity` over pixels with opacity above
 //!    [`TrackerConfig::median_depth_min_opacity`]) for the keyframe policy.
@@ -64,7 +65,7 @@ mod output;
 /// percent (coverage, exposure; on the synthetic highway's early frames, where the motion
 /// model's velocity still carries the initialisation's scale, the prediction was 1 % cheaper
 /// and wrong); a PnP pose one step off costs 3.5 times the right one on the street's turn
-/// (`tests/misleading_prior.rs`).
+/// (test `a_rejected_weak_pnp_pose_gives_way_to_the_motion_prediction`).
 pub const SECOND_HYPOTHESIS_MAX_COST_RATIO: f64 = 0.8;
 
 pub use output::{PriorSource, StageTimings, TrackOutput};

@@ -5,21 +5,8 @@
 //! the wrong step becomes the motion model's next velocity.
 
 use super::*;
-use crate::error::Result;
-use crate::pointmap::{Correspondence, PairPointmap, PointmapFrame, PointmapSource};
+use crate::pointmap::{Correspondence, PairPointmap};
 use crate::render::{Camera, RenderOutput};
-
-/// A source that returns the same scripted pair every call.
-struct Scripted(PairPointmap);
-
-impl PointmapSource for Scripted {
-    fn pair(&mut self, _a: &PointmapFrame<'_>, _b: &PointmapFrame<'_>) -> Result<PairPointmap> {
-        Ok(self.0.clone())
-    }
-    fn name(&self) -> &str {
-        "scripted"
-    }
-}
 
 /// `n` correspondences from pixels of frame `k-1` where the map's render at `t_cw_a` is opaque
 /// and locally flat in depth (so that the lift's bilinear sample is the pixel's point), to where

@@ -28,6 +28,23 @@ mod refinement;
 mod street;
 mod tracker_input;
 
+/// A pointmap source that returns the same scripted pair every call (the tracker's input fixed
+/// by hand: none at all, or correspondences that mislead).
+struct Scripted(crate::pointmap::PairPointmap);
+
+impl crate::pointmap::PointmapSource for Scripted {
+    fn pair(
+        &mut self,
+        _a: &crate::pointmap::PointmapFrame<'_>,
+        _b: &crate::pointmap::PointmapFrame<'_>,
+    ) -> crate::Result<crate::pointmap::PairPointmap> {
+        Ok(self.0.clone())
+    }
+    fn name(&self) -> &str {
+        "scripted"
+    }
+}
+
 const WIDTH: u32 = 320;
 const HEIGHT: u32 = 192;
 /// Back-projection grid stride, pixels.

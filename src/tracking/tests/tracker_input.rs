@@ -3,22 +3,6 @@
 
 use super::*;
 
-/// A source that returns the same scripted pair every call.
-struct Scripted(crate::pointmap::PairPointmap);
-
-impl crate::pointmap::PointmapSource for Scripted {
-    fn pair(
-        &mut self,
-        _a: &crate::pointmap::PointmapFrame<'_>,
-        _b: &crate::pointmap::PointmapFrame<'_>,
-    ) -> crate::Result<crate::pointmap::PairPointmap> {
-        Ok(self.0.clone())
-    }
-    fn name(&self) -> &str {
-        "scripted"
-    }
-}
-
 fn ts(ms: i64) -> crate::Timestamp {
     crate::Timestamp::from_nanos(ms * 1_000_000)
 }
