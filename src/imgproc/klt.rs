@@ -10,6 +10,10 @@
 //! The displacement found on level `l` starts level `l - 1` doubled (see [`super::pyramid`] for the
 //! coordinate convention `x_l = x_0 / 2^l`).
 //!
+//! With [`KltConfig::affine`] the level-0 result is refined once more as an affine warp of the
+//! window (six parameters, the same inverse-compositional scheme): translation alone lags where
+//! the window grows and shears between frames, as road close to a moving camera does.
+//!
 //! A track is kept when it converged, stayed inside the image, the window was textured (smaller
 //! eigenvalue of `H / n` above `min_eigen`), the mean absolute intensity residual is small, and
 //! tracking the result back to the previous image lands within `forward_backward_px` of the start
@@ -38,6 +42,12 @@ pub struct KltConfig {
     /// Forward-backward check: the largest accepted distance, in pixels, between a feature and
     /// its track tracked back; `None` skips the check (half the cost).
     pub forward_backward_px: Option<f32>,
+    /// After the translation converges at level 0, refine an affine warp of the window (six
+    /// parameters) and take its centre; where that refinement fails the translation stands.
+    /// Why: a window of road near a moving camera grows by 15-35 % between frames and shears,
+    /// and the translation that best matches a growing window lags the true motion (on the
+    /// synthetic street the road tracks trailed by up to 11 % of their image motion).
+    pub affine: bool,
 }
 
 impl Default for KltConfig {
@@ -49,6 +59,7 @@ impl Default for KltConfig {
             min_eigen: 1e-5,
             max_residual: 0.1,
             forward_backward_px: Some(0.5),
+            affine: false,
         }
     }
 }
@@ -344,7 +355,15 @@ fn track_one(
             d *= 2.0;
         }
     }
-    let position = p0 + d;
+    let mut position = p0 + d;
+    // `s.window` holds the affinely warped window when the refinement converged.
+    let mut affine_window = false;
+    if config.affine
+        && let Some(t) = affine_refinement(&next.levels()[0], p0, d, config, s)
+    {
+        position = p0 + t;
+        affine_window = true;
+    }
     if !window_inside(&next.levels()[0], &position, r as f32) {
         return Track {
             position,
@@ -352,7 +371,9 @@ fn track_one(
         };
     }
     // Mean absolute residual at the final position.
-    sample_grid(&next.levels()[0], &position, r, &mut s.window);
+    if !affine_window {
+        sample_grid(&next.levels()[0], &position, r, &mut s.window);
+    }
     let sad: f32 = s
         .window
         .iter()
@@ -369,6 +390,82 @@ fn track_one(
         position,
         status: TrackStatus::Tracked,
     }
+}
+
+/// The affine refinement at level 0 ([`KltConfig::affine`]): inverse compositional over the six
+/// parameters of `x -> p0 + t + (I + A) x` for window offsets `x`, starting from the translation
+/// `d` and `A = 0`, with the level-0 template and gradients left in `s` by the translation
+/// stage. The steepest-descent images are `g^T dW/dp = (gx ox, gx oy, gy ox, gy oy, gx, gy)`;
+/// each step composes the current warp with the inverse of the incremental one (Baker &
+/// Matthews 2004, section 3.2). Returns the refined translation (the window centre's new
+/// position less `p0`) and leaves the warped window in `s.window`; `None` when it did not
+/// converge within `max_iterations`, the warp left the image, or it degenerated (its
+/// determinant outside [0.5, 2]: the window would have halved or doubled in area in one frame).
+fn affine_refinement(
+    img: &ImageF32,
+    p0: &Vector2<f32>,
+    d: Vector2<f32>,
+    config: &KltConfig,
+    s: &mut Scratch,
+) -> Option<Vector2<f32>> {
+    use nalgebra::{Matrix2, Matrix6, Vector6};
+    let r = s.radius as f32;
+    let side = 2 * s.radius + 1;
+    let offset = |k: usize| ((k % side) as f32 - r, (k / side) as f32 - r);
+    let mut h = Matrix6::<f64>::zeros();
+    for k in 0..s.template.len() {
+        let (ox, oy) = offset(k);
+        let (gx, gy) = (s.gx[k], s.gy[k]);
+        let sd = Vector6::new(gx * ox, gx * oy, gy * ox, gy * oy, gx, gy).cast::<f64>();
+        h += sd * sd.transpose();
+    }
+    let h_inv = h.try_inverse()?;
+    let mut a = Matrix2::<f32>::identity();
+    let mut t = d;
+    let (w, hh) = (img.width() as f32, img.height() as f32);
+    let mut converged = false;
+    for _ in 0..config.max_iterations {
+        let mut b = Vector6::<f64>::zeros();
+        for k in 0..s.template.len() {
+            let (ox, oy) = offset(k);
+            let q = p0 + t + a * Vector2::new(ox, oy);
+            if !(q.x >= 0.0 && q.y >= 0.0 && q.x <= w - 1.0 && q.y <= hh - 1.0) {
+                return None;
+            }
+            let v = bilinear(img, q.x, q.y);
+            s.window[k] = v;
+            let e = f64::from(v - s.template[k]);
+            let (gx, gy) = (f64::from(s.gx[k]), f64::from(s.gy[k]));
+            let (ox, oy) = (f64::from(ox), f64::from(oy));
+            b += Vector6::new(gx * ox, gx * oy, gy * ox, gy * oy, gx, gy) * e;
+        }
+        let dp = (h_inv * b).cast::<f32>();
+        let da = Matrix2::new(1.0 + dp[0], dp[1], dp[2], 1.0 + dp[3]);
+        let da_inv = da.try_inverse()?;
+        let a_new = a * da_inv;
+        t -= a_new * Vector2::new(dp[4], dp[5]);
+        a = a_new;
+        let det = a.determinant();
+        if !(det > 0.5 && det < 2.0 && t.x.is_finite() && t.y.is_finite()) {
+            return None;
+        }
+        // The largest displacement the increment gives a window pixel, bounded.
+        let step = Vector2::new(dp[4], dp[5]).norm()
+            + r * (dp[0].abs() + dp[1].abs() + dp[2].abs() + dp[3].abs());
+        if step < config.epsilon_px {
+            converged = true;
+            break;
+        }
+    }
+    if !converged {
+        return None;
+    }
+    for k in 0..s.template.len() {
+        let (ox, oy) = offset(k);
+        let q = p0 + t + a * Vector2::new(ox, oy);
+        s.window[k] = bilinear(img, q.x, q.y);
+    }
+    Some(t)
 }
 
 /// Bilinear sample of channel 0 at `(x, y)`, with coordinates clamped to the image (the border
@@ -415,6 +512,28 @@ mod tests {
         ImageF32::from_planar(w, h, 1, data).expect("image")
     }
 
+    /// Three-level pyramids of `a` and `b` and the corners of `a` at least `border` px inside.
+    fn pyramids_and_corners(
+        a: &ImageF32,
+        b: &ImageF32,
+        border: usize,
+    ) -> (Pyramid, Pyramid, Vec<Vector2<f32>>) {
+        let corners = detect_corners(
+            a,
+            &CornerConfig {
+                border,
+                ..Default::default()
+            },
+            &[],
+        )
+        .expect("corners");
+        (
+            Pyramid::new(a, 3).expect("a"),
+            Pyramid::new(b, 3).expect("b"),
+            corners.iter().map(|c| c.position).collect(),
+        )
+    }
+
     #[test]
     fn recovers_an_exact_subpixel_shift_of_a_smooth_image() {
         // The next image is the function itself rendered shifted by (4.3, -2.6): a feature at p
@@ -423,21 +542,8 @@ mod tests {
         let shift = Vector2::new(4.3f32, -2.6);
         let a = render(w, h, texture);
         let b = render(w, h, |x, y| texture(x - shift.x, y - shift.y));
-        let (pa, pb) = (
-            Pyramid::new(&a, 3).expect("a"),
-            Pyramid::new(&b, 3).expect("b"),
-        );
-        let corners = detect_corners(
-            &a,
-            &CornerConfig {
-                border: 16,
-                ..Default::default()
-            },
-            &[],
-        )
-        .expect("corners");
-        assert!(corners.len() >= 20, "{} corners", corners.len());
-        let pts: Vec<_> = corners.iter().map(|c| c.position).collect();
+        let (pa, pb, pts) = pyramids_and_corners(&a, &b, 16);
+        assert!(pts.len() >= 20, "{} corners", pts.len());
         let tracks = track_features(&pa, &pb, &pts, None, &KltConfig::default()).expect("track");
         let mut errs: Vec<f32> = pts
             .iter()
@@ -463,6 +569,60 @@ mod tests {
             errs[errs.len() - 1] < 0.1,
             "max error {}",
             errs[errs.len() - 1]
+        );
+    }
+
+    /// The next image is the texture under a known affine map about the image centre (20 %
+    /// growth, a shear and a shift, as road close to a moving camera changes between frames), so a
+    /// feature at `p` moves exactly to `c + M (p - c) + s`. The affine refinement finds that
+    /// position to a few hundredths of a pixel; translation alone, matching a window that grew,
+    /// is off by several times more.
+    #[test]
+    fn the_affine_refinement_follows_a_window_that_grows_and_shears() {
+        let (w, h) = (220usize, 150usize);
+        let m = nalgebra::Matrix2::new(1.2f32, 0.08, -0.03, 1.17);
+        let m_inv = m.try_inverse().expect("invertible");
+        let c = Vector2::new(110.0f32, 75.0);
+        let shift = Vector2::new(1.7f32, 2.4);
+        let a = render(w, h, texture);
+        let b = render(w, h, |x, y| {
+            let q = m_inv * (Vector2::new(x, y) - c - shift) + c;
+            texture(q.x, q.y)
+        });
+        let (pa, pb, pts) = pyramids_and_corners(&a, &b, 30);
+        let truth: Vec<_> = pts.iter().map(|p| c + m * (p - c) + shift).collect();
+        let median_error = |affine: bool| {
+            let config = KltConfig {
+                affine,
+                forward_backward_px: None,
+                max_residual: 1.0,
+                ..KltConfig::default()
+            };
+            let tracks = track_features(&pa, &pb, &pts, Some(&truth), &config).expect("track");
+            let mut errs: Vec<f32> = tracks
+                .iter()
+                .zip(&truth)
+                .filter(|(t, _)| t.status == TrackStatus::Tracked)
+                .map(|(t, q)| (t.position - q).norm())
+                .collect();
+            assert!(
+                errs.len() * 10 >= pts.len() * 8,
+                "{} of {}",
+                errs.len(),
+                pts.len()
+            );
+            errs.sort_by(f32::total_cmp);
+            errs[errs.len() / 2]
+        };
+        assert!(pts.len() >= 15, "{} corners", pts.len());
+        let (translation, affine) = (median_error(false), median_error(true));
+        println!(
+            "grown window: median error {translation:.4} px translation, {affine:.4} px affine"
+        );
+        assert!(affine < 0.05, "affine median error {affine}");
+        assert!(
+            translation > 3.0 * affine,
+            "translation {translation}, affine {affine}"
         );
     }
 

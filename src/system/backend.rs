@@ -82,12 +82,14 @@ fn gpu_rasterizer(
 pub(crate) fn make_source(
     frontend: &FrontendKind,
     seed: u64,
+    klt_affine: bool,
     tracking: &Intrinsics,
 ) -> Result<Box<dyn PointmapSource>> {
     match frontend {
         FrontendKind::Geometric => {
             let mut c = GeometricConfig::for_image_size(tracking.width, tracking.height);
             c.two_view.essential.seed = seed;
+            c.klt.affine = klt_affine;
             Ok(Box::new(Geometric::new(c)?))
         }
         FrontendKind::Xfeat { model } => onnx_source("xfeat", model),

@@ -195,6 +195,10 @@ pub struct TrackingSection {
     /// after the last bundle adjustment (`pointmap::Landmarks`). `false` is the paper's path
     /// (render depth only).
     pub landmarks: bool,
+    /// Feature tracks (the geometric front end): refine each KLT track's window as an affine
+    /// warp after the translation converges (`imgproc::klt::KltConfig::affine`). `false` is the
+    /// translation-only tracker.
+    pub klt_affine: bool,
 }
 
 impl Default for TrackingSection {
@@ -210,6 +214,7 @@ impl Default for TrackingSection {
             frame_time_budget_ms: 0.0,
             gap_s: 0.5,
             landmarks: false,
+            klt_affine: false,
         }
     }
 }

@@ -212,7 +212,12 @@ impl Pipeline {
         tracking: Intrinsics,
     ) -> Result<Self> {
         let (raster, backend_reason) = make_rasterizer(config.runtime.backend)?;
-        let source = make_source(&config.tracking.frontend, config.runtime.seed, &tracking)?;
+        let source = make_source(
+            &config.tracking.frontend,
+            config.runtime.seed,
+            config.tracking.klt_affine,
+            &tracking,
+        )?;
         let stage = TrackingStage::new(source, tracking);
         tracing::info!(
             backend = raster.name(),
