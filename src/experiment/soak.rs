@@ -340,6 +340,18 @@ pub struct SoakSummary {
     /// Their growth per keyframe made after that frame, bytes: what the program keeps, where
     /// RSS also counts the freed memory the allocator has not returned.
     pub heap_growth_per_keyframe: Option<f64>,
+    /// Frames sampled after the growth frame.
+    pub frames_after: usize,
+    /// What a run keeps per frame besides the map and the keyframes: the `Slam`'s trajectory
+    /// entry (`FrameResult`) and this soak's own sample (`SoakSample`), bytes. Both live in
+    /// vectors whose capacity doubles, so up to twice this is allocated at a time.
+    pub record_bytes_per_frame: u64,
+    /// What the pipeline's keyframe list keeps per keyframe (`KeyframeInfo`), bytes.
+    pub record_bytes_per_keyframe: u64,
+    /// The growth per keyframe the documented sizes account for: the archive's growth, the
+    /// keyframe record, and the per-frame records of the frames per keyframe made after the
+    /// growth frame, bytes (the allocations' growth compares with it).
+    pub documented_growth_per_keyframe: Option<f64>,
     /// Mean tracking time over the frames `[from_frame * 3/5, from_frame)` (frames 300-500 of a
     /// 500 cut-off), ms.
     pub tracking_ms_early: f64,
@@ -460,6 +472,17 @@ pub fn summarise(
         resumed_ate_rmse_m = Some(rms(&errs));
     }
     let resumed: Vec<&SoakSample> = s.iter().filter(|x| x.resumed).collect();
+    let frames_after = s.iter().filter(|x| x.index > at.index).count();
+    let record_bytes_per_frame = (std::mem::size_of::<crate::system::FrameResult>()
+        + std::mem::size_of::<SoakSample>()) as u64;
+    let record_bytes_per_keyframe = std::mem::size_of::<crate::system::KeyframeInfo>() as u64;
+    let archive_growth_per_keyframe =
+        per_kf(at.storage.archived_bytes, last.storage.archived_bytes);
+    let documented_growth_per_keyframe = archive_growth_per_keyframe.map(|archive| {
+        archive
+            + record_bytes_per_keyframe as f64
+            + frames_after as f64 * record_bytes_per_frame as f64 / f64::from(kf_after)
+    });
     Ok(SoakSummary {
         frames: s.len(),
         refused: outcome.refused,
@@ -477,7 +500,7 @@ pub fn summarise(
         storage_bytes_end: storage(last),
         keyframes_after: kf_after,
         storage_growth_per_keyframe: per_kf(storage(at), storage(last)),
-        archive_growth_per_keyframe: per_kf(at.storage.archived_bytes, last.storage.archived_bytes),
+        archive_growth_per_keyframe,
         full_bytes_from: at.storage.full_bytes,
         full_bytes_max_after: s
             .iter()
@@ -497,6 +520,10 @@ pub fn summarise(
             .heap_bytes
             .zip(last.heap_bytes)
             .and_then(|(a, b)| per_kf(a, b)),
+        frames_after,
+        record_bytes_per_frame,
+        record_bytes_per_keyframe,
+        documented_growth_per_keyframe,
         tracking_ms_early: early,
         tracking_ms_late: late,
         tracking_slowdown: late / early,

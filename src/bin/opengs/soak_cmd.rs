@@ -203,6 +203,16 @@ fn print_summary(s: &SoakSummary) {
         s.heap_growth_per_keyframe.map(|v| v.round()),
     );
     println!(
+        "documented growth per keyframe: {:?} B (the archive's, {} B of keyframe record, {} B \
+         of records per frame over {} frames for {} keyframes); the allocations grew {:?} B",
+        s.documented_growth_per_keyframe.map(|v| v.round()),
+        s.record_bytes_per_keyframe,
+        s.record_bytes_per_frame,
+        s.frames_after,
+        s.keyframes_after,
+        s.heap_growth_per_keyframe.map(|v| v.round()),
+    );
+    println!(
         "tracking: {:.1} ms early, {:.1} ms over the last 200 frames ({:.2}x)",
         s.tracking_ms_early, s.tracking_ms_late, s.tracking_slowdown
     );
