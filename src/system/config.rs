@@ -199,6 +199,35 @@ pub struct TrackingSection {
     /// warp after the translation converges (`imgproc::klt::KltConfig::affine`). `false` is the
     /// translation-only tracker.
     pub klt_affine: bool,
+    /// The keyframe decision's thresholds (`tracking::keyframe_policy`).
+    pub keyframe: KeyframeSection,
+}
+
+/// The keyframe decision's thresholds: the reference's (MonoGS `Training.kf_*`) by default.
+/// Higher translation fractions or a lower IoU make fewer keyframes, each of which costs a bundle
+/// adjustment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KeyframeSection {
+    /// Covisibility IoU with the last keyframe below which a view is new enough (0.9).
+    pub max_iou: f64,
+    /// A keyframe whatever the overlap when the camera moved more than this x the median
+    /// rendered depth (0.08).
+    pub translation_fraction: f64,
+    /// With the IoU below `max_iou`, a keyframe when the camera moved more than this x the
+    /// median rendered depth (0.05).
+    pub min_translation_fraction: f64,
+}
+
+impl Default for KeyframeSection {
+    fn default() -> Self {
+        let p = KeyframePolicyConfig::default();
+        Self {
+            max_iou: p.max_iou,
+            translation_fraction: p.translation_fraction,
+            min_translation_fraction: p.min_translation_fraction,
+        }
+    }
 }
 
 impl Default for TrackingSection {
@@ -215,6 +244,7 @@ impl Default for TrackingSection {
             gap_s: 0.5,
             landmarks: false,
             klt_affine: false,
+            keyframe: KeyframeSection::default(),
         }
     }
 }
@@ -784,6 +814,7 @@ impl SlamConfig {
             }
             _ => {}
         }
+        self.policy_config().validate()?;
         let m = &self.mapping;
         if !(2..=64).contains(&m.window_size) {
             return Err(bad(
@@ -1008,7 +1039,11 @@ impl SlamConfig {
 
     /// The keyframe policy's thresholds.
     pub(crate) fn policy_config(&self) -> KeyframePolicyConfig {
+        let k = &self.tracking.keyframe;
         KeyframePolicyConfig {
+            max_iou: k.max_iou,
+            translation_fraction: k.translation_fraction,
+            min_translation_fraction: k.min_translation_fraction,
             window_size: self.mapping.window_size,
             ..KeyframePolicyConfig::default()
         }

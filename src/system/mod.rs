@@ -23,8 +23,8 @@ pub use crate::mapping::ba::ColourRefinementReport;
 pub use crate::tracking::gate::GateReason;
 pub use crate::tracking::{FrameDiagnostics, FramePath, PriorSource};
 pub use config::{
-    BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, MappingSection, PRESETS,
-    PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
+    BackendKind, BudgetSection, CameraSection, FrameSection, FrontendKind, KeyframeSection,
+    MappingSection, PRESETS, PriorMode, RuntimeSection, SlamConfig, SolverKind, TrackingSection,
 };
 pub use pair_scale::PointmapScaleMode;
 pub use session::SAVE_PAUSE_ENV;

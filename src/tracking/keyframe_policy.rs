@@ -71,7 +71,6 @@ impl KeyframePolicyConfig {
     }
 
     /// Checks every field; errors name it (prefixed `tracking.keyframe.`).
-    #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn validate(&self) -> Result<()> {
         if !(0.0..=1.0).contains(&self.max_iou) {
             return Err(Error::invalid(

@@ -161,3 +161,35 @@ fn camera_height_is_optional_checked_and_derives_the_road_plane_setup() {
         "{up}"
     );
 }
+
+#[test]
+fn keyframe_thresholds_reach_the_policy_and_are_checked() {
+    let d = SlamConfig::default().policy_config();
+    assert_eq!(d, KeyframePolicyConfig::default());
+    let c = SlamConfig::from_toml_str(
+        "[tracking.keyframe]\ntranslation_fraction = 0.12\nmin_translation_fraction = 0.08\n",
+    )
+    .unwrap();
+    let p = c.policy_config();
+    assert_eq!(p.translation_fraction, 0.12);
+    assert_eq!(p.min_translation_fraction, 0.08);
+    assert_eq!(p.max_iou, d.max_iou);
+    assert_eq!(p.window_size, c.mapping.window_size);
+    let back = SlamConfig::from_toml_str(&c.to_toml_string().unwrap()).unwrap();
+    assert_eq!(back, c);
+    assert_ne!(c.hash(), SlamConfig::default().hash());
+    let err = SlamConfig::from_toml_str(
+        "[tracking.keyframe]\ntranslation_fraction = 0.04\nmin_translation_fraction = 0.05\n",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("min_translation_fraction"), "{err}");
+    let err = SlamConfig::from_toml_str("[tracking.keyframe]\nmax_iou = 1.5\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("tracking.keyframe.max_iou"), "{err}");
+    let err = SlamConfig::from_toml_str("[tracking.keyframe]\ninterval = 3\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("interval"), "{err}");
+}
