@@ -225,6 +225,10 @@ def main():
     p.add_argument("--backend", choices=["cpu", "gpu", "auto"], default="cpu")
     p.add_argument("--out", default=os.path.join(ROOT, "bench-out"))
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--seeds", type=int, default=1,
+                   help="run every workload with runtime.seed 0..N-1 (the RANSACs' seed; 0 is the "
+                        "presets'), each seed --repeat times; medians are over all of them and "
+                        "bench.md lists the ATE per seed")
     p.add_argument("--features", default="cli",
                    help="cargo features of both builds (defaults stay on, as in scripts/measure)")
     p.add_argument("--bin", help="use this opengs as the head build instead of building the tree")
@@ -247,6 +251,8 @@ def main():
         return
     if a.repeat < 1:
         p.error("--repeat must be >= 1")
+    if a.seeds < 1:
+        p.error("--seeds must be >= 1")
     target = os.path.abspath(os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target")))
     if a.build_only:
         dest = os.path.abspath(a.build_only)
@@ -260,6 +266,13 @@ def main():
     os.makedirs(lists_dir, exist_ok=True)
     with open(os.path.join(lists_dir, "kitti06_first10.txt"), "w") as f:
         f.write("".join(f"{i}\n" for i in range(10)))
+    # Seed 0 runs without a config file, exactly as without --seeds; the others overlay one key.
+    seed_args = {0: []}
+    for seed in range(1, a.seeds):
+        path = os.path.join(lists_dir, f"seed{seed}.toml")
+        with open(path, "w") as f:
+            f.write(f"[runtime]\nseed = {seed}\n")
+        seed_args[seed] = ["--config", path]
     full, quick = workloads(os.path.abspath(a.kitti), lists_dir)
     chosen = quick if a.quick else full
     if a.only:
@@ -268,7 +281,8 @@ def main():
         sys.exit("bench: no workload selected")
 
     result = {"started_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-              "argv": sys.argv[1:], "backend": a.backend, "repeat": a.repeat, "machine": machine(),
+              "argv": sys.argv[1:], "backend": a.backend, "repeat": a.repeat, "seeds": a.seeds,
+              "machine": machine(),
               "builds": {}, "workloads": []}
     try:
         head_sha = sh(["git", "rev-parse", "HEAD"], cwd=ROOT)
@@ -305,17 +319,20 @@ def main():
         if frame_list:
             with open(frame_list) as f:
                 w["frame_list"], w["frame_list_len"] = frame_list, sum(1 for x in f if x.strip())
-        for k in range(a.repeat):
+        turns = [(k, seed) for k in range(a.repeat) for seed in range(a.seeds)]
+        for i, (k, seed) in enumerate(turns):
             # Alternate which build goes first, so that a drift in machine load does not always
             # favour the same one.
-            order = sides if k % 2 == 0 else sides[::-1]
+            order = sides if i % 2 == 0 else sides[::-1]
             for side in order:
                 b = result["builds"][side]["bin"]
-                run_dir = os.path.join(out, "runs", name, f"{side}-r{k}")
+                tag = f"{side}-r{k}" + (f"-s{seed}" if a.seeds > 1 else "")
+                run_dir = os.path.join(out, "runs", name, tag)
                 log = run_dir + ".log"
-                rc, wall = run_one(b, args, a.backend, run_dir, log, a.timeout)
+                rc, wall = run_one(b, args + seed_args[seed], a.backend, run_dir, log, a.timeout)
                 figs = bf.run_figures(run_dir, log)
-                rec = {"repeat": k, "rc": rc, "wall_s": round(wall, 2), "dir": run_dir, "log": log}
+                rec = {"repeat": k, "seed": seed, "rc": rc, "wall_s": round(wall, 2),
+                       "dir": run_dir, "log": log}
                 if figs:
                     rec.update(figs)
                 else:
@@ -324,13 +341,15 @@ def main():
                     rec["backend"], rec["backend_reason"] = lg["backend"], lg["backend_reason"]
                 w["runs"][side].append(rec)
                 f = (figs or {}).get("figures", {})
-                print(f"== {name} {side} r{k}: exit {rc} in {wall:.0f} s; {bf.fmt(f.get('fps'))} "
+                print(f"== {name} {tag}: exit {rc} in {wall:.0f} s; {bf.fmt(f.get('fps'))} "
                       f"frames/s, ATE {bf.fmt(f.get('ate_rmse'), 4)}, PSNR "
                       f"{bf.fmt(f.get('psnr_db'))}", flush=True)
         w["median"] = {}
         for side in sides:
             ok = [r for r in w["runs"][side] if r.get("figures")]
             w["median"][side] = bf.median_figures(ok) if ok else None
+        if a.seeds > 1:
+            w["ate_by_seed"] = {side: bf.ate_by_seed(w["runs"][side]) for side in sides}
         # The settings that define the workload, as each build's runs report them.
         defs = {}
         for side in sides:

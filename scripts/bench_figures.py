@@ -194,6 +194,28 @@ def median_figures(runs):
     return out
 
 
+def ate_by_seed(runs):
+    """seed -> median ATE over that seed's repeats (None where no run of it gave one)."""
+    by = {}
+    for r in runs:
+        v = (r.get("figures") or {}).get("ate_rmse")
+        by.setdefault(r.get("seed", 0), [])
+        if v is not None:
+            by[r.get("seed", 0)].append(v)
+    return {seed: (statistics.median(v) if v else None) for seed, v in sorted(by.items())}
+
+
+def seed_line(side, by_seed):
+    """`side: ATE by seed 0 / 1 / 2: a / b / c m; spread (max - min) / median x %`."""
+    vals = [v for v in by_seed.values() if v is not None]
+    seeds = " / ".join(str(s) for s in by_seed)
+    ates = " / ".join(fmt(v, 4) for v in by_seed.values())
+    spread = ""
+    if len(vals) > 1 and statistics.median(vals) > 0:
+        spread = f"; spread (max - min) / median {100 * (max(vals) - min(vals)) / statistics.median(vals):.0f} %"
+    return f"- {side}: ATE by seed {seeds}: {ates} m{spread}"
+
+
 def ratio(name, head, base):
     """head/base, except for times: base/head, so that > 1 always means 'head is faster'."""
     if head is None or base is None:
@@ -233,8 +255,9 @@ def markdown(result):
     lines.append(f"- machine: {mach['cpu']}, {mach['cores']} cores, {mach['mem_gib']} GiB, "
                  f"load {mach['load_start']} -> {mach.get('load_end')}"
                  + (f", GPU {mach['gpu']}" if mach.get("gpu") else ""))
-    lines.append(f"- backend `{result['backend']}`, repeats {result['repeat']} (median; builds "
-                 "alternate within each repeat), inline mapping")
+    lines.append(f"- backend `{result['backend']}`, repeats {result['repeat']}, seeds "
+                 f"{result.get('seeds', 1)} (median over both; builds alternate within each "
+                 "repeat), inline mapping")
     lines.append("")
     head = ["workload", "build"] + [h for _, h in FIGURES] + ["exit"]
     lines.append("| " + " | ".join(head) + " |")
@@ -272,10 +295,13 @@ def markdown(result):
         lines.append(f"`opengs {' '.join(w['args'])} --out DIR`")
         if w.get("frame_list"):
             lines.append(f"(frame list {w['frame_list']}: {w['frame_list_len']} frames)")
+        for side, by_seed in (w.get("ate_by_seed") or {}).items():
+            lines.append(seed_line(side, by_seed))
         for side in sides:
             for r in w.get("runs", {}).get(side, []):
                 if r.get("settings"):
-                    lines.append(f"- {side} r{r['repeat']}: {settings_line(r['settings'])}; "
+                    seed = f" seed {r['seed']}" if r.get("seed") else ""
+                    lines.append(f"- {side} r{r['repeat']}{seed}: {settings_line(r['settings'])}; "
                                  f"sources {r.get('sources') or {}}")
                     extra = {k: v for k, v in (r.get("extra") or {}).items()
                              if k not in ("stage_seconds", "stage_renders", "rasterizer", "mapping")}
