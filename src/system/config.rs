@@ -172,6 +172,10 @@ pub struct TrackingSection {
     pub prior: PriorMode,
     /// Constant-velocity fallback where PnP fails or is weak.
     pub motion_fallback: bool,
+    /// Frame steps the motion model's velocity is taken over (`tracking::motion`): 1 is the
+    /// last step (the reference's, every preset); more average out the errors of single poses
+    /// (a keyframe the bundle adjustment moved) and lag an acceleration by `(n - 1) / 2` frames.
+    pub motion_steps: usize,
     /// Refinement solver.
     pub solver: SolverKind,
     /// Iteration cap per pyramid level (reference Adam: 100).
@@ -236,6 +240,7 @@ impl Default for TrackingSection {
             frontend: FrontendKind::Geometric,
             prior: PriorMode::Map,
             motion_fallback: true,
+            motion_steps: 1,
             solver: SolverKind::Adam,
             max_iterations: 100,
             gate_step_fraction: 0.3,
@@ -794,6 +799,14 @@ impl SlamConfig {
                 format!("{} is not finite and > 0", t.gap_s),
             ));
         }
+        // Thirty steps are three seconds at 10 Hz: past that the average says little about the
+        // motion now.
+        if !(1..=30).contains(&t.motion_steps) {
+            return Err(bad(
+                "tracking.motion_steps",
+                format!("{} is not in 1..=30", t.motion_steps),
+            ));
+        }
         if t.frame_time_budget_ms > 0.0 && self.runtime.deterministic {
             return Err(bad(
                 "tracking.frame_time_budget_ms",
@@ -957,6 +970,7 @@ impl SlamConfig {
         let t = &self.tracking;
         c.prior_mode = t.prior;
         c.motion_fallback = t.motion_fallback;
+        c.motion_steps = t.motion_steps;
         c.photometric = match t.solver {
             SolverKind::Lm => PhotometricConfig::gauss_newton(scale),
             SolverKind::Adam => PhotometricConfig::reference(scale),

@@ -10,6 +10,18 @@
 //! spacing of the timestamps (for `|Log(D)|`'s rotation below pi), which is what a frame drop or
 //! an uneven frame rate needs. With one pose only the model predicts that pose (constant
 //! position, MonoGS's default prior); with none it predicts nothing.
+//!
+//! # Velocity over several steps
+//! With [`MotionModel::with_steps`]`(n)` the motion is taken over the last `n` steps instead of
+//! the last one: `D = T_2 T_0^-1` with `T_0` the pose `n` frames before `T_2` (fewer while the
+//! history fills), its twist scaled by `(t - t_2) / (t_2 - t_0)`. For constant body twist this
+//! is exact as well. Why: a vehicle's speed changes little from one frame to the next, while a
+//! single step carries each pose's own error twice (a keyframe pose the bundle adjustment moved,
+//! a weak PnP pose kept by the gate); averaged over `n` steps that error is divided by `n`, at
+//! the price of lagging a true acceleration by `(n - 1) / 2` frames. `n = 1` is the
+//! reference's model.
+
+use std::collections::VecDeque;
 
 use crate::error::{Error, Result};
 use crate::geometry::Se3;
@@ -33,24 +45,46 @@ pub struct MotionPrediction {
     pub kind: MotionKind,
 }
 
-/// The constant-velocity model over the last two observed poses (module docs).
-#[derive(Debug, Clone, Default, PartialEq)]
+/// The constant-velocity model over the last observed poses (module docs).
+#[derive(Debug, Clone, PartialEq)]
 pub struct MotionModel {
-    /// The pose before the last one, when there is one.
-    before: Option<(Timestamp, Se3)>,
-    /// The last observed pose.
-    last: Option<(Timestamp, Se3)>,
+    /// Steps the velocity is taken over (>= 1).
+    steps: usize,
+    /// The newest `steps + 1` observed poses, oldest first.
+    history: VecDeque<(Timestamp, Se3)>,
+}
+
+impl Default for MotionModel {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl MotionModel {
-    /// A model with no history.
+    /// A model with no history whose velocity is the last step (the reference's).
     pub fn new() -> Self {
-        Self::default()
+        Self::with_steps(1)
+    }
+
+    /// A model with no history whose velocity is taken over the last `steps` steps (module
+    /// docs); 0 counts as 1.
+    pub fn with_steps(steps: usize) -> Self {
+        let steps = steps.max(1);
+        Self {
+            steps,
+            history: VecDeque::with_capacity(steps + 1),
+        }
+    }
+
+    /// Steps the velocity is taken over.
+    #[allow(dead_code, reason = "only the unit tests use it")]
+    pub fn steps(&self) -> usize {
+        self.steps
     }
 
     /// Moves the history into a new gauge (the velocity's translation scales with it).
     pub fn change_gauge(&mut self, gauge: &crate::geometry::gauge::GaugeChange) {
-        for (_, t_cw) in self.before.iter_mut().chain(self.last.iter_mut()) {
+        for (_, t_cw) in &mut self.history {
             *t_cw = gauge.t_cw(t_cw);
         }
     }
@@ -58,13 +92,13 @@ impl MotionModel {
     /// The last observed pose and its time.
     #[allow(dead_code, reason = "only the unit tests use it")]
     pub fn last(&self) -> Option<(Timestamp, Se3)> {
-        self.last
+        self.history.back().copied()
     }
 
     /// Records the pose of a new frame. Errors (the model unchanged) when `timestamp` is not
     /// after the last one.
     pub fn observe(&mut self, timestamp: Timestamp, t_cw: Se3) -> Result<()> {
-        if let Some((t_last, _)) = self.last
+        if let Some(&(t_last, _)) = self.history.back()
             && timestamp <= t_last
         {
             return Err(Error::invalid(
@@ -72,15 +106,17 @@ impl MotionModel {
                 format!("{timestamp} is not after the last one, {t_last}"),
             ));
         }
-        self.before = self.last;
-        self.last = Some((timestamp, t_cw));
+        if self.history.len() > self.steps {
+            self.history.pop_front();
+        }
+        self.history.push_back((timestamp, t_cw));
         Ok(())
     }
 
     /// Replaces the last observed pose (e.g. after mapping adjusted it); the history's
     /// timestamps are kept. Errors when nothing was observed yet.
     pub fn correct_last(&mut self, t_cw: Se3) -> Result<()> {
-        match &mut self.last {
+        match self.history.back_mut() {
             Some((_, pose)) => {
                 *pose = t_cw;
                 Ok(())
@@ -93,13 +129,13 @@ impl MotionModel {
 
     /// Forgets the history.
     pub fn reset(&mut self) {
-        *self = Self::default();
+        self.history.clear();
     }
 
     /// The pose predicted at `timestamp` (module docs); `None` without history. Errors when
     /// `timestamp` is not after the last observed one.
     pub fn predict(&self, timestamp: Timestamp) -> Result<Option<MotionPrediction>> {
-        let Some((t2, pose2)) = self.last else {
+        let Some(&(t2, pose2)) = self.history.back() else {
             return Ok(None);
         };
         if timestamp <= t2 {
@@ -108,7 +144,7 @@ impl MotionModel {
                 format!("{timestamp} is not after the last pose's, {t2}"),
             ));
         }
-        let Some((t1, pose1)) = self.before else {
+        let Some(&(t1, pose1)) = self.history.front().filter(|_| self.history.len() >= 2) else {
             return Ok(Some(MotionPrediction {
                 t_cw: pose2,
                 kind: MotionKind::ConstantPosition,
@@ -183,6 +219,65 @@ mod tests {
         // truth is 0.2.
         let err = (p.t_cw.translation - pose_at(0.2).translation).norm();
         assert!((err - 0.1).abs() < 1e-3, "{err}");
+    }
+
+    #[test]
+    fn a_velocity_over_several_steps_is_exact_for_constant_twist_and_divides_a_pose_error() {
+        let xi = Vector6::new(0.2, 0.01, 9.0, 0.0, 0.15, 0.0);
+        let t0 = Se3::new(
+            So3::exp(&Vector3::new(0.1, 0.2, -0.1)),
+            Vector3::new(3.0, -1.0, 2.0),
+        );
+        // Uneven intervals, and a model whose history is still filling at first.
+        let times = [0, 100, 190, 300, 410, 500].map(|ms| ts(1_000_000_000 + ms * 1_000_000));
+        let mut model = MotionModel::with_steps(3);
+        assert_eq!(model.steps(), 3);
+        for (i, &t) in times.iter().enumerate() {
+            model.observe(t, on_twist(&xi, &t0, t)).expect("observe");
+            let ahead = ts(t.nanos() + 100_000_000);
+            let p = model.predict(ahead).expect("predict").expect("prediction");
+            let expected = if i == 0 {
+                MotionKind::ConstantPosition
+            } else {
+                MotionKind::ConstantVelocity
+            };
+            assert_eq!(p.kind, expected);
+            if i > 0 {
+                let err = pose_error(&p.t_cw, &on_twist(&xi, &t0, ahead));
+                assert!(err < 1e-9, "after {} poses: error {err}", i + 1);
+            }
+        }
+        // The last pose off by 0.3 m along the motion (a keyframe the bundle adjustment moved):
+        // the one-step model carries the whole error into its velocity, the three-step one a
+        // third of it (the prediction is off by the pose's error plus the velocity's).
+        let offset = Se3::new(So3::identity(), Vector3::new(0.0, 0.0, 0.3));
+        let next = ts(times[5].nanos() + 100_000_000);
+        let truth = on_twist(&xi, &t0, next);
+        let errors: Vec<f64> = [1, 3]
+            .into_iter()
+            .map(|steps| {
+                let mut m = MotionModel::with_steps(steps);
+                for &t in &times {
+                    m.observe(t, on_twist(&xi, &t0, t)).expect("observe");
+                }
+                m.correct_last(offset * on_twist(&xi, &t0, times[5]))
+                    .expect("correct");
+                let p = m.predict(next).expect("predict").expect("prediction");
+                (p.t_cw.camera_centre() - truth.camera_centre()).norm()
+            })
+            .collect();
+        // One step over 90 ms, predicted 100 ms ahead: 0.3 + 0.3 x 100 / 90; three steps over
+        // 310 ms: 0.3 + 0.3 x 100 / 310 (up to the rotation's coupling).
+        assert!(
+            (errors[0] - (0.3 + 0.3 * 100.0 / 90.0)).abs() < 0.02,
+            "{errors:?}"
+        );
+        assert!(
+            (errors[1] - (0.3 + 0.3 * 100.0 / 310.0)).abs() < 0.02,
+            "{errors:?}"
+        );
+        // Zero steps count as one.
+        assert_eq!(MotionModel::with_steps(0).steps(), 1);
     }
 
     #[test]

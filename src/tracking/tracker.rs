@@ -99,6 +99,9 @@ pub struct TrackerConfig {
     pub gate: GateConfig,
     /// Use the constant-velocity model where PnP fails or is weak.
     pub motion_fallback: bool,
+    /// Steps the motion model's velocity is taken over ([`MotionModel::with_steps`]; 1: the
+    /// last step, the reference's).
+    pub motion_steps: usize,
     /// Opacity above which a pixel enters the median rendered depth (0.5).
     pub median_depth_min_opacity: f32,
     /// Reuse the tracker's final render of frame `k-1` as the map prior's render. Only valid
@@ -123,6 +126,7 @@ impl TrackerConfig {
             photometric: PhotometricConfig::gauss_newton(scale),
             gate: GateConfig::default(),
             motion_fallback: true,
+            motion_steps: 1,
             median_depth_min_opacity: 0.5,
             reuse_last_render: false,
             frame_budget: None,
@@ -273,7 +277,7 @@ impl Tracker {
         Ok(Self {
             config,
             previous: None,
-            motion: MotionModel::new(),
+            motion: MotionModel::with_steps(config.motion_steps),
             placed: false,
             prior_render: None,
             final_render: None,
@@ -352,7 +356,7 @@ impl Tracker {
                 format!("{}x{}", image.width(), image.height()),
             ));
         }
-        let mut motion = MotionModel::new();
+        let mut motion = MotionModel::with_steps(self.config.motion_steps);
         if let Some((t, pose)) = before {
             check_pose(&pose, "restored pose before the previous frame")?;
             motion.observe(t, pose)?;
@@ -411,7 +415,7 @@ impl Tracker {
         t_cw: Se3,
     ) -> Result<()> {
         check_pose(&t_cw, "seed pose")?;
-        let mut motion = MotionModel::new();
+        let mut motion = MotionModel::with_steps(self.config.motion_steps);
         motion.observe(timestamp, t_cw)?;
         self.motion = motion;
         self.previous = Some(Previous {

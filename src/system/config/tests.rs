@@ -193,3 +193,21 @@ fn keyframe_thresholds_reach_the_policy_and_are_checked() {
         .to_string();
     assert!(err.contains("interval"), "{err}");
 }
+
+#[test]
+fn motion_steps_reach_the_tracker_and_are_checked() {
+    let scale = crate::gaussians::SceneScale::monocular();
+    let d = SlamConfig::default();
+    assert_eq!(d.tracking.motion_steps, 1);
+    assert_eq!(d.tracker_config(&scale).unwrap().motion_steps, 1);
+    let c = SlamConfig::from_toml_str("[tracking]\nmotion_steps = 3\n").unwrap();
+    assert_eq!(c.tracker_config(&scale).unwrap().motion_steps, 3);
+    let back = SlamConfig::from_toml_str(&c.to_toml_string().unwrap()).unwrap();
+    assert_eq!(back, c);
+    for bad in ["0", "31"] {
+        let err = SlamConfig::from_toml_str(&format!("[tracking]\nmotion_steps = {bad}\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("tracking.motion_steps"), "{bad}: {err}");
+    }
+}
