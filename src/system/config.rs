@@ -328,6 +328,10 @@ pub struct MappingSection {
     /// The most the refinement's densification may grow the map, as a multiple of its size
     /// when the refinement began (the budget bounds it too).
     pub final_refinement_densify_max_growth: f64,
+    /// Smallest parallax, degrees, at which a window track is triangulated into new Gaussians
+    /// (`mapping::triangulate`; 1.0 in every preset). Higher keeps only better-determined
+    /// points and fewer of them.
+    pub min_parallax_deg: f64,
     /// The densification's prune threshold during mapping: a Gaussian whose opacity is below it
     /// at a densify step is removed (`crate::mapping::densify`). The reference's 0.7 (its
     /// `gaussian_th`) is the default.
@@ -366,6 +370,8 @@ impl Default for MappingSection {
             final_refinement_max_s: 10.0,
             final_refinement_densify_every: 100,
             final_refinement_densify_max_growth: 4.0,
+            min_parallax_deg: crate::mapping::triangulate::TriangulationConfig::default()
+                .min_parallax_deg,
             densify_min_opacity: 0.7,
             densify_grad_threshold: 2e-4,
             pointmap_scale: crate::system::pair_scale::PointmapScaleMode::Fit,
@@ -874,6 +880,15 @@ impl SlamConfig {
                 format!("{} is not finite and >= 0", m.early_stop_min_decrease),
             ));
         }
+        if !(m.min_parallax_deg.is_finite()
+            && m.min_parallax_deg > 0.0
+            && m.min_parallax_deg <= 30.0)
+        {
+            return Err(bad(
+                "mapping.min_parallax_deg",
+                format!("{} is not in (0, 30]", m.min_parallax_deg),
+            ));
+        }
         if !(0.0..1.0).contains(&m.densify_min_opacity) {
             return Err(bad(
                 "mapping.densify_min_opacity",
@@ -1016,6 +1031,7 @@ impl SlamConfig {
         c.ba.isotropic_weight = (m.lambda_iso * f64::from(scale.isotropic_weight()) / 10.0) as f32;
         c.ba.seed = self.runtime.seed;
         c.ba.densify.min_opacity = m.densify_min_opacity;
+        c.triangulation.min_parallax_deg = m.min_parallax_deg;
         c.ba.densify.grad_threshold = m.densify_grad_threshold;
         c.landmarks = self.tracking.landmarks;
         c.ba.pose_trust = m.pose_trust.then(|| crate::mapping::ba::PoseTrustConfig {

@@ -211,3 +211,30 @@ fn motion_steps_reach_the_tracker_and_are_checked() {
         assert!(err.contains("tracking.motion_steps"), "{bad}: {err}");
     }
 }
+
+#[test]
+fn the_triangulation_parallax_threshold_reaches_the_mapper_and_is_checked() {
+    let scale = crate::gaussians::SceneScale::monocular();
+    let d = SlamConfig::default();
+    assert_eq!(
+        d.mapper_config(&scale, false)
+            .unwrap()
+            .triangulation
+            .min_parallax_deg,
+        crate::mapping::triangulate::TriangulationConfig::default().min_parallax_deg
+    );
+    let c = SlamConfig::from_toml_str("[mapping]\nmin_parallax_deg = 3.0\n").unwrap();
+    assert_eq!(
+        c.mapper_config(&scale, false)
+            .unwrap()
+            .triangulation
+            .min_parallax_deg,
+        3.0
+    );
+    for bad in ["0.0", "-1.0", "45.0", "nan"] {
+        let err = SlamConfig::from_toml_str(&format!("[mapping]\nmin_parallax_deg = {bad}\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("mapping.min_parallax_deg"), "{bad}: {err}");
+    }
+}
